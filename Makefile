@@ -1,0 +1,36 @@
+# Two commands on a fresh machine from a clean clone:
+#   make demo   runs the main job (for now a short demonstration)
+#   make test   runs the test suite
+# Each creates the virtual environment .venv and installs what it needs.
+
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test test-slow venv clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	# torch first, pinned to the release that pip finds on this machine's disk (CPU build)
+	$(PY) -m pip install --quiet "torch==2.13.0" || $(PY) -m pip install --quiet "torch>=2.1"
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/ignota worlds
+	$(VENV)/bin/ignota info tiger
+	$(VENV)/bin/ignota simulate tiger --episodes 3 --max-steps 10 --seed 1 --out demo-episodes.jsonl
+	@head -n 3 demo-episodes.jsonl
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow
+
+clean:
+	rm -rf $(VENV) build *.egg-info

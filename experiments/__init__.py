@@ -1,0 +1,1 @@
+"""Each thesis table or figure as a typed config plus a function (``ignota.experiments``)."""

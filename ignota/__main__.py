@@ -1,0 +1,3 @@
+from ignota.cli import main
+
+raise SystemExit(main())

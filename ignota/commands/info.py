@@ -1,0 +1,31 @@
+"""``ignota info SOURCE [--json]``: summarise a world or a .POMDP file."""
+
+from __future__ import annotations
+
+from ignota.commands import add_common
+
+
+def register(sub) -> None:
+    p = sub.add_parser("info", help="summarise a world or .POMDP file",
+                       description="Print a summary of SOURCE (a built-in world's name or a .POMDP file).")
+    p.add_argument("source", metavar="SOURCE", help="built-in world name or path to a .POMDP file")
+    add_common(p, seed=False)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ignota.cli import print_json
+    from ignota.models.sources import load_source
+
+    pomdp = load_source(args.source)
+    summary = pomdp.summary()
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"{summary['name']}: {summary['states']} states, {summary['actions']} actions, "
+              f"{summary['observations']} observations, discount {summary['discount']:g}")
+        print(f"  terminal states: {summary['terminal_states']}, initial support: {summary['initial_support']} states")
+        print(f"  rewards in [{summary['reward_range'][0]:g}, {summary['reward_range'][1]:g}]"
+              + (" (depend on next state or observation)" if summary["reward_depends_on_outcome"] else ""))
+        print(f"  actions: {', '.join(summary['action_names'])}")
+    return 0
