@@ -11,6 +11,7 @@ COMMANDS: list[str] = [
     "worlds",
     "info",
     "simulate",
+    "reproduce",
 ]
 
 

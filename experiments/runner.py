@@ -1,0 +1,315 @@
+"""Run registered experiments: a resumable result store, a local process pool or Ray, and the report.
+
+Layout of an output folder ``DIR``::
+
+    DIR/manifest.json                         what was asked (targets, scale) and the ignota version
+    DIR/results/<scale>/<experiment>/<key>.json   one file per finished unit (written atomically)
+    DIR/<experiment>/section.md, data.json, *.png  each experiment's tables, data and figures
+    DIR/report.md                             every section plus a summary table, thesis beside ours
+
+A unit's file holds its keyword arguments, its result and its wall time. On a restart with the same
+arguments, units whose file exists with the same keyword arguments are skipped, so an interrupted
+run loses no finished work.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+from .registry import Experiment, Section, Unit, check_scale, select
+
+__all__ = ["ResultStore", "run_units", "reproduce", "write_json_atomic", "write_text_atomic"]
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    write_text_atomic(path, json.dumps(obj, indent=1, sort_keys=False, default=_json_default) + "\n")
+
+
+def _json_default(obj):
+    try:
+        import numpy as np
+
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if isinstance(obj, np.ndarray):
+            return obj.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        import torch
+
+        if isinstance(obj, torch.Tensor):
+            return obj.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
+
+
+def _safe_key(key: str) -> str:
+    bad = [c for c in key if not (c.isalnum() or c in "-_=.,")]
+    if bad or not key:
+        raise ValueError(f"unit key {key!r} must be non-empty and use only letters, digits and -_=.,")
+    return key
+
+
+class ResultStore:
+    """Finished units of one scale, one JSON file each."""
+
+    def __init__(self, root: Path, scale: str):
+        self.root = Path(root) / "results" / scale
+
+    def path(self, experiment: str, key: str) -> Path:
+        return self.root / experiment / f"{_safe_key(key)}.json"
+
+    def load(self, experiment: str, unit: Unit) -> dict | None:
+        p = self.path(experiment, unit.key)
+        if not p.exists():
+            return None
+        try:
+            stored = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None  # a damaged file is recomputed
+        if stored.get("kwargs") != json.loads(json.dumps(unit.kwargs, default=_json_default)):
+            return None  # arguments changed: recompute
+        return stored
+
+    def save(self, experiment: str, unit: Unit, result: dict, seconds: float) -> None:
+        write_json_atomic(
+            self.path(experiment, unit.key),
+            {"experiment": experiment, "key": unit.key, "kwargs": unit.kwargs, "seconds": seconds, "result": result},
+        )
+
+
+def _call(fn, kwargs):
+    start = time.perf_counter()
+    result = fn(**kwargs)
+    return result, time.perf_counter() - start
+
+
+def _init_worker() -> None:
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+
+
+@dataclass
+class _Job:
+    experiment: str
+    unit: Unit
+
+
+def run_units(
+    jobs: list[tuple[str, Unit]],
+    store: ResultStore,
+    *,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+    estimated_seconds: float | None = None,
+) -> dict[str, dict[str, dict]]:
+    """Run the units not yet in ``store``; return ``{experiment: {key: result}}`` for all units.
+
+    ``workers=1`` runs in this process (no pool); ``ray_address`` ("auto" or an address) runs the
+    units as Ray tasks. Each finished unit is stored as soon as it finishes."""
+    from tqdm.auto import tqdm
+
+    results: dict[str, dict[str, dict]] = {}
+    todo: list[_Job] = []
+    for name, unit in jobs:
+        results.setdefault(name, {})
+        stored = store.load(name, unit)
+        if stored is not None:
+            results[name][unit.key] = stored["result"]
+        else:
+            todo.append(_Job(name, unit))
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="units", unit="run",
+               disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    if estimated_seconds and progress and todo:
+        bar.write(f"ignota: {len(todo)} of {len(jobs)} runs to do, roughly {estimated_seconds / 60:.1f} min of work")
+
+    def finish(job: _Job, result: dict, seconds: float) -> None:
+        store.save(job.experiment, job.unit, result, seconds)
+        results[job.experiment][job.unit.key] = result
+        bar.set_postfix_str(f"{job.experiment}:{job.unit.key}"[-40:])
+        bar.update(1)
+
+    try:
+        if not todo:
+            pass
+        elif ray_address is not None:
+            _run_ray(todo, ray_address, finish)
+        elif (workers or os.cpu_count() or 1) <= 1 or len(todo) == 1:
+            for job in todo:
+                finish(job, *_call(job.unit.fn, job.unit.kwargs))
+        else:
+            import multiprocessing as mp
+
+            n = min(workers or os.cpu_count() or 1, len(todo))
+            with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
+                pending = {pool.submit(_call, j.unit.fn, j.unit.kwargs): j for j in todo}
+                while pending:
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for future in done:
+                        finish(pending.pop(future), *future.result())
+    finally:
+        bar.close()
+    return results
+
+
+def _run_ray(todo: list[_Job], address: str, finish) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--ray needs the optional extra: pip install 'ignota[ray]'") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        if address == "local":
+            ray.init(include_dashboard=False, log_to_driver=False, num_cpus=os.cpu_count())
+        else:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(_call)
+        refs = {remote.remote(j.unit.fn, j.unit.kwargs): j for j in todo}
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            for ref in done:
+                finish(refs.pop(ref), *ray.get(ref))
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def _check_out_dir(out: Path) -> Path:
+    out = Path(out)
+    probe = out
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ValueError(f"cannot write into {out}: {probe} is not a directory")
+    if not os.access(probe, os.W_OK):
+        raise ValueError(f"cannot write into {out}: {probe} is not writable")
+    try:  # access() says yes to root everywhere; a real probe file settles it
+        fd, name = tempfile.mkstemp(prefix=".ignota-probe-", dir=probe)
+        os.close(fd)
+        os.unlink(name)
+    except OSError as error:
+        raise ValueError(f"cannot write into {out}: {probe}: {error.strerror}") from None
+    return out
+
+
+def reproduce(
+    target: str = "all",
+    scale: str = "quick",
+    out: Path | str = "results",
+    *,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> Path:
+    """Run the experiments ``target`` selects at ``scale`` into ``out`` and write ``report.md``.
+
+    All checks (target, scale, output folder) happen before any work starts. Returns the path of
+    the report."""
+    check_scale(scale)
+    chosen = select(target)
+    out = _check_out_dir(Path(out))
+    if not chosen:
+        raise ValueError(f"no experiments registered for {target!r}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ValueError(f"cannot write into {out}: {error.strerror}") from None
+    write_json_atomic(out / "manifest.json", {
+        "target": target, "scale": scale, "experiments": [e.name for e in chosen],
+        "ignota": _version(), "python": platform.python_version(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    })
+    store = ResultStore(out, scale)
+    jobs = [(e.name, u) for e in chosen for u in e.units(scale)]
+    estimate = sum(e.estimated_seconds(scale) for e in chosen)
+    results = run_units(jobs, store, workers=workers, ray_address=ray_address, progress=progress,
+                        estimated_seconds=estimate)
+    sections: list[tuple[Experiment, Section]] = []
+    for e in chosen:
+        folder = out / e.name
+        folder.mkdir(parents=True, exist_ok=True)
+        section = e.summarise(scale, results.get(e.name, {}), folder)
+        write_text_atomic(folder / "section.md", section.markdown)
+        write_json_atomic(folder / "data.json", {"experiment": e.name, "scale": scale, "data": section.data})
+        sections.append((e, section))
+    report = out / "report.md"
+    write_text_atomic(report, render_report(sections, scale, out))
+    return report
+
+
+def _version() -> str:
+    from ignota import __version__
+
+    return __version__
+
+
+def render_report(sections: Iterable[tuple[Experiment, Section]], scale: str, out: Path) -> str:
+    sections = list(sections)
+    lines = [
+        "# ignota: reproduction of *Learning and acting in unknown and uncertain worlds*",
+        "",
+        f"Scale: **{scale}**. Each section sets our numbers beside the thesis' and says where they agree.",
+        "",
+        "## Summary",
+        "",
+        "| experiment | quantity | ours | thesis | agrees |",
+        "|---|---|---|---|---|",
+    ]
+    for e, s in sections:
+        for row in s.summary_rows:
+            agrees = row.get("agrees")
+            mark = "yes" if agrees is True else "no" if agrees is False else "n/a"
+            lines.append(f"| {row.get('experiment', e.name)} | {row.get('quantity', '')} | {_fmt(row.get('ours'))} "
+                         f"| {_fmt(row.get('thesis'))} | {mark} |")
+    for chapter in ("ch2", "ch5", "ch6", "ch7"):
+        chosen = [(e, s) for e, s in sections if e.chapter == chapter]
+        if not chosen:
+            continue
+        lines += ["", f"## Chapter {chapter[2:]}", ""]
+        for e, s in chosen:
+            lines += [f"### {e.title} (`{e.name}`)", "", s.markdown.strip(), ""]
+            for fig in s.figures:
+                rel = os.path.relpath(fig, out)
+                lines += [f"![{Path(fig).stem}]({rel})", ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
