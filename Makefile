@@ -1,5 +1,5 @@
 # Two commands on a fresh machine from a clean clone:
-#   make demo   runs the main job (for now a short demonstration)
+#   make reproduce  runs the main job: every thesis table and figure at quick scale
 #   make test   runs the test suite
 # Each creates the virtual environment .venv and installs what it needs.
 
@@ -8,7 +8,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow venv clean
+.PHONY: reproduce reproduce-paper demo test test-slow venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,6 +19,12 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 venv: $(STAMP)
+
+reproduce: $(STAMP)
+	$(VENV)/bin/ignota reproduce all --scale quick --out results
+
+reproduce-paper: $(STAMP)
+	$(VENV)/bin/ignota reproduce all --scale paper --out results-paper
 
 demo: $(STAMP)
 	$(VENV)/bin/ignota worlds
