@@ -1,0 +1,230 @@
+"""Action-conditioned forward-backward (thesis 6.3.1, eq. 6.13-6.23; counts eq. 6.32-6.34).
+
+The recursion runs on all episodes of a batch at once (the time loop is the only Python loop)
+and is *scaled*: alpha is renormalised at every step and the normalisers ``c_t`` give the
+log-likelihood ``sum_t ln c_t``, so sequences of 10^5 steps do not underflow (the remedy the
+thesis mentions after eq. 6.22). Everything is a torch tensor on the device of the inputs.
+
+Conventions (time-major inside, batch-major in the arguments):
+
+- ``initial[s]`` I(s), shape ``(S,)`` (or ``(B, S)``).
+- ``transition[a, s, s']`` P(s' | s, a), shape ``(A, S, S)``; it may be sub-normalised
+  (the exp(E[ln T]) of variational Bayes, eq. 6.50), which only changes the normalisers.
+- ``likelihood[b, t, s]`` everything emitted at step t given the state s_t there (the
+  observation o_t and, when rewards are modelled as observations, r_t), shape ``(B, T, S)``.
+  Building it from an observation model is the caller's business (:mod:`ignota.models.bayes_pomdp`),
+  so that tied (thesis' Z[s, o]) and action-dependent observation models share this core.
+- ``actions[b, t]`` a_t, shape ``(B, T - 1)``, the action between s_t and s_{t+1}.
+- ``lengths[b]`` the number of observations T_b of episode b (right-padded); steps past the end
+  are ignored. An episode of length 1 has no transition.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["ForwardBackwardResult", "forward_backward", "transition_counts", "check_episode_tensors"]
+
+
+@dataclass(frozen=True)
+class ForwardBackwardResult:
+    """What one forward-backward pass returns.
+
+    Attributes
+    ----------
+    log_likelihood : Tensor, shape ``(B,)``
+        ln P(o_{1:T_b} | a_{1:T_b-1}) per episode (for sub-normalised parameters: ln of the
+        normaliser Z of eq. 6.44).
+    posterior : Tensor, shape ``(B, T, S)``
+        gamma_t(s) = P(s_t = s | o, a) (eq. 6.23); zero at padded steps.
+    transition_counts : Tensor, shape ``(A, S, S)``
+        sum over episodes and t of E[s_t = s, s_{t+1} = s' , a_t = a] (eq. 6.33).
+    initial_counts : Tensor, shape ``(S,)``
+        sum over episodes of gamma_1 (eq. 6.29).
+    """
+
+    log_likelihood: Tensor
+    posterior: Tensor
+    transition_counts: Tensor
+    initial_counts: Tensor
+
+    @property
+    def total_log_likelihood(self) -> Tensor:
+        return self.log_likelihood.sum()
+
+
+def check_episode_tensors(likelihood: Tensor, actions: Tensor, lengths: Tensor | None,
+                          num_actions: int) -> Tensor:
+    """Validate shapes and ranges; return ``lengths`` as a long tensor of shape ``(B,)``."""
+    if likelihood.dim() != 3:
+        raise ValueError(f"likelihood must have shape (B, T, S), got {tuple(likelihood.shape)}")
+    B, T, _ = likelihood.shape
+    if T == 0:
+        raise ValueError("episodes must have at least one observation (T >= 1), got T = 0")
+    if actions.shape != (B, T - 1):
+        raise ValueError(f"actions must have shape (B={B}, T-1={T - 1}), got {tuple(actions.shape)}")
+    if lengths is None:
+        lengths = torch.full((B,), T, dtype=torch.long, device=likelihood.device)
+    else:
+        lengths = torch.as_tensor(lengths, dtype=torch.long, device=likelihood.device)
+        if lengths.shape != (B,):
+            raise ValueError(f"lengths must have shape (B={B},), got {tuple(lengths.shape)}")
+        if B and (lengths.min() < 1 or lengths.max() > T):
+            raise ValueError(f"lengths must lie in 1..{T} (the padded length), got {lengths.min().item()}..{lengths.max().item()}")
+    if actions.numel():
+        valid = torch.arange(T - 1, device=actions.device) < (lengths - 1).unsqueeze(1)
+        a = actions[valid]
+        if a.numel() and (a.min() < 0 or a.max() >= num_actions):
+            raise ValueError(f"actions must lie in 0..{num_actions - 1}, got {a.min().item()}..{a.max().item()}")
+    return lengths
+
+
+def transition_counts(before: Tensor, after: Tensor, actions: Tensor, num_actions: int) -> Tensor:
+    """sum_n before[n, s] after[n, s'] grouped by action: shape ``(num_actions, S, S)``.
+
+    ``before``, ``after``: shape ``(N, S)``; ``actions``: shape ``(N,)``, where entries outside
+    ``0..num_actions-1`` (padding) are dropped. One matmul per action. This is the count code
+    shared by the hidden case (``before = alpha_t``, ``after = likelihood * beta / c``, then
+    times T) and the fully observable case (one-hot states, thesis 3.3.1)."""
+    S = before.shape[-1]
+    if num_actions == 1 and bool((actions == 0).all()):
+        return (before.transpose(0, 1) @ after).unsqueeze(0)
+    out = before.new_zeros(num_actions, S, after.shape[-1])
+    for a in range(num_actions):
+        idx = torch.nonzero(actions == a).squeeze(1)
+        if idx.numel():
+            out[a] = before.index_select(0, idx).transpose(0, 1) @ after.index_select(0, idx)
+    return out
+
+
+def forward_backward(
+    initial: Tensor,
+    transition: Tensor,
+    likelihood: Tensor,
+    actions: Tensor,
+    lengths: Tensor | None = None,
+) -> ForwardBackwardResult:
+    """Scaled forward-backward conditioned on actions (thesis eq. 6.13-6.23, 6.32-6.33).
+
+    alpha_1 = I * L_1 (eq. 6.17); alpha_{t+1} = (alpha_t T[a_t]) * L_{t+1} (eq. 6.16);
+    beta_T = 1 (eq. 6.22); beta_t = T[a_t] (L_{t+1} * beta_{t+1}) (eq. 6.21), each step divided
+    by c_{t+1} = sum alpha_{t+1} before normalisation.
+
+    Parameters
+    ----------
+    initial : Tensor, shape ``(S,)`` or ``(B, S)``
+    transition : Tensor, shape ``(A, S, S)``
+    likelihood : Tensor, shape ``(B, T, S)``, non-negative
+    actions : LongTensor, shape ``(B, T - 1)``
+    lengths : LongTensor, shape ``(B,)``, optional (default: all ``T``)
+
+    Returns
+    -------
+    ForwardBackwardResult
+
+    Raises
+    ------
+    ValueError
+        on inconsistent shapes, actions out of range, or an episode of probability zero
+        (naming the episode and step).
+    """
+    if transition.dim() != 3 or transition.shape[1] != transition.shape[2]:
+        raise ValueError(f"transition must have shape (A, S, S), got {tuple(transition.shape)}")
+    A, S, _ = transition.shape
+    actions = torch.as_tensor(actions, dtype=torch.long, device=likelihood.device)
+    lengths = check_episode_tensors(likelihood, actions, lengths, A)
+    B, T, S_l = likelihood.shape
+    if S_l != S:
+        raise ValueError(f"likelihood has {S_l} states, transition {S}")
+    if initial.shape not in ((S,), (B, S)):
+        raise ValueError(f"initial must have shape (S={S},) or (B={B}, S={S}), got {tuple(initial.shape)}")
+    dtype, device = likelihood.dtype, likelihood.device
+    transition = transition.to(dtype)
+    initial = initial.to(dtype)
+
+    padded = bool((lengths < T).any())
+    L = likelihood.transpose(0, 1)  # (T, B, S) view
+    acts = actions.transpose(0, 1)  # (T-1, B)
+    n_act = A
+    if padded:
+        # Steps past the end: an extra "action" A with the identity transition and likelihood 1,
+        # so the recursion needs no branch and c_t = 1 there.
+        steps = torch.arange(T, device=device).unsqueeze(1)
+        valid = steps < lengths.unsqueeze(0)  # (T, B)
+        L = torch.where(valid.unsqueeze(-1), L, torch.ones((), dtype=dtype, device=device))
+        acts = torch.where(valid[1:], acts, torch.full_like(acts, A))
+        transition = torch.cat([transition, torch.eye(S, dtype=dtype, device=device).unsqueeze(0)], 0)
+        n_act = A + 1
+    L = L.contiguous()
+
+    single = n_act == 1
+    if single:
+        fwd_mat = transition[0]
+        bwd_mat = transition[0].transpose(0, 1)
+    else:
+        # alpha (B, S) @ fwd_mat (S, n_act * S) -> (B, n_act, S); select row b * n_act + a_t.
+        fwd_mat = transition.permute(1, 0, 2).reshape(S, n_act * S)
+        bwd_mat = transition.permute(2, 0, 1).reshape(S, n_act * S)
+        rows = (torch.arange(B, device=device).unsqueeze(0) * n_act + acts).contiguous()  # (T-1, B)
+
+    alpha = torch.empty(T, B, S, dtype=dtype, device=device)
+    scale = torch.empty(T, B, dtype=dtype, device=device)
+    a0 = initial * L[0]
+    c = a0.sum(-1)
+    scale[0] = c
+    torch.div(a0, c.unsqueeze(-1), out=alpha[0])
+    for t in range(1, T):
+        if single:
+            pred = alpha[t - 1] @ fwd_mat
+        else:
+            pred = (alpha[t - 1] @ fwd_mat).view(B * n_act, S).index_select(0, rows[t - 1])
+        pred.mul_(L[t])
+        c = pred.sum(-1)
+        scale[t] = c
+        torch.div(pred, c.unsqueeze(-1), out=alpha[t])
+
+    bad = ~(scale > 0) | ~torch.isfinite(scale)
+    if bool(bad.any()):
+        t, b = torch.nonzero(bad)[0].tolist()
+        raise ValueError(
+            f"episode {b} has probability zero (or non-finite) at step {t} under these parameters: "
+            "its observation there is impossible; smooth the parameters or check the data"
+        )
+
+    # weighted[t] = L[t] * beta[t] / c[t], the quantity both the backward step and the counts use.
+    weighted = torch.empty(T, B, S, dtype=dtype, device=device)
+    beta_t = torch.ones(B, S, dtype=dtype, device=device)
+    inv_scale = scale.reciprocal().unsqueeze(-1)
+    weighted[T - 1] = L[T - 1] * inv_scale[T - 1]
+    gamma = torch.empty(T, B, S, dtype=dtype, device=device)
+    gamma[T - 1] = alpha[T - 1]
+    for t in range(T - 2, -1, -1):
+        if single:
+            beta_t = weighted[t + 1] @ bwd_mat
+        else:
+            beta_t = (weighted[t + 1] @ bwd_mat).view(B * n_act, S).index_select(0, rows[t])
+        torch.mul(alpha[t], beta_t, out=gamma[t])
+        if t > 0:
+            torch.mul(L[t], beta_t, out=weighted[t]).mul_(inv_scale[t])
+
+    log_lik = scale.log()
+    if padded:
+        log_lik = torch.where(valid, log_lik, torch.zeros((), dtype=dtype, device=device))
+        gamma = gamma * valid.unsqueeze(-1)
+    log_lik = log_lik.sum(0)
+
+    if T > 1:
+        counts = transition_counts(
+            alpha[:-1].reshape(-1, S), weighted[1:].reshape(-1, S), acts.reshape(-1), A
+        ) * transition[:A]
+    else:
+        counts = torch.zeros(A, S, S, dtype=dtype, device=device)
+    return ForwardBackwardResult(
+        log_likelihood=log_lik,
+        posterior=gamma.transpose(0, 1),
+        transition_counts=counts,
+        initial_counts=gamma[0].sum(0),
+    )

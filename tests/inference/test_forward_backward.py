@@ -1,0 +1,137 @@
+"""Forward-backward against brute-force enumeration, pyro's DiscreteHMM and autograd."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+import torch
+
+from ignota.inference.forward_backward import forward_backward
+
+
+def random_problem(g, B, T, S, A, O):
+    init = torch.rand(S, generator=g) + 0.1
+    init /= init.sum()
+    trans = torch.rand(A, S, S, generator=g) + 0.05
+    trans /= trans.sum(-1, keepdim=True)
+    emis = torch.rand(S, O, generator=g) + 0.05
+    emis /= emis.sum(-1, keepdim=True)
+    obs = torch.randint(O, (B, T), generator=g)
+    acts = torch.randint(A, (B, T - 1), generator=g)
+    return init, trans, emis, obs, acts
+
+
+def brute_force(init, trans, lik, acts, length):
+    """Enumerate all state sequences of one episode: log p, gamma (T, S), xi counts (A, S, S)."""
+    S = init.shape[0]
+    A = trans.shape[0]
+    total = 0.0
+    gamma = torch.zeros(length, S)
+    xi = torch.zeros(A, S, S)
+    for seq in itertools.product(range(S), repeat=length):
+        p = init[seq[0]] * lik[0, seq[0]]
+        for t in range(1, length):
+            p = p * trans[acts[t - 1], seq[t - 1], seq[t]] * lik[t, seq[t]]
+        total += p
+        for t in range(length):
+            gamma[t, seq[t]] += p
+        for t in range(1, length):
+            xi[acts[t - 1], seq[t - 1], seq[t]] += p
+    return math.log(total), gamma / total, xi / total
+
+
+@pytest.mark.parametrize("B,T,S,A,O", [(1, 1, 3, 2, 2), (3, 4, 3, 2, 4), (2, 5, 2, 3, 3), (4, 3, 4, 1, 2)])
+def test_against_enumeration(generator, B, T, S, A, O):
+    init, trans, emis, obs, acts = random_problem(generator, B, T, S, A, O)
+    lik = emis.T[obs]  # (B, T, S)
+    res = forward_backward(init, trans, lik, acts)
+    xi_total = torch.zeros(A, S, S)
+    for b in range(B):
+        ll, gamma, xi = brute_force(init, trans, lik[b], acts[b], T)
+        assert res.log_likelihood[b].item() == pytest.approx(ll, abs=1e-10)
+        torch.testing.assert_close(res.posterior[b], gamma, atol=1e-10, rtol=0)
+        xi_total += xi
+    torch.testing.assert_close(res.transition_counts, xi_total, atol=1e-10, rtol=0)
+    torch.testing.assert_close(res.initial_counts, res.posterior[:, 0].sum(0))
+
+
+def test_variable_lengths_match_separate_runs(generator):
+    init, trans, emis, obs, acts = random_problem(generator, 4, 6, 3, 2, 3)
+    lengths = torch.tensor([6, 1, 3, 5])
+    lik = emis.T[obs]
+    # garbage past the end must not matter
+    acts = acts.clone()
+    acts[2, 2:] = 7
+    res = forward_backward(init, trans, lik, acts, lengths)
+    counts = torch.zeros(2, 3, 3)
+    for b, n in enumerate(lengths.tolist()):
+        one = forward_backward(init, trans, lik[b:b + 1, :n], acts[b:b + 1, :n - 1])
+        assert res.log_likelihood[b].item() == pytest.approx(one.log_likelihood.item(), abs=1e-12)
+        torch.testing.assert_close(res.posterior[b, :n], one.posterior[0])
+        assert res.posterior[b, n:].abs().max().item() == 0 if n < 6 else True
+        counts += one.transition_counts
+    torch.testing.assert_close(res.transition_counts, counts)
+
+
+@pytest.mark.parametrize("batch_shape", [(), (5,), (2, 4)])
+def test_against_pyro_discrete_hmm(generator, batch_shape):
+    """pyro.distributions.DiscreteHMM with per-step transition logits indexed by the action.
+    Pyro's initial distribution is over the state *before* the first emission, so step 0's
+    transition rows are all I and its initial_logits are arbitrary."""
+    import pyro.distributions as dist
+
+    S, A, O, T = 3, 2, 4, 7
+    n = int(torch.tensor(batch_shape).prod().item()) if batch_shape else 1
+    init, trans, emis, obs, acts = random_problem(generator, n, T, S, A, O)
+    log_t = trans.log().requires_grad_(True)
+    step_logits = torch.cat(
+        [init.log().expand(n, 1, S, S), log_t[acts]], dim=1
+    )  # (n, T, S, S)
+    hmm = dist.DiscreteHMM(
+        torch.zeros(batch_shape + (S,)),
+        step_logits.reshape(batch_shape + (T, S, S)),
+        dist.Categorical(probs=emis),
+    )
+    pyro_ll = hmm.log_prob(obs.reshape(batch_shape + (T,)))
+    res = forward_backward(init, trans, emis.T[obs], acts)
+    torch.testing.assert_close(res.log_likelihood.reshape(batch_shape), pyro_ll.detach(), atol=1e-10, rtol=0)
+    # Fisher identity: d sum ln p / d logits[a, s, s'] = xi[a, s, s'] - T[a, s, s'] sum_s'' xi[a, s, s'']
+    # (pyro normalises the logits with log_softmax, hence the second term)
+    (grad,) = torch.autograd.grad(pyro_ll.sum(), log_t)
+    xi = res.transition_counts
+    torch.testing.assert_close(xi - trans * xi.sum(-1, keepdim=True), grad, atol=1e-9, rtol=0)
+
+
+def test_long_sequence_is_finite(generator):
+    init, trans, emis, obs, acts = random_problem(generator, 2, 100_000, 4, 2, 5)
+    res = forward_backward(init, trans, emis.T[obs], acts)
+    assert torch.isfinite(res.log_likelihood).all()
+    assert res.log_likelihood.max().item() < -1e4  # far below float64's exp range: scaling works
+    torch.testing.assert_close(res.posterior.sum(-1), torch.ones(2, 100_000))
+    assert res.transition_counts.sum().item() == pytest.approx(2 * 99_999, rel=1e-9)
+
+
+def test_subnormalised_parameters_change_only_the_normaliser(generator):
+    init, trans, emis, obs, acts = random_problem(generator, 3, 5, 3, 2, 3)
+    lik = emis.T[obs]
+    a = forward_backward(init, trans, lik, acts)
+    b = forward_backward(init * 0.5, trans * 0.9, lik * 0.7, acts)
+    torch.testing.assert_close(a.posterior, b.posterior)
+    torch.testing.assert_close(b.log_likelihood, a.log_likelihood + math.log(0.5) + 4 * math.log(0.9) + 5 * math.log(0.7))
+
+
+def test_errors(generator):
+    init, trans, emis, obs, acts = random_problem(generator, 2, 4, 3, 2, 3)
+    lik = emis.T[obs]
+    with pytest.raises(ValueError, match="actions must have shape"):
+        forward_backward(init, trans, lik, acts[:, :2])
+    with pytest.raises(ValueError, match="actions must lie in"):
+        forward_backward(init, trans, lik, acts + 5)
+    with pytest.raises(ValueError, match="lengths must lie"):
+        forward_backward(init, trans, lik, acts, torch.tensor([0, 4]))
+    lik0 = lik.clone()
+    lik0[1, 2] = 0
+    with pytest.raises(ValueError, match="episode 1 has probability zero .* step 2"):
+        forward_backward(init, trans, lik0, acts)
