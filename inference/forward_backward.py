@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["ForwardBackwardResult", "forward_backward", "transition_counts", "check_episode_tensors"]
+__all__ = ["ForwardBackwardResult", "forward_backward", "expected_counts", "transition_counts", "check_episode_tensors"]
 
 
 @dataclass(frozen=True)
@@ -227,4 +227,65 @@ def forward_backward(
         posterior=gamma.transpose(0, 1),
         transition_counts=counts,
         initial_counts=gamma[0].sum(0),
+    )
+
+
+def expected_counts(params, batch, reward_symbols: Tensor | None = None, occupancy_rewards: bool = False,
+                    keep_posterior: bool = False):
+    """The E-step over a POMDP: forward-backward on ``params`` (a
+    :class:`~ignota.models.bayes_pomdp.POMDPParameters`, possibly sub-normalised) and ``batch``
+    (an :class:`~ignota.models.bayes_pomdp.EpisodeBatch`), returning
+    :class:`~ignota.models.bayes_pomdp.ExpectedCounts` with every table's counts
+    (eq. 6.29-6.34, 6.41-6.43), the summed log-likelihood (or VB log-normaliser), and with
+    ``occupancy_rewards`` the reward distributed over states by occupancy (thesis 6.3.3,
+    "Incorporating Rewards": R[a, s] = sum_t gamma_t(s) [a_t = a] r_t / sum_t gamma_t(s) [a_t = a]).
+    """
+    from ignota.models.bayes_pomdp import ExpectedCounts
+
+    A, S, O = params.num_actions, params.num_states, params.num_observations
+    if params.reward is not None and reward_symbols is None:
+        reward_symbols = batch.reward_symbols()
+    lik = params.likelihood(batch, reward_symbols)
+    res = forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths)
+    gamma = res.posterior  # (B, T, S), zero past the end
+    obs = batch.observations
+    dtype = gamma.dtype
+    if params.tied:
+        obs_counts = gamma.new_zeros(O, S).index_add_(0, obs.reshape(-1), gamma.reshape(-1, S)).transpose(0, 1)
+        init_obs_counts = None
+    else:
+        e = torch.cat([torch.zeros_like(obs[:, :1]), batch.actions + 1], 1)
+        full = gamma.new_zeros((A + 1) * O, S).index_add_(0, (e * O + obs).reshape(-1), gamma.reshape(-1, S))
+        full = full.view(A + 1, O, S).transpose(1, 2)
+        init_obs_counts, obs_counts = full[0].contiguous(), full[1:].contiguous()
+    reward_counts = reward_sum = reward_weight = None
+    T = batch.max_length
+    if T > 1 and (params.reward is not None or occupancy_rewards):
+        g = gamma[:, :-1].reshape(-1, S)  # zero past the end
+        a = batch.actions.reshape(-1)
+        if params.reward is not None:
+            K = params.reward.shape[-1]
+            reward_counts = gamma.new_zeros(A * K, S).index_add_(0, a * K + reward_symbols.reshape(-1), g)
+            reward_counts = reward_counts.view(A, K, S).transpose(1, 2).contiguous()
+        if occupancy_rewards:
+            if batch.rewards is None:
+                raise ValueError("occupancy rewards need a batch with rewards")
+            r = batch.rewards.reshape(-1, 1).to(dtype)
+            reward_weight = gamma.new_zeros(A, S).index_add_(0, a, g)
+            reward_sum = gamma.new_zeros(A, S).index_add_(0, a, g * r)
+    elif params.reward is not None:
+        reward_counts = torch.zeros_like(params.reward)
+    if occupancy_rewards and reward_sum is None:
+        reward_weight = gamma.new_zeros(A, S)
+        reward_sum = gamma.new_zeros(A, S)
+    return ExpectedCounts(
+        initial=res.initial_counts,
+        transition=res.transition_counts,
+        observation=obs_counts,
+        initial_observation=init_obs_counts,
+        reward=reward_counts,
+        log_likelihood=res.log_likelihood.sum(),
+        reward_sum=reward_sum,
+        reward_weight=reward_weight,
+        posterior=gamma if keep_posterior else None,
     )
