@@ -1,0 +1,48 @@
+"""Chapter 6 experiments: quick-scale smoke runs, determinism for a seed, and the thesis' priors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from ignota.experiments import bayesian_pomdp as bp
+from ignota.experiments.registry import experiments
+
+
+def test_registered():
+    names = experiments()
+    assert "fig-6.1" in names and names["fig-6.1"].chapter == "ch6"
+
+
+def test_tiger_quick_units_and_summary(tmp_path):
+    cfg = dataclasses.replace(bp.TigerConfig.quick(), runs=1, episodes=6)
+    units = bp._tiger_units("quick", cfg)
+    assert [u.key for u in units] == ["vbem-run0000", "bapomdp-run0000"]
+    results = {u.key: u.fn(**u.kwargs) for u in units}
+    again = {u.key: u.fn(**u.kwargs) for u in units}
+    assert results == again  # same seed, same numbers
+    for r in results.values():
+        assert len(r["returns"]) == 6 and all(s >= 1 for s in r["steps"])
+        # the learned sensor moves from the prior's 0.625 (mean) / 0.667 (MAP) towards 0.85
+        assert 0.6 < r["accuracy"][-1] < 0.95
+    section = bp._tiger_summarise("quick", results, tmp_path, cfg)
+    assert "| 1 |" in section.markdown and "thesis" in section.markdown
+    assert all(p.exists() and p.suffix == ".png" for p in section.figures)
+    assert section.summary_rows[0]["experiment"] == "fig-6.1"
+
+
+def test_tiger_prior_is_the_thesis_psi0():
+    cfg = bp.TigerConfig()
+    world = bp.tiger_world(cfg)
+    prior = bp.tiger_observation_prior(cfg, world)
+    assert prior[0, 0].tolist() == [5.0, 3.0] and prior[0, 1].tolist() == [3.0, 5.0]
+    assert float(prior[1:].abs().sum()) == 0.0 and float(prior[0, 2].abs().sum()) == 0.0
+    # expected accuracy under the prior is 62.5% (thesis 6.4.1)
+    assert float(prior[0, 0, 0] / prior[0, 0].sum()) == pytest.approx(0.625)
+
+
+def test_unknown_method_is_an_error():
+    with pytest.raises(ValueError, match="unknown Tiger method"):
+        bp.tiger_run("sarsa", 0, bp.TigerConfig.quick().to_json())
