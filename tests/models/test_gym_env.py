@@ -150,3 +150,14 @@ def test_info_holds_the_hidden_state_but_no_belief():
     assert set(info) == {"state", "state_name", "terminal", "steps"}
     *_, info = env.step(0)
     assert set(info) == {"state", "state_name", "terminal", "steps"} and info["steps"] == 1
+
+
+def test_exports_from_ignota_models():
+    import ignota.models as models
+    from ignota.models import gym_env
+
+    assert models.make_env is gym_env.make_env and models.POMDPEnv is gym_env.POMDPEnv
+    with pytest.raises(AttributeError):
+        models.no_such_name  # noqa: B018
+    env = gymnasium.make("ignota.models.gym_env:ignota/Tiger-v0")
+    assert isinstance(env.unwrapped, POMDPEnv)
