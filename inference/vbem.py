@@ -1,0 +1,312 @@
+"""Variational Bayesian EM for POMDPs (thesis 6.3.3, eq. 6.35-6.51; MacKay 1997, Beal 2003).
+
+q(theta, s) = q(I) q(T) q(Z) q(s_{1:T}) with Dirichlet factors. Each iteration:
+
+- VBE step (eq. 6.44-6.51): forward-backward on the sub-normalised parameters
+  exp(E_q[ln theta]) = exp(psi(alpha) - psi(sum alpha)); its log-normaliser is ln Z(o).
+- bound: F = ln Z(o) - KL(q(theta) || p(theta)), exact, the Dirichlet KL summed over the learned
+  rows, computed for the q(theta) that entered the VBE step (as hmmlearn's
+  ``VariationalCategoricalHMM``); it never decreases (a :class:`~.baum_welch.ConvergenceMonitor`
+  raises otherwise).
+- VBM step (eq. 6.41-6.43): alpha = prior + expected counts.
+
+Rows held fixed (:class:`~ignota.models.bayes_pomdp.FixedParts`) use their known values in the VBE
+step, keep q = prior and contribute no KL. The posterior is exposed as a Pyro guide
+(:class:`VariationalPosterior`) over the sites of :func:`~ignota.models.bayes_pomdp.bayes_pomdp_model`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ignota.models.bayes_pomdp import (
+    DirichletPrior,
+    EpisodeBatch,
+    ExpectedCounts,
+    FixedParts,
+    POMDPParameters,
+    bayes_pomdp_model,
+)
+
+from .baum_welch import ConvergenceMonitor, baum_welch, e_step, prepare_rewards, with_known
+
+__all__ = ["VBEMResult", "vbem", "vb_e_step", "vb_m_step", "lower_bound", "VariationalPosterior", "model_and_guide"]
+
+
+@dataclass
+class VBEMResult:
+    """What :func:`vbem` returns.
+
+    Attributes
+    ----------
+    posterior : DirichletPrior, q(theta) after the last VBM step
+    prior : DirichletPrior
+    trace : list of float, F at each iteration (for the q(theta) entering it)
+    iterations : int
+    converged : bool
+    counts : ExpectedCounts of the last VBE step
+    reward_function : Tensor ``(A, S)`` or None: the learned R[a, s] (posterior-mean reward under
+        "observation", occupancy-weighted mean under "occupancy")
+    reward_values : Tensor ``(K,)`` or None
+    known, fixed : the known rows, as given
+    seconds : float
+    """
+
+    posterior: DirichletPrior
+    prior: DirichletPrior
+    trace: list[float]
+    iterations: int
+    converged: bool
+    counts: ExpectedCounts
+    reward_function: Tensor | None = None
+    reward_values: Tensor | None = None
+    known: POMDPParameters | None = None
+    fixed: FixedParts | None = None
+    seconds: float = 0.0
+    final_bound: float = float("nan")
+
+    def posterior_mean(self) -> POMDPParameters:
+        """E_q[theta] with the known rows in place (the thesis' 'expectation' model, 6.4.2)."""
+        return with_known(self.posterior.mean(), self.known, self.fixed)
+
+    def map_model(self) -> POMDPParameters:
+        """The mode of q(theta) with the known rows in place (the 'MAP model' of 6.4)."""
+        return with_known(self.posterior.mode(), self.known, self.fixed)
+
+    def guide(self, hidden_states: bool = False) -> "VariationalPosterior":
+        return VariationalPosterior(self.posterior, self.prior, self.known, self.fixed, hidden_states)
+
+
+def _vb_parameters(q: DirichletPrior, known, fixed) -> POMDPParameters:
+    return with_known(q.expected_log(), known, fixed)
+
+
+def vb_e_step(q: DirichletPrior, batch: EpisodeBatch, reward_symbols=None, occupancy_rewards=False,
+              known=None, fixed=None) -> ExpectedCounts:
+    """Forward-backward on exp(E_q[ln theta]) (eq. 6.49-6.51); ``log_likelihood`` is ln Z(o)."""
+    return e_step(_vb_parameters(q, known, fixed), batch, reward_symbols, occupancy_rewards)
+
+
+def _at_prior(q: DirichletPrior, prior: DirichletPrior, fixed: FixedParts | None) -> DirichletPrior:
+    """``q`` with the fixed rows set to the prior's concentrations."""
+    if fixed is None or not fixed.any():
+        return q
+    return q.map(lambda k, a, p: torch.where(fixed.mask(k, a).unsqueeze(-1), p, a), prior)
+
+
+def vb_m_step(prior: DirichletPrior, counts: ExpectedCounts, fixed: FixedParts | None = None) -> DirichletPrior:
+    """Eq. 6.41-6.43; fixed rows stay at the prior."""
+    return _at_prior(prior.update(counts), prior, fixed)
+
+
+def lower_bound(q: DirichletPrior, prior: DirichletPrior, counts: ExpectedCounts, fixed=None) -> Tensor:
+    """F = ln Z(o) - KL(q(theta) || p(theta)) for the q(theta) that gave ``counts``."""
+    return counts.log_likelihood - q.kl(prior, fixed)
+
+
+def _check_prior(prior: DirichletPrior, batch: EpisodeBatch) -> None:
+    if batch.num_actions > prior.num_actions:
+        raise ValueError(f"the data has {batch.num_actions} actions, the prior {prior.num_actions}")
+    if batch.num_observations > prior.num_observations:
+        raise ValueError(f"the data has {batch.num_observations} observation symbols, the prior {prior.num_observations}")
+
+
+def vbem(
+    batch: EpisodeBatch,
+    prior: DirichletPrior,
+    *,
+    init: DirichletPrior | POMDPParameters | None = None,
+    generator: torch.Generator | None = None,
+    iterations: int = 100,
+    tolerance: float = 1e-6,
+    fixed: FixedParts | None = None,
+    known: POMDPParameters | None = None,
+    rewards: str | None = None,
+    init_baum_welch: bool = False,
+    baum_welch_iterations: int = 20,
+    monitor_round_off: float = 1e-9,
+    progress=None,
+) -> VBEMResult:
+    """Variational Bayesian EM (thesis 6.3.3).
+
+    Parameters
+    ----------
+    batch : EpisodeBatch
+    prior : DirichletPrior (its shapes fix S, A, O, tied or not, and K for rewards="observation")
+    init : the starting q(theta): a DirichletPrior, or POMDPParameters turned into q = prior +
+        (number of data steps / S) * params (as hmmlearn starts its variational HMMs). Default:
+        random parameters from ``generator`` in that form; or, with ``init_baum_welch``, the
+        Baum-Welch estimate from that start (Beal 2003, section 3.5).
+    iterations, tolerance : at most this many iterations; stop when F increases by less than
+        ``tolerance``
+    fixed, known : rows held at known values
+    rewards : None, "observation" or "occupancy" (:mod:`.baum_welch`)
+
+    Raises
+    ------
+    BoundDecreasedError if F decreases by more than round-off.
+    """
+    if iterations < 1:
+        raise ValueError(f"iterations must be at least 1, got {iterations}")
+    _check_prior(prior, batch)
+    prior = prior.to(device=batch.device)
+    values, symbols = prepare_rewards(batch, rewards)
+    if rewards == "observation" and (prior.reward is None or prior.reward.shape[-1] != len(values)):
+        got = None if prior.reward is None else tuple(prior.reward.shape)
+        raise ValueError(f"rewards='observation' needs a prior reward table of shape (A, S, K={len(values)}) "
+                         f"(the distinct rewards {values.tolist()}), got {got}")
+    occupancy = rewards == "occupancy"
+    start = time.perf_counter()
+    S, A, O = prior.num_states, prior.num_actions, prior.num_observations
+    scale = batch.num_steps / S
+    if init is None or isinstance(init, POMDPParameters) or init_baum_welch:
+        if isinstance(init, POMDPParameters):
+            params = init.to(device=batch.device)
+        else:
+            if generator is None:
+                raise ValueError("random initialisation needs a generator (torch.Generator) for reproducibility")
+            params = POMDPParameters.random(S, A, O, generator, tied=prior.tied,
+                                            num_rewards=0 if prior.reward is None else prior.reward.shape[-1],
+                                            device=batch.device)
+        if init_baum_welch:
+            bw = baum_welch(batch, S, init=params, iterations=baum_welch_iterations, tolerance=tolerance,
+                            tied=prior.tied, fixed=fixed, known=known,
+                            rewards="observation" if rewards == "observation" else None)
+            params = bw.params
+        params = with_known(params, known, fixed)
+        q = prior.map(lambda k, a, p: a + scale * p, params)
+    else:
+        q = init.to(device=batch.device)
+    q = _at_prior(q, prior, fixed)
+
+    monitor = ConvergenceMonitor(tolerance, monitor_round_off, what="lower bound F")
+    for it in range(iterations):
+        counts = vb_e_step(q, batch, symbols, occupancy, known, fixed)
+        monitor.report(float(lower_bound(q, prior, counts, fixed)))
+        if progress is not None:
+            progress(it, monitor.history[-1])
+        q = vb_m_step(prior, counts, fixed)
+        if monitor.converged:
+            break
+    final = vb_e_step(q, batch, symbols, occupancy, known, fixed)
+    result = VBEMResult(q, prior, list(monitor.history), len(monitor.history), monitor.converged, final,
+                        reward_values=values, known=known, fixed=fixed,
+                        final_bound=float(lower_bound(q, prior, final, fixed)))
+    if rewards == "observation":
+        result.reward_function = result.posterior_mean().expected_reward(values)
+    elif occupancy:
+        result.reward_function = final.occupancy_reward()
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+# --------------------------------------------------------------------------- the Pyro guide
+class VariationalPosterior:
+    """A custom Pyro guide: the VBEM posterior over the sites of
+    :func:`~ignota.models.bayes_pomdp.bayes_pomdp_model` (same call signature).
+
+    - The Dirichlet sites ``initial``, ``transition``, ``observation`` (and ``initial_observation``,
+      ``reward``) get Dirichlet(alpha_q); fixed rows get the prior's concentrations, so they add
+      no KL. With ``learnable=True`` the concentrations are ``pyro.param`` s (positive
+      constraint, started at alpha_q, names ``q_<site>``), so the guide can be trained with
+      ``pyro.infer.SVI``.
+    - With ``hidden_states=False`` the hidden states are left to the model, where
+      ``TraceEnum_ELBO`` enumerates them: its estimate is E_q[ln p(o | theta)] - KL, the
+      *collapsed* bound, which is >= the thesis' mean-field F.
+    - With ``hidden_states=True`` the guide also samples s_{1:T} from q(s), the Markov chain of the
+      VBE step (forward filtering on exp(E[ln theta]), then s_T, s_{T-1}, ... backwards): the
+      mean-field family of eq. 6.38, whose ELBO is exactly F, so a Monte Carlo ELBO estimate
+      (``Trace_ELBO`` or ``TraceEnum_ELBO``) is unbiased for the analytic F of :func:`vbem`.
+      (q(s) is held at the VBE solution for the current alpha_q; it carries no parameters.)
+    """
+
+    def __init__(self, posterior: DirichletPrior, prior: DirichletPrior, known: POMDPParameters | None = None,
+                 fixed: FixedParts | None = None, hidden_states: bool = False, learnable: bool = False):
+        self.posterior = posterior
+        self.prior = prior
+        self.known = known
+        self.fixed = fixed
+        self.hidden_states = hidden_states
+        self.learnable = learnable
+
+    def concentrations(self) -> DirichletPrior:
+        """alpha_q with fixed rows at the prior (the current pyro.param values if learnable)."""
+        import pyro
+        from torch.distributions import constraints
+
+        q = self.posterior
+        if self.learnable:
+            q = q.map(lambda k, a: pyro.param(f"q_{k}", a.detach().clone(), constraint=constraints.positive))
+        return _at_prior(q, self.prior, self.fixed)
+
+    def __call__(self, batch: EpisodeBatch, prior: DirichletPrior | None = None, known=None, fixed=None,
+                 reward_symbols: Tensor | None = None) -> None:
+        import pyro
+        import pyro.distributions as dist
+
+        q = self.concentrations()
+        for k, a in q.tables().items():
+            pyro.sample(k, dist.Dirichlet(a).to_event(a.dim() - 1))
+        if not self.hidden_states:
+            return
+        with torch.no_grad():
+            params = _vb_parameters(q.map(lambda k, a: a.detach()), self.known, self.fixed)
+            if params.reward is not None and reward_symbols is None:
+                reward_symbols = batch.reward_symbols()
+            lik = params.likelihood(batch, reward_symbols)
+            filtered = _filter(params, lik, batch)  # (T, B, S)
+        B, T = batch.observations.shape
+        lengths = batch.lengths
+        trans = params.transition
+        with pyro.plate("episodes", B, dim=-1):
+            # Backward sampling: s_T ~ alpha_T; s_t | s_{t+1} ~ alpha_t(s) T~[a_t, s, s_{t+1}].
+            # Past an episode's end the model copies the state (identity), so for t >= T_b - 1
+            # (and t < T - 1) the guide copies s_{t+1}: a point mass, log q = 0 = log p there.
+            nxt = None
+            for t in range(T - 1, -1, -1):
+                if nxt is None:
+                    probs = filtered[t]
+                else:
+                    before_end = t < lengths - 1  # (B,)
+                    a = torch.where(before_end, batch.actions[:, t], torch.zeros_like(batch.actions[:, t]))
+                    back = filtered[t] * trans[a, :, nxt]  # (B, S)
+                    copy = torch.nn.functional.one_hot(nxt, back.shape[-1]).to(back)
+                    probs = torch.where(before_end.unsqueeze(-1), back / back.sum(-1, keepdim=True), copy)
+                nxt = pyro.sample(f"s_{t}", dist.Categorical(probs))
+
+    def sample(self, generator: torch.Generator) -> POMDPParameters:
+        """One model theta ~ q(theta) (known rows in place), drawn with ``generator``."""
+        return with_known(self.concentrations().sample(generator), self.known, self.fixed)
+
+
+def _filter(params: POMDPParameters, lik: Tensor, batch: EpisodeBatch) -> Tensor:
+    """Normalised forward messages alpha_t on the (sub-normalised) parameters, shape ``(T, B, S)``.
+
+    Past an episode's end the message is carried unchanged (the model's identity padding)."""
+    B, T, S = lik.shape
+    out = torch.empty(T, B, S, dtype=lik.dtype, device=lik.device)
+    a = params.initial * lik[:, 0]
+    out[0] = a / a.sum(-1, keepdim=True)
+    for t in range(1, T):
+        pred = torch.einsum("bs,bsj->bj", out[t - 1], params.transition[batch.actions[:, t - 1]]) * lik[:, t]
+        pred = pred / pred.sum(-1, keepdim=True)
+        out[t] = torch.where((t < batch.lengths).unsqueeze(-1), pred, out[t - 1])
+    return out
+
+
+def model_and_guide(result: VBEMResult, batch: EpisodeBatch, hidden_states: bool = False):
+    """(model, guide) closures for ``pyro.infer.SVI`` / ``TraceEnum_ELBO`` over ``batch``."""
+    guide = result.guide(hidden_states)
+
+    def model(b=batch):
+        bayes_pomdp_model(b, result.prior, result.known, result.fixed)
+
+    def guide_fn(b=batch):
+        guide(b)
+
+    return model, guide_fn
+

@@ -1,0 +1,162 @@
+"""VBEM against hmmlearn's VariationalCategoricalHMM, its bound against Pyro's ELBO, and invariants."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.inference.baum_welch import BoundDecreasedError
+from ignota.inference.vbem import lower_bound, vb_e_step, vbem
+from ignota.models import RandomAgent, TabularPOMDP, sample_episodes
+from ignota.models.bayes_pomdp import DirichletPrior, EpisodeBatch, FixedParts, POMDPParameters
+
+from .hmm_data import sample_hmm_batch, start_params, t
+
+hmm = pytest.importorskip("hmmlearn.vhmm")
+
+
+def hmmlearn_vb(X, lengths, S, O, priors, posteriors, n_iter):
+    ref = hmm.VariationalCategoricalHMM(n_components=S, n_features=O, init_params="", params="ste",
+                                        n_iter=n_iter, tol=-np.inf, implementation="scaling")
+    ref.startprob_prior_, ref.transmat_prior_, ref.emissionprob_prior_ = priors
+    ref.startprob_posterior_, ref.transmat_posterior_, ref.emissionprob_posterior_ = posteriors
+    ref.fit(X, lengths)
+    return ref
+
+
+@pytest.mark.parametrize("prior_count", [1.0 / 3, 2.0])
+def test_matches_hmmlearn_variational(prior_count):
+    batch, _, X, lengths = sample_hmm_batch(2)
+    S, O = 3, 4
+    rng = np.random.default_rng(7)
+    priors = (np.full(S, prior_count), np.full((S, S), prior_count), rng.uniform(0.5, 2.0, (S, O)))
+    pi, T, Z = start_params(2, S, O)
+    n = X.shape[0]
+    posteriors = (pi * len(lengths), T * n / S, Z * n / S)  # hmmlearn's own style of start
+    n_iter = 12
+    ref = hmmlearn_vb(X, lengths, S, O, priors, posteriors, n_iter)
+    prior = DirichletPrior(t(priors[0]), t(priors[1])[None], t(priors[2]))
+    init = DirichletPrior(t(posteriors[0]), t(posteriors[1])[None], t(posteriors[2]))
+    ours = vbem(batch, prior, init=init, iterations=n_iter, tolerance=-math.inf)
+    np.testing.assert_allclose(ours.trace, list(ref.monitor_.history), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(ours.posterior.initial.numpy(), ref.startprob_posterior_, rtol=1e-8, atol=1e-6)
+    np.testing.assert_allclose(ours.posterior.transition[0].numpy(), ref.transmat_posterior_, rtol=1e-8, atol=1e-6)
+    np.testing.assert_allclose(ours.posterior.observation.numpy(), ref.emissionprob_posterior_, rtol=1e-8, atol=1e-6)
+    # the posterior-mean model is hmmlearn's startprob_/transmat_/emissionprob_
+    mean = ours.posterior_mean()
+    np.testing.assert_allclose(mean.transition[0].numpy(), ref.transmat_, atol=1e-9)
+    np.testing.assert_allclose(mean.observation.numpy(), ref.emissionprob_, atol=1e-9)
+
+
+def _multi_action_data(seed=0, episodes=15, steps=12):
+    g = torch.Generator().manual_seed(seed)
+    p = POMDPParameters.random(3, 2, 3, g, tied=True)
+    world = TabularPOMDP.from_arrays(p.transition, p.observation, torch.zeros(2, 3))
+    eps = sample_episodes(world, RandomAgent(2), episodes, g, max_steps=steps)
+    return EpisodeBatch.from_episodes(eps, num_observations=3, num_actions=2), world
+
+
+def test_bound_never_decreases_and_is_below_evidence(generator):
+    batch, _ = _multi_action_data()
+    prior = DirichletPrior.uniform(3, 2, 3, count=1.0)
+    res = vbem(batch, prior, generator=generator, iterations=200, tolerance=1e-10)
+    assert all(b >= a - 1e-9 * abs(a) for a, b in zip(res.trace, res.trace[1:]))
+    assert res.final_bound >= res.trace[-1] - 1e-9
+    # same seed, same numbers
+    again = vbem(batch, prior, generator=torch.Generator().manual_seed(20091213), iterations=200, tolerance=1e-10)
+    assert again.trace == res.trace
+
+
+def _log_evidence_by_enumeration(batch, prior):
+    """ln p(o) = ln sum_s prod Dirichlet-multinomial(counts(s)): exact, by enumerating state paths."""
+    import itertools
+    from ignota.inference.fully_observable import observed_counts
+    from ignota.models.bayes_pomdp import _dirichlet_log_norm
+
+    B, T = batch.observations.shape
+    S = prior.num_states
+    terms = []
+    for path in itertools.product(range(S), repeat=B * T):
+        states = torch.tensor(path).view(B, T)
+        sub = EpisodeBatch(batch.observations, batch.actions, batch.lengths, states=states,
+                           num_observations=batch.num_observations, num_actions=batch.num_actions)
+        n = observed_counts(sub, S)
+        post = prior.update(n)
+        terms.append(sum((_dirichlet_log_norm(getattr(post, k)) - _dirichlet_log_norm(a)).sum()
+                         for k, a in prior.tables().items()))
+    return torch.logsumexp(torch.stack(terms), 0).item()
+
+
+def test_bound_is_below_exact_evidence(generator):
+    """F <= ln p(o) with ln p(o) by exhaustive enumeration (2 episodes of 3 steps, 2 states)."""
+    batch = EpisodeBatch.from_lists([[0, 1, 1], [1, 0, 1]], [[0, 1], [1, 1]], num_observations=2, num_actions=2)
+    prior = DirichletPrior.uniform(2, 2, 2, count=0.7)
+    res = vbem(batch, prior, generator=generator, iterations=100, tolerance=1e-12)
+    evidence = _log_evidence_by_enumeration(batch, prior)
+    assert res.final_bound <= evidence + 1e-9
+    # mean-field q(theta) q(s) on 6 observations is loose (label symmetry alone costs up to ln 2)
+    assert res.final_bound > evidence - 3.0
+
+
+def test_fixed_rows_and_action_dependent_observation(generator):
+    """Tiger-style: learn only O[listen]; the fixed rows keep their values and add no KL."""
+    from ignota.models.worlds import tiger
+
+    world = tiger(discount=0.75, accuracy=0.85, episodic=False)
+    g = torch.Generator().manual_seed(11)
+    eps = sample_episodes(world, RandomAgent(3), 20, g, max_steps=10)
+    batch = EpisodeBatch.from_episodes(eps, num_observations=2, num_actions=3)
+    known = POMDPParameters.from_pomdp(world)
+    prior = DirichletPrior.uniform(2, 3, 2, count=1.0, tied=False)
+    obs_prior = prior.observation.clone()
+    obs_prior[0] = torch.tensor([[5.0, 3.0], [3.0, 5.0]])
+    prior = DirichletPrior(prior.initial, prior.transition, obs_prior, prior.initial_observation)
+    fixed_obs = torch.ones(3, 2, dtype=torch.bool)
+    fixed_obs[0] = False
+    fixed = FixedParts(initial=True, transition=True, observation=fixed_obs, initial_observation=True)
+    res = vbem(batch, prior, init=prior, iterations=100, tolerance=1e-10, fixed=fixed, known=known)
+    mean = res.posterior_mean()
+    torch.testing.assert_close(mean.transition, known.transition, rtol=0, atol=0)
+    torch.testing.assert_close(mean.observation[1:], known.observation[1:], rtol=0, atol=0)
+    torch.testing.assert_close(res.posterior.observation[1:], prior.observation[1:], rtol=0, atol=0)
+    # with known states (transitions identity under listen) the listen counts are near-exact:
+    # the posterior moved from the prior's 0.625 towards the true 0.85
+    acc = mean.observation[0, 0, 0].item()
+    assert 0.65 < acc < 0.99
+    counts = res.counts
+    assert counts.observation[0].sum().item() == pytest.approx(float((batch.actions[batch.action_mask] == 0).sum()), abs=1e-9)
+    assert all(b >= a - 1e-9 * abs(a) for a, b in zip(res.trace, res.trace[1:]))
+    pomdp = res.map_model().to_pomdp(template=world)
+    assert pomdp.discount == 0.75 and pomdp.num_actions == 3
+
+
+def test_init_from_baum_welch_and_rewards(generator):
+    batch, _ = _multi_action_data(1)
+    prior = DirichletPrior.uniform(3, 2, 3, count=1.0)
+    res = vbem(batch, prior, generator=generator, init_baum_welch=True, iterations=50, rewards=None)
+    assert res.iterations >= 1 and math.isfinite(res.final_bound)
+    rb = EpisodeBatch(batch.observations, batch.actions, batch.lengths,
+                      rewards=(batch.observations[:, :-1] == 1).to(torch.float64) * 2.0 - 1.0,
+                      num_observations=3, num_actions=2)
+    occ = vbem(rb, prior, generator=generator, iterations=30, rewards="occupancy")
+    assert occ.reward_function.shape == (2, 3)
+    k = len(rb.reward_values())
+    prior_r = DirichletPrior.uniform(3, 2, 3, count=1.0, num_rewards=k)
+    ro = vbem(rb, prior_r, generator=generator, iterations=30, rewards="observation")
+    assert ro.reward_function.shape == (2, 3)
+    assert all(b >= a - 1e-9 * abs(a) for a, b in zip(ro.trace, ro.trace[1:]))
+    with pytest.raises(ValueError, match="needs a prior reward table"):
+        vbem(rb, prior, generator=generator, rewards="observation")
+
+
+def test_errors(generator):
+    batch, _ = _multi_action_data()
+    with pytest.raises(ValueError, match="the data has 2 actions, the prior 1"):
+        vbem(batch, DirichletPrior.uniform(3, 1, 3), generator=generator)
+    with pytest.raises(ValueError, match="needs a generator"):
+        vbem(batch, DirichletPrior.uniform(3, 2, 3))
+    with pytest.raises(ValueError, match="positive"):
+        DirichletPrior.uniform(3, 2, 3, count=0.0)
