@@ -1,0 +1,576 @@
+"""Laser scan matching: Iterative Dual Correspondence and correlative scan matching (thesis 7.3.1).
+
+Both matchers find the rigid transform ``T = (dx, dy, dtheta)`` that carries the points of a
+*new* scan into the frame of a *reference* scan, ``p_ref = R(dtheta) p_new + (dx, dy)``, and
+report the match error the laser sensor model uses (:func:`match_error`). Points are the
+Cartesian end points of a scan's valid readings in its own laser frame, ordered by bearing,
+shape ``(n, 2)`` (``LaserScan.points()``). The pose of scan ``b`` relative to scan ``a``,
+:func:`relative_pose`, is the transform a perfect matcher returns.
+
+- :func:`idc` -- Iterative Dual Correspondence (Lu and Milios 1997), as the thesis used it.
+  Each iteration pairs every new point with (i) the closest point on the reference polyline
+  (closest-point rule; the reference's consecutive points joined by segments unless they are
+  more than ``gap`` apart) and (ii) the reference point, within an angular window ``B_w``
+  around its bearing, whose range is closest to its own (matching-range-point rule); each set
+  of pairs gives a least-squares rigid transform, and the update takes the translation of the
+  first and the rotation of the second. Pairs farther apart than an outlier distance that
+  shrinks with the iterations are dropped; the window shrinks as
+  ``B_w(k) = max(B_w0 exp(-k / tau), B_min)``. It stops when the update is below ``tol``.
+  :func:`idc_batch` runs many pairs at once on padded tensors (CPU or CUDA).
+- :func:`correlative_match` -- correlative scan matching (Olson 2009): the reference scan is
+  rasterised into a lookup table ``L[c] = max_k exp(-|c - p_k|^2 / (2 sigma^2))``; every
+  transform on a ``(dtheta, dx, dy)`` grid scores ``sum_i L[cell(T p_i)]``, and the best is
+  found exactly by Olson's two-level branch and bound: a coarse table whose cells hold the
+  maximum of the fine table over the ``k x k`` block of translations they stand for bounds
+  every fine score in that block, so coarse candidates are refined best-first until no bound
+  beats the best fine score. Optionally refined by IDC from the grid optimum.
+
+The match error (thesis: "the squared error between scans normalised by the number of
+corresponding points") is the mean over the new scan's points of the squared distance to the
+closest reference point, each term truncated at ``max_distance**2`` so that points with no
+counterpart (seen from one scan only) cost the same fixed amount instead of being dropped;
+dropping them would let a match with few correspondences look better than one with many,
+which is the bias the thesis' normalisation is meant to remove. The author's own code does
+the same with a fixed penalty (see docs/deviations.md, Chapter 7).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = [
+    "CorrelativeTable",
+    "MatchResult",
+    "compose",
+    "correlative_match",
+    "idc",
+    "idc_batch",
+    "match_error",
+    "relative_pose",
+    "transform_points",
+]
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """Result of matching a new scan against a reference scan.
+
+    Attributes
+    ----------
+    transform : numpy.ndarray, shape ``(3,)``
+        ``(dx, dy, dtheta)``, new-scan frame to reference frame.
+    error : float
+        Truncated mean squared closest-point distance after the match (:func:`match_error`).
+    matched_fraction : float
+        Fraction of the new scan's points within ``max_distance`` of a reference point.
+    iterations : int
+        IDC iterations used (0 for correlative matching without refinement).
+    converged : bool
+        IDC: the update fell below ``tol``. Correlative: always true (the search is exhaustive).
+    score : float
+        Correlative score of the transform (NaN for IDC).
+    """
+
+    transform: np.ndarray
+    error: float
+    matched_fraction: float
+    iterations: int
+    converged: bool
+    score: float = math.nan
+
+
+def _wrap(a):
+    """Wrap angles to ``[-pi, pi)`` (numpy or torch)."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def relative_pose(reference_pose, new_pose) -> np.ndarray:
+    """The transform ``(dx, dy, dtheta)`` taking points of a scan taken at ``new_pose`` into
+    the frame of a scan taken at ``reference_pose`` (world poses ``(x, y, theta)``), ``(3,)``."""
+    xr, yr, tr = (float(v) for v in reference_pose)
+    xn, yn, tn = (float(v) for v in new_pose)
+    c, s = math.cos(tr), math.sin(tr)
+    dx, dy = xn - xr, yn - yr
+    return np.array([c * dx + s * dy, -s * dx + c * dy, float(_wrap(tn - tr))])
+
+
+def compose(a, b) -> np.ndarray:
+    """Compose transforms: apply ``b`` then ``a`` (``p -> R_a (R_b p + t_b) + t_a``), ``(3,)``."""
+    ca, sa = math.cos(a[2]), math.sin(a[2])
+    return np.array(
+        [a[0] + ca * b[0] - sa * b[1], a[1] + sa * b[0] + ca * b[1], float(_wrap(a[2] + b[2]))]
+    )
+
+
+def transform_points(points, transform) -> np.ndarray:
+    """``R(dtheta) p + (dx, dy)`` for points ``(n, 2)``; returns ``(n, 2)``."""
+    p = np.asarray(points, dtype=np.float64)
+    dx, dy, th = (float(v) for v in transform)
+    c, s = math.cos(th), math.sin(th)
+    return np.stack([c * p[:, 0] - s * p[:, 1] + dx, s * p[:, 0] + c * p[:, 1] + dy], axis=-1)
+
+
+def _check_points(points, name: str) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"{name} must have shape (n, 2), got {p.shape}")
+    if p.shape[0] < 3:
+        raise ValueError(f"{name} needs at least 3 points to match, got {p.shape[0]}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} contains NaN or infinite coordinates")
+    return p
+
+
+def _pad(point_sets: list[np.ndarray], device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    n = max(len(p) for p in point_sets)
+    out = torch.zeros(len(point_sets), n, 2, dtype=dtype, device=device)
+    mask = torch.zeros(len(point_sets), n, dtype=torch.bool, device=device)
+    for i, p in enumerate(point_sets):
+        out[i, : len(p)] = torch.as_tensor(p, dtype=dtype, device=device)
+        mask[i, : len(p)] = True
+    return out, mask
+
+
+def _apply(T: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Apply transforms ``T (B, 3)`` to points ``p (B, n, 2)``."""
+    c, s = torch.cos(T[:, 2])[:, None], torch.sin(T[:, 2])[:, None]
+    x, y = p[..., 0], p[..., 1]
+    return torch.stack([c * x - s * y + T[:, 0:1], s * x + c * y + T[:, 1:2]], dim=-1)
+
+
+def _rigid_fit(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted least-squares rigid transform ``dst ~ R src + t`` per batch (closed form in 2-D).
+
+    ``src, dst (B, n, 2)``, ``w (B, n)``; returns ``(angle (B,), t (B, 2))`` and the identity
+    where no weight is positive."""
+    wsum = w.sum(-1)
+    safe = wsum.clamp_min(1e-12)[:, None]
+    ms = (w[..., None] * src).sum(1) / safe
+    md = (w[..., None] * dst).sum(1) / safe
+    a, b = src - ms[:, None], dst - md[:, None]
+    sxx = (w * (a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1])).sum(-1)
+    sxy = (w * (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])).sum(-1)
+    angle = torch.atan2(sxy, sxx)
+    c, s = torch.cos(angle), torch.sin(angle)
+    t = md - torch.stack([c * ms[:, 0] - s * ms[:, 1], s * ms[:, 0] + c * ms[:, 1]], -1)
+    ok = wsum > 0
+    angle = torch.where(ok, angle, torch.zeros_like(angle))
+    t = torch.where(ok[:, None], t, torch.zeros_like(t))
+    return angle, t
+
+
+def _closest_on_polyline(
+    q: torch.Tensor, ref: torch.Tensor, ref_mask: torch.Tensor, gap: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closest point on each reference polyline to each query point.
+
+    ``q (B, n, 2)``, ``ref (B, m, 2)`` ordered by bearing, ``ref_mask (B, m)``. Segments join
+    consecutive valid reference points no more than ``gap`` apart; isolated points count too.
+    Returns ``(closest (B, n, 2), squared distance (B, n))``."""
+    inf = torch.finfo(q.dtype).max / 4
+    d2p = ((q[:, :, None, :] - ref[:, None, :, :]) ** 2).sum(-1)  # (B, n, m)
+    d2p = torch.where(ref_mask[:, None, :], d2p, torch.full_like(d2p, inf))
+    best_d2, idx = d2p.min(-1)
+    best = torch.gather(ref, 1, idx[..., None].expand(-1, -1, 2))
+    if ref.shape[1] >= 2:
+        a, b = ref[:, :-1], ref[:, 1:]
+        ab = b - a
+        len2 = (ab**2).sum(-1)
+        seg_ok = ref_mask[:, :-1] & ref_mask[:, 1:] & (len2 <= gap * gap) & (len2 > 0)
+        t = (((q[:, :, None, :] - a[:, None]) * ab[:, None]).sum(-1) / len2.clamp_min(1e-12)[:, None])
+        t = t.clamp(0.0, 1.0)
+        proj = a[:, None] + t[..., None] * ab[:, None]  # (B, n, m-1, 2)
+        d2s = ((q[:, :, None, :] - proj) ** 2).sum(-1)
+        d2s = torch.where(seg_ok[:, None, :], d2s, torch.full_like(d2s, inf))
+        sd2, sidx = d2s.min(-1)
+        sbest = torch.gather(proj, 2, sidx[:, :, None, None].expand(-1, -1, 1, 2))[:, :, 0]
+        use = sd2 < best_d2
+        best = torch.where(use[..., None], sbest, best)
+        best_d2 = torch.where(use, sd2, best_d2)
+    return best, best_d2
+
+
+def _matching_range_points(
+    q: torch.Tensor, ref: torch.Tensor, ref_mask: torch.Tensor, window: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Matching-range-point rule: for each query point (polar ``(r, phi)`` about the reference
+    origin) the reference point with bearing within ``window`` of ``phi`` whose range is closest
+    to ``r``. Returns ``(matches (B, n, 2), found (B, n) bool)``."""
+    rq = torch.linalg.norm(q, dim=-1)
+    pq = torch.atan2(q[..., 1], q[..., 0])
+    rr = torch.linalg.norm(ref, dim=-1)
+    pr = torch.atan2(ref[..., 1], ref[..., 0])
+    dphi = _wrap(pr[:, None, :] - pq[:, :, None]).abs()
+    ok = (dphi <= window) & ref_mask[:, None, :]
+    cost = (rr[:, None, :] - rq[:, :, None]).abs()
+    cost = torch.where(ok, cost, torch.full_like(cost, math.inf))
+    c, idx = cost.min(-1)
+    return torch.gather(ref, 1, idx[..., None].expand(-1, -1, 2)), torch.isfinite(c)
+
+
+def idc_batch(
+    reference: torch.Tensor,
+    reference_mask: torch.Tensor,
+    scan: torch.Tensor,
+    scan_mask: torch.Tensor,
+    initial: torch.Tensor | None = None,
+    *,
+    max_iterations: int = 60,
+    tol: float = 1e-4,
+    window: float = 0.35,
+    min_window: float = 0.02,
+    window_decay: float = 10.0,
+    outlier: float = 2.0,
+    min_outlier: float = 0.3,
+    gap: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Iterative Dual Correspondence on a batch of scan pairs (Lu and Milios 1997; thesis 7.3.1).
+
+    Parameters
+    ----------
+    reference, scan : torch.Tensor, shape ``(B, m, 2)`` and ``(B, n, 2)``
+        Padded point sets (laser frames), ordered by bearing.
+    reference_mask, scan_mask : torch.Tensor of bool, shape ``(B, m)`` and ``(B, n)``
+    initial : torch.Tensor, shape ``(B, 3)``, optional
+        Initial transforms (default the identity).
+    max_iterations, tol
+        Stop after ``max_iterations`` or once ``|d dx|, |d dy|, |d dtheta| < tol``.
+    window, min_window, window_decay
+        Matching-range-point window ``max(window exp(-k / window_decay), min_window)`` (rad).
+    outlier, min_outlier
+        Pairs farther apart than ``max(outlier exp(-k / window_decay), min_outlier)`` (m) are
+        dropped.
+    gap : float
+        Consecutive reference points farther apart than this are not joined by a segment.
+
+    Returns
+    -------
+    transform : torch.Tensor, shape ``(B, 3)``
+    iterations : torch.Tensor of int, shape ``(B,)``
+    converged : torch.Tensor of bool, shape ``(B,)``
+    """
+    B = reference.shape[0]
+    T = (
+        torch.zeros(B, 3, dtype=reference.dtype, device=reference.device)
+        if initial is None
+        else initial.to(reference).clone()
+    )
+    active = torch.ones(B, dtype=torch.bool, device=reference.device)
+    iterations = torch.zeros(B, dtype=torch.long, device=reference.device)
+    for k in range(max_iterations):
+        if not bool(active.any()):
+            break
+        w_k = max(window * math.exp(-k / window_decay), min_window)
+        o_k = max(outlier * math.exp(-k / window_decay), min_outlier)
+        idx = active.nonzero().squeeze(-1)
+        ref, rm, sc, sm, Ta = reference[idx], reference_mask[idx], scan[idx], scan_mask[idx], T[idx]
+        q = _apply(Ta, sc)
+        cp, cp_d2 = _closest_on_polyline(q, ref, rm, gap)
+        w_cp = (sm & (cp_d2 <= o_k * o_k)).to(q.dtype)
+        mrp, found = _matching_range_points(q, ref, rm, w_k)
+        mrp_d2 = ((mrp - q) ** 2).sum(-1)
+        w_mrp = (sm & found & (mrp_d2 <= o_k * o_k)).to(q.dtype)
+        # Least-squares increments in the reference frame: q -> R(dth) q + dt.
+        a_cp, t_cp = _rigid_fit(q, cp, w_cp)
+        a_mrp, _ = _rigid_fit(q, mrp, w_mrp)
+        # Rotation from the matching-range rule, translation from the closest-point rule (Lu
+        # and Milios 1997): the translation is the closest-point pairs' least-squares
+        # translation given that rotation (it aligns their centroids).
+        has_mrp = w_mrp.sum(-1) > 2
+        dth = torch.where(has_mrp, a_mrp, a_cp)
+        wsum = w_cp.sum(-1).clamp_min(1e-12)[:, None]
+        cq = (w_cp[..., None] * q).sum(1) / wsum
+        cc = (w_cp[..., None] * cp).sum(1) / wsum
+        c, s = torch.cos(dth), torch.sin(dth)
+        rot_cq = torch.stack([c * cq[:, 0] - s * cq[:, 1], s * cq[:, 0] + c * cq[:, 1]], -1)
+        dt = torch.where((w_cp.sum(-1) > 0)[:, None], cc - rot_cq, t_cp)
+        step = torch.cat([dt, dth[:, None]], -1)
+        # Compose the increment with the current estimate: p -> R(dth)(R(th) p + t) + dt.
+        new_t = torch.stack(
+            [c * Ta[:, 0] - s * Ta[:, 1] + dt[:, 0], s * Ta[:, 0] + c * Ta[:, 1] + dt[:, 1]], -1
+        )
+        T[idx] = torch.cat([new_t, _wrap(Ta[:, 2:3] + dth[:, None])], -1)
+        iterations[idx] += 1
+        done = (step.abs() < tol).all(-1)
+        active[idx[done]] = False
+    return T, iterations, ~active
+
+
+def match_error(reference, scan, transform, max_distance: float = 1.0) -> tuple[float, float]:
+    """Truncated mean squared closest-point distance of a match (thesis 7.3.1, see module doc).
+
+    Parameters
+    ----------
+    reference, scan : array_like, shape ``(m, 2)`` and ``(n, 2)``
+    transform : array_like, shape ``(3,)``
+        New-scan frame to reference frame.
+    max_distance : float
+        Truncation distance (m); points farther than this from every reference point count as
+        unmatched and cost ``max_distance**2``.
+
+    Returns
+    -------
+    error : float
+        ``mean_i min(d_i^2, max_distance^2)`` in m^2.
+    matched_fraction : float
+        Fraction of points with ``d_i <= max_distance``.
+    """
+    ref = _check_points(reference, "reference")
+    new = transform_points(_check_points(scan, "scan"), transform)
+    d2 = _nearest_d2(ref, new)
+    cap = max_distance * max_distance
+    return float(np.minimum(d2, cap).mean()), float((d2 <= cap).mean())
+
+
+def _nearest_d2(ref: np.ndarray, q: np.ndarray) -> np.ndarray:
+    d2 = ((q[:, None, :] - ref[None, :, :]) ** 2).sum(-1)
+    return d2.min(1)
+
+
+def idc(
+    reference,
+    scan,
+    initial=(0.0, 0.0, 0.0),
+    *,
+    max_distance: float = 1.0,
+    device: str | torch.device = "cpu",
+    **options,
+) -> MatchResult:
+    """Match ``scan`` against ``reference`` by Iterative Dual Correspondence (:func:`idc_batch`).
+
+    Parameters
+    ----------
+    reference, scan : array_like, shape ``(m, 2)`` and ``(n, 2)``
+        Points in their laser frames, ordered by bearing.
+    initial : array_like, shape ``(3,)``
+        Initial guess ``(dx, dy, dtheta)``.
+    max_distance : float
+        Truncation distance of :func:`match_error`.
+    device : torch device
+    **options
+        Passed to :func:`idc_batch` (``max_iterations``, ``tol``, ``window``, ...).
+    """
+    ref = _check_points(reference, "reference")
+    new = _check_points(scan, "scan")
+    init = np.asarray(initial, dtype=np.float64)
+    if init.shape != (3,):
+        raise ValueError(f"initial must be (dx, dy, dtheta), got shape {init.shape}")
+    dtype = torch.float64
+    R, Rm = _pad([ref], device, dtype)
+    S, Sm = _pad([new], device, dtype)
+    T, it, conv = idc_batch(R, Rm, S, Sm, torch.as_tensor(init[None], dtype=dtype, device=device), **options)
+    t = T[0].cpu().numpy()
+    err, frac = match_error(ref, new, t, max_distance)
+    return MatchResult(t, err, frac, int(it[0]), bool(conv[0]))
+
+
+class CorrelativeTable:
+    """Olson's (2009) rasterised lookup table of a reference scan, fine and coarse levels.
+
+    ``fine[c] = max_k exp(-|centre(c) - p_k|^2 / (2 sigma^2))`` over the reference points
+    ``p_k``; ``coarse[c] = max_{0 <= a, b < k} fine[c + (a, b)]`` bounds the fine table over
+    the ``k x k`` block of translations that a coarse candidate stands for. The table carries
+    a zero border at least ``max_shift`` cells wide, so shifted look-ups never leave it.
+
+    Parameters
+    ----------
+    reference : array_like, shape ``(m, 2)``
+    resolution : float
+        Fine cell size (m), also the translation step of the search.
+    sigma : float
+        Standard deviation (m) of the Gaussian blur around each reference point.
+    max_shift : float
+        Largest translation (m) a search will try, which sizes the zero border.
+    coarse_factor : int
+        Coarse cells stand for ``coarse_factor x coarse_factor`` fine translations.
+    device : torch device
+    """
+
+    def __init__(
+        self,
+        reference,
+        resolution: float = 0.05,
+        sigma: float = 0.1,
+        max_shift: float = 3.0,
+        coarse_factor: int = 4,
+        device: str | torch.device = "cpu",
+    ):
+        if resolution <= 0 or sigma <= 0:
+            raise ValueError(f"resolution and sigma must be positive, got {resolution}, {sigma}")
+        if coarse_factor < 1:
+            raise ValueError(f"coarse_factor must be >= 1, got {coarse_factor}")
+        if max_shift < 0:
+            raise ValueError(f"max_shift must be non-negative, got {max_shift}")
+        ref = _check_points(reference, "reference")
+        self.resolution, self.sigma, self.coarse_factor = float(resolution), float(sigma), int(coarse_factor)
+        self.device = torch.device(device)
+        self.border = int(math.ceil(max_shift / resolution)) + self.coarse_factor + 2
+        r = int(math.ceil(3 * sigma / resolution))
+        lo = ref.min(0) - (r + 3 * self.border) * resolution
+        hi = ref.max(0) + (r + 3 * self.border) * resolution
+        shape = np.ceil((hi - lo) / resolution).astype(int) + 1
+        self.origin = lo
+        self.shape = (int(shape[0]), int(shape[1]))
+        table = torch.zeros(self.shape, dtype=torch.float32, device=self.device)
+        off = torch.arange(-r, r + 1, device=self.device)
+        ox, oy = torch.meshgrid(off, off, indexing="ij")
+        P = torch.as_tensor(ref, dtype=torch.float64, device=self.device)
+        lo_t = torch.as_tensor(lo, dtype=torch.float64, device=self.device)
+        cell = torch.floor((P - lo_t) / resolution).long()
+        cx = cell[:, 0, None, None] + ox
+        cy = cell[:, 1, None, None] + oy
+        px = lo_t[0] + (cx + 0.5) * resolution
+        py = lo_t[1] + (cy + 0.5) * resolution
+        d2 = (px - P[:, 0, None, None]) ** 2 + (py - P[:, 1, None, None]) ** 2
+        val = torch.exp(-d2 / (2 * sigma * sigma)).to(torch.float32)
+        flat = (cx * self.shape[1] + cy).reshape(-1)
+        table.view(-1).scatter_reduce_(0, flat, val.reshape(-1), reduce="amax")
+        self.fine = table
+        k = self.coarse_factor
+        padded = torch.nn.functional.pad(table[None, None], (0, k - 1, 0, k - 1))
+        self.coarse = torch.nn.functional.max_pool2d(padded, kernel_size=k, stride=1)[0, 0].contiguous()
+
+    def cells(self, points: torch.Tensor) -> torch.Tensor:
+        """Flat cell indices of points ``(..., n, 2)`` (float64, reference frame), ``(..., n)``.
+
+        Points outside the table's interior are moved into the middle of its zero border, where
+        every shift of at most ``border`` cells still reads 0 (their true value)."""
+        o = torch.as_tensor(self.origin, dtype=points.dtype, device=points.device)
+        c = torch.floor((points - o) / self.resolution).long()
+        b = self.border
+        cx, cy = c[..., 0], c[..., 1]
+        inside = (cx >= 2 * b) & (cx < self.shape[0] - 2 * b) & (cy >= 2 * b) & (cy < self.shape[1] - 2 * b)
+        cx = torch.where(inside, cx, torch.full_like(cx, b))
+        cy = torch.where(inside, cy, torch.full_like(cy, b))
+        return cx * self.shape[1] + cy
+
+    def score(self, cells: torch.Tensor, shifts: torch.Tensor, coarse: bool = False) -> torch.Tensor:
+        """Scores ``sum_i table[cells_i + shift]`` for flat cells ``(..., n)`` and flat shifts
+        ``(..., s)``; returns ``(..., s)``."""
+        t = (self.coarse if coarse else self.fine).view(-1)
+        return t[cells[..., :, None] + shifts[..., None, :]].sum(-2)
+
+
+def correlative_match(
+    reference,
+    scan,
+    initial=(0.0, 0.0, 0.0),
+    *,
+    table: CorrelativeTable | None = None,
+    translation_window: float = 2.0,
+    rotation_window: float = math.pi,
+    rotation_step: float = math.radians(1.0),
+    resolution: float = 0.05,
+    sigma: float = 0.1,
+    coarse_factor: int = 4,
+    refine: bool = True,
+    max_distance: float = 1.0,
+    batch: int = 2048,
+    device: str | torch.device = "cpu",
+) -> MatchResult:
+    """Correlative scan matching (Olson 2009; the thesis' "better choice", sec. 7.6).
+
+    Exhaustive over ``dtheta in initial[2] + [-rotation_window, rotation_window]`` (step
+    ``rotation_step``; the whole circle when ``rotation_window >= pi``) and ``(dx, dy) in
+    initial[:2] + [-translation_window, translation_window]^2`` (step ``resolution``), exact on
+    that grid by two-level branch and bound (see the module docstring). With ``refine`` the
+    best grid transform is refined by IDC started from it (small window).
+
+    Parameters
+    ----------
+    reference, scan : array_like, shape ``(m, 2)`` and ``(n, 2)``
+    initial : array_like, shape ``(3,)``
+        Centre of the search window.
+    table : CorrelativeTable, optional
+        A prebuilt table of ``reference`` (reuse it to match many scans against one reference);
+        its ``resolution``, ``sigma`` and ``coarse_factor`` take precedence.
+    batch : int
+        Coarse candidates refined per step of the branch and bound.
+    device : torch device
+    """
+    ref = _check_points(reference, "reference")
+    new = _check_points(scan, "scan")
+    init = np.asarray(initial, dtype=np.float64)
+    if init.shape != (3,):
+        raise ValueError(f"initial must be (dx, dy, dtheta), got shape {init.shape}")
+    if translation_window < 0 or rotation_window < 0 or rotation_step <= 0:
+        raise ValueError(
+            f"translation_window={translation_window} and rotation_window={rotation_window} must "
+            f"be non-negative and rotation_step={rotation_step} positive"
+        )
+    if table is None:
+        table = CorrelativeTable(ref, resolution, sigma, translation_window, coarse_factor, device)
+    dev, res, k = table.device, table.resolution, table.coarse_factor
+    n_t = int(math.floor(translation_window / res + 1e-9))
+    if n_t + k > table.border:
+        raise ValueError(
+            f"translation_window={translation_window} exceeds the table's max_shift; build the "
+            "CorrelativeTable with a larger max_shift"
+        )
+    if rotation_window >= math.pi - 1e-12:
+        n_rot = int(math.ceil(math.pi / rotation_step))
+        steps = torch.arange(-n_rot, n_rot, device=dev, dtype=torch.float64)
+    else:
+        n_rot = int(math.floor(rotation_window / rotation_step + 1e-9))
+        steps = torch.arange(-n_rot, n_rot + 1, device=dev, dtype=torch.float64)
+    angles = init[2] + rotation_step * steps
+    P = torch.as_tensor(new, dtype=torch.float64, device=dev)
+    c, s = torch.cos(angles)[:, None], torch.sin(angles)[:, None]
+    rot = torch.stack([c * P[:, 0] - s * P[:, 1], s * P[:, 0] + c * P[:, 1]], -1)
+    rot = rot + torch.as_tensor(init[:2], device=dev)
+    cells = table.cells(rot)  # (A, n): base cells, translation (0, 0) = initial[:2]
+    W = table.shape[1]
+    F = 2 * n_t + 1  # fine translations per axis, offsets -n_t .. n_t
+    C = (F + k - 1) // k
+    corner = torch.arange(C, device=dev) * k - n_t  # fine offset of each block's corner
+    cshift = (corner[:, None] * W + corner[None, :]).reshape(-1)  # (C*C,)
+    A = angles.numel()
+    bounds = torch.empty(A, C * C, dtype=torch.float32, device=dev)
+    chunk = max(1, int(4_000_000 // max(1, cells.shape[1] * C * C)))
+    for a0 in range(0, A, chunk):
+        bounds[a0 : a0 + chunk] = table.score(cells[a0 : a0 + chunk], cshift, coarse=True)
+    flat_bounds, order = torch.sort(bounds.reshape(-1), descending=True)
+    blk = torch.arange(k, device=dev)
+    bx, by = torch.meshgrid(blk, blk, indexing="ij")
+    bx, by = bx.reshape(-1), by.reshape(-1)
+    best_score, best = -math.inf, None
+    start, total = 0, order.numel()
+    while start < total and float(flat_bounds[start]) > best_score:
+        cand = order[start : start + batch]
+        cand = cand[flat_bounds[start : start + batch] > best_score]
+        start += batch
+        a_i = cand // (C * C)
+        x_i = (cand // C) % C
+        y_i = cand % C
+        ox = corner[x_i][:, None] + bx[None, :]  # (N, k*k) fine offsets
+        oy = corner[y_i][:, None] + by[None, :]
+        inside = (ox <= n_t) & (oy <= n_t)
+        score = table.score(cells[a_i], ox * W + oy)
+        score = torch.where(inside, score, torch.full_like(score, -math.inf))
+        m, j = score.reshape(-1).max(0)
+        if float(m) > best_score:
+            best_score = float(m)
+            r_, q_ = divmod(int(j), k * k)
+            best = (int(a_i[r_]), int(ox[r_, q_]), int(oy[r_, q_]))
+    a_i, fx, fy = best
+    # Points were rotated about the scan origin, then offset by initial[:2] and the shift.
+    T = np.array([init[0] + fx * res, init[1] + fy * res, float(_wrap(float(angles[a_i])))])
+    iterations = 0
+    if refine:
+        T, iterations = _polish(ref, new, T, dev)
+    err, frac = match_error(ref, new, T, max_distance)
+    return MatchResult(T, err, frac, iterations, True, best_score)
+
+
+def _polish(ref: np.ndarray, new: np.ndarray, T: np.ndarray, device) -> tuple[np.ndarray, int]:
+    """Refine a grid optimum locally by IDC started from it (closest point on the reference
+    polyline, small matching-range window), which removes the grid's quantisation."""
+    R, Rm = _pad([ref], device, torch.float64)
+    S, Sm = _pad([new], device, torch.float64)
+    T0 = torch.as_tensor(np.asarray(T)[None], dtype=torch.float64, device=device)
+    out, it, _ = idc_batch(R, Rm, S, Sm, T0, window=0.05, min_window=0.01, outlier=0.5, min_outlier=0.2)
+    return out[0].cpu().numpy(), int(it[0])

@@ -1,0 +1,167 @@
+"""Scan matching (models/scan_matching.py): IDC and correlative matching recover known rigid
+transforms, of a real ACES scan and of ray-cast scans of a synthetic room; the correlative
+branch and bound finds the same optimum as brute force over the grid."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.models.carmen import default_bearings, read_carmen
+from ignota.models.scan_matching import (
+    CorrelativeTable,
+    compose,
+    correlative_match,
+    idc,
+    match_error,
+    relative_pose,
+    transform_points,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """2 shared cores: torch's thread pool only adds contention for these small problems."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _inverse(T):
+    c, s = math.cos(T[2]), math.sin(T[2])
+    return np.array([-(c * T[0] + s * T[1]), s * T[0] - c * T[1], -T[2]])
+
+
+def _moved_copy(points, T, rng, noise=0.01):
+    """The points seen from a frame in which p_ref = R p + t: every other point, jittered,
+    ordered by bearing (as a scan would be)."""
+    q = transform_points(points, _inverse(T))[::2]
+    q = q + rng.normal(0.0, noise, q.shape)
+    return q[np.argsort(np.arctan2(q[:, 1], q[:, 0]))]
+
+
+ROOM = [  # walls of an L-shaped room with a pillar, segments (x0, y0, x1, y1)
+    (0, 0, 12, 0), (12, 0, 12, 5), (12, 5, 6, 5), (6, 5, 6, 9), (6, 9, 0, 9), (0, 9, 0, 0),
+    (3, 3, 4, 3), (4, 3, 4, 4), (4, 4, 3, 4), (3, 4, 3, 3),
+]
+
+
+def _raycast(pose, n=180, max_range=50.0):
+    """A 180-degree scan of ROOM from ``pose``; returns the valid end points in the laser frame."""
+    x, y, th = pose
+    b = default_bearings(n)
+    d = np.stack([np.cos(th + b), np.sin(th + b)], -1)
+    best = np.full(n, max_range)
+    for x0, y0, x1, y1 in ROOM:
+        e = np.array([x1 - x0, y1 - y0], float)
+        w = np.array([x0 - x, y0 - y], float)
+        den = d[:, 0] * (-e[1]) - d[:, 1] * (-e[0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (w[0] * (-e[1]) - w[1] * (-e[0])) / den
+            u = (d[:, 0] * w[1] - d[:, 1] * w[0]) / den
+        hit = (np.abs(den) > 1e-12) & (t > 0) & (u >= 0) & (u <= 1)
+        best = np.where(hit & (t < best), t, best)
+    keep = best < max_range
+    return np.stack([best * np.cos(b), best * np.sin(b)], -1)[keep]
+
+
+def test_pose_algebra():
+    a, b = np.array([1.0, 2.0, 0.7]), np.array([-0.5, 3.0, -2.0])
+    T = relative_pose(a, b)
+    p = np.array([[1.0, 0.5], [2.0, -1.0]])
+    # a point seen from b, taken to the world directly and through a's frame, agrees
+    np.testing.assert_allclose(transform_points(transform_points(p, T), a), transform_points(p, b), atol=1e-12)
+    np.testing.assert_allclose(compose(T, _inverse(T)), 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "ref_pose, new_pose, matcher",
+    [
+        ((2.0, 1.5, 0.2), (2.3, 2.0, 0.35), "idc"),
+        ((2.0, 1.5, 0.2), (2.8, 1.6, -0.3), "idc"),
+        ((8.0, 2.5, 0.0), (9.0, 2.0, 0.6), "idc"),
+        ((2.0, 1.5, 0.2), (3.0, 2.2, 0.9), "correlative"),
+        ((8.0, 2.5, 0.0), (9.0, 2.0, 0.6), "correlative"),
+    ],
+)
+def test_synthetic_room(ref_pose, new_pose, matcher):
+    """Ray-cast scans of an L-shaped room from two poses (occlusions, different wall samples);
+    the matcher returns their relative pose within 5 cm and 1 degree. IDC starts from the
+    identity; correlative searches the whole circle."""
+    ref, new = _raycast(ref_pose), _raycast(new_pose)
+    truth = relative_pose(ref_pose, new_pose)
+    if matcher == "idc":
+        r = idc(ref, new)
+    else:
+        r = correlative_match(ref, new, translation_window=2.0)
+    assert np.linalg.norm(r.transform[:2] - truth[:2]) < 0.05, (r.transform, truth)
+    assert abs((r.transform[2] - truth[2] + math.pi) % (2 * math.pi) - math.pi) < math.radians(1.0)
+    assert r.matched_fraction > 0.7
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="shape"):
+        idc(np.zeros((5, 3)), np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="at least 3"):
+        correlative_match(np.zeros((2, 2)), np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="initial"):
+        idc(np.random.default_rng(0).normal(size=(5, 2)), np.random.default_rng(1).normal(size=(5, 2)), initial=(1, 2))
+
+
+def test_branch_and_bound_equals_brute_force():
+    """The two-level search returns the best score over the whole (dtheta, dx, dy) grid."""
+    rng = np.random.default_rng(3)
+    ref = _raycast((2.0, 1.5, 0.2))
+    new = _moved_copy(ref, (0.4, -0.3, 0.25), rng, noise=0.03)
+    table = CorrelativeTable(ref, resolution=0.1, sigma=0.15, max_shift=0.6, coarse_factor=3)
+    r = correlative_match(ref, new, table=table, translation_window=0.6, rotation_window=0.3,
+                          rotation_step=0.05, refine=False)
+    best = -math.inf
+    W = table.shape[1]
+    for th in 0.05 * np.arange(-6, 7):
+        q = torch.as_tensor(transform_points(new, (0.0, 0.0, th)))
+        cells = table.cells(q)
+        shifts = torch.as_tensor([i * W + j for i in range(-6, 7) for j in range(-6, 7)])
+        best = max(best, float(table.score(cells, shifts).max()))
+    assert r.score == pytest.approx(best, rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def aces_scan():
+    from tests.conftest import ROBOT_DIR, require_shared
+
+    log = read_carmen(require_shared(ROBOT_DIR) / "aces-corrected.log.gz")
+    return log.scans[100].points()
+
+
+@pytest.mark.parametrize("T", [(0.3, -0.2, 0.1), (0.8, 0.5, -0.3), (-0.5, 0.6, 0.2)])
+def test_idc_recovers_transforms_of_a_real_scan(aces_scan, T):
+    """Tolerance: 3 cm and 0.5 degree (the copy is jittered by 1 cm and half its points dropped)."""
+    new = _moved_copy(aces_scan, T, np.random.default_rng(0))
+    r = idc(aces_scan, new)
+    assert r.converged
+    assert np.linalg.norm(r.transform[:2] - T[:2]) < 0.03 and abs(r.transform[2] - T[2]) < math.radians(0.5)
+
+
+@pytest.mark.parametrize("T", [(0.3, -0.2, 0.1), (1.5, -1.0, 2.0), (-1.2, 0.7, -2.9)])
+def test_correlative_recovers_transforms_of_a_real_scan(aces_scan, T):
+    """Any heading (the search covers the circle); tolerance 3 cm and 0.5 degree."""
+    new = _moved_copy(aces_scan, T, np.random.default_rng(1))
+    r = correlative_match(aces_scan, new)
+    assert np.linalg.norm(r.transform[:2] - T[:2]) < 0.03
+    assert abs((r.transform[2] - T[2] + math.pi) % (2 * math.pi) - math.pi) < math.radians(0.5)
+    err, frac = match_error(aces_scan, new, T)
+    assert r.error <= err * 1.5 + 1e-4 and frac > 0.9
+
+
+def test_idc_is_trapped_by_a_large_rotation(aces_scan):
+    """The thesis' observation (7.3.1, 7.6): from the identity, IDC does not recover a large
+    rotation that correlative matching finds; its error then stays large."""
+    T = (1.5, -1.0, 2.0)
+    new = _moved_copy(aces_scan, T, np.random.default_rng(2))
+    r = idc(aces_scan, new)
+    assert abs(r.transform[2] - T[2]) > 0.5 and r.error > 10 * correlative_match(aces_scan, new).error
