@@ -274,36 +274,49 @@ def _prior_map_pomdp(learner: _Learner) -> TabularPOMDP:
         template=learner.world, reward=learner.world.reward, name=learner.world.name + "-prior-map")
 
 
-class _PointModelAgent:
-    """Acts in a point model (a TabularPOMDP) by depth-d lookahead from the belief over its states.
+class _RobustBeliefAgent:
+    """Tracks the belief over a (learned) point model's states and acts by ``choose(belief)``.
 
-    The lookahead is :class:`~ignota.policies.bapomdp_lookahead.BAPOMDPLookahead` over a
-    Bayes-adaptive POMDP with no unknown rows, which is plain POMDP lookahead (tested against the
-    exact d-step values of Tiger in ``tests/inference/test_bapomdp.py``), so that VBEM and the
-    BAPOMDP are planned by the same search code."""
+    A learned model may give an observation that really occurred probability 0 (a MAP row with
+    a zero entry); then the belief becomes the prediction ``b T[a]`` without the observation
+    (renormalised over live states), instead of failing."""
 
-    def __init__(self, pomdp: TabularPOMDP, depth: int):
-        self.model = BayesAdaptivePOMDP(pomdp, max_hyperstates=None)
-        self.planner = BAPOMDPLookahead(self.model, depth=depth)
-        self.belief = None
+    def __init__(self, pomdp: TabularPOMDP, choose):
+        self.pomdp, self.choose = pomdp, choose
+        self.belief = pomdp.initial_belief
 
     def reset(self, observation: int, generator: torch.Generator) -> None:
-        self.belief = self.model.initial_belief(observation)
+        b = self.pomdp.initial_belief * self.pomdp.initial_observation[:, observation]
+        self.belief = b / b.sum() if float(b.sum()) > 0 else self.pomdp.initial_belief
 
     def act(self, generator: torch.Generator) -> int:
-        return self.planner(self.belief)
+        return int(self.choose(self.belief))
 
     def observe(self, action: int, observation: int, reward: float) -> None:
-        # The learned model may give the true observation probability 0 (a MAP row with a zero
-        # entry); then the belief is reset to the prediction without the observation.
-        new, prob = self.model.step(self.belief, action, observation, reward)
-        if float(prob[0]) <= 0:
-            new, prob = self.model.step(self.belief, action, observation, None)
-        if float(prob[0]) <= 0:
-            t_hat, _, _, _ = self.model._predict(self.belief, torch.tensor([action]), None)
-            pred = (self.belief.weights[0, :, None] * t_hat[0]).sum(0)
-            new = self.model._from_state_weights(pred[None], self.model._empty_counts(1, 1), torch.ones(1, 1, dtype=pred.dtype))
-        self.belief = new
+        predicted = self.belief @ self.pomdp.transition[action]
+        joint = predicted * self.pomdp.observation[action, :, observation]
+        b = joint if float(joint.sum()) > 0 else predicted
+        self.belief = b / b.sum()
+
+
+def _point_lookahead(pomdp: TabularPOMDP, depth: int):
+    """``belief (S,) -> action`` by depth-``depth`` lookahead in the point model ``pomdp``.
+
+    This is :class:`~ignota.policies.bapomdp_lookahead.BAPOMDPLookahead` over a Bayes-adaptive
+    POMDP with no unknown rows, i.e. plain POMDP lookahead (tested against the exact d-step
+    values of Tiger in ``tests/inference/test_bapomdp.py``), so that in the Tiger experiment
+    VBEM and the BAPOMDP are planned by the same search code."""
+    from ignota.inference.bapomdp import HyperBelief
+
+    model = BayesAdaptivePOMDP(pomdp, max_hyperstates=None)
+    planner = BAPOMDPLookahead(model, depth=depth)
+    states = torch.arange(pomdp.num_states, device=pomdp.device)[None]
+    counts = torch.zeros(1, pomdp.num_states, 0, dtype=torch.long, device=pomdp.device)
+
+    def choose(belief: torch.Tensor) -> int:
+        return planner(HyperBelief(belief[None], states, counts))
+
+    return choose
 
 
 def _tiger_vbem(config: TigerConfig, world: TabularPOMDP, generator: torch.Generator) -> dict:
@@ -311,7 +324,7 @@ def _tiger_vbem(config: TigerConfig, world: TabularPOMDP, generator: torch.Gener
     model = _prior_map_pomdp(learner)
     episodes, returns, steps, accuracy, iterations = [], [], [], [], []
     for _ in range(config.episodes):
-        agent = _PointModelAgent(model, config.depth)
+        agent = _RobustBeliefAgent(model, _point_lookahead(model, config.depth))
         episode = sample_episode(world, agent, generator, max_steps=config.max_steps)
         episodes.append(episode)
         returns.append(episode.discounted_return(config.discount))
@@ -401,4 +414,230 @@ register(Experiment(
     units=_tiger_units,
     summarise=lambda scale, results, out_dir: _tiger_summarise(scale, results, out_dir),
     estimated_seconds=lambda scale: 20.0 if scale == "quick" else 14.0 * 1000,
+))
+
+
+# =========================================================================== 4x3 with priors (6.4.2)
+@dataclass(frozen=True)
+class Grid4x3Config:
+    """Thesis 6.4.2: the 4x3 grid, transitions unknown, prior eq. 6.52."""
+
+    runs: int = 10
+    """Runs per prior (10 in the thesis)."""
+    episodes: int = 50
+    """Episodes per run (50 in the thesis); VBEM is refitted on all data after each."""
+    mixing: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8)
+    """p of eq. 6.52: the weight of the true transition matrix against the uniform one."""
+    strength: float = 10.0
+    """n of eq. 6.52 (each row's counts sum to n / 2)."""
+    discount: float = 0.75
+    depth: int = 7
+    """Lookahead depth (actions) in the MAP model."""
+    vbem_iterations: int = 100
+    vbem_tolerance: float = 1e-6
+    max_steps: int = 100
+    """Step limit per episode (an agent that never reaches a terminal is cut off)."""
+    seed: int = 0
+
+    @classmethod
+    def quick(cls) -> "Grid4x3Config":
+        return cls(runs=1, episodes=4, mixing=(0.2, 0.8), depth=3, max_steps=30, vbem_iterations=30)
+
+    @classmethod
+    def paper(cls) -> "Grid4x3Config":
+        return cls()
+
+    @classmethod
+    def for_scale(cls, scale: str) -> "Grid4x3Config":
+        return cls.quick() if check_scale(scale) == "quick" else cls.paper()
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> "Grid4x3Config":
+        data = dict(data)
+        data["mixing"] = tuple(data["mixing"])
+        return cls(**data)
+
+
+#: Table 6.1 of the thesis: average L1 distance at the start and the end of the runs.
+THESIS_TABLE_6_1 = {0.2: (47.53, 41.41), 0.4: (39.85, 36.72), 0.6: (33.81, 33.19), 0.8: (29.86, 27.19)}
+
+
+def grid_learning_world(world: TabularPOMDP) -> TabularPOMDP:
+    """The 4x3 as the learner sees it: the reward for entering a terminal square is an
+    observation of that square (symbols ``good``/``bad`` added), the rest as in ``world``.
+
+    The grid's reward depends on the state reached (+1, -1, or -0.04), so the known reward
+    function used as evidence (thesis "Incorporating Rewards", first treatment) is exactly an
+    observation of s_{t+1}; this is the 6-observation form of Cassandra's ``4x3.95.POMDP``."""
+    terminal = torch.nonzero(world.terminal).flatten().tolist()
+    S, O = world.num_states, world.num_observations
+    Z = torch.zeros(S, O + len(terminal), dtype=world.dtype)
+    Z[:, :O] = world.initial_observation
+    for k, s in enumerate(terminal):
+        Z[s] = 0.0
+        Z[s, O + k] = 1.0
+    names = tuple(world.observation_names) + tuple(
+        ("good" if float(world.full_reward[0, 0, s, 0]) > 0 else "bad") if len(terminal) == 2 else f"terminal-{s}"
+        for s in terminal)
+    return world.replace(observation=Z.expand(world.num_actions, S, O + len(terminal)).clone(),
+                         initial_observation=Z, observation_names=names, name=world.name + "-learner")
+
+
+def _grid_symbol(world: TabularPOMDP, observation: int, reward: float) -> int:
+    """The learner's observation symbol given the world's observation and the step's reward."""
+    terminal = torch.nonzero(world.terminal).flatten().tolist()
+    for k, s in enumerate(terminal):
+        entering = world.full_reward[0, 0, s, 0]
+        if abs(float(entering) - reward) <= 1e-9 and abs(reward - float(world.full_reward[0, 0, 0, 0])) > 1e-9:
+            return world.num_observations + k
+    return observation
+
+
+class _MappedAgent:
+    """Wraps an agent of the learner's model: observations mapped by ``symbol(obs, reward)``."""
+
+    def __init__(self, agent, symbol):
+        self.agent, self.symbol = agent, symbol
+
+    def reset(self, observation, generator):
+        self.agent.reset(observation, generator)
+
+    def act(self, generator):
+        return self.agent.act(generator)
+
+    def observe(self, action, observation, reward):
+        self.agent.observe(action, self.symbol(observation, reward), reward)
+
+
+def _mapped_episodes(world: TabularPOMDP, episodes) -> list:
+    out = []
+    for ep in episodes:
+        obs = [ep.observations[0]] + [_grid_symbol(world, o, r) for o, r in zip(ep.observations[1:], ep.rewards)]
+        out.append(dataclasses.replace(ep, observations=obs))
+    return out
+
+
+def transition_l1(estimate: torch.Tensor, true: torch.Tensor) -> float:
+    """L1 distance between transition tables: the sum of |E[T] - T| over all (a, s, s')
+    (every row, the terminal squares' too; 6.4.2 and docs/deviations.md)."""
+    return float((estimate - true).abs().sum())
+
+
+def _grid_nonterminal_base() -> float:
+    """sum of |U - T| over the non-terminal rows of the thesis' 4x3."""
+    world = make_world("grid-4x3")
+    T = world.transition[:, ~world.terminal]
+    return float((T - 1.0 / world.num_states).abs().sum())
+
+
+def grid_run(p: float, seed: int, config: dict) -> dict:
+    """One run on the 4x3 with mixing proportion ``p``: per episode the discounted return and
+    the L1 distance of the posterior-mean transitions to the truth (after that episode's refit);
+    ``l1_prior`` is the distance of the prior mean."""
+    from ignota.models.bayes_pomdp import mixed_prior
+
+    cfg = Grid4x3Config.from_json(config)
+    torch.set_num_threads(1)
+    world = make_world("grid-4x3", discount=cfg.discount)
+    learn = grid_learning_world(world)
+    generator = torch.Generator().manual_seed(_seed(cfg.seed, int(round(p * 1000)), seed))
+    prior_t = mixed_prior(world.transition, p, cfg.strength)
+    from ignota.models.bayes_pomdp import DirichletPrior, FixedParts, POMDPParameters
+
+    known = POMDPParameters.from_pomdp(learn, tied=True)
+    prior = DirichletPrior(torch.ones_like(known.initial), prior_t, torch.ones_like(known.observation))
+    learner = _Learner(prior, known, FixedParts(initial=True, observation=True), learn)
+    model = _prior_map_pomdp(learner)
+    l1_prior = transition_l1(prior.mean().transition, world.transition)
+    episodes, returns, l1, steps = [], [], [], []
+    with torch.no_grad():
+        for _ in range(cfg.episodes):
+            agent = _MappedAgent(_RobustBeliefAgent(model, _point_lookahead(model, cfg.depth)),
+                                 lambda o, r: _grid_symbol(world, o, r))
+            ep = sample_episode(world, agent, generator, max_steps=cfg.max_steps)
+            episodes.append(ep)
+            returns.append(ep.discounted_return(cfg.discount))
+            steps.append(len(ep.actions))
+            result = _vbem_fit(learner, _mapped_episodes(world, episodes), cfg.vbem_iterations, cfg.vbem_tolerance, False)
+            l1.append(transition_l1(result.posterior_mean().transition, world.transition))
+            model = _map_pomdp(result, learn)
+    return {"p": p, "seed": seed, "returns": returns, "l1": l1, "l1_prior": l1_prior, "steps": steps}
+
+
+def _grid_units(scale: str, config: Grid4x3Config | None = None) -> list[Unit]:
+    cfg = config or Grid4x3Config.for_scale(scale)
+    return [Unit(f"p{p:.1f}-run{run:02d}", grid_run, {"p": p, "seed": run, "config": cfg.to_json()})
+            for run in range(cfg.runs) for p in cfg.mixing]
+
+
+def _grid_summarise(scale: str, results: dict[str, dict], out_dir: Path, config: Grid4x3Config | None = None) -> Section:
+    cfg = config or Grid4x3Config.for_scale(scale)
+    by_p: dict[float, list[dict]] = {}
+    for r in results.values():
+        by_p.setdefault(float(r["p"]), []).append(r)
+    by_p = {p: sorted(rs, key=lambda r: r["seed"]) for p, rs in sorted(by_p.items())}
+    ret = {p: _curve([r["returns"] for r in rs]) for p, rs in by_p.items()}
+    l1 = {p: _curve([r["l1"] for r in rs]) for p, rs in by_p.items()}
+    figures = []
+    if by_p:
+        runs = min(len(rs) for rs in by_p.values())
+        figures.append(_plot(out_dir / "fig-6.3-4x3-return.png", {f"p = {p}": c for p, c in ret.items()}, "episode",
+                             "average discounted return", f"4x3: average over {runs} runs (thesis fig. 6.3)"))
+        figures.append(_plot(out_dir / "fig-6.4-4x3-l1.png", {f"p = {p}": c for p, c in l1.items()}, "episode",
+                             "L1 distance of E[T] to T", f"4x3: average over {runs} runs (thesis fig. 6.4)"))
+    lines = [
+        f"4x3 with priors (thesis 6.4.2): transitions unknown, prior eq. 6.52 with n = {cfg.strength}, discount "
+        f"{cfg.discount}, lookahead depth {cfg.depth}, {cfg.episodes} episodes per run, runs per p: "
+        + ", ".join(f"{p} {len(rs)}" for p, rs in by_p.items()) + " (thesis: 50 episodes x 10 runs). "
+        "L1 = sum over all (a, s, s') of |E_q[T] - T|, E_q the posterior mean after each episode's refit.",
+        "",
+        "| p | prior L1 (ours) | START ours (after episode 1) | START thesis | END ours | END thesis | mean return ours |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    rows = []
+    data = {"l1": {}, "returns": {}, "config": cfg.to_json()}
+    for p, rs in by_p.items():
+        prior_l1 = _mean_sd([r["l1_prior"] for r in rs])[0]
+        start, end = l1[p][0][0], l1[p][0][-1]
+        ts, te = THESIS_TABLE_6_1.get(round(p, 1), (float("nan"), float("nan")))
+        mr = _mean_sd([sum(r["returns"]) / len(r["returns"]) for r in rs])[0]
+        lines.append(f"| {p} | {prior_l1:.2f} | {start:.2f} | {ts} | {end:.2f} | {te} | {mr:.3f} |")
+        data["l1"][str(p)] = {"mean": l1[p][0], "se": l1[p][1], "prior": prior_l1}
+        data["returns"][str(p)] = {"mean": ret[p][0], "se": ret[p][1]}
+        rows.append({"experiment": "table-6.1", "quantity": f"L1 END, p = {p}", "ours": round(end, 2), "thesis": te,
+                     "agrees": abs(end - te) <= 0.1 * te})
+    if by_p:
+        base = _grid_nonterminal_base()
+        lines += ["",
+                  "The prior's L1 is (1 - p) * sum |U - T| under any elementwise convention, so it is linear in "
+                  "1 - p; the thesis' START values (47.53, 39.85, 33.81, 29.86) are not (START / (1 - p) = 59.4, "
+                  "66.4, 84.5, 149.3), so they are not the prior's distance under this or any other elementwise "
+                  "sum. Summed over the nine non-terminal squares only, the prior's L1 would be "
+                  + ", ".join(f"{(1 - p) * base:.2f}" for p in by_p) + " (p = "
+                  + ", ".join(str(p) for p in by_p) + "); we sum over all rows. See docs/deviations.md.",
+                  "",
+                  "Ordering: in the thesis the weaker priors never catch up with the stronger (L1 decreasing in p "
+                  "throughout); ours: " + (
+                      "the same ordering at the end." if all(l1[a][0][-1] > l1[b][0][-1] for a, b in zip(list(l1), list(l1)[1:]))
+                      else "not the same ordering at the end.")]
+    return Section("\n".join(lines) + "\n", data, figures, rows)
+
+
+def grid_experiment(config: Grid4x3Config | None = None, out_dir: Path | str | None = None) -> Section:
+    """Run the 4x3 prior experiment in this process (for notebooks) and summarise it."""
+    cfg = config or Grid4x3Config.quick()
+    results = {u.key: u.fn(**u.kwargs) for u in _grid_units("quick", cfg)}
+    return _grid_summarise("quick", results, Path(out_dir or "."), cfg)
+
+
+register(Experiment(
+    name="table-6.1",
+    chapter="ch6",
+    title="4x3 with priors: return and L1 distance of E[T] (thesis 6.4.2, fig. 6.3, 6.4, Table 6.1)",
+    units=_grid_units,
+    summarise=lambda scale, results, out_dir: _grid_summarise(scale, results, out_dir),
+    estimated_seconds=lambda scale: 15.0 if scale == "quick" else 40 * 120.0,
 ))

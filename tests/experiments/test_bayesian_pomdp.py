@@ -46,3 +46,26 @@ def test_tiger_prior_is_the_thesis_psi0():
 def test_unknown_method_is_an_error():
     with pytest.raises(ValueError, match="unknown Tiger method"):
         bp.tiger_run("sarsa", 0, bp.TigerConfig.quick().to_json())
+
+
+def test_grid_quick_run_and_summary(tmp_path):
+    cfg = dataclasses.replace(bp.Grid4x3Config.quick(), episodes=2, mixing=(0.2, 0.8))
+    units = bp._grid_units("quick", cfg)
+    results = {u.key: u.fn(**u.kwargs) for u in units}
+    assert results == {u.key: u.fn(**u.kwargs) for u in units}
+    for r in results.values():
+        # prior eq. 6.52: E[T] = p T + (1 - p) U, so the prior's L1 is (1 - p) sum |U - T|
+        world = bp.make_world("grid-4x3")
+        base = float((world.transition - 1 / 11).abs().sum())
+        assert r["l1_prior"] == pytest.approx((1 - r["p"]) * base)
+        assert len(r["l1"]) == 2 and all(x > 0 for x in r["l1"])
+    section = bp._grid_summarise("quick", results, tmp_path, cfg)
+    assert "47.53" in section.markdown and len(section.figures) == 2
+
+
+def test_grid_learning_world_turns_terminal_rewards_into_observations():
+    world = bp.make_world("grid-4x3")
+    learn = bp.grid_learning_world(world)
+    assert learn.num_observations == 6 and learn.observation_names[-2:] == ("good", "bad")
+    assert bp._grid_symbol(world, 2, 1.0) == 4 and bp._grid_symbol(world, 2, -1.0) == 5
+    assert bp._grid_symbol(world, 2, -0.04) == 2
