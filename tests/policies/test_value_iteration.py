@@ -182,3 +182,15 @@ def test_oracle_simulation_truncates():
     rollouts = simulate_state_policy(maze, value_iteration(maze), 10, torch.Generator().manual_seed(0), max_steps=5)
     assert rollouts.lengths.tolist() == [5] * 10 and not bool(rollouts.terminated.any())
     assert rollouts.returns.tolist() == [-5.0] * 10
+
+
+@pytest.mark.gpu
+def test_runs_unchanged_on_cuda():
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    world = make_world("tunnels")
+    cpu = value_iteration(world)
+    gpu = value_iteration(world.to("cuda"))
+    assert torch.allclose(gpu.values.cpu(), cpu.values) and torch.equal(gpu.policy.cpu(), cpu.policy)
+    runs = simulate_state_policy(world.to("cuda"), gpu, 1000, torch.Generator("cuda").manual_seed(0))
+    assert abs(runs.mean_return() - expected_return(cpu, world.initial_belief)) < 4.5 * runs.standard_error()
