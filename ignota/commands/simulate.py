@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 
@@ -39,9 +40,15 @@ def run(args) -> int:
     generator = torch.Generator().manual_seed(args.seed)
     agent = RandomAgent(pomdp.num_actions)
     tmp = out.with_name(out.name + ".tmp")
-    with open(tmp, "w") as f:
-        for _ in range(args.episodes):
-            episode = sample_episode(pomdp, agent, generator, max_steps=args.max_steps)
-            f.write(json.dumps(episode.to_json()) + "\n")
-    os.replace(tmp, out)
+    try:
+        with open(tmp, "w") as f:
+            for _ in range(args.episodes):
+                episode = sample_episode(pomdp, agent, generator, max_steps=args.max_steps)
+                f.write(json.dumps(episode.to_json()) + "\n")
+        os.replace(tmp, out)
+    except OSError as error:
+        raise CLIError(f"cannot write {out}: {error.strerror or error}") from None
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
     return 0
