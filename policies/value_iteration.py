@@ -136,7 +136,8 @@ def value_iteration(
         read through ``transition`` ``(A, S, S)``, ``expected_reward`` ``(A, S)`` and
         ``terminal`` ``(S,)`` (absorbing, value 0).
     epsilon : float
-        stop when ``max_s |V_t(s) - V_{t-1}(s)| < epsilon``.
+        stop when ``max_s |V_t(s) - V_{t-1}(s)| < epsilon`` (the thesis' test; for discount
+        ``gamma < 1`` the values are then within ``epsilon * gamma / (1 - gamma)`` of optimal).
     max_iterations : int
         give up after this many backups.
     discount : float, optional

@@ -33,7 +33,8 @@ def m_maze(discount: float = 1.0, dtype: torch.dtype | None = None) -> TabularPO
     - Rewards: +1 for the step that reaches the goal, -1 for every other step.
     - Termination: the goal (bottom of the middle leg, ``"9"``) is terminal. Start: ``"8"`` or
       ``"10"`` (bottoms of the outer legs), 1/2 each. Undiscounted by default; the best total
-      is 5 x -1 + 1 = -4 (up 2, across 2, down 2).
+      is 5 x -1 + 1 = -4 (up 2, across 2, down 2). Thesis 6.4.3's optimal return -3.95
+      (Table 6.2) is this path discounted at 0.99: use ``m_maze(discount=0.99)`` there.
     """
     dtype = dtype or torch.get_default_dtype()
     index = {cell: i for i, cell in enumerate(M_MAZE_CELLS)}

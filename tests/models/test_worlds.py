@@ -154,6 +154,17 @@ def test_m_maze_optimum_from_each_start():
     assert values[8].item() == -4.0 and values[10].item() == -4.0
 
 
+def test_m_maze_discounted_optimum_of_chapter_6():
+    """Table 6.2's optimal return -3.95 is the discounted return at discount 0.99:
+    -(1 + .99 + .99^2 + .99^3 + .99^4) + .99^5 = -3.9500."""
+    maze = make_world("m-maze", discount=0.99)
+    value = expected_return(value_iteration(maze, epsilon=1e-12), maze.initial_belief)
+    assert value == pytest.approx(-sum(0.99**t for t in range(5)) + 0.99**5, abs=1e-12)
+    assert round(value, 2) == -3.95
+    # and "hopeless" (-91.98) is 251 steps of -1 at that discount
+    assert round(-sum(0.99**t for t in range(251)), 2) == -91.98
+
+
 def test_load_unload():
     world = make_world("load-unload")
     result = value_iteration(world)
