@@ -46,7 +46,7 @@ _NUM = r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"
 _NUMBER = re.compile(_NUM)
 _NUMBERS = re.compile(rf"(?:{_NUM} )*{_NUM}")
 _INTEGER = re.compile(r"\d+")
-_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_\-.]*")
+_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_\-]*")  # pomdp-solve's lexer: what a writer may use
 
 _PREAMBLE = ("discount", "values", "states", "actions", "observations")
 _ENTRIES = ("T", "O", "R")
@@ -276,7 +276,8 @@ class _Parser:
         run = self.pos
         while run < self.n and self.tokens[run][0] in "0123456789+-." and self.tokens[run] != ":":
             run += 1
-        if run - self.pos == 1 and _INTEGER.fullmatch(tok) and len(names) > 1:
+        # "start: 5" names state 5; with one state, "start: 0" does too ("start: 1" is its vector)
+        if run - self.pos == 1 and _INTEGER.fullmatch(tok) and (len(names) > 1 or tok == "0"):
             return "state", self.index(self.state_index, "state", "start:", wildcard=False), here
         return "vector", self.numbers(len(names), "start: (one probability per state)"), here
 
@@ -582,7 +583,7 @@ def _check_names(names, what: str) -> None:
         if not _NAME.fullmatch(n) or n in RESERVED:
             raise ValueError(
                 f"{what} name {n!r} cannot be written in a .POMDP file (names start with a letter, "
-                f"hold only letters, digits, '_', '-' and '.', and avoid the reserved words); "
+                f"hold only letters, digits, '_' and '-', and avoid the reserved words); "
                 f"pass names=False to write counts instead")
 
 

@@ -214,6 +214,12 @@ def test_start_forms(start, expected):
     np.testing.assert_allclose(p.initial_belief.numpy(), expected, rtol=0, atol=1e-15)
 
 
+@pytest.mark.parametrize("start", ["start: 0\n", "start: 1\n", "start: 1.0\n", "start include: 0\n", ""])
+def test_start_with_one_state(start):
+    p = parse_pomdp("states: 1\nactions: 1\nobservations: 1\n" + start + "T: 0 identity\nO: 0 uniform\n")
+    assert p.initial_belief.tolist() == [1.0]
+
+
 def test_counts_cost_defaults_and_later_entries_override():
     text = "values: cost\nstates: 2\nactions: 1\nobservations: 1\n" \
            "T: 0 : * : 0 1\nT: 0 : 1 : 0 0.5\nT: 0 : 1 : 1 0.5\nO: 0 : * : 0 1\nR: 0 : 1 : * : * 3\n"
@@ -375,6 +381,9 @@ def test_writer_refuses_what_the_format_cannot_say(tmp_path):
     with pytest.raises(ValueError, match="state name 'tiger left' cannot be written"):
         format_pomdp(bad)
     assert "states: 2" in format_pomdp(bad, names=False)
+    for name in ("uniform", "2nd", "a.b", "a:b"):
+        with pytest.raises(ValueError, match="cannot be written"):
+            format_pomdp(tiger().replace(action_names=(name, "open-left", "open-right")))
 
 
 def test_write_pomdp_is_atomic_and_reads_back(tmp_path):
