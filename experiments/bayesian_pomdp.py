@@ -641,3 +641,265 @@ register(Experiment(
     summarise=lambda scale, results, out_dir: _grid_summarise(scale, results, out_dir),
     estimated_seconds=lambda scale: 15.0 if scale == "quick" else 40 * 120.0,
 ))
+
+
+# =========================================================================== M-Maze with priors (6.4.3)
+@dataclass(frozen=True)
+class MMazeConfig:
+    """Thesis 6.4.3: the deterministic M-Maze, priors by eq. 6.53, VBEM then HSVI."""
+
+    repetitions: int = 40
+    """Independent repetitions of each (prior, data policy) pair (40 in the thesis)."""
+    episodes: int = 100
+    """Episodes of data collected by the data policy (100 in the thesis)."""
+    priors: tuple[str, ...] = ("uniform", "weak", "strong")
+    """``uniform``: Dirichlet(1, ..., 1) (the uniform distribution on each simplex); ``weak``:
+    eq. 6.53 with S = 1, B = 0.5; ``strong``: eq. 6.53 with S = 5, B = 20; on every row of I, T, Z."""
+    policies: tuple[str, ...] = ("exploiting", "exploring")
+    """``exploiting``: the optimal policy; ``exploring``: the optimal action with probability 0.5,
+    otherwise a uniformly random one."""
+    discount: float = 0.99
+    """The optimal return -3.95 and the hopeless -91.98 of Tables 6.2/6.3 are returns at discount
+    0.99 (5 steps of -1 then +1; 251 steps of -1)."""
+    max_steps: int = 251
+    """Step limit of an episode, data and evaluation alike (251 steps of -1 give -91.98)."""
+    vbem_iterations: int = 100
+    vbem_tolerance: float = 1e-6
+    planner: str = "hsvi"
+    """``hsvi`` (the thesis) or ``qmdp`` (a fast stand-in for experiments on the pipeline)."""
+    hsvi_time_limit: float = 60.0
+    """Seconds of HSVI per learned model (the thesis: at most 10 minutes)."""
+    hsvi_gap: float = 0.01
+    seed: int = 0
+
+    @classmethod
+    def quick(cls) -> "MMazeConfig":
+        return cls(repetitions=1, episodes=20, hsvi_time_limit=2.0)
+
+    @classmethod
+    def paper(cls) -> "MMazeConfig":
+        return cls()
+
+    @classmethod
+    def for_scale(cls, scale: str) -> "MMazeConfig":
+        return cls.quick() if check_scale(scale) == "quick" else cls.paper()
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> "MMazeConfig":
+        data = dict(data)
+        data["priors"] = tuple(data["priors"])
+        data["policies"] = tuple(data["policies"])
+        return cls(**data)
+
+
+#: Tables 6.2 and 6.3 of the thesis: (mean, sd) of the return and the number of optimal runs of 40.
+THESIS_TABLE_6_2 = {("uniform", "exploiting"): (-91.98, 0.00), ("uniform", "exploring"): (-91.98, 0.00),
+                    ("weak", "exploiting"): (-91.98, 0.00), ("weak", "exploring"): (-17.16, 31.83),
+                    ("strong", "exploiting"): (-91.98, 0.00), ("strong", "exploring"): (-25.96, 38.60)}
+THESIS_TABLE_6_3 = {("uniform", "exploiting"): 0, ("uniform", "exploring"): 0, ("weak", "exploiting"): 0,
+                    ("weak", "exploring"): 34, ("strong", "exploiting"): 0, ("strong", "exploring"): 30}
+_PRIOR_PARAMETERS = {"weak": (1.0, 0.5), "strong": (5.0, 20.0)}
+OPTIMAL_RETURN = -3.95
+
+
+def mmaze_prior(world: TabularPOMDP, prior: str):
+    """The Dirichlet prior over I, T and the thesis' action-free Z of the M-Maze (eq. 6.53)."""
+    from ignota.models.bayes_pomdp import DirichletPrior, biased_prior
+
+    I, T, Z = world.initial_belief, world.transition, world.initial_observation
+    if prior == "uniform":
+        return DirichletPrior(torch.ones_like(I), torch.ones_like(T), torch.ones_like(Z))
+    if prior not in _PRIOR_PARAMETERS:
+        raise ValueError(f"unknown M-Maze prior {prior!r}; expected uniform, weak or strong")
+    samples, bias = _PRIOR_PARAMETERS[prior]
+    return DirichletPrior(biased_prior(I, samples, bias), biased_prior(T, samples, bias), biased_prior(Z, samples, bias))
+
+
+class _DataPolicy:
+    """The data-collecting agent: the optimal policy of the true maze (QMDP on it, which is
+    optimal here: the start's uncertainty is resolved by the corners before it matters; checked
+    in the tests), with probability ``explore`` replaced by a uniformly random action."""
+
+    def __init__(self, world: TabularPOMDP, explore: float):
+        from ignota.models import BeliefAgent
+        from ignota.policies.value_iteration import QMDPPolicy
+
+        self.world, self.explore = world, explore
+        self.inner = BeliefAgent(world, QMDPPolicy(world))
+
+    def reset(self, observation, generator):
+        self.inner.reset(observation, generator)
+
+    def act(self, generator):
+        a = self.inner.act(generator)
+        if self.explore > 0 and float(torch.rand((), generator=generator)) < self.explore:
+            a = int(torch.randint(self.world.num_actions, (), generator=generator))
+        return a
+
+    def observe(self, action, observation, reward):
+        self.inner.observe(action, observation, reward)
+
+
+def _mmaze_planner(model: TabularPOMDP, cfg: MMazeConfig):
+    """``belief -> action`` in the learned model: HSVI's lower-bound policy (or QMDP)."""
+    if cfg.planner == "qmdp":
+        from ignota.policies.value_iteration import QMDPPolicy
+
+        return QMDPPolicy(model, max_iterations=100_000), {}
+    if cfg.planner != "hsvi":
+        raise ValueError(f"unknown planner {cfg.planner!r}; expected hsvi or qmdp")
+    return _hsvi_policy(model, cfg)
+
+
+def mmaze_run(prior: str, policy: str, seed: int, config: dict) -> dict:
+    """One repetition: collect data with ``policy``, learn by VBEM from ``prior``, plan in the MAP
+    model, and evaluate the plan in the true maze from each start (exactly: it is deterministic)."""
+    from ignota.models.bayes_pomdp import EpisodeBatch
+
+    cfg = MMazeConfig.from_json(config)
+    if policy not in ("exploiting", "exploring"):
+        raise ValueError(f"unknown data policy {policy!r}; expected exploiting or exploring")
+    torch.set_num_threads(1)
+    world = make_world("m-maze", discount=cfg.discount)
+    generator = torch.Generator().manual_seed(_seed(cfg.seed, cfg.priors.index(prior), cfg.policies.index(policy), seed))
+    with torch.no_grad():
+        collector = _DataPolicy(world, 0.5 if policy == "exploring" else 0.0)
+        data = [sample_episode(world, collector, generator, max_steps=cfg.max_steps) for _ in range(cfg.episodes)]
+        batch = EpisodeBatch.from_episodes(data, world.num_observations, world.num_actions)
+        from ignota.inference.vbem import vbem
+
+        # Started at q = prior for the biased priors; from random parameters (vbem's default,
+        # drawn from this run's generator) for the uniform prior, where q = prior is a symmetric
+        # fixed point in which every state is alike.
+        p0 = mmaze_prior(world, prior)
+        result = vbem(batch, p0, init=None if prior == "uniform" else p0, generator=generator,
+                      iterations=cfg.vbem_iterations, tolerance=cfg.vbem_tolerance, rewards="occupancy")
+        mean_reward = float(sum(sum(e.rewards) for e in data) / max(sum(len(e.rewards) for e in data), 1))
+        reward = result.counts.occupancy_reward(default=mean_reward)
+        model = result.map_model().to_pomdp(reward=reward, discount=cfg.discount, name="m-maze-learned")
+    choose, planner_info = _mmaze_planner(model, cfg)
+    returns = []
+    with torch.no_grad():
+        for start in torch.nonzero(world.initial_belief).flatten().tolist():
+            b0 = torch.zeros_like(world.initial_belief)
+            b0[start] = 1.0
+            ep = sample_episode(world.replace(initial_belief=b0), _RobustBeliefAgent(model, choose),
+                                generator, max_steps=cfg.max_steps)
+            returns.append(ep.discounted_return(cfg.discount))
+    weights = world.initial_belief[world.initial_belief > 0].tolist()
+    value = float(sum(w * r for w, r in zip(weights, returns)))
+    return {"prior": prior, "policy": policy, "seed": seed, "return": value, "returns_by_start": returns,
+            "optimal": abs(value - OPTIMAL_RETURN) < 0.005, "vbem_iterations": result.iterations,
+            "vbem_converged": result.converged, "data_steps": batch.num_steps, **planner_info}
+
+
+def _mmaze_units(scale: str, config: MMazeConfig | None = None) -> list[Unit]:
+    cfg = config or MMazeConfig.for_scale(scale)
+    return [Unit(f"{prior}-{policy}-rep{rep:02d}", mmaze_run,
+                 {"prior": prior, "policy": policy, "seed": rep, "config": cfg.to_json()})
+            for rep in range(cfg.repetitions) for prior in cfg.priors for policy in cfg.policies]
+
+
+def _mmaze_summarise(scale: str, results: dict[str, dict], out_dir: Path, config: MMazeConfig | None = None) -> Section:
+    cfg = config or MMazeConfig.for_scale(scale)
+    cells: dict[tuple[str, str], list[dict]] = {}
+    for r in results.values():
+        cells.setdefault((r["prior"], r["policy"]), []).append(r)
+    lines = [
+        f"M-Maze with priors (thesis 6.4.3, Tables 6.2 and 6.3): deterministic 11-state M-Maze, I, T and Z "
+        f"unknown, {cfg.episodes} data episodes per repetition, VBEM at most {cfg.vbem_iterations} iterations, "
+        f"planner {cfg.planner}" + (f" ({cfg.hsvi_time_limit:g} s per model; the thesis allowed 10 min)" if cfg.planner == "hsvi" else "")
+        + f", returns at discount {cfg.discount} over at most {cfg.max_steps} steps, evaluated exactly from both "
+        "starts (the mean of the two). Repetitions per cell: "
+        + ", ".join(f"{p}/{q} {len(v)}" for (p, q), v in sorted(cells.items())) + " (thesis: 40).",
+        "",
+        "Table 6.2, mean (sd) of the return, ours | thesis:",
+        "",
+        "| prior | " + " | ".join(f"{q} ours | {q} thesis" for q in cfg.policies) + " |",
+        "|---|" + "---|---|" * len(cfg.policies),
+    ]
+    data, rows = {}, []
+    for prior in cfg.priors:
+        row = []
+        for policy in cfg.policies:
+            rs = cells.get((prior, policy), [])
+            m, sd = _mean_sd([r["return"] for r in rs])
+            tm, tsd = THESIS_TABLE_6_2[(prior, policy)]
+            row += [f"{m:.2f} ({sd:.2f})" if rs else "-", f"{tm:.2f} ({tsd:.2f})"]
+            n_opt = sum(bool(r["optimal"]) for r in rs)
+            data[f"{prior}/{policy}"] = {"mean": m, "sd": sd, "optimal": n_opt, "runs": len(rs),
+                                         "returns": [r["return"] for r in sorted(rs, key=lambda r: r["seed"])]}
+        lines.append(f"| {prior} | " + " | ".join(row) + " |")
+    lines += ["", "Table 6.3, runs reaching the optimal -3.95 (ours of our runs | thesis of 40):", "",
+              "| prior | " + " | ".join(f"{q} ours | {q} thesis" for q in cfg.policies) + " |",
+              "|---|" + "---|---|" * len(cfg.policies)]
+    for prior in cfg.priors:
+        row = []
+        for policy in cfg.policies:
+            d = data[f"{prior}/{policy}"]
+            t = THESIS_TABLE_6_3[(prior, policy)]
+            row += [f"{d['optimal']} of {d['runs']}", f"{t} of 40"]
+            if d["runs"]:
+                ours_frac, thesis_frac = d["optimal"] / d["runs"], t / 40
+                # agreement: within two binomial standard errors of the thesis' fraction (at least 0.1)
+                tol = max(0.1, 2 * math.sqrt(max(thesis_frac * (1 - thesis_frac), 0.05) / d["runs"]))
+                rows.append({"experiment": "table-6.3", "quantity": f"optimal runs, {prior} prior, {policy} data",
+                             "ours": f"{d['optimal']}/{d['runs']}", "thesis": f"{t}/40",
+                             "agrees": abs(ours_frac - thesis_frac) <= tol})
+        lines.append(f"| {prior} | " + " | ".join(row) + " |")
+    figures = []
+    if cells:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        labels = [f"{p}\n{q}" for p in cfg.priors for q in cfg.policies]
+        ours = [data[f"{p}/{q}"]["optimal"] / max(data[f"{p}/{q}"]["runs"], 1) for p in cfg.priors for q in cfg.policies]
+        thesis = [THESIS_TABLE_6_3[(p, q)] / 40 for p in cfg.priors for q in cfg.policies]
+        x = range(len(labels))
+        ax.bar([i - 0.2 for i in x], ours, 0.4, label="ours")
+        ax.bar([i + 0.2 for i in x], thesis, 0.4, label="thesis")
+        ax.set_xticks(list(x))
+        ax.set_xticklabels(labels, fontsize=7)
+        ax.set_ylabel("fraction of runs optimal")
+        ax.set_title("M-Maze: runs reaching -3.95 (thesis Table 6.3)")
+        ax.legend()
+        fig.tight_layout()
+        path = out_dir / "table-6.3-mmaze-optimal.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".tmp.png")
+        fig.savefig(tmp, dpi=100)
+        plt.close(fig)
+        tmp.replace(path)
+        figures.append(path)
+    return Section("\n".join(lines) + "\n", data, figures, rows)
+
+
+def mmaze_experiment(config: MMazeConfig | None = None, out_dir: Path | str | None = None) -> Section:
+    """Run the M-Maze prior experiment in this process (for notebooks) and summarise it."""
+    cfg = config or MMazeConfig.quick()
+    results = {u.key: u.fn(**u.kwargs) for u in _mmaze_units("quick", cfg)}
+    return _mmaze_summarise("quick", results, Path(out_dir or "."), cfg)
+
+
+register(Experiment(
+    name="table-6.2",
+    chapter="ch6",
+    title="M-Maze with priors: VBEM then HSVI (thesis 6.4.3, Tables 6.2 and 6.3)",
+    units=_mmaze_units,
+    summarise=lambda scale, results, out_dir: _mmaze_summarise(scale, results, out_dir),
+    estimated_seconds=lambda scale: 30.0 if scale == "quick" else 240 * 65.0,
+))
+
+
+def _hsvi_policy(model: TabularPOMDP, cfg: MMazeConfig):
+    """HSVI (Smith and Simmons 2004) on the learned model; its lower-bound policy acts."""
+    from ignota.policies.hsvi import hsvi
+
+    result = hsvi(model, gap=cfg.hsvi_gap, time_limit=cfg.hsvi_time_limit)
+    return result.policy(), {"hsvi_lower": float(result.lower), "hsvi_upper": float(result.upper)}

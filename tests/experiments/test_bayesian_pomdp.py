@@ -69,3 +69,33 @@ def test_grid_learning_world_turns_terminal_rewards_into_observations():
     assert learn.num_observations == 6 and learn.observation_names[-2:] == ("good", "bad")
     assert bp._grid_symbol(world, 2, 1.0) == 4 and bp._grid_symbol(world, 2, -1.0) == 5
     assert bp._grid_symbol(world, 2, -0.04) == 2
+
+
+def test_mmaze_data_policy_is_optimal_and_priors_follow_eq_6_53():
+    world = bp.make_world("m-maze", discount=0.99)
+    g = torch.Generator().manual_seed(5)
+    agent = bp._DataPolicy(world, 0.0)
+    returns = [bp.sample_episode(world, agent, g, max_steps=251).discounted_return(0.99) for _ in range(6)]
+    assert returns == pytest.approx([bp.OPTIMAL_RETURN] * 6, abs=1e-4)
+    weak = bp.mmaze_prior(world, "weak")
+    # eq. 6.53 on a deterministic row of 11 entries: (v * 0.5 + 1) / 11.5
+    row = weak.transition[0, 8]
+    assert sorted(set(round(float(x), 6) for x in row)) == [round(1 / 11.5, 6), round(1.5 / 11.5, 6)]
+    assert float(bp.mmaze_prior(world, "uniform").observation.min()) == 1.0
+    with pytest.raises(ValueError, match="unknown M-Maze prior"):
+        bp.mmaze_prior(world, "medium")
+
+
+def test_mmaze_pipeline_with_qmdp_is_deterministic(tmp_path):
+    cfg = dataclasses.replace(bp.MMazeConfig.quick(), planner="qmdp", episodes=10,
+                              priors=("strong",), policies=("exploring",))
+    units = bp._mmaze_units("quick", cfg)
+    results = {u.key: u.fn(**u.kwargs) for u in units}
+    assert results == {u.key: u.fn(**u.kwargs) for u in units}
+    (r,) = results.values()
+    assert len(r["returns_by_start"]) == 2
+    # a deterministic maze: each start gives the optimal -3.95 or a return of a policy that never arrives
+    for x in r["returns_by_start"]:
+        assert x == pytest.approx(-3.95, abs=1e-4) or x < -50
+    section = bp._mmaze_summarise("quick", results, tmp_path, cfg)
+    assert "-25.96 (38.60)" in section.markdown and "30 of 40" in section.markdown
