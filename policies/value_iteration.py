@@ -34,6 +34,7 @@ __all__ = [
     "expected_return",
     "qmdp_action",
     "QMDPPolicy",
+    "StatePolicyAgent",
     "OracleRollouts",
     "simulate_state_policy",
 ]
@@ -283,6 +284,41 @@ class QMDPPolicy:
         """The QMDP upper bound ``max_a sum_s b(s) Q(a, s)``, shape ``batch_shape``."""
         belief = torch.as_tensor(belief, dtype=self.pomdp.dtype, device=self.pomdp.device)
         return torch.einsum("...s,as->...a", belief, self.result.q_values).max(dim=-1).values
+
+
+class StatePolicyAgent:
+    """An :class:`ignota.models.Agent` for a fully observable world (every observation names one
+    state, e.g. ``mouse-maze-mdp``): acts by ``policy[state of the last observation]``, so an MDP
+    policy runs through :func:`ignota.models.sample_episode` and the gymnasium views.
+
+    Parameters
+    ----------
+    pomdp : TabularPOMDP whose observation determines the state
+    policy : LongTensor ``(S,)`` or ValueIterationResult
+    """
+
+    def __init__(self, pomdp: TabularPOMDP, policy: Tensor | ValueIterationResult):
+        if isinstance(policy, ValueIterationResult):
+            policy = policy.policy
+        z = torch.cat([pomdp.observation, pomdp.initial_observation.unsqueeze(0)])  # (A + 1, S, O)
+        support = z > 0
+        owners = support.any(dim=0)  # (S, O): state s can emit o
+        if bool((owners.sum(0) > 1).any()):
+            o = int(torch.nonzero(owners.sum(0) > 1)[0])
+            raise ValueError(f"{pomdp.name!r} is not fully observable: observation {o} "
+                             f"({pomdp.observation_names[o]!r}) can come from several states")
+        self.state_of = owners.to(torch.long).argmax(dim=0).tolist()  # (O,)
+        self.policy = torch.as_tensor(policy).long().tolist()
+        self.state = None
+
+    def reset(self, observation: int, generator: torch.Generator) -> None:
+        self.state = self.state_of[observation]
+
+    def act(self, generator: torch.Generator) -> int:
+        return self.policy[self.state]
+
+    def observe(self, action: int, observation: int, reward: float) -> None:
+        self.state = self.state_of[observation]
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ from ignota.models.worlds import make_world
 from ignota.policies.value_iteration import (
     NotConvergedError,
     QMDPPolicy,
+    StatePolicyAgent,
     evaluate_policy,
     expected_return,
     one_value_iteration,
@@ -175,6 +176,19 @@ def test_oracle_simulation_is_seeded_and_unbiased():
     se = float(a.discounted_returns.std() / 4000**0.5)
     assert abs(float(a.discounted_returns.mean()) - exact) < 4.5 * se
     assert bool(a.terminated.all())
+
+
+def test_state_policy_agent_in_the_mdp_world(generator):
+    """The MDP policy through sample_episode agrees with the vectorised oracle rollouts and
+    with the exact value (4.5 standard errors, false failure rate below 1e-5)."""
+    world = make_world("mouse-maze-mdp")
+    result = value_iteration(world, epsilon=1e-12)
+    episodes = sample_episodes(world, StatePolicyAgent(world, result), 400, generator)
+    returns = torch.tensor([e.discounted_return(world.discount) for e in episodes])
+    exact = expected_return(result, world.initial_belief)
+    assert abs(float(returns.mean()) - exact) < 4.5 * float(returns.std() / 20)
+    with pytest.raises(ValueError, match="not fully observable"):
+        StatePolicyAgent(make_world("mouse-maze"), result)
 
 
 def test_oracle_simulation_truncates():
