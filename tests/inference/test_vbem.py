@@ -160,3 +160,81 @@ def test_errors(generator):
         vbem(batch, DirichletPrior.uniform(3, 2, 3))
     with pytest.raises(ValueError, match="positive"):
         DirichletPrior.uniform(3, 2, 3, count=0.0)
+
+
+def _elbo_samples(model, guide, n, seed):
+    import pyro
+    from pyro.infer import TraceEnum_ELBO
+
+    pyro.set_rng_seed(seed)
+    # with q(s) in the guide nothing is left to enumerate: TraceEnum_ELBO then is Trace_ELBO
+    elbo = TraceEnum_ELBO(max_plate_nesting=1, strict_enumeration_warning=False)
+    return torch.tensor([-elbo.loss(model, guide) for _ in range(n)])
+
+
+def _guide_problem():
+    batch = EpisodeBatch.from_lists([[0, 1, 1, 2], [1, 0], [2, 2, 1]], [[0, 1, 1], [1], [0, 0]],
+                                    num_observations=3, num_actions=2)
+    prior = DirichletPrior.uniform(2, 2, 3, count=1.0)
+    res = vbem(batch, prior, generator=torch.Generator().manual_seed(0), iterations=200, tolerance=1e-12)
+    return batch, prior, res
+
+
+def test_guide_elbo_matches_analytic_bound():
+    """The guide with q(s) is the mean-field family of eq. 6.38, so Pyro's Monte Carlo ELBO is an
+    unbiased estimate of the analytic F: |mean - F| < 4 standard errors (failure rate about 6e-5
+    under the CLT; seeds fixed)."""
+    from ignota.inference.vbem import model_and_guide
+
+    batch, prior, res = _guide_problem()
+    n = 300
+    model, guide = model_and_guide(res, batch, hidden_states=True)
+    mf = _elbo_samples(model, guide, n, 1)
+    se = mf.std().item() / math.sqrt(n)
+    assert abs(mf.mean().item() - res.final_bound) < 4 * se, (mf.mean().item(), res.final_bound, se)
+
+
+@pytest.mark.slow
+def test_collapsed_guide_elbo():
+    """Without q(s), TraceEnum_ELBO enumerates the states and estimates the collapsed bound
+    E_q[ln p(o | theta)] - KL >= F; our own sampler of q(theta) with forward-backward estimates
+    the same expectation independently: |difference| < 4 combined standard errors (failure rate
+    about 6e-5), and the estimate is above F - 4 SE. (Slow: Pyro's enumeration costs ~0.14 s a call.)"""
+    from ignota.inference.forward_backward import expected_counts
+    from ignota.inference.vbem import model_and_guide
+
+    batch, prior, res = _guide_problem()
+    F = res.final_bound
+    n = 200
+    model, guide = model_and_guide(res, batch, hidden_states=False)
+    col = _elbo_samples(model, guide, n, 2)
+    g = torch.Generator().manual_seed(3)
+    kl = res.posterior.kl(prior).item()
+    own = torch.tensor([expected_counts(res.posterior.sample(g), batch).log_likelihood.item() - kl for _ in range(2000)])
+    se2 = math.sqrt(col.var().item() / n + own.var().item() / 2000)
+    assert abs(col.mean().item() - own.mean().item()) < 4 * se2
+    assert own.mean().item() > F - 4 * own.std().item() / math.sqrt(2000)
+
+
+def test_guide_trains_with_svi():
+    """The same model and a learnable guide under SVI + TraceEnum_ELBO: the loss is finite and
+    the concentrations move (the 'swap the inference method' use)."""
+    import pyro
+    from pyro.infer import SVI, TraceEnum_ELBO
+    from pyro.optim import Adam
+
+    from ignota.inference.vbem import VariationalPosterior
+    from ignota.models.bayes_pomdp import bayes_pomdp_model
+
+    pyro.clear_param_store()
+    pyro.set_rng_seed(0)
+    batch, _ = _multi_action_data(2, episodes=5, steps=6)
+    prior = DirichletPrior.uniform(3, 2, 3, count=1.0)
+    start = prior.map(lambda k, a: a + 1.0)
+    guide = VariationalPosterior(start, prior, learnable=True)
+    svi = SVI(lambda: bayes_pomdp_model(batch, prior), lambda: guide(batch), Adam({"lr": 0.05}),
+              TraceEnum_ELBO(max_plate_nesting=1))
+    losses = [svi.step() for _ in range(8)]
+    assert all(math.isfinite(x) for x in losses)
+    assert not torch.allclose(pyro.param("q_transition").detach(), start.transition)
+    pyro.clear_param_store()
