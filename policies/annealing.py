@@ -1,0 +1,477 @@
+"""Population simulated annealing over finite state controllers (thesis 5.3, Algorithm 5.1).
+
+At each temperature (an *iteration*) every member ``s`` of the population ``p`` runs a chain of
+``proposals`` proposals. A proposal is made by one operator of Table 5.1, chosen with fixed
+probabilities:
+
+- **cloning** (global, probability ``cloning``): a copy of a member of ``p`` drawn with
+  probability increasing in its estimated return (see :func:`cloning_weights`);
+- **jumping** (``jumping``): a random controller with one state more or fewer than ``s``
+  (within ``min_states..max_states``), weights ``U[0.1, 2]``;
+- **GAPS** (``gaps``): one GAPS step (:mod:`ignota.policies.gaps`) from ``s``, its gradient
+  estimated from ``episodes`` episodes of ``s``;
+- **perturbation** (otherwise): one weight ``v`` of the action or (equally likely) the
+  transition matrix replaced by ``0.5 v + U(0, v)``.
+
+Each proposal's quality is its mean return over ``episodes`` fresh episodes (eq. 5.1). It
+replaces ``s`` when ``d = quality(proposal) - quality(s) >= 0``, and otherwise with the
+probability the text of 5.3.3 describes: proportional to the temperature and inversely
+proportional to the loss, ``min(1, temp / |d|)`` (``acceptance="text"``, the default; the
+printed ``min(1, exp(d) / temp)`` grows as the temperature falls, contradicting the text; see
+``docs/deviations.md``). ``acceptance="metropolis"`` gives ``exp(d / temp)``. When no chain
+accepts anything the search stops (Algorithm 5.1: ``p = p'``); otherwise the temperature is
+multiplied by ``cooling`` until it reaches ``final_temperature``.
+
+All chains of an iteration are independent given ``p`` (cloning reads the population at the
+start of the iteration), so one compiled kernel runs them in parallel, each chain with its own
+random stream: the result does not depend on the thread count. Between iterations the state can
+be checkpointed (atomically) and a run resumed from it gives the same numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from numba import njit, prange
+from torch import Tensor
+
+from .fsc import FSCPopulation
+from .rollout import (
+    _as_tables,
+    _episode,
+    _episode_grad,
+    _pick,
+    _policy_tables,
+    _uniform,
+    policy_arrays,
+    rollout,
+    seed_streams,
+)
+
+__all__ = ["AnnealingConfig", "AnnealingResult", "population_annealing", "cloning_weights", "OPERATORS"]
+
+log = logging.getLogger(__name__)
+
+OPERATORS = ("cloning", "jumping", "gaps", "perturbation")
+ACCEPTANCE = ("text", "metropolis")
+
+
+@dataclass
+class AnnealingConfig:
+    """Parameters of population simulated annealing; defaults are the thesis' (5.3, 5.5)."""
+
+    population: int = 10
+    """Individuals in the population (Table 5.3 uses 10 to 80)."""
+    proposals: int = 1000
+    """Proposals per individual per temperature step (5.5)."""
+    episodes: int = 10
+    """Episodes per return estimate (5.5), and per GAPS gradient."""
+    min_states: int = 1
+    max_states: int = 5
+    """Controllers have min_states..max_states internal states (5.5: 1 to 5)."""
+    initial_states: int = 1
+    """Internal states of the initial controller (5.5: one state)."""
+    initial_weight: float = 1.0
+    """Every weight of the initial controller (5.5: all one)."""
+    cloning: float = 0.10
+    jumping: float = 0.05
+    gaps: float = 0.0
+    """Operator probabilities; perturbation has the rest (5.5: cloning 0.10, jumping 0.05)."""
+    initial_temperature: float = 100.0
+    final_temperature: float = 0.001
+    cooling: float = 0.9
+    """Geometric cooling: temp <- cooling * temp while temp > final_temperature (5.5)."""
+    max_steps: int = 1000
+    """Episodes are halted after this many steps (5.5)."""
+    tau: float = 1.0
+    """Boltzmann temperature of the controllers (4.4; the thesis gives no value)."""
+    gaps_step_size: float = 0.001
+    """GAPS step size alpha (eq. 4.16-4.17; the thesis gives no value)."""
+    jump_low: float = 0.1
+    jump_high: float = 2.0
+    """Weights of a jumped-to controller are U[jump_low, jump_high] (5.3.2)."""
+    acceptance: str = "text"
+    """``"text"``: min(1, temp / |d|) as 5.3.3 describes; ``"metropolis"``: exp(d / temp)."""
+    max_iterations: int | None = None
+    """Stop after this many temperature steps (None: only the schedule and the stopping rule)."""
+
+    def validate(self) -> "AnnealingConfig":
+        def need(cond, msg):
+            if not cond:
+                raise ValueError(f"annealing config: {msg}")
+        need(self.population >= 1, f"population must be >= 1, got {self.population}")
+        need(self.proposals >= 1, f"proposals must be >= 1, got {self.proposals}")
+        need(self.episodes >= 1, f"episodes must be >= 1, got {self.episodes}")
+        need(1 <= self.min_states <= self.max_states, f"need 1 <= min_states <= max_states, got {self.min_states}, {self.max_states}")
+        need(self.min_states <= self.initial_states <= self.max_states,
+             f"initial_states must lie in {self.min_states}..{self.max_states}, got {self.initial_states}")
+        for name in ("cloning", "jumping", "gaps"):
+            v = getattr(self, name)
+            need(0.0 <= v <= 1.0, f"{name} probability must lie in [0, 1], got {v}")
+        need(self.cloning + self.jumping + self.gaps <= 1.0 + 1e-12,
+             f"cloning + jumping + gaps = {self.cloning + self.jumping + self.gaps} exceeds 1")
+        need(self.initial_temperature > 0 and self.final_temperature > 0,
+             f"temperatures must be positive, got {self.initial_temperature}, {self.final_temperature}")
+        need(0.0 < self.cooling < 1.0, f"cooling must lie in (0, 1), got {self.cooling}")
+        need(self.max_steps >= 1, f"max_steps must be >= 1, got {self.max_steps}")
+        need(self.tau > 0, f"tau must be positive, got {self.tau}")
+        need(self.jump_low <= self.jump_high, f"need jump_low <= jump_high, got {self.jump_low}, {self.jump_high}")
+        need(self.acceptance in ACCEPTANCE, f"acceptance must be one of {ACCEPTANCE}, got {self.acceptance!r}")
+        need(self.max_iterations is None or self.max_iterations >= 0, f"max_iterations must be >= 0, got {self.max_iterations}")
+        return self
+
+    def schedule_length(self) -> int:
+        """Temperature steps the schedule allows (110 with the thesis' values)."""
+        n, t = 0, self.initial_temperature
+        while t > self.final_temperature:
+            n += 1
+            t *= self.cooling
+        return n
+
+
+@dataclass
+class AnnealingResult:
+    """The final population and how the run went.
+
+    population : FSCPopulation; estimated_returns : Tensor ``(P,)``, the quality each final member
+    was accepted with; history : one dict per iteration (temperature, acceptance_rate,
+    best/mean estimated return, env_steps, seconds, operator counts); env_steps : all steps
+    simulated; stopped : ``"schedule"``, ``"nothing accepted"`` or ``"max_iterations"``."""
+
+    population: FSCPopulation
+    estimated_returns: Tensor
+    history: list[dict]
+    env_steps: int
+    seconds: float
+    iterations: int
+    stopped: str
+    config: AnnealingConfig = field(repr=False, default_factory=AnnealingConfig)
+
+    @property
+    def best_index(self) -> int:
+        return int(torch.argmax(self.estimated_returns))
+
+    def to_json(self) -> dict:
+        q = self.estimated_returns
+        return {
+            "best_estimated_return": float(q.max()),
+            "worst_estimated_return": float(q.min()),
+            "mean_estimated_return": float(q.mean()),
+            "sd_estimated_return": float(q.std(unbiased=False)) if q.numel() > 1 else 0.0,
+            "estimated_returns": q.tolist(),
+            "sizes": self.population.sizes.tolist(),
+            "states": int(self.population.sizes[self.best_index]),
+            "env_steps": int(self.env_steps),
+            "seconds": float(self.seconds),
+            "iterations": self.iterations,
+            "stopped": self.stopped,
+        }
+
+
+def cloning_weights(estimated_returns: np.ndarray) -> np.ndarray:
+    """Cloning probabilities from estimated returns (which are negative in goal tasks).
+
+    Probability proportional to ``q_i - min(q) + (max(q) - min(q)) / P``: increasing in the return,
+    invariant to adding a constant to every reward, the worst member keeps a small chance, and
+    equal returns give equal probabilities. (The thesis says "proportional to estimated return",
+    which is undefined for negative returns; docs/deviations.md.)"""
+    q = np.asarray(estimated_returns, dtype=np.float64)
+    lo, hi = float(q.min()), float(q.max())
+    if not hi > lo:
+        return np.full(q.shape, 1.0 / q.size)
+    w = q - lo + (hi - lo) / q.size
+    return w / w.sum()
+
+
+# --------------------------------------------------------------------------- the kernel
+@njit(cache=True)
+def _estimate(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma, cum_a, cum_c, m0, episodes,
+              max_steps, rng, ri):
+    total = 0.0
+    steps = 0
+    for _ in range(episodes):
+        g, k, _d = _episode(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma, cum_a, cum_c, m0,
+                            max_steps, rng, ri)
+        total += g
+        steps += k
+    return total / episodes, steps
+
+
+@njit(cache=True, parallel=True)
+def _iteration(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
+               pop_aw, pop_tw, pop_sizes, pop_q, clone_cdf, temp, proposals, episodes, max_steps,
+               p_clone, p_jump, p_gaps, min_states, max_states, tau, step_size, jump_low, jump_high,
+               metropolis, rng, out_aw, out_tw, out_sizes, out_q, accepted, env_steps, op_tries, op_accepts):
+    n_pop = pop_sizes.shape[0]
+    n_max = pop_aw.shape[1]
+    n_a = pop_aw.shape[2]
+    n_o = pop_tw.shape[2]
+    for i in prange(n_pop):
+        cur_aw = pop_aw[i].copy()
+        cur_tw = pop_tw[i].copy()
+        cur_size = pop_sizes[i]
+        cur_q = pop_q[i]
+        prop_aw = np.zeros_like(cur_aw)
+        prop_tw = np.zeros_like(cur_tw)
+        prob_a = np.zeros_like(cur_aw)
+        cum_a = np.ones_like(cur_aw)
+        prob_c = np.zeros_like(cur_tw)
+        cum_c = np.ones_like(cur_tw)
+        g_a = np.zeros_like(cur_aw)
+        g_c = np.zeros_like(cur_tw)
+        buf_m = np.empty(max_steps + 1, np.int64)
+        buf_a = np.empty(max_steps + 1, np.int64)
+        buf_o = np.empty(max_steps + 1, np.int64)
+        buf_r = np.empty(max_steps + 1, np.float64)
+        steps = 0
+        n_acc = 0
+        for _j in range(proposals):
+            u = _uniform(rng, i)
+            prop_size = cur_size
+            if u < p_clone:
+                op = 0
+                k = _pick(clone_cdf, 0, n_pop, _uniform(rng, i))
+                prop_size = pop_sizes[k]
+                prop_aw[:, :] = pop_aw[k]
+                prop_tw[:, :, :] = pop_tw[k]
+            elif u < p_clone + p_jump:
+                op = 1
+                if min_states == max_states:
+                    prop_size = cur_size
+                elif cur_size <= min_states:
+                    prop_size = cur_size + 1
+                elif cur_size >= max_states:
+                    prop_size = cur_size - 1
+                elif _uniform(rng, i) < 0.5:
+                    prop_size = cur_size + 1
+                else:
+                    prop_size = cur_size - 1
+                prop_aw[:, :] = 0.0
+                prop_tw[:, :, :] = 0.0
+                for m in range(prop_size):
+                    for a in range(n_a):
+                        prop_aw[m, a] = jump_low + (jump_high - jump_low) * _uniform(rng, i)
+                    for o in range(n_o):
+                        for n in range(prop_size):
+                            prop_tw[m, o, n] = jump_low + (jump_high - jump_low) * _uniform(rng, i)
+            elif u < p_clone + p_jump + p_gaps:
+                op = 2
+                _policy_tables(cur_aw, cur_tw, cur_size, tau, prob_a, cum_a, prob_c, cum_c)
+                g_a[:, :] = 0.0
+                g_c[:, :, :] = 0.0
+                for _e in range(episodes):
+                    _g, k, _d = _episode_grad(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
+                                              prob_a, cum_a, prob_c, cum_c, cur_size, 0, tau, max_steps,
+                                              rng, i, g_a, g_c, buf_m, buf_a, buf_o, buf_r)
+                    steps += k
+                scale = step_size / episodes
+                prop_aw[:, :] = cur_aw
+                prop_tw[:, :, :] = cur_tw
+                for m in range(cur_size):
+                    for a in range(n_a):
+                        prop_aw[m, a] += scale * g_a[m, a]
+                    for o in range(n_o):
+                        for n in range(cur_size):
+                            prop_tw[m, o, n] += scale * g_c[m, o, n]
+            else:
+                op = 3
+                prop_aw[:, :] = cur_aw
+                prop_tw[:, :, :] = cur_tw
+                if _uniform(rng, i) < 0.5:
+                    idx = int(_uniform(rng, i) * (cur_size * n_a))
+                    if idx >= cur_size * n_a:
+                        idx = cur_size * n_a - 1
+                    m = idx // n_a
+                    a = idx % n_a
+                    v = prop_aw[m, a]
+                    prop_aw[m, a] = 0.5 * v + v * _uniform(rng, i)
+                else:
+                    total = cur_size * n_o * cur_size
+                    idx = int(_uniform(rng, i) * total)
+                    if idx >= total:
+                        idx = total - 1
+                    m = idx // (n_o * cur_size)
+                    rest = idx % (n_o * cur_size)
+                    o = rest // cur_size
+                    n = rest % cur_size
+                    v = prop_tw[m, o, n]
+                    prop_tw[m, o, n] = 0.5 * v + v * _uniform(rng, i)
+            _policy_tables(prop_aw, prop_tw, prop_size, tau, prob_a, cum_a, prob_c, cum_c)
+            q, k = _estimate(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma, cum_a, cum_c, 0,
+                             episodes, max_steps, rng, i)
+            steps += k
+            op_tries[i, op] += 1
+            d = q - cur_q
+            accept = d >= 0.0
+            if not accept:
+                if metropolis:
+                    prob = math.exp(d / temp)
+                else:
+                    prob = temp / (-d)
+                accept = _uniform(rng, i) < prob
+            if accept:
+                n_acc += 1
+                op_accepts[i, op] += 1
+                cur_q = q
+                cur_size = prop_size
+                cur_aw[:, :] = prop_aw
+                cur_tw[:, :, :] = prop_tw
+        out_aw[i] = cur_aw
+        out_tw[i] = cur_tw
+        out_sizes[i] = cur_size
+        out_q[i] = cur_q
+        accepted[i] = n_acc
+        env_steps[i] = steps
+
+
+# --------------------------------------------------------------------------- the driver
+def _initial_population(config: AnnealingConfig, n_a: int, n_o: int) -> FSCPopulation:
+    return FSCPopulation.uniform(config.population, config.initial_states, config.max_states, n_a, n_o,
+                                 value=config.initial_weight, tau=config.tau, dtype=torch.float64)
+
+
+def _resumable(config: dict) -> dict:
+    """The config fields a resumed run must share with its checkpoint (all but max_iterations)."""
+    return {k: v for k, v in config.items() if k != "max_iterations"}
+
+
+def _save_checkpoint(path: Path, state: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def population_annealing(world, config: AnnealingConfig | None = None, generator: torch.Generator | None = None,
+                         *, checkpoint: str | os.PathLike | None = None, resume: bool = True,
+                         progress: bool | None = None, initial_population: FSCPopulation | None = None) -> AnnealingResult:
+    """Run population simulated annealing (Algorithm 5.1) on ``world``.
+
+    Parameters
+    ----------
+    world : TabularPOMDP or WorldTables (a goal task: terminal states end episodes)
+    config : AnnealingConfig (the thesis' defaults)
+    generator : torch.Generator (required: same seed, same run)
+    checkpoint : path of a checkpoint written after every iteration; with ``resume`` a run
+        continues from it when it exists (its config must match)
+    progress : log one line per iteration (temperature, acceptance rate, best and mean
+        estimated return) at INFO level and show a tqdm bar; default: when stderr is a terminal
+    initial_population : start from these controllers instead of the thesis' initial one
+    """
+    config = (config or AnnealingConfig()).validate()
+    if generator is None:
+        raise TypeError("population_annealing needs an explicit torch.Generator (pass generator=...)")
+    tables = _as_tables(world)
+    n_a, n_o = tables.num_actions, tables.num_observations
+    ckpt = Path(checkpoint) if checkpoint is not None else None
+    history: list[dict] = []
+    env_steps_total = 0
+    seconds_before = 0.0
+    iteration = 0
+    temperature = config.initial_temperature
+    stopped = None
+    if ckpt is not None and resume and ckpt.exists():
+        state = torch.load(ckpt, weights_only=False)
+        if _resumable(state["config"]) != _resumable(dataclasses.asdict(config)):
+            raise ValueError(f"checkpoint {ckpt} was written with a different config; remove it or pass resume=False")
+        pop = FSCPopulation.from_state_dict(state["population"])
+        q = np.asarray(state["estimated_returns"], dtype=np.float64)
+        generator.set_state(state["generator"])
+        history, env_steps_total = state["history"], int(state["env_steps"])
+        seconds_before, iteration = float(state["seconds"]), int(state["iteration"])
+        temperature, stopped = float(state["temperature"]), state["stopped"]
+        if stopped == "max_iterations":
+            stopped = None  # the loop below re-checks the (possibly larger) limit
+    else:
+        pop = initial_population.clone() if initial_population is not None else _initial_population(config, n_a, n_o)
+        if pop.population != config.population or pop.max_states != config.max_states:
+            raise ValueError(f"initial_population has {pop.population} members of capacity {pop.max_states}, "
+                             f"config expects {config.population} and {config.max_states}")
+        res = rollout(tables, pop, config.episodes, generator, max_steps=config.max_steps)
+        q = res.mean_returns(pop.population).numpy().astype(np.float64)
+        env_steps_total += res.env_steps
+    aw, tw, sizes, _m0 = policy_arrays(pop)
+    tau = pop.tau
+    if progress is None:
+        progress = os.isatty(2)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=config.schedule_length() if config.max_iterations is None else config.max_iterations,
+                   initial=iteration, desc="annealing", unit="it", leave=False)
+    t_start = time.perf_counter()
+    w = (tables.start, tables.next_state, tables.obs, tables.cum, tables.reward, tables.terminal,
+         tables.b0_cum, tables.num_states, tables.discount)
+    while stopped is None:
+        if temperature <= config.final_temperature:
+            stopped = "schedule"
+            break
+        if config.max_iterations is not None and iteration >= config.max_iterations:
+            stopped = "max_iterations"
+            break
+        t0 = time.perf_counter()
+        n_pop = config.population
+        clone_cdf = np.cumsum(cloning_weights(q))
+        clone_cdf[-1] = 1.0
+        rng = seed_streams(generator, n_pop)
+        out_aw, out_tw = np.empty_like(aw), np.empty_like(tw)
+        out_sizes = np.empty_like(sizes)
+        out_q = np.empty_like(q)
+        accepted = np.zeros(n_pop, dtype=np.int64)
+        steps = np.zeros(n_pop, dtype=np.int64)
+        op_tries = np.zeros((n_pop, 4), dtype=np.int64)
+        op_accepts = np.zeros((n_pop, 4), dtype=np.int64)
+        _iteration(*w, aw, tw, sizes, q, clone_cdf, temperature, config.proposals, config.episodes,
+                   config.max_steps, config.cloning, config.jumping, config.gaps, config.min_states,
+                   config.max_states, tau, config.gaps_step_size, config.jump_low, config.jump_high,
+                   config.acceptance == "metropolis", rng, out_aw, out_tw, out_sizes, out_q, accepted, steps,
+                   op_tries, op_accepts)
+        aw, tw, sizes, q = out_aw, out_tw, out_sizes, out_q
+        env_steps_total += int(steps.sum())
+        iteration += 1
+        n_accepted = int(accepted.sum())
+        row = {
+            "iteration": iteration,
+            "temperature": temperature,
+            "acceptance_rate": n_accepted / float(n_pop * config.proposals),
+            "best_estimated_return": float(q.max()),
+            "mean_estimated_return": float(q.mean()),
+            "sizes": sizes.tolist(),
+            "env_steps": int(steps.sum()),
+            "seconds": time.perf_counter() - t0,
+            "operator_tries": dict(zip(OPERATORS, op_tries.sum(0).tolist())),
+            "operator_accepts": dict(zip(OPERATORS, op_accepts.sum(0).tolist())),
+        }
+        history.append(row)
+        if progress:
+            log.info("iteration %d  temp %.4g  accepted %.3f  best %.3f  mean %.3f  sizes %s", iteration,
+                     temperature, row["acceptance_rate"], row["best_estimated_return"],
+                     row["mean_estimated_return"], row["sizes"])
+            bar.update(1)
+            bar.set_postfix(temp=f"{temperature:.3g}", acc=f"{row['acceptance_rate']:.3f}",
+                            best=f"{row['best_estimated_return']:.2f}", mean=f"{row['mean_estimated_return']:.2f}")
+        if n_accepted == 0:
+            stopped = "nothing accepted"
+        else:
+            temperature *= config.cooling
+        if ckpt is not None:
+            population = FSCPopulation(torch.from_numpy(aw), torch.from_numpy(tw), torch.from_numpy(sizes), tau)
+            _save_checkpoint(ckpt, {
+                "config": dataclasses.asdict(config), "population": population.state_dict(),
+                "estimated_returns": q.tolist(), "generator": generator.get_state(), "history": history,
+                "env_steps": env_steps_total, "seconds": seconds_before + time.perf_counter() - t_start,
+                "iteration": iteration, "temperature": temperature, "stopped": stopped,
+            })
+    if bar is not None:
+        bar.close()
+    population = FSCPopulation(torch.from_numpy(aw.copy()), torch.from_numpy(tw.copy()), torch.from_numpy(sizes.copy()), tau)
+    return AnnealingResult(population, torch.from_numpy(q.copy()), history, env_steps_total,
+                           seconds_before + time.perf_counter() - t_start, iteration, stopped, config)

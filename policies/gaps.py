@@ -1,0 +1,86 @@
+"""GAPS: batch finite-horizon policy gradient for finite state controllers (thesis 4.4.1;
+Meuleau, Peshkin, Kim and Kaelbling 1999).
+
+Each reward ``gamma^t r_t`` weights the score terms of every choice made before it (eq. 4.12):
+the actions ``a_0..a_t`` and the memory moves ``m_0 -> m_1 .. m_{t-1} -> m_t``. With Boltzmann
+weights the score of choosing ``j`` from a row is ``d log mu_j / d w_i = (1[i = j] - mu_i) / tau``,
+so the estimate for an action weight is
+
+``Delta w_a[m, a'] = sum_t gamma^t r_t (N^{m,a'}(t) - mu_a[m, a'] N^m(t)) / tau``
+
+and likewise for transition weights with ``N^{m,o,m'}(t)`` and ``N^{m,o}(t)`` (eq. 4.14-4.15).
+The thesis prints only the chosen entry's term ``(1 - mu)/tau`` and drops ``-mu_i/tau`` for the
+entries not chosen; the full score is used here (see ``docs/deviations.md``), and the tests
+check the averaged estimate against the autograd gradient of the exact value
+(:func:`ignota.policies.fsc_evaluation.fsc_value`). The update is eq. 4.16-4.17,
+``w <- w + alpha Delta w``, applied once per batch of episodes (the average over the batch).
+
+The counts are accumulated inside the rollout kernel (:func:`ignota.policies.rollout.rollout`
+with ``gradient=True``) by a backward pass over each episode's choices.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .fsc import FSC, FSCPopulation
+from .rollout import _as_population, _as_tables, rollout
+
+__all__ = ["GAPSEstimate", "gaps_gradient", "gaps_step", "gaps"]
+
+
+@dataclass
+class GAPSEstimate:
+    """The averaged GAPS estimate for each member.
+
+    action_gradient : shape ``(P, N_max, A)``; transition_gradient : ``(P, N_max, O, N_max)``;
+    mean_return : ``(P,)``; env_steps : all steps simulated."""
+
+    action_gradient: Tensor
+    transition_gradient: Tensor
+    mean_return: Tensor
+    env_steps: int
+
+
+def gaps_gradient(world, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000) -> GAPSEstimate:
+    """Estimate ``d E[sum_t gamma^t r_t] / d weights`` from ``episodes`` episodes per member
+    (thesis eq. 4.12, 4.14-4.15, with the full softmax score)."""
+    pop = _as_population(policy)
+    res = rollout(world, pop, episodes, generator, max_steps=max_steps, gradient=True)
+    return GAPSEstimate(res.action_gradient, res.transition_gradient, res.mean_returns(pop.population), res.env_steps)
+
+
+def gaps_step(policy, estimate: GAPSEstimate, step_size: float):
+    """Eq. 4.16-4.17: weights plus ``step_size`` times the estimate (a new FSC or population)."""
+    if isinstance(policy, FSC):
+        n = policy.num_states
+        aw = policy.action_weights.detach() + step_size * estimate.action_gradient[0, :n].to(policy.action_weights)
+        tw = policy.transition_weights.detach() + step_size * estimate.transition_gradient[0, :n, :, :n].to(policy.transition_weights)
+        return FSC(aw, tw, policy.tau, policy.initial_state)
+    pop = _as_population(policy)
+    mask = pop.state_mask()
+    ga = estimate.action_gradient.to(pop.action_weights) * mask[:, :, None]
+    gc = estimate.transition_gradient.to(pop.action_weights) * (mask[:, :, None, None] & mask[:, None, None, :])
+    return FSCPopulation(pop.action_weights + step_size * ga, pop.transition_weights + step_size * gc,
+                         pop.sizes.clone(), pop.tau, pop.initial_states.clone())
+
+
+def gaps(world, policy, iterations: int, episodes: int, step_size: float, generator: torch.Generator,
+         max_steps: int = 1000, callback=None):
+    """Plain GAPS: ``iterations`` batches of ``episodes`` episodes, one step of ``step_size`` after
+    each. Returns ``(policy, history)`` with ``history`` the mean return of each batch (one row
+    per member)."""
+    if iterations < 0 or episodes < 1:
+        raise ValueError(f"need iterations >= 0 and episodes >= 1, got {iterations}, {episodes}")
+    tables = _as_tables(world)
+    history = []
+    for it in range(iterations):
+        est = gaps_gradient(tables, policy, episodes, generator, max_steps)
+        history.append(est.mean_return.tolist())
+        policy = gaps_step(policy, est, step_size)
+        if callback is not None:
+            callback(it, est)
+    return policy, history

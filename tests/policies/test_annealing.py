@@ -1,0 +1,132 @@
+"""Population simulated annealing (thesis 5.3, Algorithm 5.1) and its operators (Table 5.1)."""
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.models.worlds import tiger
+from ignota.policies.annealing import AnnealingConfig, cloning_weights, population_annealing
+from ignota.policies.fsc import FSCPopulation
+from ignota.policies.fsc_evaluation import population_values
+from ignota.policies.rollout import set_threads, world_tables
+
+from .test_fsc_evaluation import outcome_world
+
+
+def one_step(world, generator, **overrides):
+    """One iteration with one proposal per member at a huge temperature (everything accepted)."""
+    cfg = AnnealingConfig(population=overrides.pop("population", 40), proposals=1, episodes=2,
+                          initial_temperature=1e12, max_iterations=1, **overrides)
+    return population_annealing(world, cfg, generator)
+
+
+def test_thesis_defaults():
+    cfg = AnnealingConfig()
+    assert (cfg.population, cfg.proposals, cfg.episodes, cfg.min_states, cfg.max_states) == (10, 1000, 10, 1, 5)
+    assert (cfg.initial_temperature, cfg.final_temperature, cfg.cooling) == (100.0, 0.001, 0.9)
+    assert (cfg.cloning, cfg.jumping, cfg.gaps, cfg.initial_states, cfg.initial_weight) == (0.10, 0.05, 0.0, 1, 1.0)
+    assert cfg.max_steps == 1000 and cfg.schedule_length() == 110
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(cloning=0.7, jumping=0.5), "exceeds 1"),
+    (dict(cooling=1.0), "cooling"),
+    (dict(max_states=0), "min_states"),
+    (dict(acceptance="boltzmann"), "acceptance"),
+])
+def test_bad_config_is_named(bad, match, generator):
+    with pytest.raises(ValueError, match=match):
+        population_annealing(outcome_world(), AnnealingConfig(**bad), generator)
+
+
+def test_cloning_weights_increase_with_return():
+    w = cloning_weights(np.array([-10.0, -4.0, -7.0, -4.0]))
+    assert w.sum() == pytest.approx(1.0)
+    assert w[1] == w[3] > w[2] > w[0] > 0
+    assert cloning_weights(np.array([-3.0, -3.0])).tolist() == [0.5, 0.5]
+    np.testing.assert_allclose(cloning_weights(np.array([1.0, 2.0, 5.0])), cloning_weights(np.array([1.0, 2.0, 5.0]) - 100))
+
+
+def test_perturbation_changes_one_weight_within_half(generator):
+    res = one_step(outcome_world(), generator, cloning=0.0, jumping=0.0, initial_states=2)
+    pop = res.population
+    before_a = torch.zeros_like(pop.action_weights)
+    before_a[:, :2] = 1.0
+    before_t = torch.zeros_like(pop.transition_weights)
+    before_t[:, :2, :, :2] = 1.0
+    changed = (pop.action_weights != before_a).flatten(1).sum(1) + (pop.transition_weights != before_t).flatten(1).sum(1)
+    assert changed.tolist() == [1] * 40  # every proposal accepted at this temperature
+    new = torch.cat([pop.action_weights.flatten(), pop.transition_weights.flatten()])
+    new = new[(new != 0) & (new != 1)]
+    assert bool(((new >= 0.5) & (new <= 1.5)).all())
+    a_changed = int(((pop.action_weights != before_a).flatten(1).sum(1) > 0).sum())
+    assert 8 <= a_changed <= 32  # action or transition matrix, one half each (binomial(40, 1/2))
+
+
+def test_jumping_moves_one_size_within_bounds(generator):
+    res = one_step(outcome_world(), generator, cloning=0.0, jumping=1.0, initial_states=3, max_states=3)
+    assert res.population.sizes.tolist() == [2] * 40
+    res = one_step(outcome_world(), generator, cloning=0.0, jumping=1.0, initial_states=2, max_states=4)
+    sizes = res.population.sizes
+    assert set(sizes.tolist()) <= {1, 3} and 8 <= int((sizes == 3).sum()) <= 32
+    pop = res.population
+    for i in range(40):
+        n = int(sizes[i])
+        w = torch.cat([pop.action_weights[i, :n].flatten(), pop.transition_weights[i, :n, :, :n].flatten()])
+        assert bool(((w >= 0.1) & (w <= 2.0)).all())
+        assert float(pop.action_weights[i, n:].abs().sum() + pop.transition_weights[i, :, :, n:].abs().sum()) == 0.0
+
+
+def test_operator_frequencies_follow_the_probabilities(generator):
+    cfg = AnnealingConfig(population=4, proposals=2000, episodes=1, cloning=0.2, jumping=0.1, gaps=0.3,
+                          max_iterations=1)
+    res = population_annealing(outcome_world(), cfg, generator)
+    tries = res.history[0]["operator_tries"]
+    n = 8000
+    for name, p in [("cloning", 0.2), ("jumping", 0.1), ("gaps", 0.3), ("perturbation", 0.4)]:
+        assert abs(tries[name] - n * p) < 4.5 * np.sqrt(n * p * (1 - p)), (name, tries)
+
+
+def test_low_temperature_accepts_only_improvements_of_a_deterministic_world(generator):
+    # at temperature 1e-9 a worse proposal is accepted with probability ~1e-9 |d|^-1
+    cfg = AnnealingConfig(population=3, proposals=200, episodes=4, initial_temperature=1e-9,
+                          final_temperature=1e-12, max_iterations=3)
+    res = population_annealing(tiger(episodic=True, discount=1.0), cfg, generator)
+    best = [h["mean_estimated_return"] for h in res.history]
+    assert best == sorted(best)
+
+
+def test_same_seed_same_run_and_resume(tmp_path, generator):
+    world = world_tables(outcome_world())
+    cfg = AnnealingConfig(population=4, proposals=30, episodes=3, gaps=0.3, initial_temperature=1.0, max_iterations=6)
+    set_threads(2)
+    full = population_annealing(world, cfg, torch.Generator().manual_seed(5))
+    set_threads(1)
+    again = population_annealing(world, cfg, torch.Generator().manual_seed(5))
+    assert torch.equal(full.estimated_returns, again.estimated_returns)
+    assert torch.equal(full.population.transition_weights, again.population.transition_weights)
+    # interrupted after 3 iterations, then resumed
+    ckpt = tmp_path / "run.pt"
+    part = population_annealing(world, AnnealingConfig(**{**cfg.__dict__, "max_iterations": 3}),
+                                torch.Generator().manual_seed(5), checkpoint=ckpt)
+    assert part.iterations == 3 and ckpt.exists()
+    resumed = population_annealing(world, cfg, torch.Generator().manual_seed(999), checkpoint=ckpt)
+    assert resumed.iterations == 6
+    assert torch.equal(full.estimated_returns, resumed.estimated_returns)
+    assert torch.equal(full.population.action_weights, resumed.population.action_weights)
+    assert resumed.env_steps == full.env_steps
+    with pytest.raises(ValueError, match="different config"):
+        population_annealing(world, AnnealingConfig(**{**cfg.__dict__, "episodes": 4}), generator, checkpoint=ckpt)
+
+
+def test_finds_the_optimum_of_a_small_goal_task(generator):
+    from ignota.models.worlds import WORLDS, make_world
+
+    if "load-unload" not in WORLDS:
+        pytest.skip("load-unload world not registered")
+    world = make_world("load-unload")
+    cfg = AnnealingConfig(proposals=100)
+    res = population_annealing(world, cfg, generator)
+    exact = population_values(world, res.population)
+    assert res.estimated_returns.max().item() == -4.0
+    assert exact.max().item() > -4.1
