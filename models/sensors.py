@@ -88,11 +88,11 @@ class Sensor:
 
     # --- generative form -----------------------------------------------------------------
     def prior(self):
-        """H as a ``torch.distributions`` object (event = one place's theta)."""
+        """H as a ``pyro.distributions`` object (event = one place's theta)."""
         raise NotImplementedError(f"{type(self).__name__} has no generative form")
 
     def likelihood(self, theta):
-        """F(. | theta) as a ``torch.distributions`` object (event = one observation)."""
+        """F(. | theta) as a ``pyro.distributions`` object (event = one observation)."""
         raise NotImplementedError(f"{type(self).__name__} has no generative form")
 
     def sample_parameters(self, generator: torch.Generator):
@@ -173,11 +173,14 @@ class ObstacleSensor(Sensor):
         return float((betaln(self.a + ones, self.b + zeros) - betaln(self.a, self.b)).sum())
 
     def prior(self):
-        return torch.distributions.Independent(
-            torch.distributions.Beta(torch.as_tensor(self.a), torch.as_tensor(self.b)), 1)
+        import pyro.distributions as dist
+
+        return dist.Beta(torch.as_tensor(self.a), torch.as_tensor(self.b)).to_event(1)
 
     def likelihood(self, theta):
-        return torch.distributions.Independent(torch.distributions.Bernoulli(probs=torch.as_tensor(theta)), 1)
+        import pyro.distributions as dist
+
+        return dist.Bernoulli(probs=torch.as_tensor(theta)).to_event(1)
 
     def sample_parameters(self, generator):
         g = _as_generator(generator)
@@ -267,12 +270,14 @@ class OdometrySensor(Sensor):
         return float((-0.5 * (n * _LOG_2PI + logdet + quad)).sum())
 
     def prior(self):
-        return torch.distributions.Independent(
-            torch.distributions.Normal(torch.as_tensor(self.prior_mean), torch.as_tensor(self.prior_variance).sqrt()), 1)
+        import pyro.distributions as dist
+
+        return dist.Normal(torch.as_tensor(self.prior_mean), torch.as_tensor(self.prior_variance).sqrt()).to_event(1)
 
     def likelihood(self, theta):
-        return torch.distributions.Independent(
-            torch.distributions.Normal(torch.as_tensor(theta), torch.as_tensor(self.variance).sqrt()), 1)
+        import pyro.distributions as dist
+
+        return dist.Normal(torch.as_tensor(theta), torch.as_tensor(self.variance).sqrt()).to_event(1)
 
     def log_likelihood(self, theta, x) -> float:
         d = np.asarray(x, dtype=np.float64) - np.asarray(theta, dtype=np.float64)

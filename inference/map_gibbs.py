@@ -1,0 +1,452 @@
+"""The shared pure core of the collapsed Gibbs samplers for topological maps (thesis 7.3.2):
+an explicit state of fixed capacity and ``step(state, data, generator) -> state``, one sweep that
+resamples every observation's place from its full conditional, including a new place.
+
+Joints targeted (docs/deviations.md, Chapter 7, has the derivations)
+--------------------------------------------------------------------
+ITM: ``p(z, x) = P(z_1) prod_i f_i(departures of place i) prod_places p(x at place)`` with the
+collapsed network factor ``f_i`` of :class:`ignota.models.itm.ITMPrior` (``"exact"``: the
+Poisson-binomial expectation; ``"thesis"``: the sequential urn of eq. 7.13-7.25) and the sensor
+marginal with theta integrated out. The full conditional of ``z_t`` involves the place left at
+``t - 1`` (its successor changes), the candidate place (it gains the departure ``t -> t+1``) and,
+at ``t = 0``, the start distribution; eq. 7.26 keeps only the transition into the place.
+Places are labelled (the weights ``g^j`` depend on the label), so every label ``0..K-1`` is a
+candidate; unused labels are the "new places".
+
+PTM: ``p(z, x) = CRP_alpha(partition of z) prod_places p(x at place)``; the usual conditional
+(existing place ``k``: ``n_k``; the first unused label: ``alpha``).
+
+The network part of an ITM conditional is compiled with numba; the sensor part calls the sensor
+object (any :class:`ignota.models.sensors.Sensor`). The sampler is sequential and runs on the
+CPU; states hold CPU tensors.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numba
+import numpy as np
+import torch
+
+from ignota.models.itm import ITMPrior, pb_support, poisson_binomial
+from ignota.models.ptm import PTMPrior, crp_log_prob
+
+__all__ = ["MapData", "MapState", "make_data", "initial_state", "step", "log_joint_parts", "itm_log_conditional"]
+
+
+@dataclass(frozen=True)
+class MapState:
+    """Explicit sampler state.
+
+    assignment : (T,) long tensor, the place label of every observation, in ``0..capacity-1``
+    active : (capacity,) bool tensor, labels in use
+    log_likelihood : ``log p(x | z)`` with theta integrated out (what the thesis' trace reports)
+    log_joint : ``log p(z) + log p(x | z)``
+    sweeps : number of sweeps done
+    """
+
+    assignment: torch.Tensor
+    active: torch.Tensor
+    log_likelihood: float
+    log_joint: float
+    sweeps: int = 0
+
+
+@dataclass(frozen=True)
+class MapData:
+    """What a step needs besides the state: the sensor and its prepared data, the prior
+    (:class:`ITMPrior` or :class:`PTMPrior`) and the capacity (number of labels)."""
+
+    sensor: Any
+    data: Any
+    num_observations: int
+    capacity: int
+    prior: Any
+    q: np.ndarray
+    log_q: np.ndarray
+    log_start: np.ndarray
+    pb: np.ndarray
+
+
+def make_data(sensor, observations, prior, capacity: int | None = None, prepared: bool = False) -> MapData:
+    """Prepare observations for a sampler. ``capacity`` defaults to the ITM's truncation
+    (``prior.capacity``) or, for the PTM, to ``T`` (a partition has at most T blocks)."""
+    data = observations if prepared else sensor.prepare(observations)
+    T = sensor.num_observations(data)
+    if T < 1:
+        raise ValueError("make_data: the data set has no observations")
+    if isinstance(prior, ITMPrior):
+        if capacity is not None and capacity != prior.capacity:
+            raise ValueError(f"make_data: the ITM's capacity is its truncation, prior.capacity={prior.capacity}; "
+                             f"got capacity={capacity}")
+        K = prior.capacity
+        q = prior.weights
+        pb = poisson_binomial(q, pb_support(q))
+        return MapData(sensor, data, T, K, prior, q, np.log(q), prior.log_start(), pb)
+    if isinstance(prior, PTMPrior):
+        K = T if capacity is None else int(capacity)
+        if K < T:
+            raise ValueError(f"make_data: the PTM needs capacity >= T = {T} labels, got {K}")
+        z = np.zeros(1)
+        return MapData(sensor, data, T, K, prior, z, z, z, z)
+    raise TypeError(f"make_data: prior must be ITMPrior or PTMPrior, got {type(prior).__name__}")
+
+
+# ----------------------------------------------------------------------------------------------
+# numba kernels for the ITM network factors
+
+@numba.njit(cache=True)
+def _log_expect(s, m, pmf):
+    # log E[(s + N)^-m], N ~ pmf
+    best = -np.inf
+    for n in range(pmf.shape[0]):
+        if pmf[n] > 0.0:
+            v = math.log(pmf[n]) - m * math.log(s + n)
+            if v > best:
+                best = v
+    if best == -np.inf:
+        return -np.inf
+    total = 0.0
+    for n in range(pmf.shape[0]):
+        if pmf[n] > 0.0:
+            total += math.exp(math.log(pmf[n]) - m * math.log(s + n) - best)
+    return best + math.log(total)
+
+
+@numba.njit(cache=True)
+def _deconvolve(p, q, out):
+    # out = pmf of N - B where p = pmf of N, B ~ Bernoulli(q) one of its terms (stable direction)
+    L = p.shape[0]
+    if q <= 0.5:
+        prev = 0.0
+        for n in range(L):
+            v = (p[n] - q * prev) / (1.0 - q)
+            if v < 0.0:
+                v = 0.0
+            out[n] = v
+            prev = v
+    else:
+        out[L - 1] = 0.0
+        for n in range(L - 1, 0, -1):
+            v = (p[n] - (1.0 - q) * out[n]) / q
+            if v < 0.0:
+                v = 0.0
+            out[n - 1] = v
+
+
+@numba.njit(cache=True)
+def _factor(succ, times, lo, hi, e1s, e1t, e2s, e2t, q, logq, sumq, pb, exact, counts, distinct, pm_a, pm_b):
+    # log factor of one place whose departures are succ[lo:hi] (time order, times[lo:hi]) plus
+    # the extra departures (e1s at time e1t), (e2s at e2t) where e*s >= 0
+    total = 0.0
+    nd = 0
+    m = 0
+    W = sumq
+    i = lo
+    use1 = e1s >= 0
+    use2 = e2s >= 0
+    while True:
+        # pick the earliest of: list element i, extra 1, extra 2
+        best_t = 1 << 60
+        which = -1
+        if i < hi:
+            best_t = times[i]
+            which = 0
+        if use1 and e1t < best_t:
+            best_t = e1t
+            which = 1
+        if use2 and e2t < best_t:
+            best_t = e2t
+            which = 2
+        if which < 0:
+            break
+        if which == 0:
+            j = succ[i]
+            i += 1
+        elif which == 1:
+            j = e1s
+            use1 = False
+        else:
+            j = e2s
+            use2 = False
+        c = counts[j]
+        if not exact:
+            total += math.log((q[j] + c) / (1.0 + c)) - math.log(W)
+            W += (c + 1.0) * (1.0 - q[j]) / (c + 2.0) - c * (1.0 - q[j]) / (c + 1.0)
+        if c == 0.0:
+            distinct[nd] = j
+            nd += 1
+        counts[j] = c + 1.0
+        m += 1
+    if exact and m > 0:
+        src = pb
+        for r in range(nd):
+            total += logq[distinct[r]]
+            if r % 2 == 0:
+                _deconvolve(src, q[distinct[r]], pm_a)
+                src = pm_a
+            else:
+                _deconvolve(src, q[distinct[r]], pm_b)
+                src = pm_b
+        total += _log_expect(float(nd), float(m), src)
+    for r in range(nd):
+        counts[distinct[r]] = 0.0
+    return total
+
+
+@numba.njit(cache=True)
+def _departures(z, K):
+    T = z.shape[0]
+    start = np.zeros(K + 1, np.int64)
+    for s in range(T - 1):
+        if z[s] >= 0 and z[s + 1] >= 0:
+            start[z[s] + 1] += 1
+    for k in range(K):
+        start[k + 1] += start[k]
+    succ = np.empty(start[K], np.int64)
+    times = np.empty(start[K], np.int64)
+    fill = start[:K].copy()
+    for s in range(T - 1):
+        a = z[s]
+        if a >= 0 and z[s + 1] >= 0:
+            succ[fill[a]] = z[s + 1]
+            times[fill[a]] = s
+            fill[a] += 1
+    return start, succ, times
+
+
+@numba.njit(cache=True)
+def _itm_conditional(z, t, q, logq, log_start, pb, exact, out):
+    K = q.shape[0]
+    T = z.shape[0]
+    sumq = q.sum()
+    start, succ, times = _departures(z, K)
+    counts = np.zeros(K)
+    distinct = np.empty(T + 2, np.int64)
+    pm_a = np.empty(pb.shape[0])
+    pm_b = np.empty(pb.shape[0])
+    a = z[t - 1] if t > 0 else -1
+    b = z[t + 1] if t < T - 1 else -1
+    delta = np.zeros(K)
+    if b >= 0:
+        empty_delta = _factor(succ, times, 0, 0, b, t, -1, 0, q, logq, sumq, pb, exact, counts, distinct, pm_a, pm_b)
+        for k in range(K):
+            lo, hi = start[k], start[k + 1]
+            if hi == lo:
+                delta[k] = empty_delta
+            elif k != a:
+                base = _factor(succ, times, lo, hi, -1, 0, -1, 0, q, logq, sumq, pb, exact, counts, distinct, pm_a, pm_b)
+                delta[k] = _factor(succ, times, lo, hi, b, t, -1, 0, q, logq, sumq, pb, exact, counts, distinct,
+                                   pm_a, pm_b) - base
+    if a < 0:
+        for k in range(K):
+            out[k] = log_start[k] + delta[k]
+    else:
+        lo, hi = start[a], start[a + 1]
+        for k in range(K):
+            if k != a:
+                out[k] = _factor(succ, times, lo, hi, k, t - 1, -1, 0, q, logq, sumq, pb, exact, counts, distinct,
+                                 pm_a, pm_b) + delta[k]
+        out[a] = _factor(succ, times, lo, hi, a, t - 1, b, t, q, logq, sumq, pb, exact, counts, distinct, pm_a, pm_b)
+
+
+@numba.njit(cache=True)
+def _itm_log_prior(z, q, logq, log_start, pb, exact):
+    K = q.shape[0]
+    T = z.shape[0]
+    sumq = q.sum()
+    start, succ, times = _departures(z, K)
+    counts = np.zeros(K)
+    distinct = np.empty(T + 2, np.int64)
+    pm_a = np.empty(pb.shape[0])
+    pm_b = np.empty(pb.shape[0])
+    total = log_start[z[0]]
+    for k in range(K):
+        if start[k + 1] > start[k]:
+            total += _factor(succ, times, start[k], start[k + 1], -1, 0, -1, 0, q, logq, sumq, pb, exact, counts,
+                             distinct, pm_a, pm_b)
+    return total
+
+
+def itm_log_conditional(z: np.ndarray, t: int, data: MapData) -> np.ndarray:
+    """Network part of ``log p(z_t = k | z_-t)`` up to a constant, for every label ``k``; ``z`` is
+    an int64 array with ``z[t] = -1``. Shape ``(capacity,)``."""
+    out = np.empty(data.capacity)
+    _itm_conditional(z, t, data.q, data.log_q, data.log_start, data.pb, data.prior.edge_model == "exact", out)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+
+def _network_log_prior(z: np.ndarray, data: MapData) -> float:
+    if isinstance(data.prior, ITMPrior):
+        return float(_itm_log_prior(z, data.q, data.log_q, data.log_start, data.pb, data.prior.edge_model == "exact"))
+    return crp_log_prob(z.tolist(), float(data.prior.alpha))
+
+
+def log_joint_parts(assignment, data: MapData) -> tuple[float, float]:
+    """``(log p(x | z), log p(z))`` of an assignment (labels as given)."""
+    z = np.asarray(torch.as_tensor(assignment).cpu().numpy(), dtype=np.int64)
+    loglik = 0.0
+    order = np.argsort(z, kind="stable")
+    bounds = np.flatnonzero(np.diff(z[order])) + 1
+    for block in np.split(order, bounds):
+        if len(block):
+            loglik += data.sensor.log_marginal(data.data, block.tolist())
+    return float(loglik), _network_log_prior(z, data)
+
+
+def _state(z: np.ndarray, data: MapData, sweeps: int) -> MapState:
+    loglik, logprior = log_joint_parts(z, data)
+    active = np.zeros(data.capacity, dtype=bool)
+    active[z] = True
+    return MapState(torch.as_tensor(z.copy()), torch.as_tensor(active), loglik, loglik + logprior, sweeps)
+
+
+def initial_state(data: MapData, generator: torch.Generator, init: str = "random") -> MapState:
+    """``"random"``: labels uniform over ``min(capacity, T)`` (the thesis' start), ``"one"``:
+    everything at label 0, ``"all"``: one place per observation (needs capacity >= T)."""
+    T, K = data.num_observations, data.capacity
+    if init == "random":
+        z = torch.randint(0, min(K, T), (T,), generator=generator).numpy().astype(np.int64)
+    elif init == "one":
+        z = np.zeros(T, dtype=np.int64)
+    elif init == "all":
+        if K < T:
+            raise ValueError(f"initial_state: init='all' needs capacity >= T = {T}, got {K}")
+        z = np.arange(T, dtype=np.int64)
+    else:
+        raise ValueError(f"initial_state: init must be 'random', 'one' or 'all', got {init!r}")
+    return _state(z, data, 0)
+
+
+def step(state: MapState, data: MapData, generator: torch.Generator) -> MapState:
+    """One Gibbs sweep over the observations in order ``0..T-1``; a pure function of its inputs
+    (the generator supplies T uniforms)."""
+    sensor, d = data.sensor, data.data
+    T, K = data.num_observations, data.capacity
+    z = state.assignment.cpu().numpy().astype(np.int64).copy()
+    if z.shape != (T,):
+        raise ValueError(f"step: state.assignment has shape {tuple(z.shape)}, expected ({T},)")
+    stats = sensor.empty_stats(d, K)
+    for t in range(T):
+        sensor.add(stats, d, int(z[t]), t)
+    u = torch.rand(T, generator=generator, dtype=torch.float64).numpy()
+    is_itm = isinstance(data.prior, ITMPrior)
+    exact = is_itm and data.prior.edge_model == "exact"
+    out = np.empty(K)
+    log_alpha = math.log(data.prior.alpha) if not is_itm else 0.0
+    sizes = np.bincount(z, minlength=K).astype(np.float64) if not is_itm else None
+    for t in range(T):
+        old = int(z[t])
+        sensor.remove(stats, d, old, t)
+        z[t] = -1
+        if is_itm:
+            _itm_conditional(z, t, data.q, data.log_q, data.log_start, data.pb, exact, out)
+        else:
+            sizes[old] -= 1.0
+            with np.errstate(divide="ignore"):
+                np.log(sizes, out=out)
+            free = np.flatnonzero(sizes == 0.0)
+            out[free[0]] = log_alpha
+        logw = out + sensor.log_predictive(stats, d, t)
+        w = np.exp(logw - logw.max())
+        cdf = np.cumsum(w)
+        k = int(np.searchsorted(cdf, u[t] * cdf[-1], side="right"))
+        k = min(k, K - 1)
+        z[t] = k
+        sensor.add(stats, d, k, t)
+        if not is_itm:
+            sizes[k] += 1.0
+    return _state(z, data, state.sweeps + 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# the Pyro MCMC kernel around the pure step
+
+from pyro.infer.mcmc.mcmc_kernel import MCMCKernel  # noqa: E402
+
+
+class MapGibbsKernel(MCMCKernel):
+    """A collapsed Gibbs sweep as a :class:`pyro.infer.mcmc.mcmc_kernel.MCMCKernel`: ``sample``
+    delegates to :func:`step`. The single site is ``assignment`` (a (T,) long tensor of place
+    labels). Per-sample traces (``log_likelihood``, ``log_joint``, ``num_places``) are kept in
+    :attr:`history`, since ``MCMC`` stores only the sites.
+
+    Parameters
+    ----------
+    data : :class:`MapData` (from :func:`make_data`)
+    seed : seed of the kernel's own ``torch.Generator`` (or pass ``generator``)
+    init : initial assignment, see :func:`initial_state`
+    """
+
+    def __init__(self, data: MapData, seed: int = 0, generator: torch.Generator | None = None, init: str = "random"):
+        if not isinstance(data, MapData):
+            raise TypeError(f"{type(self).__name__}: data must be a MapData (see make_data), got {type(data).__name__}")
+        self.data = data
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(int(seed))
+        self.init = init
+        self.transforms = {}
+        self.model = None
+        self.state: MapState | None = None
+        self.history: dict[str, list] = {"log_likelihood": [], "log_joint": [], "num_places": []}
+        self._warmup = 0
+        self._given: torch.Tensor | None = None
+
+    def setup(self, warmup_steps, *args, **kwargs):
+        self._warmup = int(warmup_steps)
+        self.history = {"log_likelihood": [], "log_joint": [], "num_places": []}
+        if self._given is not None:
+            self.state = _state(self._given.cpu().numpy().astype(np.int64), self.data, 0)
+        else:
+            self.state = initial_state(self.data, self.generator, self.init)
+
+    @property
+    def initial_params(self):
+        if self.state is None:
+            self.setup(0)
+        return {"assignment": self.state.assignment}
+
+    @initial_params.setter
+    def initial_params(self, params):
+        z = torch.as_tensor(params["assignment"]).long()
+        if z.shape != (self.data.num_observations,) or int(z.min()) < 0 or int(z.max()) >= self.data.capacity:
+            raise ValueError(f"initial assignment must be {self.data.num_observations} labels in 0..{self.data.capacity - 1}")
+        self._given = z
+
+    def sample(self, params):
+        given = params["assignment"]
+        if self.state is None or not torch.equal(given, self.state.assignment):
+            self.state = _state(given.cpu().numpy().astype(np.int64), self.data, self.state.sweeps if self.state else 0)
+        self.state = step(self.state, self.data, self.generator)
+        if self.state.sweeps > self._warmup:
+            self.history["log_likelihood"].append(self.state.log_likelihood)
+            self.history["log_joint"].append(self.state.log_joint)
+            self.history["num_places"].append(int(self.state.active.sum()))
+        return {"assignment": self.state.assignment}
+
+    def logging(self):
+        if self.state is None:
+            return None
+        return {"places": int(self.state.active.sum()), "loglik": round(self.state.log_likelihood, 2)}
+
+    def diagnostics(self):
+        return {"sweeps": self.state.sweeps if self.state else 0}
+
+
+def run_mcmc(kernel: MapGibbsKernel, num_samples: int, warmup_steps: int = 0, progress: bool = False) -> torch.Tensor:
+    """Run ``kernel`` under :class:`pyro.infer.MCMC`; returns the samples of ``assignment``,
+    shape ``(num_samples, T)`` (long), and leaves the traces in ``kernel.history``."""
+    from pyro.infer import MCMC
+
+    if num_samples < 1:
+        raise ValueError(f"run_mcmc: num_samples must be positive, got {num_samples}")
+    mcmc = MCMC(kernel, num_samples=int(num_samples), warmup_steps=int(warmup_steps), disable_progbar=not progress)
+    mcmc.run()
+    return mcmc.get_samples()["assignment"].long()
+
+
+__all__ += ["MapGibbsKernel", "run_mcmc"]

@@ -1,0 +1,72 @@
+"""The ITM collapsed Gibbs kernel (thesis 7.3.2): its conditional against the plain-Python walk
+probability, and its samples against the exact posterior of the joint it targets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.inference.gibbs_itm import ITMGibbs
+from ignota.inference.map_gibbs import itm_log_conditional, log_joint_parts, make_data, step
+from ignota.models.itm import ITMPrior
+from ignota.models.sensors import ObstacleSensor, OdometrySensor, ProductSensor
+
+from .map_exact import empirical, exact_partition_posterior, sample_partitions, tv, tv_bound
+
+
+def _sensor():
+    return ProductSensor(ObstacleSensor(dims=2), OdometrySensor((0.0, 0.0), 4.0, 1.0))
+
+
+OBS = (torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 0.0], [0.0, 1.0]]),
+       torch.tensor([[0.0, 0.0], [2.0, 0.5], [0.2, -0.3], [2.2, 0.1], [0.5, 0.4]]))
+
+
+@pytest.mark.parametrize("edge_model", ["exact", "thesis"])
+@pytest.mark.parametrize("K,T", [(3, 5), (7, 11), (40, 25)])
+def test_conditional_equals_joint_differences(edge_model, K, T):
+    rng = np.random.default_rng(K * T)
+    prior = ITMPrior(0.5, K, edge_model)
+    data = make_data(ObstacleSensor(), np.zeros((T, 4)), prior)
+    for _ in range(6):
+        z = rng.integers(0, min(K, 5), T)
+        t = int(rng.integers(0, T))
+        zt = z.copy()
+        zt[t] = -1
+        got = itm_log_conditional(zt, t, data)
+        ref = []
+        for k in range(K):
+            zk = z.copy()
+            zk[t] = k
+            ref.append(prior.log_walk(zk))
+        ref = np.array(ref)
+        np.testing.assert_allclose(got - got.max(), ref - ref.max(), atol=1e-10)
+
+
+@pytest.mark.parametrize("edge_model", ["exact", "thesis"])
+def test_samples_match_exact_posterior(edge_model):
+    # 8000 thinned samples; TV bound from map_exact.tv_bound (failure rate 1e-3 per test)
+    sensor = _sensor()
+    kernel = ITMGibbs(sensor, OBS, g=0.5, capacity=3, edge_model=edge_model, seed=5)
+    exact = exact_partition_posterior(kernel.data, 3)
+    n = 8000
+    emp = empirical(sample_partitions(kernel, n))
+    bound = tv_bound(exact, n)
+    assert tv(emp, exact) < bound
+    # the check has power: the other edge model's posterior is far outside the bound
+    other = "thesis" if edge_model == "exact" else "exact"
+    wrong = exact_partition_posterior(make_data(sensor, OBS, ITMPrior(0.5, 3, other)), 3)
+    assert tv(emp, wrong) > bound
+
+
+def test_step_is_pure_and_deterministic():
+    kernel = ITMGibbs(_sensor(), OBS, g=0.5, capacity=4, seed=1)
+    kernel.setup(0)
+    s0 = kernel.state
+    a = step(s0, kernel.data, torch.Generator().manual_seed(9))
+    b = step(s0, kernel.data, torch.Generator().manual_seed(9))
+    assert torch.equal(a.assignment, b.assignment) and a.log_joint == b.log_joint
+    ll, lp = log_joint_parts(a.assignment, kernel.data)
+    assert a.log_joint == pytest.approx(ll + lp) and a.sweeps == 1
+    assert bool(a.active[a.assignment].all()) and int(a.active.sum()) == len(set(a.assignment.tolist()))
