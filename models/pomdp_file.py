@@ -95,6 +95,7 @@ class _Parser:
         self.tokens: list[str] = _TOKEN.findall(text)
         self.pos = 0
         self.n = len(self.tokens)
+        self.lookup: dict[str, dict[str, int | slice]] = {}
 
     # ------------------------------------------------------------------ errors
     def location(self, index: int) -> tuple[int, int]:
@@ -302,13 +303,21 @@ class _Parser:
         setattr(self, f"{short}_named", named)
         setattr(self, f"{short}_index", {n: i for i, n in enumerate(names)} if named else {})
         setattr(self, {"states": "S", "actions": "A", "observations": "O"}[field], len(names))
+        lookup: dict[str, int | slice] = {str(i): i for i in range(len(names))}
+        if named:
+            lookup.update((n, i) for i, n in enumerate(names))
+        lookup["*"] = slice(None)
+        self.lookup[{"states": "state", "actions": "action", "observations": "observation"}[field]] = lookup
 
     # ------------------------------------------------------------------ entries
     def index(self, names: dict, kind: str, where: str, wildcard: bool = True):
         """One index: ``*`` (a slice), a number or a name."""
-        tok = self.peek()
-        count = {"state": "S", "action": "A", "observation": "O"}[kind]
-        size = getattr(self, count)
+        tok = self.tokens[self.pos] if self.pos < self.n else None
+        fast = self.lookup[kind].get(tok)  # names, "0".."n-1" and "*"
+        if fast is not None and (wildcard or tok != "*"):
+            self.pos += 1
+            return fast
+        size = {"state": self.S, "action": self.A, "observation": self.O}[kind]
         if tok == "*" and wildcard:
             self.pos += 1
             return slice(None)
