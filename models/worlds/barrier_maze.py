@@ -32,7 +32,7 @@ import torch
 
 from ..pomdp import TabularPOMDP
 
-__all__ = ["BarrierLayout", "load_layout", "parse_layout", "barrier_maze", "NEIGHBOURS8", "MOVES"]
+__all__ = ["BarrierLayout", "load_layout", "parse_layout", "barrier_maze", "format_code", "NEIGHBOURS8", "MOVES"]
 
 #: Offsets (row, column) of the eight neighbours, clockwise from north; bit i of a code is
 #: neighbour i.
