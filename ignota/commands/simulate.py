@@ -41,6 +41,7 @@ def run(args) -> int:
     agent = RandomAgent(pomdp.num_actions)
     tmp = out.with_name(out.name + ".tmp")
     try:
+        out.parent.mkdir(parents=True, exist_ok=True)  # check_writable allows missing folders
         with open(tmp, "w") as f:
             for _ in range(args.episodes):
                 episode = sample_episode(pomdp, agent, generator, max_steps=args.max_steps)

@@ -43,7 +43,7 @@ def test_simulate_a_shared_file_and_an_episodic_world(pomdp_dir, tmp_path, capsy
     result = in_process(capsys, "simulate", pomdp_dir / "hallway.pomdp", "--episodes", 2, "--max-steps", 5, "--out", out)
     assert result.returncode == 0, result.stderr
     assert [len(ep["observations"]) for ep in read_jsonl(out)] == [6, 6]
-    out = tmp_path / "m.jsonl"
+    out = tmp_path / "new" / "folder" / "m.jsonl"  # missing folders are created
     assert in_process(capsys, "simulate", "m-maze", "--episodes", 3, "--out", out).returncode == 0
     for ep in read_jsonl(out):  # a goal task: episodes end at the goal (or the default 1000 steps)
         assert ep["terminated"] != ep["truncated"]
