@@ -38,6 +38,11 @@ __all__ = [
 ]
 
 
+def _world(name: str, **options) -> TabularPOMDP:
+    """A built-in world in float64 (the learners' bound monitors need float64 round-off)."""
+    return make_world(name, **options).to(dtype=torch.float64)
+
+
 def _seed(*parts: int) -> int:
     """A deterministic 63-bit seed from integers (stable across processes, unlike hash())."""
     h = 1469598103934665603
@@ -145,7 +150,7 @@ class TigerConfig:
 
 def tiger_world(config: TigerConfig) -> TabularPOMDP:
     """The episodic Tiger of the thesis (opening a door ends the episode)."""
-    return make_world("tiger", discount=config.discount, accuracy=config.accuracy, episodic=True)
+    return _world("tiger", discount=config.discount, accuracy=config.accuracy, episodic=True)
 
 
 def tiger_observation_prior(config: TigerConfig, world: TabularPOMDP) -> torch.Tensor:
@@ -219,7 +224,7 @@ def _known_reward_table(world: TabularPOMDP, values: torch.Tensor) -> torch.Tens
     whose reward is not among the data's values is all zero: such (a, s) cannot have produced
     any observed reward."""
     R = world.expected_reward  # (A, S)
-    return (R[..., None] - values.to(R)).abs().le(1e-9 * (1 + R.abs()[..., None])).to(R.dtype)
+    return (R[..., None] - values.to(R)).abs().le(1e-6 * (1 + R.abs()[..., None])).to(R.dtype)
 
 
 def _vbem_fit(learner: _Learner, episodes, config_iterations: int, tolerance: float, use_rewards: bool):
@@ -528,7 +533,7 @@ def transition_l1(estimate: torch.Tensor, true: torch.Tensor) -> float:
 
 def _grid_nonterminal_base() -> float:
     """sum of |U - T| over the non-terminal rows of the thesis' 4x3."""
-    world = make_world("grid-4x3")
+    world = _world("grid-4x3")
     T = world.transition[:, ~world.terminal]
     return float((T - 1.0 / world.num_states).abs().sum())
 
@@ -541,7 +546,7 @@ def grid_run(p: float, seed: int, config: dict) -> dict:
 
     cfg = Grid4x3Config.from_json(config)
     torch.set_num_threads(1)
-    world = make_world("grid-4x3", discount=cfg.discount)
+    world = _world("grid-4x3", discount=cfg.discount)
     learn = grid_learning_world(world)
     generator = torch.Generator().manual_seed(_seed(cfg.seed, int(round(p * 1000)), seed))
     prior_t = mixed_prior(world.transition, p, cfg.strength)
@@ -763,7 +768,7 @@ def mmaze_run(prior: str, policy: str, seed: int, config: dict) -> dict:
     if policy not in ("exploiting", "exploring"):
         raise ValueError(f"unknown data policy {policy!r}; expected exploiting or exploring")
     torch.set_num_threads(1)
-    world = make_world("m-maze", discount=cfg.discount)
+    world = _world("m-maze", discount=cfg.discount)
     generator = torch.Generator().manual_seed(_seed(cfg.seed, cfg.priors.index(prior), cfg.policies.index(policy), seed))
     with torch.no_grad():
         collector = _DataPolicy(world, 0.5 if policy == "exploring" else 0.0)

@@ -121,8 +121,8 @@ class BayesAdaptivePOMDP:
         self.condition_on_reward = bool(condition_on_reward)
         A, S, O = pomdp.num_actions, pomdp.num_states, pomdp.num_observations
         dev, dt = pomdp.device, pomdp.dtype
-        tp = self._check_prior(transition_prior, (A, S, S), "transition_prior")
-        op = self._check_prior(observation_prior, (A, S, O), "observation_prior")
+        tp = self._check_prior(transition_prior, (A, S, S), "transition_prior").to(device=dev, dtype=dt)
+        op = self._check_prior(observation_prior, (A, S, O), "observation_prior").to(device=dev, dtype=dt)
         t_unknown = tp.sum(-1) > 0  # (A, S)
         o_unknown = op.sum(-1) > 0
         # Cells: unknown transition rows first (row-major over (a, s)), then observation rows.
@@ -165,8 +165,10 @@ class BayesAdaptivePOMDP:
     @staticmethod
     def _check_prior(prior, shape, name) -> Tensor:
         if prior is None:
-            return torch.zeros(shape)
-        prior = torch.as_tensor(prior, dtype=torch.get_default_dtype())
+            return torch.zeros(shape, dtype=torch.float64)
+        prior = torch.as_tensor(prior)
+        if not prior.is_floating_point():
+            prior = prior.to(torch.float64)
         if tuple(prior.shape) != shape:
             raise ValueError(f"{name} must have shape {shape}, got {tuple(prior.shape)}")
         if not torch.isfinite(prior).all() or (prior < 0).any():

@@ -55,7 +55,7 @@ def test_grid_quick_run_and_summary(tmp_path):
     assert results == {u.key: u.fn(**u.kwargs) for u in units}
     for r in results.values():
         # prior eq. 6.52: E[T] = p T + (1 - p) U, so the prior's L1 is (1 - p) sum |U - T|
-        world = bp.make_world("grid-4x3")
+        world = bp._world("grid-4x3")
         base = float((world.transition - 1 / 11).abs().sum())
         assert r["l1_prior"] == pytest.approx((1 - r["p"]) * base)
         assert len(r["l1"]) == 2 and all(x > 0 for x in r["l1"])
@@ -64,7 +64,7 @@ def test_grid_quick_run_and_summary(tmp_path):
 
 
 def test_grid_learning_world_turns_terminal_rewards_into_observations():
-    world = bp.make_world("grid-4x3")
+    world = bp._world("grid-4x3")
     learn = bp.grid_learning_world(world)
     assert learn.num_observations == 6 and learn.observation_names[-2:] == ("good", "bad")
     assert bp._grid_symbol(world, 2, 1.0) == 4 and bp._grid_symbol(world, 2, -1.0) == 5
@@ -72,7 +72,7 @@ def test_grid_learning_world_turns_terminal_rewards_into_observations():
 
 
 def test_mmaze_data_policy_is_optimal_and_priors_follow_eq_6_53():
-    world = bp.make_world("m-maze", discount=0.99)
+    world = bp._world("m-maze", discount=0.99)
     g = torch.Generator().manual_seed(5)
     agent = bp._DataPolicy(world, 0.0)
     returns = [bp.sample_episode(world, agent, g, max_steps=251).discounted_return(0.99) for _ in range(6)]
@@ -99,3 +99,16 @@ def test_mmaze_pipeline_with_qmdp_is_deterministic(tmp_path):
         assert x == pytest.approx(-3.95, abs=1e-4) or x < -50
     section = bp._mmaze_summarise("quick", results, tmp_path, cfg)
     assert "-25.96 (38.60)" in section.markdown and "30 of 40" in section.markdown
+
+
+def test_units_run_under_a_float32_default_dtype():
+    """The CLI runs units without the tests' float64 default; the units must not depend on it."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float32)
+    try:
+        cfg = dataclasses.replace(bp.Grid4x3Config.quick(), episodes=3, mixing=(0.2,))
+        r = bp.grid_run(0.2, 0, cfg.to_json())
+        t = bp.tiger_run("vbem", 0, dataclasses.replace(bp.TigerConfig.quick(), episodes=3).to_json())
+    finally:
+        torch.set_default_dtype(old)
+    assert len(r["l1"]) == 3 and len(t["returns"]) == 3
