@@ -12,6 +12,7 @@ COMMANDS: list[str] = [
     "info",
     "simulate",
     "reproduce",
+    "learn",
 ]
 
 

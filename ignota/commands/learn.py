@@ -1,0 +1,131 @@
+"""``ignota learn EPISODES.jsonl --states K --method baum-welch|vbem [...]``: learn a POMDP from episodes.
+
+Reads the JSONL that ``ignota simulate`` writes (actions and rewards optional: episodes without
+actions are plain HMM data). Baum-Welch (thesis 6.3.2) returns the maximum-likelihood model
+(with ``--prior-count C > 0``: add-C smoothing, the MAP model under Dirichlet(1 + C));
+VBEM (6.3.3) returns a Dirichlet posterior under a symmetric Dirichlet(C) prior, written as its
+posterior mean (``--point mean``, default) or its mode (``--point map``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from ignota.commands import CLIError, add_common, check_writable
+
+METHODS = ("baum-welch", "vbem")
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "learn", help="learn a POMDP from episodes (Baum-Welch or variational Bayes)",
+        description="Learn a POMDP with K hidden states from EPISODES.jsonl (the format `ignota simulate` writes: "
+                    "lists observations, and optionally actions and rewards, per line). --method baum-welch gives "
+                    "the maximum-likelihood model (thesis 6.3.2); --method vbem a Dirichlet posterior (6.3.3), "
+                    "written as its posterior mean or (--point map) its mode. With rewards in the data the "
+                    "written model's reward R[a, s] is the reward distributed over states by occupancy "
+                    "(thesis 6.3.3, 'Incorporating Rewards'); without, zero. The .POMDP format cannot hold the "
+                    "learned distribution of the first observation, which is dropped (a comment says so).")
+    p.add_argument("episodes", metavar="EPISODES.jsonl", help="episodes, one JSON object per line")
+    p.add_argument("--states", type=int, required=True, metavar="K", help="number of hidden states")
+    p.add_argument("--method", required=True, choices=METHODS, help="learning algorithm")
+    p.add_argument("--iterations", type=int, default=100, metavar="N", help="at most N EM iterations (default 100)")
+    p.add_argument("--tolerance", type=float, default=1e-6, metavar="X",
+                   help="stop when the log-likelihood (Baum-Welch) or bound F (VBEM) rises by less than X (default 1e-6)")
+    p.add_argument("--prior-count", type=float, default=None, metavar="C",
+                   help="symmetric Dirichlet concentration for VBEM (default 1); add-C smoothing for Baum-Welch (default 0)")
+    p.add_argument("--observations", choices=("shared", "per-action"), default="shared",
+                   help="observation model: the thesis' action-free Z[s, o] (shared, default) or O[a, s', o] "
+                        "with its own first-observation row (per-action)")
+    p.add_argument("--restarts", type=int, default=1, metavar="R", help="random initialisations, best kept (default 1)")
+    p.add_argument("--point", choices=("mean", "map"), default="mean",
+                   help="VBEM: write the posterior mean (default) or the posterior mode")
+    p.add_argument("--discount", type=float, default=0.95, metavar="G", help="discount of the written model (default 0.95)")
+    p.add_argument("--out", metavar="MODEL.POMDP", help="write the learned point model as a .POMDP file")
+    add_common(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import torch
+
+    from ignota.cli import print_json
+    from ignota.inference.baum_welch import baum_welch
+    from ignota.inference.forward_backward import expected_counts
+    from ignota.inference.vbem import vbem
+    from ignota.models.bayes_pomdp import DirichletPrior, EpisodeBatch
+
+    if args.states < 1:
+        raise CLIError(f"--states must be at least 1, got {args.states}")
+    if args.iterations < 1:
+        raise CLIError(f"--iterations must be at least 1, got {args.iterations}")
+    if not math.isfinite(args.tolerance):
+        raise CLIError(f"--tolerance must be a finite number, got {args.tolerance}")
+    if args.restarts < 1:
+        raise CLIError(f"--restarts must be at least 1, got {args.restarts}")
+    if not 0.0 <= args.discount <= 1.0:
+        raise CLIError(f"--discount must lie in [0, 1], got {args.discount}")
+    count = args.prior_count
+    if count is not None and (not math.isfinite(count) or count < 0 or (args.method == "vbem" and count == 0)):
+        raise CLIError(f"--prior-count must be {'positive' if args.method == 'vbem' else 'non-negative'} and finite, got {count}")
+    out = check_writable(args.out) if args.out else None
+    batch = EpisodeBatch.from_jsonl(args.episodes)
+    tied = args.observations == "shared"
+    rewards = "occupancy" if batch.rewards is not None else None
+    generator = torch.Generator().manual_seed(args.seed)
+    S, A, O = args.states, batch.num_actions, batch.num_observations
+    start = time.perf_counter()
+    if args.method == "baum-welch":
+        res = baum_welch(batch, S, restarts=args.restarts, generator=generator, iterations=args.iterations,
+                         tolerance=args.tolerance, prior_count=0.0 if count is None else count, tied=tied,
+                         rewards=rewards)
+        params, trace, iterations, converged = res.params, res.trace, res.iterations, res.converged
+        point, extra = "maximum-likelihood" if not count else "map", {"restarts": res.restarts}
+        reward = res.reward_function
+    else:
+        prior = DirichletPrior.uniform(S, A, O, count=1.0 if count is None else count, tied=tied)
+        best = None
+        for _ in range(args.restarts):
+            r = vbem(batch, prior, generator=generator, iterations=args.iterations, tolerance=args.tolerance,
+                     rewards=rewards)
+            if best is None or r.final_bound > best.final_bound:
+                best = r
+        res = best
+        params = res.posterior_mean() if args.point == "mean" else res.map_model()
+        trace, iterations, converged = res.trace, res.iterations, res.converged
+        point, extra = "posterior-mean" if args.point == "mean" else "posterior-mode", {"lower_bound": res.final_bound}
+        reward = res.reward_function
+    seconds = time.perf_counter() - start
+    log_likelihood = float(expected_counts(params, batch).log_likelihood)
+    if out is not None:
+        from ignota.models.pomdp_file import write_pomdp
+
+        pomdp = params.to_pomdp(reward=reward, discount=args.discount, name=f"learned-{args.method}")
+        write_pomdp(pomdp, out, allow_lossy=True)
+    summary = {
+        "method": args.method,
+        "states": S,
+        "actions": A,
+        "observations": O,
+        "episodes": batch.num_episodes,
+        "steps": batch.num_steps,
+        "trace": trace,
+        "log_likelihood": log_likelihood,
+        "iterations": iterations,
+        "converged": converged,
+        "seconds": seconds,
+        "point_model": point,
+        "reward_function": None if reward is None else reward.tolist(),
+        "out": None if out is None else str(out),
+        **extra,
+    }
+    if args.json:
+        print_json(summary)
+    else:
+        what = "log-likelihood" if args.method == "baum-welch" else "lower bound F"
+        print(f"{args.method}: {iterations} iterations in {seconds:.2f} s ({'converged' if converged else 'not converged'}), "
+              f"{what} {trace[-1]:.6g}; log-likelihood of the {point} model {log_likelihood:.6g}")
+        if out is not None:
+            print(f"wrote {out}")
+    return 0

@@ -1,0 +1,62 @@
+"""``ignota learn``: end to end on ``ignota simulate`` output; JSON contract; user errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from ._run import assert_user_error, ignota, in_process
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    path = tmp_path_factory.mktemp("learn") / "tiger.jsonl"
+    result = ignota("simulate", "tiger", "--episodes", 20, "--seed", 1, "--max-steps", 15, "--out", path)
+    assert result.returncode == 0, result.stderr
+    return path
+
+
+@pytest.mark.parametrize("method", ["baum-welch", "vbem"])
+def test_learn_end_to_end(episodes, tmp_path, method):
+    out = tmp_path / "model.POMDP"
+    result = ignota("learn", episodes, "--states", 2, "--method", method, "--iterations", 30, "--seed", 4,
+                    "--observations", "per-action", "--json", "--out", out)
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    for key in ("trace", "log_likelihood", "iterations", "seconds"):
+        assert key in info
+    assert 1 <= info["iterations"] == len(info["trace"]) <= 30
+    assert all(b >= a - 1e-9 * abs(a) for a, b in zip(info["trace"], info["trace"][1:]))
+    assert info["log_likelihood"] < 0 and info["actions"] == 3 and info["observations"] == 2
+    assert len(info["reward_function"]) == 3 and len(info["reward_function"][0]) == 2
+    from ignota.models.pomdp_file import read_pomdp
+
+    model = read_pomdp(out)
+    assert (model.num_states, model.num_actions, model.num_observations) == (2, 3, 2)
+    assert model.discount == 0.95
+
+
+def test_learn_is_reproducible_and_reads_hmm_data(tmp_path, capsys):
+    path = tmp_path / "hmm.jsonl"
+    path.write_text("".join(json.dumps({"observations": [i % 3, (i * 7) % 3, 1, 0, 2]}) + "\n" for i in range(8)))
+    args = ("learn", path, "--states", 3, "--method", "vbem", "--iterations", 20, "--seed", 2, "--json")
+    first = in_process(capsys, *args)
+    assert first.returncode == 0, first.stderr
+    second = in_process(capsys, *args)
+    a, b = json.loads(first.stdout), json.loads(second.stdout)
+    assert a["trace"] == b["trace"] and a["actions"] == 1 and a["reward_function"] is None
+    text = in_process(capsys, "learn", path, "--states", 2, "--method", "baum-welch", "--restarts", 2)
+    assert text.returncode == 0 and "log-likelihood" in text.stdout
+
+
+def test_learn_user_errors(episodes, tmp_path, capsys):
+    assert_user_error(ignota("learn", tmp_path / "missing.jsonl", "--states", 2, "--method", "vbem"), "missing.jsonl")
+    assert_user_error(in_process(capsys, "learn", episodes, "--states", 0, "--method", "vbem"), "--states")
+    assert_user_error(in_process(capsys, "learn", episodes, "--states", 2, "--method", "vbem", "--prior-count", 0),
+                      "--prior-count")
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"observations": [0, 1], "actions": [0, 0]}\n')
+    assert_user_error(in_process(capsys, "learn", bad, "--states", 2, "--method", "baum-welch"), "bad.jsonl", "episode 1")
+    assert_user_error(in_process(capsys, "learn", episodes, "--states", 2, "--method", "vbem", "--out", tmp_path),
+                      "directory")
