@@ -161,3 +161,21 @@ def test_exports_from_ignota_models():
         models.no_such_name  # noqa: B018
     env = gymnasium.make("ignota.models.gym_env:ignota/Tiger-v0")
     assert isinstance(env.unwrapped, POMDPEnv)
+
+
+def test_float32_model_samples_like_float64():
+    env32 = POMDPEnv(tiger(dtype=torch.float32))
+    env64 = POMDPEnv(tiger())
+    assert rollout(env32, 9, [0] * 30) == rollout(env64, 9, [0] * 30)
+
+
+@pytest.mark.gpu
+def test_cuda_models_parse_and_sample(pomdp_dir):
+    from ignota.models.pomdp_file import read_pomdp
+
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    model = read_pomdp(pomdp_dir / "hallway.pomdp", device="cuda")
+    assert model.device.type == "cuda" and model.reward.device.type == "cuda"
+    env_gpu, env_cpu = POMDPEnv(model), POMDPEnv(model.to("cpu"))
+    assert rollout(env_gpu, 4, [1, 2, 3] * 10) == rollout(env_cpu, 4, [1, 2, 3] * 10)
