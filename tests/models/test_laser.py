@@ -1,0 +1,147 @@
+"""The laser sensor model (models/laser.py): pairwise match errors (batched IDC against one
+match at a time), the thesis' predictive against its definition, the consistent "sum" variant
+against its closed-form marginal, and scans of one real place matching better than scans of
+different places."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.models.laser import LaserSensor, MatchErrors, pairwise_match_errors
+from ignota.models.scan_matching import idc, transform_points
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _scan_family(rng, k=4):
+    """k noisy, slightly moved copies of a random 'room' outline, ordered by bearing."""
+    t = np.linspace(-1.4, 1.4, 80)
+    base = np.stack([4 + np.cos(3 * t), 3 * np.sin(t)], -1)
+    out = []
+    for _ in range(k):
+        T = rng.normal(0, [0.1, 0.1, 0.03])
+        q = transform_points(base, T) + rng.normal(0, 0.01, base.shape)
+        out.append(q[np.argsort(np.arctan2(q[:, 1], q[:, 0]))])
+    return out
+
+
+def test_batched_pairwise_idc_equals_single_matches(tmp_path):
+    rng = np.random.default_rng(0)
+    scans = _scan_family(rng, 4)
+    E = pairwise_match_errors(scans, "idc", batch=5, cache_dir=tmp_path)
+    for i, j in itertools.permutations(range(4), 2):
+        r = idc(scans[i], scans[j])
+        np.testing.assert_allclose(E.transforms[i, j], r.transform, atol=1e-8)
+        assert E.errors[i, j] == pytest.approx(r.error, abs=1e-10)
+    assert np.all(np.diag(E.errors) == 0)
+    again = pairwise_match_errors(scans, "idc", batch=5, cache_dir=tmp_path)  # from the cache
+    np.testing.assert_array_equal(again.errors, E.errors)
+    assert len(list(tmp_path.glob("match-idc-*.npz"))) == 1
+
+
+def test_pairwise_input_errors():
+    with pytest.raises(ValueError, match="method"):
+        pairwise_match_errors([np.zeros((5, 2))], "icp")
+    with pytest.raises(ValueError, match=r"scan 1: points must have shape"):
+        pairwise_match_errors([np.ones((5, 2)), np.ones((2, 2))], "idc")
+    with pytest.raises(ValueError, match="initial"):
+        pairwise_match_errors([np.ones((5, 2))] * 2, "idc", initial=np.zeros((2, 3)))
+
+
+def _random_errors(rng, T=6):
+    e = rng.gamma(2.0, 0.05, (T, T))
+    np.fill_diagonal(e, 0.0)
+    return e
+
+
+@pytest.mark.parametrize("scale", ["std", "rms", "mean", 0.2])
+def test_thesis_predictive_is_the_gaussian_of_the_average_error(scale):
+    rng = np.random.default_rng(1)
+    e = _random_errors(rng)
+    sensor = LaserSensor(scale=scale)
+    data = sensor.prepare(MatchErrors(e, np.zeros(e.shape + (3,)), np.ones(e.shape), "idc"))
+    d = 0.5 * (e + e.T)
+    off = d[~np.eye(6, dtype=bool)]
+    s = {"std": off.std(), "rms": np.sqrt((off**2).mean()), "mean": d.mean(), 0.2: 0.2}[scale]
+    assert data["s"] == pytest.approx(s)
+    stats = sensor.empty_stats(data, 3)
+    members = {0: [1, 2], 1: [4], 2: []}
+    for k, ms in members.items():
+        for m in ms:
+            sensor.add(stats, data, k, m)
+    sensor.add(stats, data, 1, 5)
+    sensor.remove(stats, data, 1, 5)
+
+    def logn(x):
+        return -0.5 * math.log(2 * math.pi) - math.log(s) - 0.5 * (x / s) ** 2
+
+    got = sensor.log_predictive(stats, data, 3)
+    want = [logn(np.mean([d[m, 3] for m in members[0]])), logn(d[4, 3]), logn(s)]
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
+def test_sum_variant_is_a_chain_rule_increment_of_its_marginal():
+    """For combine="sum" the predictives multiply to the marginal in every order (so a Gibbs
+    sampler targets a real joint); the thesis' "mean" model's product depends on the order."""
+    rng = np.random.default_rng(2)
+    e = _random_errors(rng, 5)
+    for combine in ("sum", "mean"):
+        sensor = LaserSensor(combine=combine)
+        data = sensor.prepare(e)
+        totals = []
+        for order in itertools.permutations([0, 2, 3, 4]):
+            stats = sensor.empty_stats(data, 1)
+            total = 0.0
+            for t in order:
+                total += float(sensor.log_predictive(stats, data, t)[0])
+                sensor.add(stats, data, 0, t)
+            assert total == pytest.approx(sensor.log_marginal(data, order), rel=1e-12)
+            totals.append(total)
+        spread = max(totals) - min(totals)
+        if combine == "sum":
+            assert spread < 1e-9
+        else:
+            assert spread > 1e-3
+
+
+def test_sensor_input_errors():
+    with pytest.raises(ValueError, match="combine"):
+        LaserSensor(combine="max")
+    with pytest.raises(ValueError, match="scale"):
+        LaserSensor(scale="median")
+    with pytest.raises(ValueError, match="square"):
+        LaserSensor().prepare(np.zeros((3, 2)))
+    bad = np.zeros((3, 3))
+    bad[0, 1] = -1
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        LaserSensor().prepare(bad)
+    with pytest.raises(NotImplementedError):
+        LaserSensor().sample_parameters(torch.Generator())
+
+
+def test_real_scans_of_one_place_match_better_than_scans_of_different_places(robot_dir):
+    """Three ACES scans at each of two places (taken on different passes, so with different
+    headings): correlative matching gives every within-place pair a lower error than every
+    between-place pair."""
+    from ignota.models.robot_data import austin_dataset
+
+    d = austin_dataset(robot_dir, walk="log")
+    by_place = {k: [i for i in range(len(d)) if d.labels[i] == k] for k in (0, 1)}
+    idx = by_place[0][:2] + by_place[1][:2]
+    pts = [d.scans[i].points() for i in idx]
+    E = pairwise_match_errors(pts, "correlative", resolution=0.1, rotation_step=math.radians(2.0))
+    S = E.symmetric()
+    within = [S[0, 1], S[2, 3]]
+    between = [S[a, b] for a in (0, 1) for b in (2, 3)]
+    assert max(within) < min(between), (within, between)
