@@ -69,6 +69,8 @@ class MapData:
     log_q: np.ndarray
     log_start: np.ndarray
     pb: np.ndarray
+    conjugate: tuple | None = None
+    """The sensor's :meth:`conjugate_form` arrays when it has one: the sweep is then compiled."""
 
 
 def make_data(sensor, observations, prior, capacity: int | None = None, prepared: bool = False) -> MapData:
@@ -85,14 +87,22 @@ def make_data(sensor, observations, prior, capacity: int | None = None, prepared
         K = prior.capacity
         q = prior.weights
         pb = poisson_binomial(q, pb_support(q))
-        return MapData(sensor, data, T, K, prior, q, np.log(q), prior.log_start(), pb)
+        return MapData(sensor, data, T, K, prior, q, np.log(q), prior.log_start(), pb, _conjugate(sensor, data))
     if isinstance(prior, PTMPrior):
         K = T if capacity is None else int(capacity)
         if K < T:
             raise ValueError(f"make_data: the PTM needs capacity >= T = {T} labels, got {K}")
         z = np.zeros(1)
-        return MapData(sensor, data, T, K, prior, z, z, z, z)
+        return MapData(sensor, data, T, K, prior, z, z, z, z, _conjugate(sensor, data))
     raise TypeError(f"make_data: prior must be ITMPrior or PTMPrior, got {type(prior).__name__}")
+
+
+def _conjugate(sensor, data):
+    form = getattr(sensor, "conjugate_form", None)
+    form = form(data) if form is not None else None
+    if form is None:
+        return None
+    return tuple(np.ascontiguousarray(np.asarray(a, dtype=np.float64)) for a in form)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -100,20 +110,23 @@ def make_data(sensor, observations, prior, capacity: int | None = None, prepared
 
 @numba.njit(cache=True)
 def _log_expect(s, m, pmf):
-    # log E[(s + N)^-m], N ~ pmf
-    best = -np.inf
-    for n in range(pmf.shape[0]):
-        if pmf[n] > 0.0:
-            v = math.log(pmf[n]) - m * math.log(s + n)
-            if v > best:
-                best = v
-    if best == -np.inf:
-        return -np.inf
+    # log E[(s + N)^-m], N ~ pmf (s >= 1): -m log s + log sum_n pmf[n] (s / (s + n))^m; the
+    # Poisson-binomial pmf is log-concave, so past its mode the terms only fall
     total = 0.0
+    ls = math.log(s)
+    peak = 0.0
     for n in range(pmf.shape[0]):
-        if pmf[n] > 0.0:
-            total += math.exp(math.log(pmf[n]) - m * math.log(s + n) - best)
-    return best + math.log(total)
+        p = pmf[n]
+        if p > 0.0:
+            term = p * math.exp(-m * (math.log(s + n) - ls))
+            total += term
+            if term > peak:
+                peak = term
+            elif term < 1e-18 * total:
+                break
+    if total <= 0.0:
+        return -np.inf
+    return -m * ls + math.log(total)
 
 
 @numba.njit(cache=True)
@@ -244,6 +257,40 @@ def _itm_conditional(z, t, q, logq, log_start, pb, exact, out):
     if a < 0:
         for k in range(K):
             out[k] = log_start[k] + delta[k]
+    elif exact:
+        # f(S_a + {k}, m_a + 1): one value for k in S_a; otherwise one deconvolution of the
+        # Poisson-binomial of the complement of S_a by q_k
+        lo, hi = start[a], start[a + 1]
+        nd = 0
+        sum_logq = 0.0
+        for i in range(lo, hi):
+            j = succ[i]
+            if counts[j] == 0.0:
+                distinct[nd] = j
+                nd += 1
+                sum_logq += logq[j]
+            counts[j] += 1.0
+        m = float(hi - lo + 1)
+        base = pb.copy()
+        for r in range(nd):
+            _deconvolve(base, q[distinct[r]], pm_a)
+            base[:] = pm_a
+        inside = sum_logq + _log_expect(float(nd), m, base)
+        for k in range(K):
+            if k == a:
+                continue
+            if counts[k] > 0.0:
+                out[k] = inside + delta[k]
+            else:
+                if q[k] < 1e-17:
+                    e = _log_expect(float(nd + 1), m, base)
+                else:
+                    _deconvolve(base, q[k], pm_b)
+                    e = _log_expect(float(nd + 1), m, pm_b)
+                out[k] = sum_logq + logq[k] + e + delta[k]
+        for r in range(nd):
+            counts[distinct[r]] = 0.0
+        out[a] = _factor(succ, times, lo, hi, a, t - 1, b, t, q, logq, sumq, pb, exact, counts, distinct, pm_a, pm_b)
     else:
         lo, hi = start[a], start[a + 1]
         for k in range(K):
@@ -271,6 +318,128 @@ def _itm_log_prior(z, q, logq, log_start, pb, exact):
     return total
 
 
+@numba.njit(cache=True)
+def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, alpha, q, logq, log_start, pb):
+    # one sweep with Beta-Bernoulli and known-variance Gaussian sensor dimensions, in place on z
+    T = z.shape[0]
+    Db = bern.shape[1]
+    Dg = gauss.shape[1]
+    ones = np.zeros((K, Db))
+    sums = np.zeros((K, Dg))
+    n = np.zeros(K)
+    for t in range(T):
+        for d in range(Db):
+            ones[z[t], d] += bern[t, d]
+        for d in range(Dg):
+            sums[z[t], d] += gauss[t, d]
+        n[z[t]] += 1.0
+    out = np.empty(K)
+    logw = np.empty(K)
+    log_alpha = math.log(alpha) if alpha > 0.0 else 0.0
+    half_log_2pi = 0.5 * math.log(2.0 * math.pi)
+    for t in range(T):
+        k0 = z[t]
+        for d in range(Db):
+            ones[k0, d] -= bern[t, d]
+        for d in range(Dg):
+            sums[k0, d] -= gauss[t, d]
+        n[k0] -= 1.0
+        z[t] = -1
+        if is_itm:
+            _itm_conditional(z, t, q, logq, log_start, pb, exact, out)
+        else:
+            free = -1
+            for k in range(K):
+                if n[k] > 0.0:
+                    out[k] = math.log(n[k])
+                else:
+                    out[k] = -np.inf
+                    if free < 0:
+                        free = k
+            out[free] = log_alpha
+        empty_lp = np.nan
+        best = -np.inf
+        for k in range(K):
+            if out[k] == -np.inf:
+                logw[k] = -np.inf
+                continue
+            if n[k] == 0.0 and empty_lp == empty_lp:
+                lp = empty_lp
+            else:
+                lp = 0.0
+                for d in range(Db):
+                    p1 = (ba[d] + ones[k, d]) / (ba[d] + bb[d] + n[k])
+                    lp += math.log(p1) if bern[t, d] > 0.5 else math.log(1.0 - p1)
+                for d in range(Dg):
+                    prec = 1.0 / v0[d] + n[k] / v[d]
+                    mean = (mu0[d] / v0[d] + sums[k, d] / v[d]) / prec
+                    var = 1.0 / prec + v[d]
+                    diff = gauss[t, d] - mean
+                    lp -= half_log_2pi + 0.5 * math.log(var) + 0.5 * diff * diff / var
+                if n[k] == 0.0:
+                    empty_lp = lp
+            logw[k] = out[k] + lp
+            if logw[k] > best:
+                best = logw[k]
+        total = 0.0
+        for k in range(K):
+            logw[k] = math.exp(logw[k] - best)
+            total += logw[k]
+        target = u[t] * total
+        acc = 0.0
+        knew = K - 1
+        for k in range(K):
+            acc += logw[k]
+            if acc > target:
+                knew = k
+                break
+        while logw[knew] == 0.0 and knew > 0:
+            knew -= 1
+        z[t] = knew
+        for d in range(Db):
+            ones[knew, d] += bern[t, d]
+        for d in range(Dg):
+            sums[knew, d] += gauss[t, d]
+        n[knew] += 1.0
+
+
+@numba.njit(cache=True)
+def _conjugate_log_likelihood(z, K, bern, ba, bb, gauss, mu0, v0, v):
+    # sum over places of the closed-form marginals (ObstacleSensor / OdometrySensor.log_marginal)
+    T = z.shape[0]
+    Db = bern.shape[1]
+    Dg = gauss.shape[1]
+    ones = np.zeros((K, Db))
+    sx = np.zeros((K, Dg))
+    sxx = np.zeros((K, Dg))
+    n = np.zeros(K)
+    for t in range(T):
+        k = z[t]
+        n[k] += 1.0
+        for d in range(Db):
+            ones[k, d] += bern[t, d]
+        for d in range(Dg):
+            x = gauss[t, d] - mu0[d]
+            sx[k, d] += x
+            sxx[k, d] += x * x
+    total = 0.0
+    log_2pi = math.log(2.0 * math.pi)
+    for k in range(K):
+        if n[k] == 0.0:
+            continue
+        for d in range(Db):
+            a1 = ba[d] + ones[k, d]
+            b1 = bb[d] + n[k] - ones[k, d]
+            total += (math.lgamma(a1) + math.lgamma(b1) - math.lgamma(a1 + b1)
+                      - math.lgamma(ba[d]) - math.lgamma(bb[d]) + math.lgamma(ba[d] + bb[d]))
+        for d in range(Dg):
+            s_, s0 = v[d], v0[d]
+            quad = sxx[k, d] / s_ - s0 * sx[k, d] * sx[k, d] / (s_ * (s_ + n[k] * s0))
+            logdet = (n[k] - 1.0) * math.log(s_) + math.log(s_ + n[k] * s0)
+            total -= 0.5 * (n[k] * log_2pi + logdet + quad)
+    return total
+
+
 def itm_log_conditional(z: np.ndarray, t: int, data: MapData) -> np.ndarray:
     """Network part of ``log p(z_t = k | z_-t)`` up to a constant, for every label ``k``; ``z`` is
     an int64 array with ``z[t] = -1``. Shape ``(capacity,)``."""
@@ -290,6 +459,8 @@ def _network_log_prior(z: np.ndarray, data: MapData) -> float:
 def log_joint_parts(assignment, data: MapData) -> tuple[float, float]:
     """``(log p(x | z), log p(z))`` of an assignment (labels as given)."""
     z = np.asarray(torch.as_tensor(assignment).cpu().numpy(), dtype=np.int64)
+    if data.conjugate is not None:
+        return float(_conjugate_log_likelihood(z, data.capacity, *data.conjugate)), _network_log_prior(z, data)
     loglik = 0.0
     order = np.argsort(z, kind="stable")
     bounds = np.flatnonzero(np.diff(z[order])) + 1
@@ -323,19 +494,27 @@ def initial_state(data: MapData, generator: torch.Generator, init: str = "random
     return _state(z, data, 0)
 
 
-def step(state: MapState, data: MapData, generator: torch.Generator) -> MapState:
+def step(state: MapState, data: MapData, generator: torch.Generator, compiled: bool = True) -> MapState:
     """One Gibbs sweep over the observations in order ``0..T-1``; a pure function of its inputs
-    (the generator supplies T uniforms)."""
+    (the generator supplies T uniforms). With a sensor that has a :meth:`conjugate_form` the
+    whole sweep is compiled (``compiled=False`` forces the generic path through the sensor
+    object's methods; both draw the same samples)."""
     sensor, d = data.sensor, data.data
     T, K = data.num_observations, data.capacity
     z = state.assignment.cpu().numpy().astype(np.int64).copy()
     if z.shape != (T,):
         raise ValueError(f"step: state.assignment has shape {tuple(z.shape)}, expected ({T},)")
+    is_itm = isinstance(data.prior, ITMPrior)
+    if compiled and data.conjugate is not None:
+        u = torch.rand(T, generator=generator, dtype=torch.float64).numpy()
+        exact = is_itm and data.prior.edge_model == "exact"
+        alpha = 0.0 if is_itm else float(data.prior.alpha)
+        _sweep_conjugate(z, u, K, *data.conjugate, is_itm, exact, alpha, data.q, data.log_q, data.log_start, data.pb)
+        return _state(z, data, state.sweeps + 1)
     stats = sensor.empty_stats(d, K)
     for t in range(T):
         sensor.add(stats, d, int(z[t]), t)
     u = torch.rand(T, generator=generator, dtype=torch.float64).numpy()
-    is_itm = isinstance(data.prior, ITMPrior)
     exact = is_itm and data.prior.edge_model == "exact"
     out = np.empty(K)
     log_alpha = math.log(data.prior.alpha) if not is_itm else 0.0

@@ -86,6 +86,12 @@ class Sensor:
     def log_marginal(self, data, indices: Sequence[int]) -> float:
         raise NotImplementedError
 
+    def conjugate_form(self, data):
+        """Optional fast path: ``(bern (T, Db), a (Db,), b (Db,), gauss (T, Dg), mu0 (Dg,),
+        v0 (Dg,), v (Dg,))`` when the sensor is independent Beta-Bernoulli and known-variance
+        Gaussian dimensions (the samplers then compile the whole sweep); ``None`` otherwise."""
+        return None
+
     # --- generative form -----------------------------------------------------------------
     def prior(self):
         """H as a ``pyro.distributions`` object (event = one place's theta)."""
@@ -151,6 +157,10 @@ class ObstacleSensor(Sensor):
 
     def empty_stats(self, data, capacity: int) -> dict:
         return {"ones": np.zeros((capacity, self.dims)), "n": np.zeros(capacity)}
+
+    def conjugate_form(self, data):
+        e = np.zeros(0)
+        return data, self.a, self.b, np.zeros((len(data), 0)), e, e, e
 
     def add(self, stats, data, place, t):
         stats["ones"][place] += data[t]
@@ -235,6 +245,10 @@ class OdometrySensor(Sensor):
     def empty_stats(self, data, capacity: int) -> dict:
         return {"sum": np.zeros((capacity, 2)), "n": np.zeros(capacity)}
 
+    def conjugate_form(self, data):
+        e = np.zeros(0)
+        return np.zeros((len(data), 0)), e, e, data, self.prior_mean, self.prior_variance, self.variance
+
     def add(self, stats, data, place, t):
         stats["sum"][place] += data[t]
         stats["n"][place] += 1.0
@@ -317,6 +331,13 @@ class ProductSensor(Sensor):
 
     def num_observations(self, data) -> int:
         return self.components[0].num_observations(data[0])
+
+    def conjugate_form(self, data):
+        forms = [c.conjugate_form(d) for c, d in zip(self.components, data)]
+        if any(f is None for f in forms):
+            return None
+        return tuple(np.concatenate([np.asarray(f[i], dtype=np.float64) for f in forms], axis=1 if i in (0, 3) else 0)
+                     for i in range(7))
 
     def empty_stats(self, data, capacity):
         return tuple(c.empty_stats(d, capacity) for c, d in zip(self.components, data))

@@ -70,3 +70,30 @@ def test_step_is_pure_and_deterministic():
     ll, lp = log_joint_parts(a.assignment, kernel.data)
     assert a.log_joint == pytest.approx(ll + lp) and a.sweeps == 1
     assert bool(a.active[a.assignment].all()) and int(a.active.sum()) == len(set(a.assignment.tolist()))
+
+
+@pytest.mark.parametrize("model", ["exact", "thesis", "ptm"])
+def test_compiled_sweep_draws_what_the_generic_sweep_draws(model):
+    from ignota.inference.gibbs_ptm import PTMGibbs
+
+    gen = torch.Generator().manual_seed(2)
+    obs = ((torch.rand(30, 4, generator=gen) < 0.4).double(), torch.randn(30, 2, generator=gen) * 3)
+    sensor = ProductSensor(ObstacleSensor(), OdometrySensor((0.0, 0.0), 10.0, 3.0))
+    kernel = PTMGibbs(sensor, obs, alpha=2.0) if model == "ptm" else ITMGibbs(sensor, obs, edge_model=model)
+    assert kernel.data.conjugate is not None
+    kernel.setup(0)
+    a = b = kernel.state
+    for i in range(5):
+        a = step(a, kernel.data, torch.Generator().manual_seed(i), compiled=True)
+        b = step(b, kernel.data, torch.Generator().manual_seed(i), compiled=False)
+        assert torch.equal(a.assignment, b.assignment)
+
+
+def test_compiled_log_likelihood_equals_sensor_marginals():
+    from ignota.inference.map_gibbs import MapData
+
+    sensor = _sensor()
+    data = make_data(sensor, OBS, ITMPrior(0.5, 4))
+    generic = MapData(**{**data.__dict__, "conjugate": None})
+    for z in ([0, 1, 0, 1, 2], [3, 3, 3, 3, 3], [0, 1, 2, 3, 0]):
+        assert log_joint_parts(np.array(z), data)[0] == pytest.approx(log_joint_parts(np.array(z), generic)[0], rel=1e-12)
