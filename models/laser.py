@@ -262,6 +262,9 @@ class LaserSensor(Sensor):
             raise ValueError(f"LaserSensor: the scale computed from the errors is {s}; all scans match perfectly?")
         return {"d": d, "s": float(s)}
 
+    def num_observations(self, data) -> int:
+        return int(len(data["d"]))
+
     def empty_stats(self, data, capacity: int) -> dict:
         T = len(data["d"])
         return {"sum": np.zeros((capacity, T)), "sum_sq": np.zeros((capacity, T)), "n": np.zeros(capacity)}

@@ -163,53 +163,64 @@ def _rigid_fit(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -> tuple[t
     return angle, t
 
 
-def _closest_on_polyline(
-    q: torch.Tensor, ref: torch.Tensor, ref_mask: torch.Tensor, gap: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Closest point on each reference polyline to each query point.
+@dataclass(frozen=True)
+class _Reference:
+    """What IDC needs of a padded batch of reference scans, computed once per match."""
 
-    ``q (B, n, 2)``, ``ref (B, m, 2)`` ordered by bearing, ``ref_mask (B, m)``. Segments join
-    consecutive valid reference points no more than ``gap`` apart; isolated points count too.
-    Returns ``(closest (B, n, 2), squared distance (B, n))``."""
-    inf = torch.finfo(q.dtype).max / 4
-    d2p = ((q[:, :, None, :] - ref[:, None, :, :]) ** 2).sum(-1)  # (B, n, m)
-    d2p = torch.where(ref_mask[:, None, :], d2p, torch.full_like(d2p, inf))
-    best_d2, idx = d2p.min(-1)
-    best = torch.gather(ref, 1, idx[..., None].expand(-1, -1, 2))
-    if ref.shape[1] >= 2:
-        a, b = ref[:, :-1], ref[:, 1:]
+    points: torch.Tensor  # (B, m, 2)
+    mask: torch.Tensor  # (B, m)
+    sq: torch.Tensor  # (B, m) squared norms (inf where padded)
+    ranges: torch.Tensor  # (B, m)
+    bearings: torch.Tensor  # (B, m)
+    seg_ok: torch.Tensor  # (B, m + 1): segment k joins points k - 1 and k (0 and m never)
+
+
+def _reference(ref: torch.Tensor, mask: torch.Tensor, gap: float) -> _Reference:
+    inf = torch.full_like(ref[..., 0], math.inf)
+    sq = torch.where(mask, (ref**2).sum(-1), inf)
+    ab = ref[:, 1:] - ref[:, :-1]
+    len2 = (ab**2).sum(-1)
+    ok = mask[:, :-1] & mask[:, 1:] & (len2 <= gap * gap) & (len2 > 0)
+    false = torch.zeros_like(mask[:, :1])
+    return _Reference(
+        ref, mask, sq, torch.linalg.norm(ref, dim=-1), torch.atan2(ref[..., 1], ref[..., 0]),
+        torch.cat([false, ok, false], 1),
+    )
+
+
+def _closest_on_polyline(q: torch.Tensor, R: _Reference) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closest-point rule: for each query point ``q (B, n, 2)`` the closest point on the
+    reference polyline, searched on the two segments at the nearest reference point (and the
+    point itself). Returns ``(closest (B, n, 2), squared distance (B, n))``."""
+    d2 = (q**2).sum(-1)[..., None] + R.sq[:, None, :] - 2.0 * torch.bmm(q, R.points.transpose(1, 2))
+    best_d2, k = d2.clamp_min(0.0).min(-1)  # nearest vertex (B, n)
+    m = R.points.shape[1]
+    gather = lambda idx: torch.gather(R.points, 1, idx.clamp(0, m - 1)[..., None].expand(-1, -1, 2))  # noqa: E731
+    best = gather(k)
+    for lo in (k - 1, k):  # segment (lo, lo + 1)
+        ok = torch.gather(R.seg_ok, 1, (lo + 1).clamp(0, m))
+        a, b = gather(lo), gather(lo + 1)
         ab = b - a
-        len2 = (ab**2).sum(-1)
-        seg_ok = ref_mask[:, :-1] & ref_mask[:, 1:] & (len2 <= gap * gap) & (len2 > 0)
-        t = (((q[:, :, None, :] - a[:, None]) * ab[:, None]).sum(-1) / len2.clamp_min(1e-12)[:, None])
-        t = t.clamp(0.0, 1.0)
-        proj = a[:, None] + t[..., None] * ab[:, None]  # (B, n, m-1, 2)
-        d2s = ((q[:, :, None, :] - proj) ** 2).sum(-1)
-        d2s = torch.where(seg_ok[:, None, :], d2s, torch.full_like(d2s, inf))
-        sd2, sidx = d2s.min(-1)
-        sbest = torch.gather(proj, 2, sidx[:, :, None, None].expand(-1, -1, 1, 2))[:, :, 0]
-        use = sd2 < best_d2
-        best = torch.where(use[..., None], sbest, best)
+        t = (((q - a) * ab).sum(-1) / (ab**2).sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)
+        proj = a + t[..., None] * ab
+        sd2 = ((q - proj) ** 2).sum(-1)
+        use = ok & (sd2 < best_d2)
+        best = torch.where(use[..., None], proj, best)
         best_d2 = torch.where(use, sd2, best_d2)
     return best, best_d2
 
 
-def _matching_range_points(
-    q: torch.Tensor, ref: torch.Tensor, ref_mask: torch.Tensor, window: float
-) -> tuple[torch.Tensor, torch.Tensor]:
+def _matching_range_points(q: torch.Tensor, R: _Reference, window: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Matching-range-point rule: for each query point (polar ``(r, phi)`` about the reference
     origin) the reference point with bearing within ``window`` of ``phi`` whose range is closest
     to ``r``. Returns ``(matches (B, n, 2), found (B, n) bool)``."""
     rq = torch.linalg.norm(q, dim=-1)
     pq = torch.atan2(q[..., 1], q[..., 0])
-    rr = torch.linalg.norm(ref, dim=-1)
-    pr = torch.atan2(ref[..., 1], ref[..., 0])
-    dphi = _wrap(pr[:, None, :] - pq[:, :, None]).abs()
-    ok = (dphi <= window) & ref_mask[:, None, :]
-    cost = (rr[:, None, :] - rq[:, :, None]).abs()
-    cost = torch.where(ok, cost, torch.full_like(cost, math.inf))
+    dphi = _wrap(R.bearings[:, None, :] - pq[:, :, None]).abs()
+    cost = (R.ranges[:, None, :] - rq[:, :, None]).abs()
+    cost = cost.masked_fill(~((dphi <= window) & R.mask[:, None, :]), math.inf)
     c, idx = cost.min(-1)
-    return torch.gather(ref, 1, idx[..., None].expand(-1, -1, 2)), torch.isfinite(c)
+    return torch.gather(R.points, 1, idx[..., None].expand(-1, -1, 2)), torch.isfinite(c)
 
 
 def idc_batch(
@@ -267,11 +278,14 @@ def idc_batch(
         w_k = max(window * math.exp(-k / window_decay), min_window)
         o_k = max(outlier * math.exp(-k / window_decay), min_outlier)
         idx = active.nonzero().squeeze(-1)
-        ref, rm, sc, sm, Ta = reference[idx], reference_mask[idx], scan[idx], scan_mask[idx], T[idx]
+        if k == 0 or len(idx) < len(Rb.points):
+            Rb = _reference(reference[idx], reference_mask[idx], gap)
+            sc, sm = scan[idx], scan_mask[idx]
+        Ta = T[idx]
         q = _apply(Ta, sc)
-        cp, cp_d2 = _closest_on_polyline(q, ref, rm, gap)
+        cp, cp_d2 = _closest_on_polyline(q, Rb)
         w_cp = (sm & (cp_d2 <= o_k * o_k)).to(q.dtype)
-        mrp, found = _matching_range_points(q, ref, rm, w_k)
+        mrp, found = _matching_range_points(q, Rb, w_k)
         mrp_d2 = ((mrp - q) ** 2).sum(-1)
         w_mrp = (sm & found & (mrp_d2 <= o_k * o_k)).to(q.dtype)
         # Least-squares increments in the reference frame: q -> R(dth) q + dt.
