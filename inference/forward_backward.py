@@ -21,6 +21,7 @@ Conventions (time-major inside, batch-major in the arguments):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -109,6 +110,29 @@ def forward_backward(
 ) -> ForwardBackwardResult:
     """Scaled forward-backward conditioned on actions (thesis eq. 6.13-6.23, 6.32-6.33).
 
+    See :func:`_forward_backward` for the recursion; this wrapper runs it under
+    ``torch.inference_mode`` (less per-operation overhead in the time loop; the recursion is not
+    differentiable anyway) and returns ordinary tensors."""
+    with torch.inference_mode():
+        res = _forward_backward(initial, transition, likelihood, actions, lengths)
+    return _plain(res)
+
+
+def _plain(res: ForwardBackwardResult) -> ForwardBackwardResult:
+    """Ordinary (non-inference) copies of a result's tensors."""
+    return ForwardBackwardResult(*(x.clone() for x in (res.log_likelihood, res.posterior, res.transition_counts,
+                                                        res.initial_counts)))
+
+
+def _forward_backward(
+    initial: Tensor,
+    transition: Tensor,
+    likelihood: Tensor,
+    actions: Tensor,
+    lengths: Tensor | None = None,
+) -> ForwardBackwardResult:
+    """Scaled forward-backward conditioned on actions (thesis eq. 6.13-6.23, 6.32-6.33).
+
     alpha_1 = I * L_1 (eq. 6.17); alpha_{t+1} = (alpha_t T[a_t]) * L_{t+1} (eq. 6.16);
     beta_T = 1 (eq. 6.22); beta_t = T[a_t] (L_{t+1} * beta_{t+1}) (eq. 6.21), each step divided
     by c_{t+1} = sum alpha_{t+1} before normalisation.
@@ -158,7 +182,7 @@ def forward_backward(
         acts = torch.where(valid[1:], acts, torch.full_like(acts, A))
         transition = torch.cat([transition, torch.eye(S, dtype=dtype, device=device).unsqueeze(0)], 0)
         n_act = A + 1
-    L = L.contiguous()
+    L = L.contiguous()  # free when the caller built the likelihood time-major (see POMDPParameters.likelihood)
 
     single = n_act == 1
     if single:
@@ -170,21 +194,22 @@ def forward_backward(
         bwd_mat = transition.permute(2, 0, 1).reshape(S, n_act * S)
         rows = (torch.arange(B, device=device).unsqueeze(0) * n_act + acts).contiguous()  # (T-1, B)
 
+    # Forward (eq. 6.16-6.17), normalised in place: alpha[t] = alpha_hat_t, scale[t] = c_t.
     alpha = torch.empty(T, B, S, dtype=dtype, device=device)
-    scale = torch.empty(T, B, dtype=dtype, device=device)
-    a0 = initial * L[0]
-    c = a0.sum(-1)
-    scale[0] = c
-    torch.div(a0, c.unsqueeze(-1), out=alpha[0])
+    scale = torch.empty(T, B, 1, dtype=dtype, device=device)
+    torch.mul(initial, L[0], out=alpha[0])
+    torch.sum(alpha[0], -1, keepdim=True, out=scale[0])
+    alpha[0].div_(scale[0])
     for t in range(1, T):
+        cur = alpha[t]
         if single:
-            pred = alpha[t - 1] @ fwd_mat
+            torch.mm(alpha[t - 1], fwd_mat, out=cur)
         else:
-            pred = (alpha[t - 1] @ fwd_mat).view(B * n_act, S).index_select(0, rows[t - 1])
-        pred.mul_(L[t])
-        c = pred.sum(-1)
-        scale[t] = c
-        torch.div(pred, c.unsqueeze(-1), out=alpha[t])
+            torch.index_select((alpha[t - 1] @ fwd_mat).view(B * n_act, S), 0, rows[t - 1], out=cur)
+        cur.mul_(L[t])
+        torch.sum(cur, -1, keepdim=True, out=scale[t])
+        cur.div_(scale[t])
+    scale = scale.squeeze(-1)
 
     bad = ~(scale > 0) | ~torch.isfinite(scale)
     if bool(bad.any()):
@@ -194,21 +219,19 @@ def forward_backward(
             "its observation there is impossible; smooth the parameters or check the data"
         )
 
-    # weighted[t] = L[t] * beta[t] / c[t], the quantity both the backward step and the counts use.
-    weighted = torch.empty(T, B, S, dtype=dtype, device=device)
-    beta_t = torch.ones(B, S, dtype=dtype, device=device)
-    inv_scale = scale.reciprocal().unsqueeze(-1)
-    weighted[T - 1] = L[T - 1] * inv_scale[T - 1]
-    gamma = torch.empty(T, B, S, dtype=dtype, device=device)
-    gamma[T - 1] = alpha[T - 1]
+    # Backward (eq. 6.21-6.22) on the scaled quantities: weighted[t] = L[t] beta[t] / c[t] is what
+    # both the recursion (beta[t-1] = T[a] weighted[t]) and the transition counts need.
+    weighted = L / scale.unsqueeze(-1)  # becomes L * beta / c in place, step by step
+    beta = torch.empty(T, B, S, dtype=dtype, device=device)
+    beta[T - 1] = 1.0
     for t in range(T - 2, -1, -1):
         if single:
-            beta_t = weighted[t + 1] @ bwd_mat
+            torch.mm(weighted[t + 1], bwd_mat, out=beta[t])
         else:
-            beta_t = (weighted[t + 1] @ bwd_mat).view(B * n_act, S).index_select(0, rows[t])
-        torch.mul(alpha[t], beta_t, out=gamma[t])
+            torch.index_select((weighted[t + 1] @ bwd_mat).view(B * n_act, S), 0, rows[t], out=beta[t])
         if t > 0:
-            torch.mul(L[t], beta_t, out=weighted[t]).mul_(inv_scale[t])
+            weighted[t].mul_(beta[t])
+    gamma = alpha * beta
 
     log_lik = scale.log()
     if padded:
@@ -240,13 +263,21 @@ def expected_counts(params, batch, reward_symbols: Tensor | None = None, occupan
     ``occupancy_rewards`` the reward distributed over states by occupancy (thesis 6.3.3,
     "Incorporating Rewards": R[a, s] = sum_t gamma_t(s) [a_t = a] r_t / sum_t gamma_t(s) [a_t = a]).
     """
+    with torch.inference_mode():
+        counts = _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_posterior)
+    # ordinary tensors out (inference tensors refuse later in-place updates and autograd)
+    return type(counts)(**{f.name: None if getattr(counts, f.name) is None else getattr(counts, f.name).clone()
+                           for f in dataclasses.fields(counts)})
+
+
+def _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_posterior):
     from ignota.models.bayes_pomdp import ExpectedCounts
 
     A, S, O = params.num_actions, params.num_states, params.num_observations
     if params.reward is not None and reward_symbols is None:
         reward_symbols = batch.reward_symbols()
     lik = params.likelihood(batch, reward_symbols)
-    res = forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths)
+    res = _forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths)
     gamma = res.posterior  # (B, T, S), zero past the end
     obs = batch.observations
     dtype = gamma.dtype

@@ -332,21 +332,24 @@ class POMDPParameters(_Tables):
             raise ValueError(f"observation symbol {int(obs.max())} in the data, but the model has {self.num_observations}")
         if batch.num_actions > self.num_actions:
             raise ValueError(f"the data has {batch.num_actions} actions, the model {self.num_actions}")
+        # Built time-major, (T, B, S), and returned as a (B, T, S) view, so that the
+        # forward-backward's time loop reads contiguous slices without a copy.
+        obs_t = obs.transpose(0, 1)
         if self.tied:
-            lik = self.observation.transpose(0, 1)[obs]  # (B, T, S)
+            lik = self.observation.transpose(0, 1)[obs_t]  # (T, B, S)
         else:
             table = torch.cat([self.initial_observation.unsqueeze(0), self.observation], 0)  # (A + 1, S, O)
-            e = torch.cat([torch.zeros_like(obs[:, :1]), batch.actions + 1], 1)  # (B, T)
-            lik = table[e, :, obs]  # (B, T, S)
+            e = torch.cat([torch.zeros_like(obs[:, :1]), batch.actions + 1], 1).transpose(0, 1)  # (T, B)
+            lik = table[e, :, obs_t]  # (T, B, S)
         if self.reward is not None:
             if reward_symbols is None:
                 raise ValueError("this model has a reward table: pass the reward symbols")
-            T = batch.max_length
-            if T > 1:
-                r = self.reward[batch.actions, :, reward_symbols]  # (B, T - 1, S)
-                r = torch.where(batch.action_mask.unsqueeze(-1), r, torch.ones_like(r))
-                lik = torch.cat([lik[:, :-1] * r, lik[:, -1:]], 1)
-        return lik
+            if batch.max_length > 1:
+                a_t, k_t = batch.actions.transpose(0, 1), reward_symbols.transpose(0, 1)
+                r = self.reward[a_t, :, k_t]  # (T - 1, B, S)
+                r = torch.where(batch.action_mask.transpose(0, 1).unsqueeze(-1), r, torch.ones_like(r))
+                lik = torch.cat([lik[:-1] * r, lik[-1:]], 0)
+        return lik.transpose(0, 1)
 
     def expected_reward(self, values: Tensor) -> Tensor:
         """R[a, s] = sum_k reward[a, s, k] v_k, shape ``(A, S)``."""

@@ -1,0 +1,127 @@
+"""Per-iteration time of ignota's Baum-Welch and VBEM against hmmlearn's on the same data.
+
+Data (issue 5; ../shared/reference/values.md has hmmlearn's figures on this machine): 100
+sequences of 1000 symbols (100,000 in all), 10 symbols, a single action (so that hmmlearn runs
+the same model), 11, 50 and 200 hidden states, float64, one thread. One EM iteration = E-step
+(forward-backward and expected counts) + M-step, from the same starting parameters for both.
+
+hmmlearn's 200-state runs are slow (about 16 s per iteration with ``implementation="scaling"``,
+about 100 s with the default ``"log"``): by default we time ``--hmmlearn-iterations`` (1 at 200
+states) and skip the log implementation at 200 states (``--log-at-200`` to run it).
+
+Run: ``.venv/bin/python benchmarks/bench_forward_backward.py [--states 11 50 200] [--device cuda]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+
+def make_data(num_states: int, seed: int = 0, sequences: int = 100, length: int = 1000, symbols: int = 10):
+    rng = np.random.default_rng(seed)
+    X = rng.integers(symbols, size=(sequences * length, 1))
+    lengths = np.full(sequences, length)
+    pi = rng.dirichlet(np.ones(num_states))
+    T = rng.dirichlet(np.ones(num_states), size=num_states)
+    Z = rng.dirichlet(np.ones(symbols), size=num_states)
+    return X, lengths, pi, T, Z
+
+
+def time_ours(method: str, X, lengths, pi, T, Z, iterations: int, device: str) -> list[float]:
+    from ignota.inference.baum_welch import e_step, m_step
+    from ignota.inference.vbem import lower_bound, vb_e_step, vb_m_step
+    from ignota.models.bayes_pomdp import DirichletPrior, EpisodeBatch, POMDPParameters
+
+    S, O = T.shape[0], Z.shape[1]
+    obs = torch.as_tensor(X[:, 0].reshape(len(lengths), -1), device=device)
+    batch = EpisodeBatch(obs, torch.zeros(obs.shape[0], obs.shape[1] - 1, dtype=torch.long, device=device),
+                         torch.as_tensor(lengths, device=device), num_observations=O)
+    t = lambda x: torch.as_tensor(x, dtype=torch.float64, device=device)  # noqa: E731
+    params = POMDPParameters(t(pi), t(T)[None], t(Z))
+    times = []
+    if method == "baum-welch":
+        for _ in range(iterations):
+            start = time.perf_counter()
+            counts = e_step(params, batch)
+            float(counts.log_likelihood)
+            params = m_step(counts, params)
+            _sync(device)
+            times.append(time.perf_counter() - start)
+    else:
+        n = X.shape[0]
+        prior = DirichletPrior.uniform(S, 1, O, count=1.0 / S, device=device)
+        q = DirichletPrior(t(pi) * len(lengths) + 1e-3, t(T)[None] * n / S, t(Z) * n / S)
+        for _ in range(iterations):
+            start = time.perf_counter()
+            counts = vb_e_step(q, batch)
+            float(lower_bound(q, prior, counts))
+            q = vb_m_step(prior, counts)
+            _sync(device)
+            times.append(time.perf_counter() - start)
+    return times
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def time_hmmlearn(method: str, X, lengths, pi, T, Z, iterations: int, implementation: str) -> float:
+    """Seconds per iteration of hmmlearn's fit over ``iterations`` iterations (tol -inf)."""
+    from hmmlearn import hmm, vhmm
+
+    S, O = T.shape[0], Z.shape[1]
+    if method == "baum-welch":
+        model = hmm.CategoricalHMM(n_components=S, n_features=O, init_params="", params="ste", n_iter=iterations,
+                                   tol=-np.inf, implementation=implementation)
+        model.startprob_, model.transmat_, model.emissionprob_ = pi, T, Z
+    else:
+        n = X.shape[0]
+        model = vhmm.VariationalCategoricalHMM(n_components=S, n_features=O, init_params="", params="ste",
+                                               n_iter=iterations, tol=-np.inf, implementation=implementation)
+        model.startprob_prior_, model.transmat_prior_ = np.full(S, 1.0 / S), np.full((S, S), 1.0 / S)
+        model.emissionprob_prior_ = np.full((S, O), 1.0 / S)
+        model.startprob_posterior_ = pi * len(lengths) + 1e-3
+        model.transmat_posterior_, model.emissionprob_posterior_ = T * n / S, Z * n / S
+    start = time.perf_counter()
+    model.fit(X, lengths)
+    return (time.perf_counter() - start) / iterations
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--states", type=int, nargs="+", default=[11, 50, 200])
+    ap.add_argument("--iterations", type=int, default=5, help="our iterations per setting (median reported)")
+    ap.add_argument("--hmmlearn-iterations", type=int, nargs="+", default=None,
+                    help="hmmlearn iterations per state count (default 3, 2, 1 for 11, 50, 200)")
+    ap.add_argument("--log-at-200", action="store_true", help="also time hmmlearn's log implementation at 200 states")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    defaults = {11: 3, 50: 2, 200: 1}
+    hl_iters = args.hmmlearn_iterations or [defaults.get(s, 1) for s in args.states]
+    print(f"100 sequences x 1000 symbols, 10 symbols, float64, {args.threads} thread(s), ignota on {args.device}")
+    print("| states | method | ignota s/iter | hmmlearn scaling s/iter | ratio | hmmlearn log s/iter | ratio |")
+    print("|---|---|---|---|---|---|---|")
+    for S, k in zip(args.states, hl_iters):
+        data = make_data(S)
+        for method in ("baum-welch", "vbem"):
+            ours = statistics.median(time_ours(method, *data, args.iterations, args.device)[1:] or [float("nan")])
+            ref = time_hmmlearn(method, *data, k, "scaling")
+            if S >= 200 and not args.log_at_200:
+                log_cell, log_ratio = "skipped", ""
+            else:
+                ref_log = time_hmmlearn(method, *data, k, "log")
+                log_cell, log_ratio = f"{ref_log:.3f}", f"x{ref_log / ours:.1f}"
+            print(f"| {S} | {method} | {ours:.4f} | {ref:.3f} ({k} it) | x{ref / ours:.1f} | {log_cell} | {log_ratio} |",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
