@@ -135,3 +135,17 @@ def test_errors(generator):
     lik0[1, 2] = 0
     with pytest.raises(ValueError, match="episode 1 has probability zero .* step 2"):
         forward_backward(init, trans, lik0, acts)
+
+
+@pytest.mark.gpu
+def test_cuda_matches_cpu(generator):
+    """The same call on CUDA tensors gives the CPU's numbers (needs a CUDA device)."""
+    if not torch.cuda.is_available():
+        pytest.fail("the gpu tier needs a CUDA device")
+    init, trans, emis, obs, acts = random_problem(generator, 8, 300, 6, 3, 5)
+    lengths = torch.randint(1, 301, (8,), generator=generator)
+    cpu = forward_backward(init, trans, emis.T[obs], acts, lengths)
+    dev = forward_backward(init.cuda(), trans.cuda(), emis.T[obs].cuda(), acts.cuda(), lengths.cuda())
+    torch.testing.assert_close(dev.log_likelihood.cpu(), cpu.log_likelihood)
+    torch.testing.assert_close(dev.posterior.cpu(), cpu.posterior)
+    torch.testing.assert_close(dev.transition_counts.cpu(), cpu.transition_counts)

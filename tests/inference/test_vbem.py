@@ -49,6 +49,12 @@ def test_matches_hmmlearn_variational(prior_count):
     mean = ours.posterior_mean()
     np.testing.assert_allclose(mean.transition[0].numpy(), ref.transmat_, atol=1e-9)
     np.testing.assert_allclose(mean.observation.numpy(), ref.emissionprob_, atol=1e-9)
+    # state posteriors under that model, and its log-likelihood
+    from ignota.inference.forward_backward import expected_counts
+    counts = expected_counts(mean, batch, keep_posterior=True)
+    flat = torch.cat([counts.posterior[b, :n] for b, n in enumerate(batch.lengths.tolist())]).numpy()
+    np.testing.assert_allclose(flat, ref.predict_proba(X, lengths), atol=1e-6)
+    assert counts.log_likelihood.item() == pytest.approx(ref.score(X, lengths), abs=1e-6)
 
 
 def _multi_action_data(seed=0, episodes=15, steps=12):
