@@ -1,0 +1,105 @@
+"""Figures of topological maps in the style of thesis figs. 7.8-7.17: odometry readings as
+crosses, places as circles one standard deviation wide (the posterior predictive of the place's
+odometry), lines between places whose intensity is the connection probability; the distribution
+over the number of places (fig. 7.11); log-likelihood traces; agreement with the truth."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["draw_map", "save_map", "save_places_histogram", "save_traces"]
+
+
+def _place_geometry(odometry: np.ndarray, places: Sequence[int], sensor=None):
+    canon = list(dict.fromkeys(int(p) for p in places))
+    z = np.asarray(places)
+    centres, radii = [], []
+    for k in canon:
+        pts = odometry[z == k]
+        if sensor is not None and hasattr(sensor, "posterior"):
+            stats = {"sum": pts.sum(0, keepdims=True), "n": np.array([float(len(pts))])}
+            mean, var = sensor.posterior(stats)
+            centres.append(mean[0])
+            radii.append(float(np.sqrt((var[0] + sensor.variance).mean())))
+        else:
+            centres.append(pts.mean(0))
+            radii.append(float(np.sqrt(pts.var(0).mean())) if len(pts) > 1 else 0.5)
+    return canon, np.array(centres), np.array(radii)
+
+
+def draw_map(ax, odometry, places, edges=None, sensor=None, title: str = "", truth_positions=None):
+    """Draw one map on ``ax``. ``odometry`` (T, 2); ``places`` (T,) labels; ``edges`` (P, P)
+    connection intensities over the places in order of first appearance."""
+    odometry = np.asarray(odometry, dtype=float)[:, :2]
+    canon, centres, radii = _place_geometry(odometry, places, sensor)
+    colours = plt.cm.tab20(np.linspace(0, 1, max(len(canon), 2)))
+    if edges is not None:
+        e = np.asarray(edges, dtype=float)
+        for i in range(len(canon)):
+            for j in range(i + 1, len(canon)):
+                if e[i, j] > 1e-3:
+                    ax.plot(*zip(centres[i], centres[j]), color="k", alpha=float(min(1.0, e[i, j])), lw=1.5, zorder=1)
+    z = np.asarray(places)
+    for i, k in enumerate(canon):
+        pts = odometry[z == k]
+        ax.scatter(pts[:, 0], pts[:, 1], marker="x", s=25, color=colours[i % len(colours)], zorder=3)
+        ax.add_patch(plt.Circle(centres[i], radii[i], fill=False, color=colours[i % len(colours)], lw=1.2, zorder=2))
+    if truth_positions is not None:
+        tp = np.asarray(truth_positions)
+        ax.scatter(tp[:, 0], tp[:, 1], marker="o", s=12, color="grey", zorder=0)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def save_map(path, odometry, places, edges=None, sensor=None, title: str = "", truth_positions=None) -> Path:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    draw_map(ax, odometry, places, edges, sensor, title, truth_positions)
+    return _save(fig, path)
+
+
+def save_places_histogram(path, histograms: dict[str, dict], truth: int | None = None, title: str = "") -> Path:
+    """Bars of the number of samples with each number of places, one series per model."""
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    keys = sorted({int(k) for h in histograms.values() for k in h})
+    width = 0.8 / max(len(histograms), 1)
+    for i, (name, h) in enumerate(histograms.items()):
+        counts = [h.get(k, h.get(str(k), 0)) for k in keys]
+        ax.bar(np.array(keys) + (i - (len(histograms) - 1) / 2) * width, counts, width, label=name)
+    if truth is not None:
+        ax.axvline(truth, color="k", ls="--", lw=1, label=f"truth ({truth})")
+    ax.set_xlabel("number of places")
+    ax.set_ylabel("samples")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def save_traces(path, traces: dict[str, Sequence[float]], ylabel: str = "log-likelihood", title: str = "") -> Path:
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, tr in traces.items():
+        ax.plot(np.asarray(tr), lw=0.6, label=name)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    return _save(fig, path)

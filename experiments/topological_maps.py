@@ -1,0 +1,278 @@
+"""Thesis chapter 7 experiments: topological maps with the ITM and the PTM.
+
+- ``two-squares`` (7.5.1): the eight-place map of fig. 7.2 with the edges of eq. 7.3. The place
+  coordinates are only in a figure, so we choose (and the issue asks us to document) a layout
+  consistent with the text: two square loops of side ``side`` (5 m) side by side, ``gap`` (5 m)
+  apart, joined by the corridor 4-5; places 1-4 form the right square (1 top-left, 2 top-right,
+  3 bottom-right, 4 bottom-left), places 5-8 the left one (5 bottom-right, 6 top-right, 7
+  top-left, 8 bottom-left). The mean of the places is then (15, 5), the text's prior mean.
+  Place 1 has walls to the north and west, so with readings flipped with probability 0.1 its
+  obstacle parameters are (0.9, 0.1, 0.1, 0.9) as in the text; every place's walls are where
+  the map has no corridor (N, E, S, W order), which makes 1 and 7, 2 and 6, 4 and 5 look alike.
+  The walk starts at place 1 and moves uniformly among the edges (eq. 7.6), redrawn until it
+  visits all eight places (the thesis' ground truth has eight); odometry comes from
+  Algorithm 7.1 with the robot moving exactly between places ("I assume the robot moves exactly
+  between the places, but its odometry readings are corrupted by noise"): each reading is the
+  previous true place moved by the noisy turn and forward motion of one leg, so errors do not
+  accumulate (the crosses of fig. 7.8 stay near their places); the first reading is exact.
+- ``austin`` (7.5.2) uses the robot data sets of :mod:`ignota.models.robot_data` and the laser
+  sensor of :mod:`ignota.models.laser`; registered only when those modules import.
+
+Each is a config dataclass plus a plain function (:func:`run_two_squares`), with the
+experiment's units one model each.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ignota.experiments.registry import Experiment, Section, Unit, check_scale, register
+from ignota.inference.map_summary import MapSummary, fit_map
+from ignota.models.sensors import ObstacleSensor, OdometrySensor, ProductSensor
+
+__all__ = [
+    "TWO_SQUARES_EDGES",
+    "TWO_SQUARES_WALLS",
+    "TwoSquaresConfig",
+    "two_squares_layout",
+    "two_squares_data",
+    "two_squares_sensor",
+    "run_two_squares",
+    "THESIS_TWO_SQUARES",
+]
+
+#: eq. 7.3 (0-based rows and columns: place 1 is row 0)
+TWO_SQUARES_EDGES = np.array([
+    [0, 1, 0, 1, 0, 0, 0, 0],
+    [1, 0, 1, 0, 0, 0, 0, 0],
+    [0, 1, 0, 1, 0, 0, 0, 0],
+    [1, 0, 1, 0, 1, 0, 0, 0],
+    [0, 0, 0, 1, 0, 1, 0, 1],
+    [0, 0, 0, 0, 1, 0, 1, 0],
+    [0, 0, 0, 0, 0, 1, 0, 1],
+    [0, 0, 0, 0, 1, 0, 1, 0],
+])
+
+#: noise-free obstacle readings (N, E, S, W) of places 1..8 in the layout above
+TWO_SQUARES_WALLS = np.array([
+    [1, 0, 0, 1],  # 1 top-left of the right square: exits E (2), S (4)
+    [1, 1, 0, 0],  # 2 top-right: exits W (1), S (3)
+    [0, 1, 1, 0],  # 3 bottom-right: exits N (2), W (4)
+    [0, 0, 1, 0],  # 4 bottom-left: exits N (1), E (3), W (5)
+    [0, 0, 1, 0],  # 5 bottom-right of the left square: exits E (4), N (6), W (8)
+    [1, 1, 0, 0],  # 6 top-right: exits S (5), W (7)
+    [1, 0, 0, 1],  # 7 top-left: exits E (6), S (8)
+    [0, 0, 1, 1],  # 8 bottom-left: exits N (7), E (5)
+], dtype=float)
+
+#: what thesis 7.5.1 reports
+THESIS_TWO_SQUARES = {
+    "itm": {"distinct_samples": 4668, "log_likelihood_variance": 76.97},
+    "ptm": {"distinct_samples": 4965, "log_likelihood_variance": 15.40},
+    "true_places": 8,
+    "iterations": 5000,
+}
+
+
+def two_squares_layout(side: float = 5.0, gap: float = 5.0) -> np.ndarray:
+    """Place positions (8, 2) of the documented layout; their mean is (side + gap/2 + x0, side/2 + y0)
+    with the origin chosen so that it is (15, 5) for the defaults."""
+    x0 = 15.0 - side - gap / 2.0
+    y0 = 5.0 - side / 2.0
+    xl, xr = x0, x0 + side  # left square
+    xL, xR = x0 + side + gap, x0 + 2 * side + gap  # right square
+    top, bottom = y0 + side, y0
+    return np.array([[xL, top], [xR, top], [xR, bottom], [xL, bottom],
+                     [xr, bottom], [xr, top], [xl, top], [xl, bottom]])
+
+
+@dataclass
+class TwoSquaresConfig:
+    """Two Squares (thesis 7.5.1); defaults are the thesis' settings."""
+
+    num_observations: int = 39
+    """observations in the data set (thesis: 39)"""
+    flip: float = 0.1
+    """probability that an obstacle reading is wrong"""
+    side: float = 5.0
+    """side of each square loop (m)"""
+    gap: float = 5.0
+    """length of the corridor 4-5 (m)"""
+    data_seed: int = 0
+    """seed of the walk, readings and odometry"""
+    iterations: int = 5000
+    """recorded Gibbs sweeps (thesis: 5000)"""
+    seed: int = 0
+    """seed of the sampler"""
+    g: float = 0.5
+    """ITM geometric ratio"""
+    alpha: float = 5.0
+    """PTM concentration"""
+    edge_model: str = "exact"
+    """ITM collapsed network model: "exact" or "thesis" """
+    prior_mean: tuple = (15.0, 5.0)
+    prior_variance: float = 10.0
+    variance: float = 3.0
+    obstacle_prior: tuple = (1.0, 1.0)
+
+
+def two_squares_data(config: TwoSquaresConfig = TwoSquaresConfig()) -> dict:
+    """The data set: ``places`` (T,) true places (0-based), ``obstacle`` (T, 4), ``odometry``
+    (T, 2), ``positions`` (8, 2), all NumPy arrays; randomness from ``config.data_seed``."""
+    from ignota.models.robot_data import synthesise_odometry
+
+    if config.num_observations < 1:
+        raise ValueError(f"TwoSquaresConfig.num_observations must be positive, got {config.num_observations}")
+    gen = torch.Generator().manual_seed(int(config.data_seed))
+    pos = two_squares_layout(config.side, config.gap)
+    for _attempt in range(10_000):  # redraw until every place is visited (the truth has 8 places)
+        places = [0]
+        for _ in range(config.num_observations - 1):
+            row = torch.as_tensor(TWO_SQUARES_EDGES[places[-1]], dtype=torch.float64)
+            places.append(int(torch.multinomial(row, 1, generator=gen)))
+        if len(set(places)) == 8 or config.num_observations < 8:
+            break
+    flips = torch.rand(config.num_observations, 4, generator=gen, dtype=torch.float64).numpy() < config.flip
+    obstacle = np.abs(TWO_SQUARES_WALLS[places] - flips)
+    odometry = np.zeros((config.num_observations, 2))
+    odometry[0] = pos[places[0]]
+    heading = None
+    for t in range(1, config.num_observations):
+        a, b = pos[places[t - 1]], pos[places[t]]
+        if heading is None:
+            heading = math.atan2(*(b - a)[::-1])
+        leg = synthesise_odometry(np.stack([a, b]), gen, initial_heading=heading)
+        odometry[t] = leg[-1, :2]
+        heading = math.atan2(*(b - a)[::-1])
+    return {"places": np.asarray(places), "obstacle": obstacle, "odometry": odometry, "positions": pos}
+
+
+def two_squares_sensor(config: TwoSquaresConfig = TwoSquaresConfig()) -> ProductSensor:
+    return ProductSensor(ObstacleSensor(*config.obstacle_prior),
+                         OdometrySensor(config.prior_mean, config.prior_variance, config.variance))
+
+
+def run_two_squares(config: TwoSquaresConfig = TwoSquaresConfig(), model: str = "itm",
+                    progress: bool = False) -> tuple[MapSummary, dict]:
+    """Sample maps of Two Squares with the ITM or the PTM; returns the summary and the data."""
+    data = two_squares_data(config)
+    summary, _, _ = fit_map(two_squares_sensor(config), (data["obstacle"], data["odometry"]), model=model,
+                            iterations=config.iterations, seed=config.seed, truth=data["places"].tolist(),
+                            g=config.g, alpha=config.alpha, edge_model=config.edge_model, progress=progress)
+    return summary, data
+
+
+# ----------------------------------------------------------------------------------------------
+# the registered experiment
+
+_MODELS = {"itm-exact": ("itm", "exact"), "itm-thesis": ("itm", "thesis"), "ptm": ("ptm", "exact")}
+
+
+def two_squares_unit(model: str, iterations: int, seed: int = 0, data_seed: int = 0) -> dict:
+    kind, edge_model = _MODELS[model]
+    torch.set_num_threads(1)
+    config = TwoSquaresConfig(iterations=iterations, seed=seed, data_seed=data_seed, edge_model=edge_model)
+    summary, data = run_two_squares(config, kind)
+    out = summary.to_json()
+    out["data"] = {"places": data["places"].tolist(), "odometry": data["odometry"].tolist(),
+                   "positions": data["positions"].tolist()}
+    out["config"] = asdict(config)
+    return out
+
+
+def _two_squares_units(scale: str) -> list[Unit]:
+    iterations = 5000 if check_scale(scale) == "paper" else 300
+    return [Unit(key=m, fn=two_squares_unit, kwargs={"model": m, "iterations": iterations}) for m in _MODELS]
+
+
+def _fmt(x, digits=2):
+    return "n/a" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))
+
+
+def _summarise_two_squares(scale: str, results: dict, out_dir: Path) -> Section:
+    from ignota.experiments.map_plots import save_map, save_places_histogram, save_traces
+
+    out_dir = Path(out_dir)
+    figures, rows = [], []
+    any_result = next(iter(results.values()))
+    data = any_result["data"]
+    odo = np.asarray(data["odometry"])
+    cfg = TwoSquaresConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in any_result["config"].items()})
+    sensor = two_squares_sensor(cfg).components[1]
+    from ignota.models.ptm import canonical_partition, synthesised_edges
+
+    truth_edges = synthesised_edges(canonical_partition(data["places"]))
+    figures.append(save_map(out_dir / "two_squares_data.png", odo, data["places"],
+                            np.minimum(truth_edges, 1.0), sensor, "Two Squares data and true places (fig. 7.8)",
+                            data["positions"]))
+    lines = ["### Two Squares (thesis 7.5.1)", "",
+             f"{cfg.num_observations} observations, {any_result['iterations']} Gibbs sweeps per model "
+             f"({scale} scale), layout and odometry as documented in `experiments/topological_maps.py`.", "",
+             "| quantity | thesis ITM | ITM (exact network) | ITM (thesis eq. 7.13-7.25) | thesis PTM | PTM |",
+             "|---|---|---|---|---|---|"]
+    r = {k: results.get(k) for k in _MODELS}
+
+    def cell(k, key, digits=2):
+        return _fmt(r[k][key], digits) if r.get(k) else "not run"
+
+    th = THESIS_TWO_SQUARES
+    lines.append(f"| distinct samples | {th['itm']['distinct_samples']} of 5000 | {cell('itm-exact', 'distinct_samples')} | "
+                 f"{cell('itm-thesis', 'distinct_samples')} | {th['ptm']['distinct_samples']} of 5000 | {cell('ptm', 'distinct_samples')} |")
+    lines.append(f"| log-likelihood variance | {th['itm']['log_likelihood_variance']} | {cell('itm-exact', 'log_likelihood_variance')} | "
+                 f"{cell('itm-thesis', 'log_likelihood_variance')} | {th['ptm']['log_likelihood_variance']} | {cell('ptm', 'log_likelihood_variance')} |")
+    lines.append(f"| places in the best map (truth 8) | fig. 7.9 | {cell('itm-exact', 'best_num_places')} | "
+                 f"{cell('itm-thesis', 'best_num_places')} | fig. 7.10 | {cell('ptm', 'best_num_places')} |")
+    lines.append(f"| ARI of the best map | - | {cell('itm-exact', 'best_adjusted_rand_index', 3)} | "
+                 f"{cell('itm-thesis', 'best_adjusted_rand_index', 3)} | - | {cell('ptm', 'best_adjusted_rand_index', 3)} |")
+    lines.append(f"| mean ARI over samples | - | {cell('itm-exact', 'mean_adjusted_rand_index', 3)} | "
+                 f"{cell('itm-thesis', 'mean_adjusted_rand_index', 3)} | - | {cell('ptm', 'mean_adjusted_rand_index', 3)} |")
+    modes = {k: max(v["places_histogram"].items(), key=lambda kv: kv[1])[0] for k, v in r.items() if v}
+    lines.append(f"| most frequent number of places | ITM closer to 8 (fig. 7.11) | {modes.get('itm-exact', 'n/a')} | "
+                 f"{modes.get('itm-thesis', 'n/a')} | PTM further | {modes.get('ptm', 'n/a')} |")
+    lines.append("")
+    for k, v in r.items():
+        if not v:
+            continue
+        figures.append(save_map(out_dir / f"two_squares_best_{k}.png", odo, v["best_places"], v["best_edge_probabilities"],
+                                sensor, f"best {k} map: {v['best_num_places']} places, ARI {v['best_adjusted_rand_index']:.3f}"))
+        lines.append(f"- {k}: places histogram {v['places_histogram']}")
+    figures.append(save_places_histogram(out_dir / "two_squares_places.png",
+                                         {k: v["places_histogram"] for k, v in r.items() if v}, 8,
+                                         "Two Squares: number of places (fig. 7.11)"))
+    figures.append(save_traces(out_dir / "two_squares_loglik.png", {k: v["log_likelihood"] for k, v in r.items() if v},
+                               "log p(x | z)", "Two Squares: log-likelihood traces"))
+    figures.append(save_traces(out_dir / "two_squares_ari.png", {k: v["adjusted_rand_index"] for k, v in r.items() if v},
+                               "adjusted Rand index vs truth", "Two Squares: agreement with the true places"))
+    itm, ptm = r.get("itm-exact"), r.get("ptm")
+    if itm and ptm:
+        better = itm["mean_adjusted_rand_index"] > ptm["mean_adjusted_rand_index"]
+        lines += ["", f"The thesis' qualitative claim (the ITM's maps are closer to the truth than the PTM's): "
+                      f"{'reproduced' if better else 'not reproduced'} by the mean ARI "
+                      f"({itm['mean_adjusted_rand_index']:.3f} vs {ptm['mean_adjusted_rand_index']:.3f})."]
+        rows.append({"experiment": "two-squares", "quantity": "ITM mean ARI > PTM mean ARI",
+                     "ours": f"{itm['mean_adjusted_rand_index']:.3f} vs {ptm['mean_adjusted_rand_index']:.3f}",
+                     "thesis": "ITM closer to truth", "agrees": bool(better)})
+    for k, key in (("itm-exact", "itm"), ("ptm", "ptm")):
+        if r.get(k):
+            rows.append({"experiment": "two-squares", "quantity": f"{key.upper()} distinct samples",
+                         "ours": r[k]["distinct_samples"], "thesis": th[key]["distinct_samples"],
+                         "agrees": None})
+    data_out = {k: {kk: vv for kk, vv in v.items() if kk not in ("log_likelihood", "log_joint", "adjusted_rand_index",
+                                                                 "variation_of_information", "data")}
+                for k, v in r.items() if v}
+    return Section(markdown="\n".join(lines), data=data_out, figures=figures, summary_rows=rows)
+
+
+TWO_SQUARES = register(Experiment(
+    name="two-squares",
+    chapter="ch7",
+    title="Two Squares: ITM (both network models) and PTM maps of the eight-place map of fig. 7.2",
+    units=_two_squares_units,
+    summarise=_summarise_two_squares,
+    estimated_seconds=lambda scale: 60.0 if scale == "paper" else 10.0,
+))

@@ -1,0 +1,210 @@
+"""Summaries of topological-map samples (thesis 7.5): distinct samples (up to relabelling), the
+log-likelihood trace and its variance, the distribution over the number of places, the best map,
+connection probabilities, and what the thesis lacked: agreement with the ground-truth places
+(adjusted Rand index, variation of information) for every sample. :func:`fit_map` runs a sampler
+and summarises it in one call (used by the experiments and ``ignota map``)."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ignota.inference.gibbs_itm import ITMGibbs
+from ignota.inference.gibbs_ptm import PTMGibbs
+from ignota.inference.map_gibbs import MapGibbsKernel, run_mcmc
+from ignota.models.itm import ITMPrior, poisson_binomial
+from ignota.models.ptm import canonical_partition, synthesised_edges
+
+__all__ = [
+    "MapSummary",
+    "adjusted_rand_index",
+    "variation_of_information",
+    "edge_probabilities",
+    "summarise_samples",
+    "fit_map",
+]
+
+
+def _contingency(a: Sequence[int], b: Sequence[int]) -> np.ndarray:
+    a = np.asarray(canonical_partition(a))
+    b = np.asarray(canonical_partition(b))
+    if a.shape != b.shape:
+        raise ValueError(f"partitions of different lengths {a.shape[0]} and {b.shape[0]}")
+    table = np.zeros((a.max() + 1, b.max() + 1))
+    np.add.at(table, (a, b), 1.0)
+    return table
+
+
+def adjusted_rand_index(a: Sequence[int], b: Sequence[int]) -> float:
+    """Hubert and Arabie's adjusted Rand index of two labelings of the same items (1 = same
+    partition, about 0 = chance)."""
+    table = _contingency(a, b)
+    n = table.sum()
+    comb = lambda x: x * (x - 1) / 2.0  # noqa: E731
+    index = comb(table).sum()
+    rows, cols = comb(table.sum(1)).sum(), comb(table.sum(0)).sum()
+    expected = rows * cols / comb(n) if n > 1 else 0.0
+    top = 0.5 * (rows + cols)
+    if top == expected:
+        return 1.0
+    return float((index - expected) / (top - expected))
+
+
+def variation_of_information(a: Sequence[int], b: Sequence[int]) -> float:
+    """Meila's variation of information H(A|B) + H(B|A) in nats (0 = same partition)."""
+    table = _contingency(a, b) / len(a)
+    pa, pb = table.sum(1), table.sum(0)
+    nz = table > 0
+    mi = (table[nz] * np.log(table[nz] / np.outer(pa, pb)[nz])).sum()
+    ha = -(pa * np.log(pa)).sum()
+    hb = -(pb * np.log(pb)).sum()
+    return float(max(ha + hb - 2.0 * mi, 0.0))
+
+
+def edge_probabilities(places: Sequence[int], prior) -> np.ndarray:
+    """Connection probabilities between the places of one map, shape ``(P, P)`` over its
+    canonical labels, averaged over both directions (the thesis' figures draw the mean).
+
+    ITM (exact network model): ``P(E_ij = 1 | walk)``, 1 for transitions taken, otherwise
+    ``q_j E[(s+1+N_{-S-j})^-m] / E[(s+N_{-S})^-m]`` for place ``i`` with successor set ``S``
+    (``|S| = s``) and ``m`` departures. PTM (or anything else): synthesised edges, the counts of
+    consecutive observations in different places divided by the largest count."""
+    z = np.asarray(places, dtype=np.int64)
+    labels = sorted(set(z.tolist()))
+    P = len(labels)
+    if not isinstance(prior, ITMPrior):
+        canon = canonical_partition(z)
+        e = synthesised_edges(canon, P)
+        return e / e.max() if e.max() > 0 else e
+    q = prior.weights
+    index = {k: i for i, k in enumerate(labels)}
+    prob = np.zeros((P, P))
+    for i, k in enumerate(labels):
+        succ = [int(b) for a, b in zip(z[:-1], z[1:]) if a == k]
+        if not succ:
+            prob[i] = [q[j] for j in labels]  # no departures: the prior
+            continue
+        S = sorted(set(succ))
+        s, m = len(S), len(succ)
+        rest = [j for j in range(prior.capacity) if j not in S]
+        pmf = poisson_binomial(q[rest])
+        n = np.arange(len(pmf))
+        denom = np.sum(pmf * (s + n) ** (-float(m)))
+        for j in labels:
+            if j in S:
+                prob[i, index[j]] = 1.0
+            else:
+                rest_j = [r for r in rest if r != j]
+                pmf_j = poisson_binomial(q[rest_j])
+                nj = np.arange(len(pmf_j))
+                prob[i, index[j]] = q[j] * np.sum(pmf_j * (s + 1 + nj) ** (-float(m))) / denom
+    # reorder to canonical labels (order of first appearance)
+    canon_order = list(dict.fromkeys(z.tolist()))
+    perm = [index[k] for k in canon_order]
+    prob = prob[np.ix_(perm, perm)]
+    return 0.5 * (prob + prob.T)
+
+
+@dataclass
+class MapSummary:
+    """What the thesis reports for a run, and more (JSON-ready through :meth:`to_json`)."""
+
+    model: str
+    iterations: int
+    distinct_samples: int
+    log_likelihood: list[float]
+    log_likelihood_variance: float
+    log_joint: list[float]
+    places_histogram: dict[int, int]
+    best_index: int
+    best_places: list[int]
+    best_num_places: int
+    best_log_joint: float
+    best_edge_probabilities: list[list[float]]
+    adjusted_rand_index: list[float] | None = None
+    variation_of_information: list[float] | None = None
+    best_adjusted_rand_index: float | None = None
+    mean_adjusted_rand_index: float | None = None
+    seconds: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self, traces: bool = True) -> dict:
+        d = asdict(self)
+        d["places_histogram"] = {str(k): v for k, v in sorted(self.places_histogram.items())}
+        if not traces:
+            for key in ("log_likelihood", "log_joint", "adjusted_rand_index", "variation_of_information"):
+                d.pop(key)
+        return d
+
+
+def summarise_samples(samples: torch.Tensor, log_likelihood: Sequence[float], log_joint: Sequence[float], prior,
+                      truth: Sequence[int] | None = None, model: str = "", seconds: float = 0.0) -> MapSummary:
+    """Summarise ``samples`` (shape ``(N, T)``, labels) with their traces. The best map is the
+    sample of highest log joint; distinct samples are counted up to relabelling."""
+    z = samples.cpu().numpy() if isinstance(samples, torch.Tensor) else np.asarray(samples)
+    N = len(z)
+    if N == 0 or len(log_likelihood) != N or len(log_joint) != N:
+        raise ValueError(f"summarise_samples: {N} samples, {len(log_likelihood)} log-likelihoods, {len(log_joint)} log joints")
+    canon = [canonical_partition(row) for row in z]
+    counts = Counter(len(set(c)) for c in canon)
+    best = int(np.argmax(log_joint))
+    ll = np.asarray(log_likelihood, dtype=np.float64)
+    out = MapSummary(
+        model=model,
+        iterations=N,
+        distinct_samples=len(set(canon)),
+        log_likelihood=[float(v) for v in ll],
+        log_likelihood_variance=float(ll.var(ddof=1)) if N > 1 else 0.0,
+        log_joint=[float(v) for v in log_joint],
+        places_histogram=dict(sorted(counts.items())),
+        best_index=best,
+        best_places=list(canon[best]),
+        best_num_places=len(set(canon[best])),
+        best_log_joint=float(log_joint[best]),
+        best_edge_probabilities=edge_probabilities(z[best], prior).round(6).tolist(),
+        seconds=float(seconds),
+    )
+    if truth is not None:
+        truth = list(truth)
+        cache: dict[tuple, tuple[float, float]] = {}
+        ari, vi = [], []
+        for c in canon:
+            if c not in cache:
+                cache[c] = (adjusted_rand_index(c, truth), variation_of_information(c, truth))
+            ari.append(cache[c][0])
+            vi.append(cache[c][1])
+        out.adjusted_rand_index = ari
+        out.variation_of_information = vi
+        out.best_adjusted_rand_index = ari[best]
+        out.mean_adjusted_rand_index = float(np.mean(ari))
+    return out
+
+
+def fit_map(sensor, observations, model: str = "itm", iterations: int = 5000, seed: int = 0, truth=None,
+            g: float = 0.5, alpha: float = 5.0, edge_model: str = "exact", capacity: int | None = None,
+            warmup: int = 0, progress: bool = False, prepared: bool = False):
+    """Run the ITM (``model="itm"``) or PTM (``"ptm"``) Gibbs kernel under ``pyro.infer.MCMC``
+    for ``iterations`` recorded sweeps and summarise. Returns ``(summary, samples, kernel)``."""
+    if model not in ("itm", "ptm"):
+        raise ValueError(f"fit_map: model must be 'itm' or 'ptm', got {model!r}")
+    if iterations < 1:
+        raise ValueError(f"fit_map: iterations must be positive, got {iterations}")
+    kernel: MapGibbsKernel
+    if model == "itm":
+        kernel = ITMGibbs(sensor, observations, g=g, capacity=capacity, edge_model=edge_model, seed=seed,
+                          prepared=prepared)
+    else:
+        kernel = PTMGibbs(sensor, observations, alpha=alpha, seed=seed, prepared=prepared)
+    start = time.perf_counter()
+    samples = run_mcmc(kernel, iterations, warmup_steps=warmup, progress=progress)
+    seconds = time.perf_counter() - start
+    name = f"itm-{edge_model}" if model == "itm" else "ptm"
+    summary = summarise_samples(samples, kernel.history["log_likelihood"], kernel.history["log_joint"],
+                                kernel.data.prior, truth, name, seconds)
+    return summary, samples, kernel
