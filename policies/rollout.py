@@ -22,6 +22,7 @@ as references in the tests and as baselines in ``benchmarks/bench_rollout.py``.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numba
@@ -44,6 +45,12 @@ __all__ = [
     "seed_streams",
     "policy_arrays",
 ]
+
+# numba's OpenMP layer leaves its threads spinning after a parallel region, which starves torch's
+# own OpenMP threads (measured: a torch batch ran 20x slower right after a kernel call); the
+# workqueue layer does not spin. An explicit NUMBA_THREADING_LAYER setting is respected.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -473,7 +480,13 @@ def rollout_python(world, fsc: FSC, episodes: int, rng: np.random.Generator, max
             k += 1
         return k
 
-    uniform = rng.random
+    block: list[float] = []
+
+    def uniform() -> float:
+        if not block:
+            block.extend(rng.random(4096).tolist())
+        return block.pop()
+
     for e in range(episodes):
         s = pick(b0, 0, n_s, uniform())
         m, g, disc, t = fsc.initial_state, 0.0, 1.0, 0

@@ -1,0 +1,463 @@
+"""Thesis chapter 5: model-free population-based policy search, Tables 5.3, 5.4 and 5.5.
+
+Each unit is one population simulated annealing run (:func:`ignota.policies.annealing.population_annealing`)
+on one world with one operator mix. Per run we keep the estimated return of every member of the
+final population and the exact value (linear solve over world state x internal state, episodes
+cut at the 1000-step limit as in the runs) of the member with the best estimate.
+
+Reading of the thesis' columns. "Best, worst, mean and standard deviation of the estimated
+return in the final population" over ``RUNS`` runs: we take one number per run, the estimated
+return of the best member of its final population, and report the maximum, minimum, mean and
+sample standard deviation over runs (for Small Maze with 3 runs, -12.5, -12.6, -12.6 reproduce the
+printed -12.57 and 0.06 exactly). The exact values of the same controllers are reported beside
+them, since a 10-episode estimate kept as the quality of the incumbent is biased upward.
+
+Significance: Welch's t-test at 0.05 on the per-run numbers for the claims of 5.4 (cloning
+helps) and 5.5 (GAPS with cloning beats GAPS without; the GAPS/perturbation hybrid beats GAPS),
+and, as the "agrees" flag, a Welch test of our runs against the thesis' printed mean, sd and runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .registry import Experiment, Section, Unit, check_scale, register
+
+__all__ = [
+    "PolicySearchConfig",
+    "annealing_run",
+    "bounds_run",
+    "run_policy_search",
+    "TABLE_5_3",
+    "TABLE_5_4",
+    "TABLE_5_5",
+]
+
+# (world, population, runs, best, worst, mean, sd, optimal) as printed in Table 5.3
+TABLE_5_3 = [
+    ("load-unload", 10, 30, -4.3, -12.9, -5.36, 1.57, -4.0),
+    ("m-maze", 10, 39, -4.0, -14.4, -7.62, 2.20, -4.0),
+    ("m-maze", 20, 39, -4.0, -12.2, -7.76, 2.04, -4.0),
+    ("m-maze", 40, 40, -4.0, -10.8, -6.67, 1.79, -4.0),
+    ("m-maze", 80, 7, -4.0, -8.4, -5.91, 1.69, -4.0),
+    ("small-maze", 10, 30, -13.0, -27.2, -17.52, 3.39, -12.0),
+    ("small-maze", 20, 27, -12.0, -20.3, -15.80, 3.22, -12.0),
+    ("small-maze", 40, 3, -12.5, -12.6, -12.57, 0.06, -12.0),
+    ("small-maze-stochastic", 10, 28, -12.3, -26.3, -17.17, 3.34, -10.0),
+    ("tunnels", 10, 30, -38.4, -101.3, -57.41, 14.58, -33.0),
+]
+# (world, variant, population, runs, max, min, mean, sd); variants name operator mixes below
+TABLE_5_4 = [
+    ("load-unload", "sharing", 10, 30, -4.3, -12.9, -5.36, 1.57),
+    ("load-unload", "no-sharing", 10, 35, -4.9, -14.0, -10.09, 3.33),
+    ("m-maze", "sharing", 10, 39, -4.0, -14.4, -7.62, 2.20),
+    ("m-maze", "no-sharing", 10, 30, -7.7, -13.7, -9.86, 1.48),
+]
+TABLE_5_5 = [
+    ("m-maze", "gaps-no-sharing", 10, 23, -4.0, -9.2, -6.25, 1.49),
+    ("m-maze", "gaps", 10, 26, -4.0, -6.9, -5.14, 0.81),
+    ("m-maze", "gaps-perturbation", 10, 25, -4.0, -6.8, -4.69, 0.86),
+]
+#: operator probabilities (cloning, jumping, gaps); perturbation has the rest (5.5)
+VARIANTS = {
+    "sharing": (0.10, 0.05, 0.0),
+    "no-sharing": (0.0, 0.05, 0.0),
+    "gaps-no-sharing": (0.0, 0.05, 0.95),
+    "gaps": (0.10, 0.05, 0.85),
+    "gaps-perturbation": (0.10, 0.05, 0.425),
+}
+VARIANT_NAMES = {
+    "sharing": "Information sharing", "no-sharing": "No information sharing",
+    "gaps-no-sharing": "GAPS, no information sharing", "gaps": "GAPS", "gaps-perturbation": "GAPS and perturbation",
+}
+#: bounds quoted in 5.4: (random controllers, oracle)
+BOUNDS = {"small-maze-stochastic": (-681.3, -10.0), "tunnels": (-917.8, -33.0)}
+
+
+@dataclass
+class PolicySearchConfig:
+    """The annealing protocol shared by every run of the three tables (thesis 5.5)."""
+
+    proposals: int = 1000
+    """Proposals per individual per temperature step."""
+    episodes: int = 10
+    """Episodes per return estimate."""
+    initial_temperature: float = 100.0
+    final_temperature: float = 0.001
+    cooling: float = 0.9
+    max_steps: int = 1000
+    tau: float = 1.0
+    """Boltzmann temperature of the controllers (not given in the thesis)."""
+    gaps_step_size: float = 0.001
+    """GAPS step size alpha (not given in the thesis)."""
+    runs_fraction: float = 1.0
+    """Fraction of the thesis' number of runs to do (at least 2 per row)."""
+    population_override: int | None = None
+    """Use this population size for every row (quick scale) instead of the thesis' sizes."""
+
+    @classmethod
+    def paper(cls) -> "PolicySearchConfig":
+        return cls()
+
+    @classmethod
+    def quick(cls) -> "PolicySearchConfig":
+        return cls(proposals=12, episodes=4, cooling=0.4, runs_fraction=0.0, population_override=4)
+
+    @classmethod
+    def for_scale(cls, scale: str) -> "PolicySearchConfig":
+        return cls.quick() if check_scale(scale) == "quick" else cls.paper()
+
+    def runs(self, thesis_runs: int) -> int:
+        return max(2, int(round(thesis_runs * self.runs_fraction)))
+
+    def population(self, thesis_population: int) -> int:
+        return self.population_override or thesis_population
+
+
+def _seed(*parts) -> int:
+    h = 1469598103934665603
+    for part in parts:
+        for ch in str(part):
+            h = ((h ^ ord(ch)) * 1099511628211) % (1 << 61)
+    return h
+
+
+def annealing_run(world: str, population: int, cloning: float, jumping: float, gaps: float, seed: int,
+                  config: dict) -> dict:
+    """One population annealing run (a Unit): final estimated returns, sizes, exact values."""
+    from ignota.models.worlds import make_world
+    from ignota.policies.annealing import AnnealingConfig, population_annealing
+    from ignota.policies.fsc_evaluation import fsc_value
+    from ignota.policies.rollout import set_threads
+
+    torch.set_num_threads(1)
+    set_threads(1)
+    cfg = PolicySearchConfig(**config)
+    pomdp = make_world(world)
+    acfg = AnnealingConfig(population=population, proposals=cfg.proposals, episodes=cfg.episodes,
+                           cloning=cloning, jumping=jumping, gaps=gaps,
+                           initial_temperature=cfg.initial_temperature, final_temperature=cfg.final_temperature,
+                           cooling=cfg.cooling, max_steps=cfg.max_steps, tau=cfg.tau, gaps_step_size=cfg.gaps_step_size)
+    result = population_annealing(pomdp, acfg, torch.Generator().manual_seed(seed), progress=False)
+    best = result.best_index
+    member = result.population.member(best)
+    with torch.no_grad():
+        exact = float(fsc_value(pomdp, member, horizon=cfg.max_steps))
+        try:
+            exact_inf = float(fsc_value(pomdp, member))
+        except ValueError:
+            exact_inf = None
+    out = result.to_json()
+    out.update({
+        "world": world, "population": population, "seed": seed,
+        "best_exact_value": exact, "best_exact_value_infinite_horizon": exact_inf,
+        "history": [{k: h[k] for k in ("temperature", "acceptance_rate", "best_estimated_return",
+                                       "mean_estimated_return", "env_steps")} for h in result.history],
+    })
+    return out
+
+
+def bounds_run(world: str, seed: int, controllers: int = 1000, episodes: int = 10, max_steps: int = 1000) -> dict:
+    """The bounds of 5.4: mean return of ``controllers`` random 1-5-state controllers (weights
+    U[0.1, 2], ``episodes`` episodes each) and the oracle (optimal MDP policy, exact value)."""
+    from ignota.models.worlds import make_world
+    from ignota.policies.fsc import FSCPopulation
+    from ignota.policies.rollout import rollout, set_threads
+    from ignota.policies.value_iteration import expected_return, value_iteration
+
+    torch.set_num_threads(1)
+    set_threads(1)
+    pomdp = make_world(world)
+    gen = torch.Generator().manual_seed(seed)
+    sizes = torch.randint(1, 6, (controllers,), generator=gen)
+    a, o = pomdp.num_actions, pomdp.num_observations
+    aw = 0.1 + 1.9 * torch.rand(controllers, 5, a, generator=gen, dtype=torch.float64)
+    tw = 0.1 + 1.9 * torch.rand(controllers, 5, o, 5, generator=gen, dtype=torch.float64)
+    mask = torch.arange(5)[None, :] < sizes[:, None]
+    aw = aw * mask[:, :, None]
+    tw = tw * (mask[:, :, None, None] & mask[:, None, None, :])
+    pop = FSCPopulation(aw, tw, sizes)
+    res = rollout(pomdp, pop, episodes, gen, max_steps=max_steps)
+    per = res.mean_returns(controllers)
+    vi = value_iteration(pomdp)
+    return {
+        "world": world, "random_mean": float(per.mean()), "random_se": float(per.std() / math.sqrt(controllers)),
+        "oracle": expected_return(vi, pomdp.initial_belief), "controllers": controllers, "episodes": episodes,
+    }
+
+
+def run_policy_search(world: str, population: int = 10, runs: int = 1, variant: str = "sharing",
+                      config: PolicySearchConfig | None = None, seed: int = 0) -> list[dict]:
+    """Notebook entry point: ``runs`` annealing runs of one table row (thesis 5.5 protocol)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+    config = config or PolicySearchConfig()
+    c, j, g = VARIANTS[variant]
+    return [annealing_run(world, population, c, j, g, _seed(seed, world, population, variant, r), asdict(config))
+            for r in range(runs)]
+
+
+# --------------------------------------------------------------------------- units
+def _row_units(prefix: str, world: str, variant: str, population: int, runs: int, cfg: PolicySearchConfig) -> list[Unit]:
+    c, j, g = VARIANTS[variant]
+    pop = cfg.population(population)
+    return [Unit(f"{prefix}-{world}-{variant}-pop{pop}-run{r}", annealing_run,
+                 dict(world=world, population=pop, cloning=c, jumping=j, gaps=g,
+                      seed=_seed(world, pop, variant, r), config=asdict(cfg)))
+            for r in range(cfg.runs(runs))]
+
+
+def _units_5_3(scale: str, config: PolicySearchConfig | None = None) -> list[Unit]:
+    cfg = config or PolicySearchConfig.for_scale(scale)
+    rows = TABLE_5_3 if scale == "paper" or config is not None else [r for r in TABLE_5_3 if r[1] == 10]
+    units = []
+    for world, pop, runs, *_ in rows:
+        units += _row_units("t53", world, "sharing", pop, runs, cfg)
+    for world in BOUNDS:
+        n = 1000 if scale == "paper" else 50
+        units.append(Unit(f"bounds-{world}", bounds_run, dict(world=world, seed=_seed("bounds", world), controllers=n)))
+    return units
+
+
+def _units_5_4(scale: str, config: PolicySearchConfig | None = None) -> list[Unit]:
+    cfg = config or PolicySearchConfig.for_scale(scale)
+    units = []
+    for world, variant, pop, runs, *_ in TABLE_5_4:
+        units += _row_units("t54", world, variant, pop, runs, cfg)
+    return units
+
+
+def _units_5_5(scale: str, config: PolicySearchConfig | None = None) -> list[Unit]:
+    cfg = config or PolicySearchConfig.for_scale(scale)
+    units = []
+    for world, variant, pop, runs, *_ in TABLE_5_5:
+        units += _row_units("t55", world, variant, pop, runs, cfg)
+    return units
+
+
+# --------------------------------------------------------------------------- summaries
+def _stats(values) -> dict:
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return {"n": 0, "best": None, "worst": None, "mean": None, "sd": None}
+    return {"n": int(v.size), "best": float(v.max()), "worst": float(v.min()), "mean": float(v.mean()),
+            "sd": float(v.std(ddof=1)) if v.size > 1 else 0.0}
+
+
+def _collect(results: dict[str, dict], prefix: str, world: str, variant: str, pop: int) -> list[dict]:
+    head = f"{prefix}-{world}-{variant}-pop{pop}-run"
+    return [r for k, r in sorted(results.items()) if k.startswith(head)]
+
+
+def _welch_vs_thesis(ours: dict, mean: float, sd: float, n: int) -> float | None:
+    from scipy.stats import ttest_ind_from_stats
+
+    if ours["n"] < 2 or ours["sd"] is None:
+        return None
+    if ours["sd"] == 0 and sd == 0:
+        return 1.0 if ours["mean"] == mean else 0.0
+    return float(ttest_ind_from_stats(ours["mean"], ours["sd"], ours["n"], mean, sd, n, equal_var=False).pvalue)
+
+
+def _welch(a: list[float], b: list[float]) -> tuple[float | None, float | None]:
+    """(t, two-sided p) of Welch's test, a minus b."""
+    from scipy.stats import ttest_ind
+
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.size < 2 or b.size < 2 or (a.std() == 0 and b.std() == 0):
+        return None, None
+    res = ttest_ind(a, b, equal_var=False)
+    return float(res.statistic), float(res.pvalue)
+
+
+def _f(x, digits: int = 2) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def _figure(path: Path, labels: list[str], ours: list[dict], thesis: list[tuple[float, float]], title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(5, 1.2 * len(labels)), 3.5))
+    x = np.arange(len(labels))
+    ax.errorbar(x - 0.12, [t[0] for t in thesis], yerr=[t[1] for t in thesis], fmt="s", label="thesis", capsize=3)
+    ax.errorbar(x + 0.12, [o["mean"] if o["mean"] is not None else np.nan for o in ours],
+                yerr=[o["sd"] or 0 for o in ours], fmt="o", label="ours (estimated)", capsize=3)
+    ax.set_xticks(x, labels, rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("return of the best final controller")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def _row_summary(rows_in: list[dict]) -> tuple[dict, dict, dict]:
+    est = _stats([r["best_estimated_return"] for r in rows_in])
+    exact = _stats([r["best_exact_value"] for r in rows_in])
+    pooled = _stats([q for r in rows_in for q in r["estimated_returns"]])
+    return est, exact, pooled
+
+
+def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: PolicySearchConfig | None = None) -> Section:
+    cfg = config or PolicySearchConfig.for_scale(scale)
+    lines = ["### Table 5.3: scalability (perturbation, jumping, cloning)", "",
+             "Per run: the estimated return of the best member of the final population (our best, worst, "
+             "mean and sd over runs), and that controller's exact value (1000-step limit). Thesis in brackets.", "",
+             "| world | pop. | runs | best | worst | mean | sd | exact mean | exact sd | optimal | Welch p vs thesis |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    data, rows, labels, ours, thesis = {}, [], [], [], []
+    for world, pop, runs, best, worst, mean, sd, optimal in TABLE_5_3:
+        p = cfg.population(pop)
+        got = _collect(results, "t53", world, "sharing", p)
+        if not got:
+            continue
+        est, exact, pooled = _row_summary(got)
+        pval = _welch_vs_thesis(est, mean, sd, runs)
+        agrees = None if pval is None else pval > 0.05
+        lines.append(f"| {world} | {p} [{pop}] | {est['n']} [{runs}] | {_f(est['best'], 1)} [{best}] | {_f(est['worst'], 1)} [{worst}] "
+                     f"| {_f(est['mean'])} [{mean}] | {_f(est['sd'])} [{sd}] | {_f(exact['mean'])} | {_f(exact['sd'])} | {optimal} "
+                     f"| {_f(pval, 3)} |")
+        key = f"{world}-pop{p}"
+        data[key] = {"estimated": est, "exact": exact, "final_population": pooled, "welch_p_vs_thesis": pval,
+                     "seconds_mean": float(np.mean([r["seconds"] for r in got])),
+                     "env_steps_mean": float(np.mean([r["env_steps"] for r in got]))}
+        rows.append({"experiment": "table-5.3", "quantity": f"{world} pop {p}: mean best estimated return",
+                     "ours": est["mean"], "thesis": mean, "agrees": agrees})
+        labels.append(f"{world}\npop {p}")
+        ours.append(est)
+        thesis.append((mean, sd))
+    lines += ["", "Bounds quoted in 5.4 (random: mean over random 1-5-state controllers, 10 episodes each; "
+              "oracle: optimal policy of the underlying MDP, exact):", "",
+              "| world | random controllers | thesis | oracle | thesis |", "|---|---|---|---|---|"]
+    for world, (rand_t, oracle_t) in BOUNDS.items():
+        b = results.get(f"bounds-{world}")
+        if b is None:
+            continue
+        lines.append(f"| {world} | {b['random_mean']:.1f} ± {b['random_se']:.1f} ({b['controllers']} controllers) "
+                     f"| {rand_t} | {b['oracle']:.2f} | {oracle_t} |")
+        data[f"bounds-{world}"] = b
+        rows.append({"experiment": "table-5.3", "quantity": f"{world}: oracle return", "ours": b["oracle"],
+                     "thesis": oracle_t, "agrees": abs(b["oracle"] - oracle_t) < 1.0})
+        rows.append({"experiment": "table-5.3", "quantity": f"{world}: random controllers", "ours": b["random_mean"],
+                     "thesis": rand_t, "agrees": abs(b["random_mean"] - rand_t) < 4 * b["random_se"] + 20})
+    lines += _timing_lines(results, "t53")
+    if scale == "quick":
+        lines += ["", "_Quick scale: tiny populations, few proposals and a fast cooling schedule; the numbers "
+                  "only show that the pipeline runs._"]
+    figures = []
+    if ours:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        figures.append(_figure(out_dir / "table_5_3.png", labels, ours, thesis, "Table 5.3"))
+    return Section("\n".join(lines), data, figures, rows)
+
+
+def _timing_lines(results: dict[str, dict], prefix: str) -> list[str]:
+    per = {}
+    for k, r in results.items():
+        if k.startswith(prefix + "-") and "seconds" in r:
+            per.setdefault((r["world"], r["population"]), []).append(r["seconds"])
+    if not per:
+        return []
+    out = ["", "Seconds per run (one core): " + ", ".join(
+        f"{w} pop {p}: {np.mean(v):.1f}" for (w, p), v in sorted(per.items()))]
+    return out
+
+
+def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str, dict],
+                   cfg: PolicySearchConfig, claims: list[tuple[str, str, str]], name: str, out_dir: Path) -> Section:
+    lines = [f"### {title}", "",
+             "| world | variant | pop. | runs | max | min | mean | sd | exact mean | exact sd | Welch p vs thesis |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    data, rows, labels, ours, thesis, per_run = {}, [], [], [], [], {}
+    for world, variant, pop, runs, mx, mn, mean, sd in table:
+        p = cfg.population(pop)
+        got = _collect(results, prefix, world, variant, p)
+        if not got:
+            continue
+        est, exact, pooled = _row_summary(got)
+        per_run[(world, variant)] = ([r["best_estimated_return"] for r in got], [r["best_exact_value"] for r in got])
+        pval = _welch_vs_thesis(est, mean, sd, runs)
+        lines.append(f"| {world} | {VARIANT_NAMES[variant]} | {p} [{pop}] | {est['n']} [{runs}] | {_f(est['best'], 1)} [{mx}] "
+                     f"| {_f(est['worst'], 1)} [{mn}] | {_f(est['mean'])} [{mean}] | {_f(est['sd'])} [{sd}] "
+                     f"| {_f(exact['mean'])} | {_f(exact['sd'])} | {_f(pval, 3)} |")
+        data[f"{world}-{variant}"] = {"estimated": est, "exact": exact, "final_population": pooled, "welch_p_vs_thesis": pval}
+        rows.append({"experiment": name, "quantity": f"{world} {variant}: mean best estimated return",
+                     "ours": est["mean"], "thesis": mean, "agrees": None if pval is None else pval > 0.05})
+        labels.append(f"{world}\n{variant}")
+        ours.append(est)
+        thesis.append((mean, sd))
+    lines += ["", "Claims (Welch's t-test, two-sided, 0.05; the thesis reports all as significant):", "",
+              "| world | claim | t (estimated) | p (estimated) | t (exact) | p (exact) | holds here |", "|---|---|---|---|---|---|---|"]
+    for world, better, worse in claims:
+        if (world, better) not in per_run or (world, worse) not in per_run:
+            continue
+        t_e, p_e = _welch(per_run[(world, better)][0], per_run[(world, worse)][0])
+        t_x, p_x = _welch(per_run[(world, better)][1], per_run[(world, worse)][1])
+        holds = None if p_e is None else bool(p_e < 0.05 and t_e > 0)
+        lines.append(f"| {world} | {VARIANT_NAMES[better]} > {VARIANT_NAMES[worse]} | {_f(t_e)} | {_f(p_e, 4)} "
+                     f"| {_f(t_x)} | {_f(p_x, 4)} | {holds} |")
+        data[f"claim-{world}-{better}-vs-{worse}"] = {"t_estimated": t_e, "p_estimated": p_e, "t_exact": t_x,
+                                                      "p_exact": p_x, "holds": holds}
+        rows.append({"experiment": name, "quantity": f"{world}: {better} beats {worse} (Welch 0.05)",
+                     "ours": holds, "thesis": True, "agrees": None if holds is None else holds})
+    lines += _timing_lines(results, prefix)
+    if scale == "quick":
+        lines += ["", "_Quick scale: tiny populations, few proposals and a fast cooling schedule; the numbers "
+                  "only show that the pipeline runs._"]
+    figures = []
+    if ours:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        figures.append(_figure(out_dir / f"{name.replace('.', '_').replace('-', '_')}.png", labels, ours, thesis, title))
+    return Section("\n".join(lines), data, figures, rows)
+
+
+def _summarise_5_4(scale, results, out_dir, config=None) -> Section:
+    cfg = config or PolicySearchConfig.for_scale(scale)
+    claims = [("load-unload", "sharing", "no-sharing"), ("m-maze", "sharing", "no-sharing")]
+    return _variant_table("Table 5.4: information sharing (cloning) against none", TABLE_5_4, "t54", scale,
+                          results, cfg, claims, "table-5.4", out_dir)
+
+
+def _summarise_5_5(scale, results, out_dir, config=None) -> Section:
+    cfg = config or PolicySearchConfig.for_scale(scale)
+    claims = [("m-maze", "gaps", "gaps-no-sharing"), ("m-maze", "gaps-perturbation", "gaps")]
+    return _variant_table("Table 5.5: GAPS with and without cloning, and the GAPS/perturbation hybrid", TABLE_5_5,
+                          "t55", scale, results, cfg, claims, "table-5.5", out_dir)
+
+
+#: rough seconds per population-10 run at paper scale on one core (measured; see benchmarks/README.md)
+_PAPER_SECONDS = {"load-unload": 15, "m-maze": 90, "small-maze": 400, "small-maze-stochastic": 600, "tunnels": 1800}
+
+
+def _estimate(units_fn):
+    def estimate(scale: str) -> float:
+        if scale == "quick":
+            return 2.0 * len(units_fn(scale))
+        total = 0.0
+        for u in units_fn(scale):
+            if u.fn is annealing_run:
+                total += _PAPER_SECONDS[u.kwargs["world"]] * u.kwargs["population"] / 10 * (1.5 if u.kwargs["gaps"] else 1.0)
+            else:
+                total += 30
+        return total
+    return estimate
+
+
+register(Experiment("table-5.3", "ch5", "Population simulated annealing: scalability (Table 5.3) and the bounds of 5.4",
+                    _units_5_3, _summarise_5_3, _estimate(_units_5_3)))
+register(Experiment("table-5.4", "ch5", "Information sharing against none (Table 5.4)",
+                    _units_5_4, _summarise_5_4, _estimate(_units_5_4)))
+register(Experiment("table-5.5", "ch5", "GAPS with population annealing (Table 5.5)",
+                    _units_5_5, _summarise_5_5, _estimate(_units_5_5)))
