@@ -147,3 +147,16 @@ def test_point_models_and_sampling(generator):
     assert abs(draws.mean().item() - 0.75) < 4 * 0.1936 / math.sqrt(4000)
     kl = prior.kl(prior)
     assert abs(kl.item()) < 1e-12
+
+
+def test_batch_indexing_and_single_step_episodes(generator):
+    from ignota.inference.vbem import vbem
+
+    batch, _ = _batch(4)
+    sub = batch[torch.tensor([1])]
+    assert sub.max_length == 2 and sub.observations.shape == (1, 2) and sub.num_actions == batch.num_actions
+    ones = EpisodeBatch.from_lists([[0], [1], [1]], num_observations=2)
+    assert ones.actions.shape == (3, 0)
+    res = vbem(ones, DirichletPrior.uniform(2, 1, 2), generator=generator, iterations=5)
+    assert math.isfinite(res.final_bound) and res.counts.transition.sum().item() == 0
+    assert res.counts.initial.sum().item() == pytest.approx(3.0)
