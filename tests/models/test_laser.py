@@ -140,8 +140,49 @@ def test_real_scans_of_one_place_match_better_than_scans_of_different_places(rob
     by_place = {k: [i for i in range(len(d)) if d.labels[i] == k] for k in (0, 1)}
     idx = by_place[0][:2] + by_place[1][:2]
     pts = [d.scans[i].points() for i in idx]
-    E = pairwise_match_errors(pts, "correlative", resolution=0.1, rotation_step=math.radians(2.0))
+    E = pairwise_match_errors(pts, "correlative", resolution=0.1, sigma=0.15, translation_window=2.5,
+                              rotation_step=math.radians(3.0))
     S = E.symmetric()
     within = [S[0, 1], S[2, 3]]
     between = [S[a, b] for a in (0, 1) for b in (2, 3)]
     assert max(within) < min(between), (within, between)
+
+
+@pytest.fixture(scope="module")
+def austin_small():
+    """The first 6 observations of the Austin log walk and their IDC match errors."""
+    from ignota.models.robot_data import austin_dataset
+    from tests.conftest import ROBOT_DIR, require_shared
+
+    d = austin_dataset(require_shared(ROBOT_DIR), walk="log")
+    idx = list(range(6))
+    errors = pairwise_match_errors([d.scans[i].points() for i in idx], "idc")
+    return d, idx, errors
+
+
+@pytest.mark.parametrize("combine", ["mean", "sum"])
+def test_austin_runs_through_the_itm_and_ptm_samplers(austin_small, combine):
+    """The laser sensor (with odometry) drives the Pyro-kernel Gibbs samplers on real scans:
+    fixed-shape samples, finite log-likelihood traces, same seed same samples, and the
+    sampler's log-likelihood is the sum of the sensor's marginals over the places."""
+    from ignota.inference.gibbs_itm import ITMGibbs
+    from ignota.inference.gibbs_ptm import PTMGibbs
+    from ignota.inference.map_gibbs import log_joint_parts, run_mcmc
+    from ignota.models.sensors import OdometrySensor, ProductSensor
+
+    d, idx, errors = austin_small
+    odo = d.odometry[idx, :2]
+    sensor = ProductSensor(LaserSensor(combine=combine), OdometrySensor(odo.mean(0), 100.0, 9.0))
+    for make in (lambda s: ITMGibbs(sensor, (errors, odo), g=0.5, seed=s),
+                 lambda s: PTMGibbs(sensor, (errors, odo), alpha=5.0, seed=s)):
+        k1, k2 = make(3), make(3)
+        z1, z2 = run_mcmc(k1, 15), run_mcmc(k2, 15)
+        assert z1.shape == (15, 6) and torch.equal(z1, z2)
+        ll = np.array(k1.history["log_likelihood"])
+        assert ll.shape == (15,) and np.all(np.isfinite(ll))
+        z = z1[-1].numpy()
+        want = 0.0
+        for place in np.unique(z):
+            members = np.flatnonzero(z == place).tolist()
+            want += sensor.log_marginal(k1.data.data, members)
+        assert log_joint_parts(z1[-1], k1.data)[0] == pytest.approx(want, rel=1e-10)
