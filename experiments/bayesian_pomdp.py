@@ -29,6 +29,7 @@ from ignota.inference.bapomdp import BAPOMDPAgent, BayesAdaptivePOMDP
 from ignota.models import TabularPOMDP, sample_episode
 from ignota.models.worlds import make_world
 from ignota.policies.bapomdp_lookahead import BAPOMDPLookahead
+from ignota.policies.lookahead import LookaheadPolicy
 
 __all__ = [
     "TigerConfig",
@@ -560,7 +561,7 @@ def grid_run(p: float, seed: int, config: dict) -> dict:
     episodes, returns, l1, steps = [], [], [], []
     with torch.no_grad():
         for _ in range(cfg.episodes):
-            agent = _MappedAgent(_RobustBeliefAgent(model, _point_lookahead(model, cfg.depth)),
+            agent = _MappedAgent(_RobustBeliefAgent(model, LookaheadPolicy(model, cfg.depth)),
                                  lambda o, r: _grid_symbol(world, o, r))
             ep = sample_episode(world, agent, generator, max_steps=cfg.max_steps)
             episodes.append(ep)
