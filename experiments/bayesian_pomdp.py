@@ -284,8 +284,7 @@ class _RobustBeliefAgent:
     """Tracks the belief over a (learned) point model's states and acts by ``choose(belief)``.
 
     A learned model may give an observation that really occurred probability 0 (a MAP row with
-    a zero entry); then the belief becomes the prediction ``b T[a]`` without the observation
-    (renormalised over live states), instead of failing."""
+    a zero entry); then the belief falls back as :meth:`observe` says, instead of failing."""
 
     def __init__(self, pomdp: TabularPOMDP, choose):
         self.pomdp, self.choose = pomdp, choose
@@ -299,10 +298,16 @@ class _RobustBeliefAgent:
         return int(self.choose(self.belief))
 
     def observe(self, action: int, observation: int, reward: float) -> None:
-        predicted = self.belief @ self.pomdp.transition[action]
-        joint = predicted * self.pomdp.observation[action, :, observation]
-        b = joint if float(joint.sum()) > 0 else predicted
-        self.belief = b / b.sum()
+        # The episode goes on, so the state is not terminal. In order of preference: the
+        # posterior b T[a] O[a, :, o]; the prediction b T[a]; the states that can emit o; any
+        # live state (the last two only when the model rules out what happened).
+        live = (~self.pomdp.terminal).to(self.belief.dtype)
+        predicted = (self.belief @ self.pomdp.transition[action]) * live
+        emits = self.pomdp.observation[action, :, observation] * live
+        for b in (predicted * emits, predicted, emits, live):
+            if float(b.sum()) > 0:
+                self.belief = b / b.sum()
+                return
 
 
 def _point_lookahead(pomdp: TabularPOMDP, depth: int):
