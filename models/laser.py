@@ -175,7 +175,7 @@ def pairwise_match_errors(
             if bar is not None:
                 bar.update(len(chunk))
     else:
-        table_keys = ("resolution", "sigma", "coarse_factor")
+        table_keys = ("resolution", "sigma", "coarse_factor", "levels")
         table_opts = {k: options[k] for k in table_keys if k in options}
         search = {k: v for k, v in options.items() if k not in table_keys}
         window = float(search.get("translation_window", 2.0))

@@ -20,10 +20,10 @@ shape ``(n, 2)`` (``LaserScan.points()``). The pose of scan ``b`` relative to sc
 - :func:`correlative_match` -- correlative scan matching (Olson 2009): the reference scan is
   rasterised into a lookup table ``L[c] = max_k exp(-|c - p_k|^2 / (2 sigma^2))``; every
   transform on a ``(dtheta, dx, dy)`` grid scores ``sum_i L[cell(T p_i)]``, and the best is
-  found exactly by Olson's two-level branch and bound: a coarse table whose cells hold the
-  maximum of the fine table over the ``k x k`` block of translations they stand for bounds
-  every fine score in that block, so coarse candidates are refined best-first until no bound
-  beats the best fine score. Optionally refined by IDC from the grid optimum.
+  found exactly by Olson's multi-resolution branch and bound: a coarse table whose cells hold
+  the maximum of the fine table over the ``k x k`` block of translations they stand for bounds
+  every fine score in that block, so coarse candidates are expanded best-first until no bound
+  beats the best fine score (three levels, blocks of 16, 4 and 1 cells, by default). Optionally refined by IDC from the grid optimum.
 
 The match error (thesis: "the squared error between scans normalised by the number of
 corresponding points") is the mean over the new scan's points of the squared distance to the
@@ -383,12 +383,13 @@ def idc(
 
 
 class CorrelativeTable:
-    """Olson's (2009) rasterised lookup table of a reference scan, fine and coarse levels.
+    """Olson's (2009) rasterised lookup table of a reference scan, with a pyramid of bounds.
 
     ``fine[c] = max_k exp(-|centre(c) - p_k|^2 / (2 sigma^2))`` over the reference points
-    ``p_k``; ``coarse[c] = max_{0 <= a, b < k} fine[c + (a, b)]`` bounds the fine table over
-    the ``k x k`` block of translations that a coarse candidate stands for. The table carries
-    a zero border at least ``max_shift`` cells wide, so shifted look-ups never leave it.
+    ``p_k``. Level ``l`` of the pyramid, with block size ``K_l = coarse_factor ** l``, holds
+    ``max_{0 <= a, b < K_l} fine[c + (a, b)]``: a candidate translation at that level bounds
+    every fine translation in the ``K_l x K_l`` block it stands for. The table carries a zero
+    border wide enough that shifted look-ups never leave it.
 
     Parameters
     ----------
@@ -400,7 +401,9 @@ class CorrelativeTable:
     max_shift : float
         Largest translation (m) a search will try, which sizes the zero border.
     coarse_factor : int
-        Coarse cells stand for ``coarse_factor x coarse_factor`` fine translations.
+        Ratio of block sizes between pyramid levels.
+    levels : int
+        Number of levels including the fine one (2 is Olson's two-level search).
     device : torch device
     """
 
@@ -411,18 +414,20 @@ class CorrelativeTable:
         sigma: float = 0.1,
         max_shift: float = 3.0,
         coarse_factor: int = 4,
+        levels: int = 3,
         device: str | torch.device = "cpu",
     ):
         if resolution <= 0 or sigma <= 0:
             raise ValueError(f"resolution and sigma must be positive, got {resolution}, {sigma}")
-        if coarse_factor < 1:
-            raise ValueError(f"coarse_factor must be >= 1, got {coarse_factor}")
+        if coarse_factor < 2 or levels < 1:
+            raise ValueError(f"need coarse_factor >= 2 and levels >= 1, got {coarse_factor}, {levels}")
         if max_shift < 0:
             raise ValueError(f"max_shift must be non-negative, got {max_shift}")
         ref = _check_points(reference, "reference")
         self.resolution, self.sigma, self.coarse_factor = float(resolution), float(sigma), int(coarse_factor)
         self.device = torch.device(device)
-        self.border = int(math.ceil(max_shift / resolution)) + self.coarse_factor + 2
+        self.blocks = [self.coarse_factor**l for l in range(levels)]  # fine first
+        self.border = int(math.ceil(max_shift / resolution)) + self.blocks[-1] + 2
         r = int(math.ceil(3 * sigma / resolution))
         lo = ref.min(0) - (r + 3 * self.border) * resolution
         hi = ref.max(0) + (r + 3 * self.border) * resolution
@@ -443,10 +448,15 @@ class CorrelativeTable:
         val = torch.exp(-d2 / (2 * sigma * sigma)).to(torch.float32)
         flat = (cx * self.shape[1] + cy).reshape(-1)
         table.view(-1).scatter_reduce_(0, flat, val.reshape(-1), reduce="amax")
-        self.fine = table
-        k = self.coarse_factor
-        padded = torch.nn.functional.pad(table[None, None], (0, k - 1, 0, k - 1))
-        self.coarse = torch.nn.functional.max_pool2d(padded, kernel_size=k, stride=1)[0, 0].contiguous()
+        self.tables = [table]
+        for k in self.blocks[1:]:
+            padded = torch.nn.functional.pad(table[None, None], (0, k - 1, 0, k - 1))
+            self.tables.append(torch.nn.functional.max_pool2d(padded, kernel_size=k, stride=1)[0, 0].contiguous())
+
+    @property
+    def fine(self) -> torch.Tensor:
+        """The fine table, shape ``self.shape``."""
+        return self.tables[0]
 
     def cells(self, points: torch.Tensor) -> torch.Tensor:
         """Flat cell indices of points ``(..., n, 2)`` (float64, reference frame), ``(..., n)``.
@@ -462,10 +472,10 @@ class CorrelativeTable:
         cy = torch.where(inside, cy, torch.full_like(cy, b))
         return cx * self.shape[1] + cy
 
-    def score(self, cells: torch.Tensor, shifts: torch.Tensor, coarse: bool = False) -> torch.Tensor:
-        """Scores ``sum_i table[cells_i + shift]`` for flat cells ``(..., n)`` and flat shifts
-        ``(..., s)``; returns ``(..., s)``."""
-        t = (self.coarse if coarse else self.fine).view(-1)
+    def score(self, cells: torch.Tensor, shifts: torch.Tensor, level: int = 0) -> torch.Tensor:
+        """``sum_i table_level[cells_i + shift]`` for flat cells ``(..., n)`` and flat shifts
+        ``(..., s)``; returns ``(..., s)`` (level 0: the score itself, above: its bound)."""
+        t = self.tables[level].view(-1)
         return t[cells[..., :, None] + shifts[..., None, :]].sum(-2)
 
 
@@ -481,9 +491,10 @@ def correlative_match(
     resolution: float = 0.05,
     sigma: float = 0.1,
     coarse_factor: int = 4,
+    levels: int = 3,
     refine: bool = True,
     max_distance: float = 1.0,
-    batch: int = 2048,
+    batch: int = 1024,
     device: str | torch.device = "cpu",
 ) -> MatchResult:
     """Correlative scan matching (Olson 2009; the thesis' "better choice", sec. 7.6).
@@ -491,8 +502,9 @@ def correlative_match(
     Exhaustive over ``dtheta in initial[2] + [-rotation_window, rotation_window]`` (step
     ``rotation_step``; the whole circle when ``rotation_window >= pi``) and ``(dx, dy) in
     initial[:2] + [-translation_window, translation_window]^2`` (step ``resolution``), exact on
-    that grid by two-level branch and bound (see the module docstring). With ``refine`` the
-    best grid transform is refined by IDC started from it (small window).
+    that grid by branch and bound over the table's pyramid (best-first within each level,
+    children pruned by the best score found so far). With ``refine`` the best grid transform
+    is refined by IDC started from it (small window).
 
     Parameters
     ----------
@@ -501,9 +513,9 @@ def correlative_match(
         Centre of the search window.
     table : CorrelativeTable, optional
         A prebuilt table of ``reference`` (reuse it to match many scans against one reference);
-        its ``resolution``, ``sigma`` and ``coarse_factor`` take precedence.
+        its ``resolution``, ``sigma``, ``coarse_factor`` and ``levels`` take precedence.
     batch : int
-        Coarse candidates refined per step of the branch and bound.
+        Candidates expanded per step of the branch and bound.
     device : torch device
     """
     ref = _check_points(reference, "reference")
@@ -517,10 +529,10 @@ def correlative_match(
             f"be non-negative and rotation_step={rotation_step} positive"
         )
     if table is None:
-        table = CorrelativeTable(ref, resolution, sigma, translation_window, coarse_factor, device)
-    dev, res, k = table.device, table.resolution, table.coarse_factor
+        table = CorrelativeTable(ref, resolution, sigma, translation_window, coarse_factor, levels, device)
+    dev, res = table.device, table.resolution
     n_t = int(math.floor(translation_window / res + 1e-9))
-    if n_t + k > table.border:
+    if n_t + table.blocks[-1] > table.border:
         raise ValueError(
             f"translation_window={translation_window} exceeds the table's max_shift; build the "
             "CorrelativeTable with a larger max_shift"
@@ -538,46 +550,55 @@ def correlative_match(
     rot = rot + torch.as_tensor(init[:2], device=dev)
     cells = table.cells(rot)  # (A, n): base cells, translation (0, 0) = initial[:2]
     W = table.shape[1]
-    F = 2 * n_t + 1  # fine translations per axis, offsets -n_t .. n_t
-    C = (F + k - 1) // k
-    corner = torch.arange(C, device=dev) * k - n_t  # fine offset of each block's corner
-    cshift = (corner[:, None] * W + corner[None, :]).reshape(-1)  # (C*C,)
     A = angles.numel()
+    top = len(table.blocks) - 1
+    K = table.blocks[top]
+    C = (2 * n_t + 1 + K - 1) // K
+    corner = torch.arange(C, device=dev) * K - n_t  # fine offset of each top block's corner
+    cx, cy = torch.meshgrid(corner, corner, indexing="ij")
+    cx, cy = cx.reshape(-1), cy.reshape(-1)
     bounds = torch.empty(A, C * C, dtype=torch.float32, device=dev)
-    chunk = max(1, int(4_000_000 // max(1, cells.shape[1] * C * C)))
+    chunk = max(1, int(2_000_000 // max(1, cells.shape[1] * C * C)))
     for a0 in range(0, A, chunk):
-        bounds[a0 : a0 + chunk] = table.score(cells[a0 : a0 + chunk], cshift, coarse=True)
-    flat_bounds, order = torch.sort(bounds.reshape(-1), descending=True)
-    blk = torch.arange(k, device=dev)
-    bx, by = torch.meshgrid(blk, blk, indexing="ij")
-    bx, by = bx.reshape(-1), by.reshape(-1)
-    best_score, best = -math.inf, None
-    start, total = 0, order.numel()
-    while start < total and float(flat_bounds[start]) > best_score:
-        cand = order[start : start + batch]
-        cand = cand[flat_bounds[start : start + batch] > best_score]
-        start += batch
-        a_i = cand // (C * C)
-        x_i = (cand // C) % C
-        y_i = cand % C
-        ox = corner[x_i][:, None] + bx[None, :]  # (N, k*k) fine offsets
-        oy = corner[y_i][:, None] + by[None, :]
-        inside = (ox <= n_t) & (oy <= n_t)
-        score = table.score(cells[a_i], ox * W + oy)
-        score = torch.where(inside, score, torch.full_like(score, -math.inf))
-        m, j = score.reshape(-1).max(0)
-        if float(m) > best_score:
-            best_score = float(m)
-            r_, q_ = divmod(int(j), k * k)
-            best = (int(a_i[r_]), int(ox[r_, q_]), int(oy[r_, q_]))
-    a_i, fx, fy = best
+        bounds[a0 : a0 + chunk] = table.score(cells[a0 : a0 + chunk], cx * W + cy, level=top)
+    a_top = torch.arange(A, device=dev).repeat_interleave(C * C)
+    best = {"score": -math.inf, "arg": None}
+
+    def expand(level: int, a_i, ox, oy, bnd) -> None:
+        order = torch.argsort(bnd, descending=True)
+        a_i, ox, oy, bnd = a_i[order], ox[order], oy[order], bnd[order]
+        for s0 in range(0, len(bnd), batch):
+            if float(bnd[s0]) <= best["score"]:
+                return
+            sl = slice(s0, s0 + batch)
+            keep = bnd[sl] > best["score"]
+            ai, x, y, v = a_i[sl][keep], ox[sl][keep], oy[sl][keep], bnd[sl][keep]
+            if level == 0:
+                m, j = v.max(0)
+                if float(m) > best["score"]:
+                    best["score"], best["arg"] = float(m), (int(ai[j]), int(x[j]), int(y[j]))
+                continue
+            k = table.blocks[level - 1]
+            m = table.blocks[level] // k
+            sub = torch.arange(m, device=dev) * k
+            sx, sy = torch.meshgrid(sub, sub, indexing="ij")
+            chx = x[:, None] + sx.reshape(-1)[None]  # (N, m*m) child corners
+            chy = y[:, None] + sy.reshape(-1)[None]
+            cb = table.score(cells[ai], chx * W + chy, level=level - 1)
+            cb = cb.masked_fill((chx > n_t) | (chy > n_t), -math.inf)
+            ok = cb > best["score"]
+            if bool(ok.any()):
+                expand(level - 1, ai[:, None].expand_as(chx)[ok], chx[ok], chy[ok], cb[ok])
+
+    expand(top, a_top, cx.repeat(A), cy.repeat(A), bounds.reshape(-1))
+    a_i, fx, fy = best["arg"]
     # Points were rotated about the scan origin, then offset by initial[:2] and the shift.
     T = np.array([init[0] + fx * res, init[1] + fy * res, float(_wrap(float(angles[a_i])))])
     iterations = 0
     if refine:
         T, iterations = _polish(ref, new, T, dev)
     err, frac = match_error(ref, new, T, max_distance)
-    return MatchResult(T, err, frac, iterations, True, best_score)
+    return MatchResult(T, err, frac, iterations, True, best["score"])
 
 
 def _polish(ref: np.ndarray, new: np.ndarray, T: np.ndarray, device) -> tuple[np.ndarray, int]:
