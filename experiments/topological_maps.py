@@ -276,3 +276,107 @@ TWO_SQUARES = register(Experiment(
     summarise=_summarise_two_squares,
     estimated_seconds=lambda scale: 60.0 if scale == "paper" else 10.0,
 ))
+
+
+# ----------------------------------------------------------------------------------------------
+# data sets by name or path (used by ``ignota map`` and the robot experiments)
+
+@dataclass
+class MapProblem:
+    """A data set ready for a sampler: the sensor, the observations it prepares, the odometry
+    (T, 2) for the figures, the ground-truth places (or None) and true place positions."""
+
+    name: str
+    sensor: object
+    observations: object
+    odometry: np.ndarray
+    truth: list | None = None
+    positions: np.ndarray | None = None
+    metadata: dict = field(default_factory=dict)
+
+
+def json_problem(path) -> MapProblem:
+    """Read a JSON data set: one object with "obstacle" (a list of T lists of 0/1 readings, any
+    number of detectors), "odometry" (a list of T [x, y] pairs), or both; optional "places" (T
+    ground-truth labels) and "prior" with any of "obstacle" [a, b], "odometry_mean" [x, y]
+    (default: the data's mean), "odometry_prior_variance" (default 10), "odometry_variance"
+    (default 3). The same text is in ``ignota map --help``."""
+    import json
+
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON (line {e.lineno}: {e.msg})") from None
+    if not isinstance(obj, dict) or not ({"obstacle", "odometry"} & set(obj)):
+        raise ValueError(f"{path}: expected an object with 'obstacle' and/or 'odometry' lists")
+    prior = obj.get("prior", {})
+    sensors, observations = [], []
+    T = None
+    if "obstacle" in obj:
+        try:
+            x = np.asarray(obj["obstacle"], dtype=float)
+        except (ValueError, TypeError):
+            x = np.zeros(0)
+        if x.ndim != 2:
+            raise ValueError(f"{path}: 'obstacle' must be a list of equal-length lists of 0/1")
+        a, b = prior.get("obstacle", (1.0, 1.0))
+        sensors.append(ObstacleSensor(a, b, dims=int(x.shape[1])))
+        observations.append(x)
+        T = len(x)
+    odo = None
+    if "odometry" in obj:
+        try:
+            odo = np.asarray(obj["odometry"], dtype=float)
+        except (ValueError, TypeError):
+            odo = np.zeros(0)
+        if odo.ndim != 2 or odo.shape[1] != 2:
+            raise ValueError(f"{path}: 'odometry' must be a list of [x, y] pairs")
+        if T is not None and len(odo) != T:
+            raise ValueError(f"{path}: 'obstacle' has {T} readings but 'odometry' has {len(odo)}")
+        sensors.append(OdometrySensor(prior.get("odometry_mean", odo.mean(0).tolist()),
+                                      prior.get("odometry_prior_variance", 10.0), prior.get("odometry_variance", 3.0)))
+        observations.append(odo)
+        T = len(odo)
+    truth = obj.get("places")
+    if truth is not None and len(truth) != T:
+        raise ValueError(f"{path}: 'places' has {len(truth)} labels for {T} observations")
+    if odo is None:
+        odo = np.stack([np.arange(T, dtype=float), np.zeros(T)], 1)
+    sensor = ProductSensor(*sensors)
+    return MapProblem(path.stem, sensor, tuple(observations), odo, truth)
+
+
+def robot_problem(dataset, matcher: str = "idc", combine: str = "mean", cache_dir=None) -> MapProblem:
+    """A :class:`ignota.models.robot_data.RobotDataset` with the laser sensor on pairwise
+    ``matcher`` errors and the odometry sensor (prior mean the odometry's mean, thesis 7.5.2)."""
+    from ignota.models.laser import LaserSensor
+
+    errors = dataset.match_errors(matcher, cache_dir=cache_dir)
+    odo = np.asarray(dataset.odometry)[:, :2]
+    sensor = ProductSensor(LaserSensor(combine=combine), OdometrySensor(odo.mean(0).tolist(), 10.0, 3.0))
+    return MapProblem(dataset.name, sensor, (errors, odo), odo, np.asarray(dataset.labels).tolist(),
+                      np.asarray(dataset.place_positions), dict(dataset.metadata))
+
+
+def load_problem(dataset: str, seed: int = 0, cache_dir=None) -> MapProblem:
+    """``two-squares``, ``austin``, ``csail``, a CARMEN log (``.log``, ``.log.gz``, ``.clf``,
+    ``.gfs``) or a JSON data set."""
+    if dataset == "two-squares":
+        config = TwoSquaresConfig(data_seed=seed)
+        data = two_squares_data(config)
+        return MapProblem("two-squares", two_squares_sensor(config), (data["obstacle"], data["odometry"]),
+                          data["odometry"], data["places"].tolist(), data["positions"])
+    if dataset in ("austin", "csail"):
+        from ignota.models import robot_data
+
+        ds = robot_data.austin_dataset(seed=seed) if dataset == "austin" else robot_data.csail_dataset(seed=seed)
+        return robot_problem(ds, cache_dir=cache_dir)
+    path = Path(dataset)
+    if not path.exists():
+        raise ValueError(f"unknown data set {dataset!r}: expected two-squares, austin, csail, a CARMEN log or a JSON file")
+    if path.suffix.lower() == ".json":
+        return json_problem(path)
+    from ignota.models import robot_data
+
+    return robot_problem(robot_data.carmen_dataset(path, seed=seed), cache_dir=cache_dir)

@@ -13,6 +13,8 @@ COMMANDS: list[str] = [
     "simulate",
     "reproduce",
     "learn",
+    "map",
+    "anneal",
 ]
 
 

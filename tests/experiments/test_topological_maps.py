@@ -1,0 +1,55 @@
+"""The Two Squares experiment: the data set follows the documented layout and walk, and the
+quick scale runs end to end with figures and a report section."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ignota.experiments.registry import experiments
+from ignota.experiments.topological_maps import (
+    TWO_SQUARES_EDGES,
+    TWO_SQUARES_WALLS,
+    TwoSquaresConfig,
+    run_two_squares,
+    two_squares_data,
+    two_squares_layout,
+)
+
+
+def test_layout_and_data():
+    pos = two_squares_layout()
+    np.testing.assert_allclose(pos.mean(0), [15.0, 5.0])
+    # walls are exactly where the layout has no corridor (N, E, S, W)
+    dirs = np.array([[0, 1], [1, 0], [0, -1], [-1, 0]])
+    for i in range(8):
+        for j in np.flatnonzero(TWO_SQUARES_EDGES[i]):
+            d = (pos[j] - pos[i]) / np.linalg.norm(pos[j] - pos[i])
+            k = int(np.argmax(dirs @ d))
+            assert TWO_SQUARES_WALLS[i, k] == 0
+        assert TWO_SQUARES_WALLS[i].sum() == 4 - TWO_SQUARES_EDGES[i].sum()
+    np.testing.assert_array_equal(TWO_SQUARES_EDGES, TWO_SQUARES_EDGES.T)
+    d = two_squares_data(TwoSquaresConfig())
+    assert len(d["places"]) == 39 and len(set(d["places"].tolist())) == 8 and d["places"][0] == 0
+    for a, b in zip(d["places"][:-1], d["places"][1:]):
+        assert TWO_SQUARES_EDGES[a, b] == 1
+    # about 10% of the readings are flipped (binomial, 156 readings: 4 sd band)
+    flipped = np.abs(d["obstacle"] - TWO_SQUARES_WALLS[d["places"]]).mean()
+    assert abs(flipped - 0.1) < 4 * np.sqrt(0.09 / 156)
+    # odometry errors do not accumulate: every reading within 3 m of its true place
+    assert np.linalg.norm(d["odometry"] - d["positions"][d["places"]], axis=1).max() < 3.0
+
+
+def test_quick_scale_end_to_end(tmp_path):
+    exp = experiments()["two-squares"]
+    units = exp.units("quick")
+    assert {u.key for u in units} == {"itm-exact", "itm-thesis", "ptm"}
+    results = {u.key: u.fn(**{**u.kwargs, "iterations": 40}) for u in units}
+    section = exp.summarise("quick", results, tmp_path)
+    assert "4668" in section.markdown and "15.4" in section.markdown
+    assert all(p.exists() for p in section.figures) and len(section.figures) >= 6
+
+
+def test_run_two_squares_is_deterministic():
+    a, _ = run_two_squares(TwoSquaresConfig(iterations=15, seed=4), "ptm")
+    b, _ = run_two_squares(TwoSquaresConfig(iterations=15, seed=4), "ptm")
+    assert a.best_places == b.best_places and a.log_likelihood == b.log_likelihood

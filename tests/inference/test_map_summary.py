@@ -1,0 +1,57 @@
+"""Map summaries: the adjusted Rand index and variation of information against scikit-learn and
+hand computation, distinct samples up to relabelling, edge probabilities by enumeration."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.inference.map_summary import adjusted_rand_index, edge_probabilities, summarise_samples, variation_of_information
+from ignota.models.itm import ITMPrior
+from ignota.models.ptm import PTMPrior
+
+
+def test_adjusted_rand_index_against_sklearn():
+    metrics = pytest.importorskip("sklearn.metrics")
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = rng.integers(0, 4, 15), rng.integers(0, 5, 15)
+        assert adjusted_rand_index(a, b) == pytest.approx(metrics.adjusted_rand_score(a, b), abs=1e-12)
+        # VI = H(A) + H(B) - 2 I(A; B), with sklearn's mutual information in nats
+        pa, pb = np.bincount(a) / 15, np.bincount(b) / 15
+        h = lambda p: -(p[p > 0] * np.log(p[p > 0])).sum()  # noqa: E731
+        vi = h(pa) + h(pb) - 2 * metrics.mutual_info_score(a, b)
+        assert variation_of_information(a, b) == pytest.approx(vi, abs=1e-12)
+    assert adjusted_rand_index([0, 0, 1, 1], [5, 5, 2, 2]) == 1.0 and variation_of_information([0, 1], [1, 0]) == 0.0
+
+
+def test_summary_counts_distinct_maps_up_to_relabelling():
+    samples = torch.tensor([[0, 0, 1], [2, 2, 0], [0, 1, 1], [1, 1, 0]])
+    s = summarise_samples(samples, [-1.0, -2.0, -3.0, -4.0], [-1.0, -2.0, -0.5, -4.0], PTMPrior(1.0), truth=[0, 0, 1])
+    assert s.distinct_samples == 2 and s.places_histogram == {2: 4}
+    assert s.best_index == 2 and s.best_places == [0, 1, 1]
+    assert s.adjusted_rand_index[0] == 1.0 and s.log_likelihood_variance == pytest.approx(np.var([-1, -2, -3, -4], ddof=1))
+
+
+def test_itm_edge_probabilities_against_enumeration():
+    # P(E_ij = 1 | walk) by enumerating the 2^(K*K) edge matrices (K = 3)
+    prior = ITMPrior(0.5, 3)
+    z = [0, 1, 0, 2, 0, 1]
+    q = prior.weights
+    num = np.zeros((3, 3))
+    den = 0.0
+    for bits in itertools.product([0, 1], repeat=9):
+        E = np.array(bits).reshape(3, 3)
+        p = np.prod(np.where(E == 1, q[None, :], 1 - q[None, :]))
+        for a, b in zip(z[:-1], z[1:]):
+            d = E[a].sum()
+            p *= E[a, b] / d if d else 0.0
+        num += p * E
+        den += p
+    ref = num / den
+    ref = 0.5 * (ref + ref.T)  # labels 0, 1, 2 are already in order of first appearance
+    np.testing.assert_allclose(edge_probabilities(z, prior), ref, atol=1e-12)
