@@ -363,7 +363,8 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
     checkpoint : path of a checkpoint written after every iteration; with ``resume`` a run
         continues from it when it exists (its config must match)
     progress : log one line per iteration (temperature, acceptance rate, best and mean
-        estimated return) at INFO level and show a tqdm bar; default: when stderr is a terminal
+        estimated return) at INFO level on the ``ignota.policies.annealing`` logger, and show a
+        tqdm bar when stderr is a terminal; default: when stderr is a terminal
     initial_population : start from these controllers instead of the thesis' initial one
     """
     config = (config or AnnealingConfig()).validate()
@@ -403,7 +404,7 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
     if progress is None:
         progress = os.isatty(2)
     bar = None
-    if progress:
+    if progress and os.isatty(2):
         from tqdm import tqdm
         bar = tqdm(total=config.schedule_length() if config.max_iterations is None else config.max_iterations,
                    initial=iteration, desc="annealing", unit="it", leave=False)
@@ -455,6 +456,7 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
             log.info("iteration %d  temp %.4g  accepted %.3f  best %.3f  mean %.3f  sizes %s", iteration,
                      temperature, row["acceptance_rate"], row["best_estimated_return"],
                      row["mean_estimated_return"], row["sizes"])
+        if bar is not None:
             bar.update(1)
             bar.set_postfix(temp=f"{temperature:.3g}", acc=f"{row['acceptance_rate']:.3f}",
                             best=f"{row['best_estimated_return']:.2f}", mean=f"{row['mean_estimated_return']:.2f}")
