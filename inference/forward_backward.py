@@ -292,7 +292,8 @@ def _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_post
     reward_counts = reward_sum = reward_weight = None
     T = batch.max_length
     if T > 1 and (params.reward is not None or occupancy_rewards):
-        g = gamma[:, :-1].reshape(-1, S)  # zero past the end
+        # gamma_t for the steps that have an action (the last step of an episode has none)
+        g = (gamma[:, :-1] * batch.action_mask.unsqueeze(-1)).reshape(-1, S)
         a = batch.actions.reshape(-1)
         if params.reward is not None:
             K = params.reward.shape[-1]

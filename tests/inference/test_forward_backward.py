@@ -149,3 +149,49 @@ def test_cuda_matches_cpu(generator):
     torch.testing.assert_close(dev.log_likelihood.cpu(), cpu.log_likelihood)
     torch.testing.assert_close(dev.posterior.cpu(), cpu.posterior)
     torch.testing.assert_close(dev.transition_counts.cpu(), cpu.transition_counts)
+
+
+def test_expected_counts_against_enumeration():
+    """The POMDP E-step (action-dependent observations with a first-observation row, rewards as
+    observations, occupancy rewards) against enumeration of all state paths of each episode."""
+    from ignota.inference.forward_backward import expected_counts
+    from ignota.models.bayes_pomdp import EpisodeBatch, POMDPParameters
+
+    g = torch.Generator().manual_seed(5)
+    S, A, O, K = 3, 2, 2, 2
+    p = POMDPParameters.random(S, A, O, g, tied=False, num_rewards=K)
+    values = torch.tensor([-1.0, 2.0])
+    batch = EpisodeBatch.from_lists([[0, 1, 1, 0], [1, 0], [1, 1, 0]], [[0, 1, 1], [1], [1, 0]],
+                                    [[-1.0, 2.0, 2.0], [-1.0], [2.0, -1.0]], num_observations=O, num_actions=A)
+    symbols = batch.reward_symbols(values)
+    got = expected_counts(p, batch, symbols, occupancy_rewards=True)
+    want = {k: torch.zeros_like(v) for k, v in p.tables().items()}
+    r_sum, r_w, total_ll = torch.zeros(A, S), torch.zeros(A, S), 0.0
+    for b in range(batch.num_episodes):
+        n = int(batch.lengths[b])
+        o, a, k = batch.observations[b, :n], batch.actions[b, : n - 1], symbols[b, : n - 1]
+        r = batch.rewards[b, : n - 1]
+        paths = list(itertools.product(range(S), repeat=n))
+        weights = []
+        for s in paths:
+            w = p.initial[s[0]] * p.initial_observation[s[0], o[0]]
+            for t in range(1, n):
+                w = w * p.reward[a[t - 1], s[t - 1], k[t - 1]] * p.transition[a[t - 1], s[t - 1], s[t]] * p.observation[a[t - 1], s[t], o[t]]
+            weights.append(w)
+        z = sum(weights)
+        total_ll += math.log(z)
+        for s, w in zip(paths, weights):
+            w = w / z
+            want["initial"][s[0]] += w
+            want["initial_observation"][s[0], o[0]] += w
+            for t in range(1, n):
+                want["transition"][a[t - 1], s[t - 1], s[t]] += w
+                want["observation"][a[t - 1], s[t], o[t]] += w
+                want["reward"][a[t - 1], s[t - 1], k[t - 1]] += w
+                r_sum[a[t - 1], s[t - 1]] += w * r[t - 1]
+                r_w[a[t - 1], s[t - 1]] += w
+    assert got.log_likelihood.item() == pytest.approx(total_ll, abs=1e-10)
+    for name, table in want.items():
+        torch.testing.assert_close(getattr(got, name), table, atol=1e-10, rtol=0)
+    torch.testing.assert_close(got.reward_sum, r_sum, atol=1e-10, rtol=0)
+    torch.testing.assert_close(got.reward_weight, r_w, atol=1e-10, rtol=0)
