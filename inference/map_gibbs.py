@@ -318,6 +318,119 @@ def _itm_log_prior(z, q, logq, log_start, pb, exact):
     return total
 
 
+
+# incremental exact-network state for the compiled sweep: transition counts trans[i, j],
+# departures m[i], distinct successors nd[i], sum of log q over each successor set, and a cache
+# of each place's Poisson-binomial pmf of the complement of its successor set
+
+
+@numba.njit(cache=True)
+def _net_change(i, j, delta, trans, m, nd, sumlogq, valid, logq):
+    before = trans[i, j]
+    trans[i, j] = before + delta
+    m[i] += delta
+    if before == 0 and delta > 0:
+        nd[i] += 1
+        sumlogq[i] += logq[j]
+        valid[i] = False
+    elif before + delta == 0 and delta < 0:
+        nd[i] -= 1
+        sumlogq[i] -= logq[j]
+        valid[i] = False
+
+
+@numba.njit(cache=True)
+def _net_pmf(i, trans, q, pb, cache, valid, scratch):
+    if not valid[i]:
+        K = q.shape[0]
+        cache[i, :] = pb
+        for j in range(K):
+            if trans[i, j] > 0:
+                _deconvolve(cache[i], q[j], scratch)
+                cache[i, :] = scratch
+        valid[i] = True
+    return cache[i]
+
+
+@numba.njit(cache=True)
+def _net_conditional_exact(z, t, trans, m, nd, sumlogq, cache, valid, q, logq, log_start, pb, out, scratch, moments):
+    K = q.shape[0]
+    T = z.shape[0]
+    L = pb.shape[0]
+    a = z[t - 1] if t > 0 else -1
+    b = z[t + 1] if t < T - 1 else -1
+    delta = np.zeros(K)
+    if b >= 0:
+        _deconvolve(pb, q[b], scratch)
+        empty_delta = logq[b] + _log_expect(1.0, 1.0, scratch)
+        for k in range(K):
+            if m[k] == 0:
+                delta[k] = empty_delta
+            elif k != a:
+                P = _net_pmf(k, trans, q, pb, cache, valid, scratch)
+                base = _log_expect(float(nd[k]), float(m[k]), P)
+                if trans[k, b] > 0:
+                    delta[k] = _log_expect(float(nd[k]), float(m[k] + 1), P) - base
+                else:
+                    _deconvolve(P, q[b], scratch)
+                    delta[k] = logq[b] + _log_expect(float(nd[k] + 1), float(m[k] + 1), scratch) - base
+    if a < 0:
+        for k in range(K):
+            out[k] = log_start[k] + delta[k]
+        return
+    P = _net_pmf(a, trans, q, pb, cache, valid, scratch).copy()
+    s = float(nd[a])
+    mm = float(m[a] + 1)
+    inside = sumlogq[a] + _log_expect(s, mm, P)
+    # moments[r] = sum_n P(n) (s + 1 + n + r)^-mm, scaled by (s + 1)^mm: then for q <= 1/2,
+    # E[(s + 1 + N_{-S-k})^-mm] = (1 / (1 - q)) sum_r (-q / (1 - q))^r moments[r] (the forward
+    # deconvolution written as a series), O(1) terms for the small q of most labels
+    ls1 = math.log(s + 1.0)
+    for r in range(L):
+        acc = 0.0
+        for n in range(L - r):
+            if P[n] > 0.0:
+                acc += P[n] * math.exp(-mm * (math.log(s + 1.0 + n + r) - ls1))
+        moments[r] = acc
+    for k in range(K):
+        if k == a:
+            continue
+        if trans[a, k] > 0:
+            out[k] = inside + delta[k]
+            continue
+        qk = q[k]
+        if qk <= 0.5:
+            rho = qk / (1.0 - qk)
+            total = 0.0
+            power = 1.0
+            for r in range(L):
+                term = power * moments[r]
+                total += term
+                power *= -rho
+                if abs(term) < 1e-18 * abs(total) or power == 0.0:
+                    break
+            e = -mm * ls1 + math.log(total / (1.0 - qk)) if total > 0.0 else -np.inf
+        else:
+            _deconvolve(P, qk, scratch)
+            e = _log_expect(s + 1.0, mm, scratch)
+        out[k] = sumlogq[a] + logq[k] + e + delta[k]
+    # k == a: a gains the successor a (at t - 1) and b (at t)
+    extra = 0.0
+    s2 = s
+    mm2 = mm + (1.0 if b >= 0 else 0.0)
+    src = P
+    if trans[a, a] == 0:
+        _deconvolve(src, q[a], scratch)
+        src = scratch.copy()
+        extra += logq[a]
+        s2 += 1.0
+    if b >= 0 and b != a and trans[a, b] == 0:
+        _deconvolve(src, q[b], scratch)
+        src = scratch.copy()
+        extra += logq[b]
+        s2 += 1.0
+    out[a] = sumlogq[a] + extra + _log_expect(s2, mm2, src)
+
 @numba.njit(cache=True)
 def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, alpha, q, logq, log_start, pb):
     # one sweep with Beta-Bernoulli and known-variance Gaussian sensor dimensions, in place on z
@@ -337,6 +450,19 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
     logw = np.empty(K)
     log_alpha = math.log(alpha) if alpha > 0.0 else 0.0
     half_log_2pi = 0.5 * math.log(2.0 * math.pi)
+    incremental = is_itm and exact
+    L = pb.shape[0]
+    trans = np.zeros((K, K), np.int64)
+    m = np.zeros(K, np.int64)
+    nd = np.zeros(K, np.int64)
+    sumlogq = np.zeros(K)
+    cache = np.zeros((K, L))
+    valid = np.zeros(K, np.bool_)
+    scratch = np.empty(L)
+    moments = np.empty(L)
+    if incremental:
+        for t in range(T - 1):
+            _net_change(z[t], z[t + 1], 1, trans, m, nd, sumlogq, valid, logq)
     for t in range(T):
         k0 = z[t]
         for d in range(Db):
@@ -344,8 +470,16 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
         for d in range(Dg):
             sums[k0, d] -= gauss[t, d]
         n[k0] -= 1.0
+        if incremental:
+            if t > 0:
+                _net_change(z[t - 1], k0, -1, trans, m, nd, sumlogq, valid, logq)
+            if t < T - 1:
+                _net_change(k0, z[t + 1], -1, trans, m, nd, sumlogq, valid, logq)
         z[t] = -1
-        if is_itm:
+        if incremental:
+            _net_conditional_exact(z, t, trans, m, nd, sumlogq, cache, valid, q, logq, log_start, pb, out,
+                                   scratch, moments)
+        elif is_itm:
             _itm_conditional(z, t, q, logq, log_start, pb, exact, out)
         else:
             free = -1
@@ -396,6 +530,11 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
         while logw[knew] == 0.0 and knew > 0:
             knew -= 1
         z[t] = knew
+        if incremental:
+            if t > 0:
+                _net_change(z[t - 1], knew, 1, trans, m, nd, sumlogq, valid, logq)
+            if t < T - 1:
+                _net_change(knew, z[t + 1], 1, trans, m, nd, sumlogq, valid, logq)
         for d in range(Db):
             ones[knew, d] += bern[t, d]
         for d in range(Dg):

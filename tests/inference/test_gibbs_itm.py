@@ -72,14 +72,14 @@ def test_step_is_pure_and_deterministic():
     assert bool(a.active[a.assignment].all()) and int(a.active.sum()) == len(set(a.assignment.tolist()))
 
 
-@pytest.mark.parametrize("model", ["exact", "thesis", "ptm"])
-def test_compiled_sweep_draws_what_the_generic_sweep_draws(model):
+@pytest.mark.parametrize("model,g", [("exact", 0.5), ("exact", 0.85), ("thesis", 0.5), ("ptm", 0.5)])
+def test_compiled_sweep_draws_what_the_generic_sweep_draws(model, g):
     from ignota.inference.gibbs_ptm import PTMGibbs
 
     gen = torch.Generator().manual_seed(2)
     obs = ((torch.rand(30, 4, generator=gen) < 0.4).double(), torch.randn(30, 2, generator=gen) * 3)
     sensor = ProductSensor(ObstacleSensor(), OdometrySensor((0.0, 0.0), 10.0, 3.0))
-    kernel = PTMGibbs(sensor, obs, alpha=2.0) if model == "ptm" else ITMGibbs(sensor, obs, edge_model=model)
+    kernel = PTMGibbs(sensor, obs, alpha=2.0) if model == "ptm" else ITMGibbs(sensor, obs, g=g, edge_model=model)
     assert kernel.data.conjugate is not None
     kernel.setup(0)
     a = b = kernel.state
