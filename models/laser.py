@@ -48,7 +48,7 @@ from .scan_matching import (
 )
 from .sensors import Sensor
 
-__all__ = ["LaserSensor", "MatchErrors", "pairwise_match_errors"]
+__all__ = ["LaserSensor", "MatchErrors", "default_cache_dir", "pairwise_match_errors"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 METHODS = ("idc", "correlative")
@@ -80,6 +80,13 @@ class MatchErrors:
     def symmetric(self) -> np.ndarray:
         """``(errors + errors.T) / 2``, shape ``(T, T)``."""
         return 0.5 * (self.errors + self.errors.T)
+
+
+def default_cache_dir() -> Path:
+    """Where match matrices are cached by default: ``$IGNOTA_CACHE/scan_matching``, else
+    ``~/.cache/ignota/scan_matching``."""
+    root = os.environ.get("IGNOTA_CACHE")
+    return (Path(root) if root else Path.home() / ".cache" / "ignota") / "scan_matching"
 
 
 def _key(point_sets, method, options, initial) -> str:

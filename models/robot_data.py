@@ -303,11 +303,20 @@ class RobotDataset:
         """Each scan's valid end points in its laser frame, ``(n_t, 2)`` each."""
         return [s.points() for s in self.scans]
 
-    def match_errors(self, method: str = "idc", **options):
-        """Pairwise match errors of the scans (:func:`ignota.models.laser.pairwise_match_errors`)."""
-        from .laser import pairwise_match_errors
+    def match_errors(self, method: str = "correlative", cache_dir=None, **options):
+        """Pairwise match errors of the scans (:func:`ignota.models.laser.pairwise_match_errors`),
+        cached in ``cache_dir`` (default :func:`ignota.models.laser.default_cache_dir`; ``False``
+        for no cache). The laser sensor's observations for this data set."""
+        from .laser import default_cache_dir, pairwise_match_errors
 
-        return pairwise_match_errors(self.points(), method, **options)
+        if cache_dir is None:
+            cache_dir = default_cache_dir()
+        return pairwise_match_errors(self.points(), method, cache_dir=cache_dir or None, **options)
+
+    def observations(self, method: str = "correlative", cache_dir=None, **options) -> tuple:
+        """``(match errors, odometry (T, 2))``: the observations of
+        ``ProductSensor(LaserSensor(...), OdometrySensor(...))``."""
+        return self.match_errors(method, cache_dir, **options), self.odometry[:, :2].copy()
 
 
 def carmen_dataset(
@@ -482,7 +491,8 @@ def _rigid_fit_2d(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, 
     return ang, t, float(np.sqrt((res**2).sum(1).mean()))
 
 
-def austin_subset_check(dataset: RobotDataset, subset_path=None, *, cluster_radius: float = 4.0) -> dict:
+def austin_subset_check(dataset: RobotDataset, subset_path=None, *, cluster_radius: float = 4.0,
+                        match_scans: bool = False, per_place: int = 2) -> dict:
     """Cross-check the chosen places against the author's 31-scan subset.
 
     The subset's poses are clustered (single linkage, ``cluster_radius``); the clusters with
@@ -492,6 +502,12 @@ def austin_subset_check(dataset: RobotDataset, subset_path=None, *, cluster_radi
     tried against each place as an anchor pair, refined by re-assignment). Returns a JSON-ready
     dict: ``subset_places`` (clusters with >= 2 scans), ``assignment`` (cluster -> place),
     ``rms_residual`` (m), ``rotation`` (rad), ``translation``, ``cluster_sizes``.
+
+    With ``match_scans`` the check is by content instead, independent of frames: the first scan
+    of every cluster is matched (correlative, coarse grid: 0.1 m, 2 degrees) against up to
+    ``per_place`` of the data set's scans at each place; ``scan_place`` gives each cluster's
+    best-matching place, ``scan_errors`` the ``(clusters, places)`` matrix of least errors and
+    ``scan_bijective`` whether distinct clusters found distinct places.
     """
     path = Path(subset_path) if subset_path is not None else _shared_robot_dir() / "austin-laser-points.txt"
     scans = read_austin_points(path)
@@ -541,7 +557,24 @@ def austin_subset_check(dataset: RobotDataset, subset_path=None, *, cluster_radi
         if best is not None and best[0] < 1e-9:
             break
     rms, ang, t, assign = best
+    extra: dict = {}
+    if match_scans:
+        from .scan_matching import CorrelativeTable, correlative_match
+
+        errs = np.full((len(clusters), dataset.num_places), np.inf)
+        for c, g in enumerate(clusters):
+            probe = scans[g[0]].points()
+            table = CorrelativeTable(probe, resolution=0.1, sigma=0.15, max_shift=2.5)
+            for k in range(dataset.num_places):
+                for i in [i for i in range(len(dataset)) if dataset.labels[i] == k][:per_place]:
+                    r = correlative_match(probe, dataset.scans[i].points(), table=table, translation_window=2.5,
+                                          rotation_step=math.radians(2.0))
+                    errs[c, k] = min(errs[c, k], r.error)
+        place = errs.argmin(1)
+        extra = {"scan_place": place.tolist(), "scan_errors": errs.tolist(),
+                 "scan_bijective": bool(len(set(place.tolist())) == len(clusters))}
     return {
+        **extra,
         "subset_scans": n,
         "subset_places": len(clusters),
         "cluster_sizes": [len(g) for g in clusters],

@@ -144,3 +144,23 @@ def test_csail_and_a_user_log(robot_dir, tmp_path):
     bad.write_text("ODOM 0 0 0 0 0 0 1 h 1\n")
     with pytest.raises(ValueError, match="no front-laser scans"):
         carmen_dataset(bad)
+
+
+@pytest.mark.slow
+def test_austin_subset_scans_match_our_places(austin, robot_dir):
+    """By content: each of the author's nine subset places has its best correlative match at a
+    different one of our nine places (about 160 coarse matches, about a minute)."""
+    check = austin_subset_check(austin, robot_dir / "austin-laser-points.txt", match_scans=True)
+    assert check["scan_bijective"], check["scan_place"]
+
+
+def test_match_errors_cache(austin, tmp_path, monkeypatch):
+    """RobotDataset.match_errors caches under $IGNOTA_CACHE by default."""
+    monkeypatch.setenv("IGNOTA_CACHE", str(tmp_path))
+    from ignota.models.robot_data import RobotDataset
+
+    small = RobotDataset(austin.name, austin.scans[:3], austin.odometry[:3], austin.labels[:3],
+                         austin.place_positions, austin.poses[:3], austin.log_indices[:3], austin.place_edges)
+    errors, odo = small.observations("idc")
+    assert errors.errors.shape == (3, 3) and odo.shape == (3, 2)
+    assert len(list((tmp_path / "scan_matching").glob("match-idc-*.npz"))) == 1
