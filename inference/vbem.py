@@ -13,6 +13,15 @@ q(theta, s) = q(I) q(T) q(Z) q(s_{1:T}) with Dirichlet factors. Each iteration:
 Rows held fixed (:class:`~ignota.models.bayes_pomdp.FixedParts`) use their known values in the VBE
 step, keep q = prior and contribute no KL. The posterior is exposed as a Pyro guide
 (:class:`VariationalPosterior`) over the sites of :func:`~ignota.models.bayes_pomdp.bayes_pomdp_model`.
+
+Typical use (learn only the observation rows of a known world, plan in the MAP model)::
+
+    batch = EpisodeBatch.from_episodes(episodes, world.num_observations, world.num_actions)
+    known = POMDPParameters.from_pomdp(world)
+    prior = DirichletPrior.uniform(S, A, O, tied=False)           # then set the rows you learn
+    fixed = FixedParts.learn_only("observation")
+    result = vbem(batch, prior, init=prior, fixed=fixed, known=known, iterations=100)
+    planner_model = result.map_model().to_pomdp(template=world)   # or result.posterior_mean()
 """
 
 from __future__ import annotations

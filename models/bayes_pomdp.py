@@ -549,11 +549,6 @@ class DirichletPrior(_Tables):
         ``generator`` with Marsaglia and Tsang's method (boosted for alpha < 1)."""
         return self.map(lambda k, a: _dirichlet(a, generator), cls=POMDPParameters)
 
-    def from_fixed(self, fixed: FixedParts, known: _Tables, big: float = 1e12) -> "DirichletPrior":
-        """A copy where fixed rows are replaced by near-deterministic concentrations at ``known``
-        (only for display; the learners treat fixed rows exactly)."""
-        return self.map(lambda k, a: torch.where(fixed.mask(k, a).unsqueeze(-1), getattr(known, k) * big + 1e-12, a))
-
 
 def _standard_gamma(alpha: Tensor, generator: torch.Generator) -> Tensor:
     """Gamma(alpha, 1) variates from ``generator`` (Marsaglia and Tsang 2000)."""
