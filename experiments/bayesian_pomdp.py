@@ -122,9 +122,10 @@ class TigerConfig:
     """Stop VBEM when the bound F improves by less than this (relative)."""
     max_steps: int = 100
     """Step limit per episode (an agent that never opens a door is cut off here)."""
-    use_rewards: bool = True
-    """Both learners use the known reward function as evidence (the reward for opening a door
-    reveals where the tiger was); False learns from observations alone."""
+    use_rewards: bool = False
+    """False (default, as Ross et al.'s BAPOMDP update, which conditions on observations only):
+    both learners learn from the observations alone. True: both also use the known reward function
+    as evidence (the reward for opening a door reveals where the tiger was)."""
     seed: int = 0
 
     @classmethod
