@@ -194,12 +194,12 @@ def cloning_weights(estimated_returns: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- the kernel
 @njit(cache=True)
-def _estimate(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma, cum_a, cum_c, m0, episodes,
+def _estimate(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma, cum_a, cum_c, m0, episodes,
               max_steps, rng, ri):
     total = 0.0
     steps = 0
     for _ in range(episodes):
-        g, k, _d = _episode(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma, cum_a, cum_c, m0,
+        g, k, _d = _episode(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma, cum_a, cum_c, m0,
                             max_steps, rng, ri)
         total += g
         steps += k
@@ -207,7 +207,7 @@ def _estimate(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma, cum_a, cu
 
 
 @njit(cache=True, parallel=True)
-def _iteration(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
+def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
                pop_aw, pop_tw, pop_sizes, pop_q, clone_cdf, temp, proposals, episodes, max_steps,
                p_clone, p_jump, p_gaps, min_states, max_states, tau, step_size, jump_low, jump_high,
                metropolis, rng, out_aw, out_tw, out_sizes, out_q, accepted, env_steps, op_tries, op_accepts):
@@ -269,7 +269,7 @@ def _iteration(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
                 g_a[:, :] = 0.0
                 g_c[:, :, :] = 0.0
                 for _e in range(episodes):
-                    _g, k, _d = _episode_grad(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
+                    _g, k, _d = _episode_grad(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
                                               prob_a, cum_a, prob_c, cum_c, cur_size, 0, tau, max_steps,
                                               rng, i, g_a, g_c, buf_m, buf_a, buf_o, buf_r)
                     steps += k
@@ -306,7 +306,7 @@ def _iteration(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
                     v = prop_tw[m, o, n]
                     prop_tw[m, o, n] = 0.5 * v + v * _uniform(rng, i)
             _policy_tables(prop_aw, prop_tw, prop_size, tau, prob_a, cum_a, prob_c, cum_c)
-            q, k = _estimate(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma, cum_a, cum_c, 0,
+            q, k = _estimate(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma, cum_a, cum_c, 0,
                              episodes, max_steps, rng, i)
             steps += k
             op_tries[i, op] += 1
@@ -409,7 +409,7 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
         bar = tqdm(total=config.schedule_length() if config.max_iterations is None else config.max_iterations,
                    initial=iteration, desc="annealing", unit="it", leave=False)
     t_start = time.perf_counter()
-    w = (tables.start, tables.next_state, tables.obs, tables.cum, tables.reward, tables.terminal,
+    w = (tables.start, tables.next_state, tables.obs, tables.cum, tables.reward, tables.alias_prob, tables.alias_index, tables.terminal,
          tables.b0_cum, tables.num_states, tables.discount)
     while stopped is None:
         if temperature <= config.final_temperature:

@@ -66,7 +66,9 @@ class WorldTables:
 
     For row ``(a, s)`` (index ``a * S + s``) the outcomes ``k`` in ``start[row]:start[row + 1]``
     have next state ``next_state[k]``, observation ``obs[k]``, cumulative probability ``cum[k]``
-    (the row's last entry is exactly 1) and reward ``reward[k] = R(a, s, s', o)``.
+    (the row's last entry is exactly 1) and reward ``reward[k] = R(a, s, s', o)``. Rows of more
+    than 8 outcomes also carry Walker alias tables (``alias_prob``, ``alias_index``), so that a
+    draw costs O(1) in dense models.
     """
 
     start: np.ndarray        # int64 (A * S + 1,)
@@ -74,6 +76,8 @@ class WorldTables:
     obs: np.ndarray          # int32 (K,)
     cum: np.ndarray          # float64 (K,)
     reward: np.ndarray       # float64 (K,)
+    alias_prob: np.ndarray   # float64 (K,), Walker alias tables of rows longer than 8
+    alias_index: np.ndarray  # int32 (K,), offsets within the row
     terminal: np.ndarray     # uint8 (S,)
     b0_cum: np.ndarray       # float64 (S,)
     discount: float
@@ -88,6 +92,22 @@ def _cumulative(p: np.ndarray) -> np.ndarray:
     c = c / np.where(total > 0, total, 1.0)
     c[..., -1] = 1.0
     return c
+
+
+def _alias_table(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vose's alias method: column j is kept with probability prob[j], else alias[j]."""
+    n = len(p)
+    scaled = p * (n / p.sum())
+    prob = np.ones(n)
+    alias = np.arange(n, dtype=np.int32)
+    small = [j for j in range(n) if scaled[j] < 1.0]
+    large = [j for j in range(n) if scaled[j] >= 1.0]
+    while small and large:
+        s, g = small.pop(), large.pop()
+        prob[s], alias[s] = scaled[s], g
+        scaled[g] -= 1.0 - scaled[s]
+        (small if scaled[g] < 1.0 else large).append(g)
+    return prob, alias
 
 
 def world_tables(pomdp: TabularPOMDP) -> WorldTables:
@@ -112,6 +132,11 @@ def world_tables(pomdp: TabularPOMDP) -> WorldTables:
     row_total = cum[start[1:] - 1] - row_base
     cum = (cum - np.repeat(row_base, counts)) / np.repeat(row_total, counts)
     cum[start[1:] - 1] = 1.0
+    alias_prob = np.ones(len(probs))
+    alias_index = np.zeros(len(probs), dtype=np.int32)
+    for row in np.nonzero(counts > 8)[0]:
+        lo, hi = start[row], start[row + 1]
+        alias_prob[lo:hi], alias_index[lo:hi] = _alias_table(probs[lo:hi])
     reward = R[torch.as_tensor(a_idx), torch.as_tensor(s_idx), torch.as_tensor(t_idx), torch.as_tensor(o_idx)].numpy()
     return WorldTables(
         start=start,
@@ -119,6 +144,8 @@ def world_tables(pomdp: TabularPOMDP) -> WorldTables:
         obs=o_idx.astype(np.int32),
         cum=np.ascontiguousarray(cum, dtype=np.float64),
         reward=np.ascontiguousarray(reward, dtype=np.float64),
+        alias_prob=alias_prob,
+        alias_index=alias_index,
         terminal=cpu.terminal.numpy().astype(np.uint8),
         b0_cum=_cumulative(cpu.initial_belief.numpy().astype(np.float64)),
         discount=float(cpu.discount),
@@ -186,6 +213,25 @@ def _pick(cum, lo, hi, u):
 
 
 @njit(cache=True, inline="always")
+def _outcome(cum, alias_p, alias_k, lo, hi, u):
+    """An outcome of row [lo, hi): inverse CDF for short rows, Walker's alias method for long ones
+    (the integer part of u * n picks a column, its fraction decides column or alias)."""
+    n = hi - lo
+    if n <= 8:
+        k = lo
+        while k < hi - 1 and cum[k] <= u:
+            k += 1
+        return k
+    x = u * n
+    j = int(x)
+    if j >= n:
+        j = n - 1
+    if x - j < alias_p[lo + j]:
+        return lo + j
+    return lo + alias_k[lo + j]
+
+
+@njit(cache=True, inline="always")
 def _pick_row(row, n, u):
     k = 0
     while k < n - 1 and row[k] <= u:
@@ -249,7 +295,7 @@ def policy_arrays(population: FSCPopulation) -> tuple[np.ndarray, np.ndarray, np
 
 # --------------------------------------------------------------------------- episodes
 @njit(cache=True)
-def _episode(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
+def _episode(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
              cum_a, cum_c, m0, max_steps, rng, ri):
     """One episode of one controller (tables cum_a (N, A), cum_c (N, O, N)); (return, steps, terminated)."""
     s = _pick(b0_cum, 0, n_s, _uniform(rng, ri))
@@ -263,7 +309,7 @@ def _episode(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
     for t in range(max_steps):
         a = _pick_row(cum_a[m], n_a, _uniform(rng, ri))
         row = a * n_s + s
-        k = _pick(cum, start[row], start[row + 1], _uniform(rng, ri))
+        k = _outcome(cum, alias_p, alias_k, start[row], start[row + 1], _uniform(rng, ri))
         g += disc * rew[k]
         disc *= gamma
         s = nxt[k]
@@ -274,7 +320,7 @@ def _episode(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
 
 
 @njit(cache=True)
-def _episode_grad(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
+def _episode_grad(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
                   prob_a, cum_a, prob_c, cum_c, size, m0, tau, max_steps, rng, ri,
                   g_a, g_c, buf_m, buf_a, buf_o, buf_r):
     """One episode plus its GAPS term added into g_a (N, A) and g_c (N, O, N).
@@ -294,7 +340,7 @@ def _episode_grad(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
     for t in range(max_steps):
         a = _pick_row(cum_a[m], n_a, _uniform(rng, ri))
         row = a * n_s + s
-        k = _pick(cum, start[row], start[row + 1], _uniform(rng, ri))
+        k = _outcome(cum, alias_p, alias_k, start[row], start[row + 1], _uniform(rng, ri))
         buf_m[t] = m
         buf_a[t] = a
         buf_r[t] = disc * rew[k]
@@ -330,11 +376,11 @@ def _episode_grad(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
 
 
 @njit(cache=True, parallel=True)
-def _rollout_pairs(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
+def _rollout_pairs(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
                    cum_a, cum_c, m0, policy, max_steps, rng, returns, lengths, done):
     for i in prange(policy.shape[0]):
         p = policy[i]
-        g, steps, term = _episode(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
+        g, steps, term = _episode(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
                                   cum_a[p], cum_c[p], m0[p], max_steps, rng, i)
         returns[i] = g
         lengths[i] = steps
@@ -342,7 +388,7 @@ def _rollout_pairs(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
 
 
 @njit(cache=True, parallel=True)
-def _rollout_grad(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
+def _rollout_grad(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
                   prob_a, cum_a, prob_c, cum_c, sizes, m0, tau, episodes, max_steps, rng,
                   returns, lengths, done, g_a, g_c):
     n_pol = sizes.shape[0]
@@ -353,7 +399,7 @@ def _rollout_grad(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
         buf_r = np.empty(max_steps + 1, np.float64)
         for e in range(episodes):
             i = p * episodes + e
-            g, steps, term = _episode_grad(start, nxt, obs, cum, rew, terminal, b0_cum, n_s, gamma,
+            g, steps, term = _episode_grad(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
                                            prob_a[p], cum_a[p], prob_c[p], cum_c[p], sizes[p], m0[p], tau,
                                            max_steps, rng, p, g_a[p], g_c[p], buf_m, buf_a, buf_o, buf_r)
             returns[i] = g
@@ -436,7 +482,7 @@ def rollout(world, policy, episodes: int, generator: torch.Generator, max_steps:
     returns = np.zeros(b)
     lengths = np.zeros(b, dtype=np.int64)
     done = np.zeros(b, dtype=np.bool_)
-    w = (tables.start, tables.next_state, tables.obs, tables.cum, tables.reward, tables.terminal,
+    w = (tables.start, tables.next_state, tables.obs, tables.cum, tables.reward, tables.alias_prob, tables.alias_index, tables.terminal,
          tables.b0_cum, tables.num_states, tables.discount)
     policy_index = np.repeat(np.arange(n_pol, dtype=np.int64), episodes)
     g_a = g_c = None

@@ -94,3 +94,28 @@ def test_step_limit_and_bad_input(generator):
         rollout(pomdp, FSC.uniform(1, 2, 2), 5, generator)
     with pytest.raises(TypeError, match="FSC"):
         rollout(pomdp, "policy", 5, generator)
+
+
+def test_dense_rows_use_alias_tables_exactly(generator):
+    # 18 outcomes (s', o) per row: the alias path of the kernel; rewards depend on (a, s, s', o)
+    T = torch.rand(2, 6, 6, generator=generator) + 0.05
+    T[:, :, 5] *= 0.3  # state 5 is terminal
+    O = torch.rand(2, 6, 3, generator=generator) + 0.05
+    R = torch.randn(2, 6, 6, 3, generator=generator)
+    terminal = torch.tensor([False] * 5 + [True])
+    b0 = torch.tensor([0.2] * 5 + [0.0])
+    pomdp = TabularPOMDP(T / T.sum(-1, keepdim=True), O / O.sum(-1, keepdim=True), R, b0, 0.97, terminal=terminal)
+    tables = world_tables(pomdp)
+    assert (np.diff(tables.start) > 8).all() and (tables.alias_prob < 1).any()
+    # the alias tables reproduce each row's distribution exactly
+    for row in range(len(tables.start) - 1):
+        lo, hi = tables.start[row], tables.start[row + 1]
+        n = hi - lo
+        implied = np.zeros(n)
+        implied += tables.alias_prob[lo:hi] / n
+        np.add.at(implied, tables.alias_index[lo:hi], (1 - tables.alias_prob[lo:hi]) / n)
+        np.testing.assert_allclose(implied, np.diff(np.concatenate([[0.0], tables.cum[lo:hi]])), atol=1e-12)
+    fsc = FSC.random(3, 2, 3, generator)
+    n = 40000
+    res = rollout(tables, fsc, n, generator, max_steps=60)
+    _check(res.returns.mean().item(), res.returns.std().item(), n, fsc_value(pomdp, fsc, horizon=60).item())
