@@ -21,7 +21,7 @@ from typing import Any, Callable
 SCALES = ("quick", "paper")
 
 #: Modules that define and register experiments (imported lazily by :func:`experiments`).
-EXPERIMENT_MODULES: list[str] = ["bayesian_pomdp", "policy_search", "topological_maps"]
+EXPERIMENT_MODULES: list[str] = ["bayesian_pomdp", "policy_search", "topological_maps", "planning"]
 
 
 @dataclass(frozen=True)
