@@ -26,7 +26,7 @@ def observed_counts(batch: EpisodeBatch, num_states: int, tied: bool = True) -> 
     states = batch.states
     if states.numel() and (int(states.max()) >= num_states or int(states.min()) < 0):
         raise ValueError(f"states must lie in 0..{num_states - 1}, got {int(states.min())}..{int(states.max())}")
-    dtype = torch.get_default_dtype()
+    dtype = torch.float64
     onehot = torch.nn.functional.one_hot(states, num_states).to(dtype) * batch.mask.unsqueeze(-1)  # (B, T, S)
     A, O, S = batch.num_actions, batch.num_observations, num_states
     acts = torch.where(batch.action_mask, batch.actions, torch.full_like(batch.actions, A))  # A: padding, dropped

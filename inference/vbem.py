@@ -180,7 +180,7 @@ def vbem(
                 raise ValueError("random initialisation needs a generator (torch.Generator) for reproducibility")
             params = POMDPParameters.random(S, A, O, generator, tied=prior.tied,
                                             num_rewards=0 if prior.reward is None else prior.reward.shape[-1],
-                                            device=batch.device)
+                                            dtype=prior.transition.dtype, device=batch.device)
         if init_baum_welch:
             bw = baum_welch(batch, S, init=params, iterations=baum_welch_iterations, tolerance=tolerance,
                             tied=prior.tied, fixed=fixed, known=known,

@@ -12,6 +12,10 @@ Index order as in :mod:`ignota.models.pomdp` (``transition[a, s, s']``; the thes
   reward values ``v`` of the data ("rewards as another observation", thesis 6.3.3,
   "Incorporating Rewards"; the thesis' reward is a function of (s, a), section 6.2).
 
+Inference runs in float64 by default (whatever torch's default dtype): the constructors here
+(:meth:`DirichletPrior.uniform`, :meth:`POMDPParameters.random`, rewards of :class:`EpisodeBatch`)
+make float64 tensors unless given ``dtype``.
+
 The same structure holds three kinds of numbers, each its own type: probabilities
 (:class:`POMDPParameters`), Dirichlet concentrations (:class:`DirichletPrior`, prior and posterior
 alike) and expected counts (:class:`ExpectedCounts`, the sufficient statistics of an E-step).
@@ -197,7 +201,7 @@ class EpisodeBatch:
         try:
             obs = pad(observations, T, torch.long)
             acts = pad(actions, T - 1, torch.long) if actions is not None else torch.zeros(B, T - 1, dtype=torch.long)
-            rew = pad(rewards, T - 1, torch.get_default_dtype()) if rewards is not None else None
+            rew = pad(rewards, T - 1, torch.float64) if rewards is not None else None
             sts = pad(states, T, torch.long) if states is not None else None
         except (TypeError, ValueError, RuntimeError) as error:
             raise ValueError(f"{where}: observations, actions and states must be integers, rewards numbers ({error})") from None
@@ -400,7 +404,7 @@ class POMDPParameters(_Tables):
     def random(cls, num_states: int, num_actions: int, num_observations: int, generator: torch.Generator,
                tied: bool = True, num_rewards: int = 0, concentration: float = 1.0, dtype=None, device=None) -> "POMDPParameters":
         """Rows drawn from a symmetric Dirichlet(``concentration``) with ``generator`` (seeded inits)."""
-        dtype = dtype or torch.get_default_dtype()
+        dtype = dtype or torch.float64
 
         def rows(*shape):
             x = _dirichlet(torch.full(shape, float(concentration), dtype=dtype), generator)
@@ -490,7 +494,7 @@ class DirichletPrior(_Tables):
     def uniform(cls, num_states: int, num_actions: int, num_observations: int, count: float = 1.0,
                 tied: bool = True, num_rewards: int = 0, dtype=None, device=None) -> "DirichletPrior":
         """Every concentration equal to ``count``."""
-        f = lambda *s: torch.full(s, float(count), dtype=dtype or torch.get_default_dtype(), device=device)  # noqa: E731
+        f = lambda *s: torch.full(s, float(count), dtype=dtype or torch.float64, device=device)  # noqa: E731
         S, A, O = num_states, num_actions, num_observations
         return cls(f(S), f(A, S, S), f(S, O) if tied else f(A, S, O), None if tied else f(S, O),
                    f(A, S, num_rewards) if num_rewards else None)
@@ -583,7 +587,7 @@ def mixed_prior(true: Tensor, p: float, n: float) -> Tensor:
         raise ValueError(f"mixing proportion p must lie in [0, 1], got {p}")
     if n <= 0:
         raise ValueError(f"prior strength n must be positive, got {n}")
-    true = torch.as_tensor(true, dtype=torch.get_default_dtype()) if not torch.is_tensor(true) else true
+    true = torch.as_tensor(true, dtype=torch.float64) if not torch.is_tensor(true) else true
     uniform = torch.full_like(true, 1.0 / true.shape[-1])
     return n / 2.0 * (p * true + (1 - p) * uniform)
 
@@ -593,7 +597,7 @@ def biased_prior(true: Tensor, samples: float, bias: float) -> Tensor:
     |v| its length, S ``samples`` and B ``bias``; eq. 6.54: v = (0, 1, 0, 0), S = 1, B = 0.5
     gives (0.22, 0.33, 0.22, 0.22). A zero result (S = 0 with v_i = 0) is not a valid
     Dirichlet concentration and raises."""
-    true = torch.as_tensor(true, dtype=torch.get_default_dtype()) if not torch.is_tensor(true) else true
+    true = torch.as_tensor(true, dtype=torch.float64) if not torch.is_tensor(true) else true
     if bias < 0 or samples < 0:
         raise ValueError(f"samples and bias must be non-negative, got samples={samples}, bias={bias}")
     out = (true * bias + samples) / (true.shape[-1] + bias)

@@ -46,6 +46,10 @@ def test_learn_is_reproducible_and_reads_hmm_data(tmp_path, capsys):
     second = in_process(capsys, *args)
     a, b = json.loads(first.stdout), json.loads(second.stdout)
     assert a["trace"] == b["trace"] and a["actions"] == 1 and a["reward_function"] is None
+    # a fresh interpreter (torch's default dtype float32 there, float64 in these tests) gives
+    # the same numbers: the command computes in float64 regardless
+    sub = json.loads(ignota(*args).stdout)
+    assert sub["trace"] == pytest.approx(a["trace"], rel=1e-12, abs=0)
     text = in_process(capsys, "learn", path, "--states", 2, "--method", "baum-welch", "--restarts", 2)
     assert text.returncode == 0 and "log-likelihood" in text.stdout
 
