@@ -10,6 +10,7 @@ posterior mean (``--point mean``, default) or its mode (``--point map``).
 from __future__ import annotations
 
 import math
+import sys
 import time
 
 from ignota.commands import CLIError, add_common, check_writable
@@ -75,20 +76,25 @@ def run(args) -> int:
     rewards = "occupancy" if batch.rewards is not None else None
     generator = torch.Generator().manual_seed(args.seed)
     S, A, O = args.states, batch.num_actions, batch.num_observations
+    def log(iteration: int, value: float, restart: int = 0) -> None:
+        # progress lines on stderr (stdout stays one JSON object with --json), every 10 iterations
+        if (iteration + 1) % 10 == 0:
+            print(f"ignota learn: start {restart + 1}, iteration {iteration + 1}: {value:.9g}", file=sys.stderr, flush=True)
+
     start = time.perf_counter()
     if args.method == "baum-welch":
         res = baum_welch(batch, S, restarts=args.restarts, generator=generator, iterations=args.iterations,
                          tolerance=args.tolerance, prior_count=0.0 if count is None else count, tied=tied,
-                         rewards=rewards)
+                         rewards=rewards, progress=lambda r, it, v: log(it, v, r))
         params, trace, iterations, converged = res.params, res.trace, res.iterations, res.converged
         point, extra = "maximum-likelihood" if not count else "map", {"restarts": res.restarts}
         reward = res.reward_function
     else:
         prior = DirichletPrior.uniform(S, A, O, count=1.0 if count is None else count, tied=tied)
         best = None
-        for _ in range(args.restarts):
+        for restart in range(args.restarts):
             r = vbem(batch, prior, generator=generator, iterations=args.iterations, tolerance=args.tolerance,
-                     rewards=rewards)
+                     rewards=rewards, progress=lambda it, v, restart=restart: log(it, v, restart))
             if best is None or r.final_bound > best.final_bound:
                 best = r
         res = best
