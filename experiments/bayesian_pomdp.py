@@ -372,7 +372,8 @@ def _tiger_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
                              {_TIGER_LABELS[m]: c for m, c in acc.items()}, "episode",
                              "learned listening accuracy (true 0.85)", "Tiger: the learners' sensor model"))
     n_ep = min((len(c[0]) for c in curves.values()), default=0)
-    marks = sorted({1, *range(10, n_ep + 1, 10), n_ep} - {0}) if n_ep else []
+    width = max(1, min(10, n_ep // 5)) if n_ep else 1
+    blocks = [(lo, min(lo + width, n_ep)) for lo in range(0, n_ep, width)]
     lines = [
         f"Tiger (thesis 6.4.1, fig. 6.1): only O[listen] unknown, prior psi_0 = {cfg.prior}, true accuracy "
         f"{cfg.accuracy}, discount {cfg.discount}, {cfg.depth}-step lookahead, {cfg.episodes} episodes per run, "
@@ -380,16 +381,21 @@ def _tiger_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
         f"Rewards used as evidence by both learners: {cfg.use_rewards}.",
         "",
         "The thesis prints fig. 6.1 as a plot only, without the curve's numbers, and says 'the variational "
-        "algorithm outperforms the Bayes-adaptive algorithm'; so the comparison is qualitative.",
+        "algorithm outperforms the Bayes-adaptive algorithm'; so the comparison is qualitative. Below: the "
+        f"average discounted return per episode over blocks of {width} episodes (mean over runs ± standard "
+        "error) and the learned listening accuracy at the block's end (true 0.85).",
         "",
-        "| episode | " + " | ".join(f"{_TIGER_LABELS[m]} return (± s.e.)" for m in curves) + " | "
+        "| episodes | " + " | ".join(f"{_TIGER_LABELS[m]} return" for m in curves) + " | "
         + " | ".join(f"{m} accuracy" for m in acc) + " |",
         "|---|" + "---|" * (2 * len(curves)),
     ]
-    for e in marks:
-        row = [f"{curves[m][0][e - 1]:.3f} ± {curves[m][1][e - 1]:.3f}" for m in curves]
-        row += [f"{acc[m][0][e - 1]:.3f}" for m in acc]
-        lines.append(f"| {e} | " + " | ".join(row) + " |")
+    for lo, hi in blocks:
+        row = []
+        for m, rs in by_method.items():
+            bm, bsd = _mean_sd([sum(r["returns"][lo:hi]) / (hi - lo) for r in rs])
+            row.append(f"{bm:.3f} ± {bsd / math.sqrt(len(rs)) if len(rs) > 1 else 0.0:.3f}")
+        row += [f"{acc[m][0][hi - 1]:.3f}" for m in acc]
+        lines.append(f"| {lo + 1}-{hi} | " + " | ".join(row) + " |")
     data = {"curves": {m: {"mean": c[0], "se": c[1]} for m, c in curves.items()},
             "accuracy": {m: {"mean": c[0], "se": c[1]} for m, c in acc.items()},
             "runs": {m: len(rs) for m, rs in by_method.items()}, "config": cfg.to_json()}

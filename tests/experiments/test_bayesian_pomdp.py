@@ -28,7 +28,7 @@ def test_tiger_quick_units_and_summary(tmp_path):
         # the learned sensor moves from the prior's 0.625 (mean) / 0.667 (MAP) towards 0.85
         assert 0.6 < r["accuracy"][-1] < 0.95
     section = bp._tiger_summarise("quick", results, tmp_path, cfg)
-    assert "| 1 |" in section.markdown and "thesis" in section.markdown
+    assert "| 1-" in section.markdown and "thesis" in section.markdown
     assert all(p.exists() and p.suffix == ".png" for p in section.figures)
     assert section.summary_rows[0]["experiment"] == "fig-6.1"
 
