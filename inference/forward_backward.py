@@ -197,18 +197,27 @@ def _forward_backward(
     # Forward (eq. 6.16-6.17), normalised in place: alpha[t] = alpha_hat_t, scale[t] = c_t.
     alpha = torch.empty(T, B, S, dtype=dtype, device=device)
     scale = torch.empty(T, B, 1, dtype=dtype, device=device)
-    torch.mul(initial, L[0], out=alpha[0])
-    torch.sum(alpha[0], -1, keepdim=True, out=scale[0])
-    alpha[0].div_(scale[0])
-    for t in range(1, T):
-        cur = alpha[t]
-        if single:
-            torch.mm(alpha[t - 1], fwd_mat, out=cur)
-        else:
-            torch.index_select((alpha[t - 1] @ fwd_mat).view(B * n_act, S), 0, rows[t - 1], out=cur)
-        cur.mul_(L[t])
-        torch.sum(cur, -1, keepdim=True, out=scale[t])
-        cur.div_(scale[t])
+    # Per-step views made once (unbind) rather than indexed in the loop: indexing costs as much
+    # as the tiny kernels themselves at small S.
+    al, Ls, sc = alpha.unbind(0), L.unbind(0), scale.unbind(0)
+    torch.mul(initial, Ls[0], out=al[0])
+    torch.sum(al[0], -1, keepdim=True, out=sc[0])
+    al[0].div_(sc[0])
+    if single:
+        for t in range(1, T):
+            cur = al[t]
+            torch.mm(al[t - 1], fwd_mat, out=cur)
+            cur.mul_(Ls[t])
+            torch.sum(cur, -1, keepdim=True, out=sc[t])
+            cur.div_(sc[t])
+    else:
+        rws = rows.unbind(0)
+        for t in range(1, T):
+            cur = al[t]
+            torch.index_select((al[t - 1] @ fwd_mat).view(B * n_act, S), 0, rws[t - 1], out=cur)
+            cur.mul_(Ls[t])
+            torch.sum(cur, -1, keepdim=True, out=sc[t])
+            cur.div_(sc[t])
     scale = scale.squeeze(-1)
 
     bad = ~(scale > 0) | ~torch.isfinite(scale)
@@ -224,13 +233,17 @@ def _forward_backward(
     weighted = L / scale.unsqueeze(-1)  # becomes L * beta / c in place, step by step
     beta = torch.empty(T, B, S, dtype=dtype, device=device)
     beta[T - 1] = 1.0
-    for t in range(T - 2, -1, -1):
-        if single:
-            torch.mm(weighted[t + 1], bwd_mat, out=beta[t])
-        else:
-            torch.index_select((weighted[t + 1] @ bwd_mat).view(B * n_act, S), 0, rows[t], out=beta[t])
-        if t > 0:
-            weighted[t].mul_(beta[t])
+    be, we = beta.unbind(0), weighted.unbind(0)
+    if single:
+        for t in range(T - 2, -1, -1):
+            torch.mm(we[t + 1], bwd_mat, out=be[t])
+            if t > 0:
+                we[t].mul_(be[t])
+    else:
+        for t in range(T - 2, -1, -1):
+            torch.index_select((we[t + 1] @ bwd_mat).view(B * n_act, S), 0, rws[t], out=be[t])
+            if t > 0:
+                we[t].mul_(be[t])
     gamma = alpha * beta
 
     log_lik = scale.log()
