@@ -6,7 +6,8 @@ grows with the number of observations.
    the projected time of the thesis' 5000 sweeps.
 2. Synthetic data from the ITM generative model (g = 0.9 so that maps have many places; the
    truncation is 350 labels), T = 100 .. 3000: seconds per sweep, per (T x places in use) and
-   per (T x capacity).
+   per (T x capacity), each chain started at the true map (so that the places in use are
+   those of the data, not of a poor start).
 
 Run: ``.venv/bin/python benchmarks/bench_topological_maps.py [--quick]``. CPU, one thread.
 """
@@ -67,9 +68,10 @@ def scaling(sizes, sweeps: int) -> None:
             if sample.complete:
                 break
         obs = tuple(o.numpy() for o in sample.observations)
-        for name, kern in [("itm-exact", ITMGibbs(sensor, obs, g=g, capacity=K, edge_model="exact", init="one")),
-                           ("itm-thesis", ITMGibbs(sensor, obs, g=g, capacity=K, edge_model="thesis", init="one")),
-                           ("ptm", PTMGibbs(sensor, obs, alpha=5.0, init="one"))]:
+        for name, kern in [("itm-exact", ITMGibbs(sensor, obs, g=g, capacity=K, edge_model="exact")),
+                           ("itm-thesis", ITMGibbs(sensor, obs, g=g, capacity=K, edge_model="thesis")),
+                           ("ptm", PTMGibbs(sensor, obs, alpha=5.0))]:
+            kern.initial_params = {"assignment": sample.places}  # start at the true map
             n = max(1, sweeps * 300 // T)
             _, cpu, state = _time(kern, n)
             places = int(state.active.sum())

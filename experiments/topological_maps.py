@@ -15,7 +15,7 @@
   between the places, but its odometry readings are corrupted by noise"): each reading is the
   previous true place moved by the noisy turn and forward motion of one leg, so errors do not
   accumulate (the crosses of fig. 7.8 stay near their places); the first reading is exact.
-- ``austin`` (7.5.2) uses the robot data sets of :mod:`ignota.models.robot_data` and the laser
+- ``austin`` (7.5.2, :func:`run_austin`) uses the robot data sets of :mod:`ignota.models.robot_data` and the laser
   sensor of :mod:`ignota.models.laser`; registered only when those modules import.
 
 Each is a config dataclass plus a plain function (:func:`run_two_squares`), with the
@@ -76,6 +76,16 @@ THESIS_TWO_SQUARES = {
     "ptm": {"distinct_samples": 4965, "log_likelihood_variance": 15.40},
     "true_places": 8,
     "iterations": 5000,
+    "places_claim": ("ITM closer to 8", "PTM further from 8"),
+}
+
+#: what thesis 7.5.2 reports
+THESIS_AUSTIN = {
+    "itm": {"distinct_samples": 4830, "log_likelihood_variance": 224.13},
+    "ptm": {"distinct_samples": 4874, "log_likelihood_variance": 172.16},
+    "true_places": 9,
+    "iterations": 5000,
+    "places_claim": ("fewer maps with 9 places than the PTM", "more maps with 9 places"),
 }
 
 
@@ -194,7 +204,9 @@ def _fmt(x, digits=2):
     return "n/a" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))
 
 
-def _summarise_two_squares(scale: str, results: dict, out_dir: Path) -> Section:
+def _summarise_maps(scale: str, results: dict, out_dir: Path, *, key: str, title: str, section: str, thesis: dict,
+                    true_places: int, figs: tuple, note: str) -> Section:
+    """The report section of a map experiment: the thesis' table beside ours, figures."""
     from ignota.experiments.map_plots import save_map, save_places_histogram, save_traces
 
     out_dir = Path(out_dir)
@@ -202,17 +214,18 @@ def _summarise_two_squares(scale: str, results: dict, out_dir: Path) -> Section:
     any_result = next(iter(results.values()))
     data = any_result["data"]
     odo = np.asarray(data["odometry"])
-    cfg = TwoSquaresConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in any_result["config"].items()})
-    sensor = two_squares_sensor(cfg).components[1]
+    sensor = OdometrySensor(any_result["config"].get("prior_mean", odo.mean(0).tolist()),
+                            any_result["config"].get("prior_variance", 10.0), any_result["config"].get("variance", 3.0))
+    fig_data, fig_best, fig_places = figs
     from ignota.models.ptm import canonical_partition, synthesised_edges
 
     truth_edges = synthesised_edges(canonical_partition(data["places"]))
-    figures.append(save_map(out_dir / "two_squares_data.png", odo, data["places"],
-                            np.minimum(truth_edges, 1.0), sensor, "Two Squares data and true places (fig. 7.8)",
+    figures.append(save_map(out_dir / f"{key}_data.png", odo, data["places"],
+                            np.minimum(truth_edges, 1.0), sensor, f"{title} data and true places ({fig_data})",
                             data["positions"]))
-    lines = ["### Two Squares (thesis 7.5.1)", "",
-             f"{cfg.num_observations} observations, {any_result['iterations']} Gibbs sweeps per model "
-             f"({scale} scale), layout and odometry as documented in `experiments/topological_maps.py`.", "",
+    lines = [f"### {title} (thesis {section})", "",
+             f"{len(data['places'])} observations, {any_result['iterations']} Gibbs sweeps per model "
+             f"({scale} scale); {note}", "",
              "| quantity | thesis ITM | ITM (exact network) | ITM (thesis eq. 7.13-7.25) | thesis PTM | PTM |",
              "|---|---|---|---|---|---|"]
     r = {k: results.get(k) for k in _MODELS}
@@ -220,52 +233,58 @@ def _summarise_two_squares(scale: str, results: dict, out_dir: Path) -> Section:
     def cell(k, key, digits=2):
         return _fmt(r[k][key], digits) if r.get(k) else "not run"
 
-    th = THESIS_TWO_SQUARES
+    th = thesis
     lines.append(f"| distinct samples | {th['itm']['distinct_samples']} of 5000 | {cell('itm-exact', 'distinct_samples')} | "
                  f"{cell('itm-thesis', 'distinct_samples')} | {th['ptm']['distinct_samples']} of 5000 | {cell('ptm', 'distinct_samples')} |")
     lines.append(f"| log-likelihood variance | {th['itm']['log_likelihood_variance']} | {cell('itm-exact', 'log_likelihood_variance')} | "
                  f"{cell('itm-thesis', 'log_likelihood_variance')} | {th['ptm']['log_likelihood_variance']} | {cell('ptm', 'log_likelihood_variance')} |")
-    lines.append(f"| places in the best map (truth 8) | fig. 7.9 | {cell('itm-exact', 'best_num_places')} | "
-                 f"{cell('itm-thesis', 'best_num_places')} | fig. 7.10 | {cell('ptm', 'best_num_places')} |")
+    lines.append(f"| places in the best map (truth {true_places}) | {fig_best} | {cell('itm-exact', 'best_num_places')} | "
+                 f"{cell('itm-thesis', 'best_num_places')} | {fig_best} | {cell('ptm', 'best_num_places')} |")
     lines.append(f"| ARI of the best map | - | {cell('itm-exact', 'best_adjusted_rand_index', 3)} | "
                  f"{cell('itm-thesis', 'best_adjusted_rand_index', 3)} | - | {cell('ptm', 'best_adjusted_rand_index', 3)} |")
     lines.append(f"| mean ARI over samples | - | {cell('itm-exact', 'mean_adjusted_rand_index', 3)} | "
                  f"{cell('itm-thesis', 'mean_adjusted_rand_index', 3)} | - | {cell('ptm', 'mean_adjusted_rand_index', 3)} |")
     modes = {k: max(v["places_histogram"].items(), key=lambda kv: kv[1])[0] for k, v in r.items() if v}
-    lines.append(f"| most frequent number of places | ITM closer to 8 (fig. 7.11) | {modes.get('itm-exact', 'n/a')} | "
-                 f"{modes.get('itm-thesis', 'n/a')} | PTM further | {modes.get('ptm', 'n/a')} |")
+    lines.append(f"| most frequent number of places | {th['places_claim'][0]} ({fig_places}) | {modes.get('itm-exact', 'n/a')} | "
+                 f"{modes.get('itm-thesis', 'n/a')} | {th['places_claim'][1]} | {modes.get('ptm', 'n/a')} |")
     lines.append("")
     for k, v in r.items():
         if not v:
             continue
-        figures.append(save_map(out_dir / f"two_squares_best_{k}.png", odo, v["best_places"], v["best_edge_probabilities"],
+        figures.append(save_map(out_dir / f"{key}_best_{k}.png", odo, v["best_places"], v["best_edge_probabilities"],
                                 sensor, f"best {k} map: {v['best_num_places']} places, ARI {v['best_adjusted_rand_index']:.3f}"))
         lines.append(f"- {k}: places histogram {v['places_histogram']}")
-    figures.append(save_places_histogram(out_dir / "two_squares_places.png",
-                                         {k: v["places_histogram"] for k, v in r.items() if v}, 8,
-                                         "Two Squares: number of places (fig. 7.11)"))
-    figures.append(save_traces(out_dir / "two_squares_loglik.png", {k: v["log_likelihood"] for k, v in r.items() if v},
-                               "log p(x | z)", "Two Squares: log-likelihood traces"))
-    figures.append(save_traces(out_dir / "two_squares_ari.png", {k: v["adjusted_rand_index"] for k, v in r.items() if v},
-                               "adjusted Rand index vs truth", "Two Squares: agreement with the true places"))
+    figures.append(save_places_histogram(out_dir / f"{key}_places.png",
+                                         {k: v["places_histogram"] for k, v in r.items() if v}, true_places,
+                                         f"{title}: number of places ({fig_places})"))
+    figures.append(save_traces(out_dir / f"{key}_loglik.png", {k: v["log_likelihood"] for k, v in r.items() if v},
+                               "log p(x | z)", f"{title}: log-likelihood traces"))
+    figures.append(save_traces(out_dir / f"{key}_ari.png", {k: v["adjusted_rand_index"] for k, v in r.items() if v},
+                               "adjusted Rand index vs truth", f"{title}: agreement with the true places"))
     itm, ptm = r.get("itm-exact"), r.get("ptm")
     if itm and ptm:
         better = itm["mean_adjusted_rand_index"] > ptm["mean_adjusted_rand_index"]
         lines += ["", f"The thesis' qualitative claim (the ITM's maps are closer to the truth than the PTM's): "
                       f"{'reproduced' if better else 'not reproduced'} by the mean ARI "
                       f"({itm['mean_adjusted_rand_index']:.3f} vs {ptm['mean_adjusted_rand_index']:.3f})."]
-        rows.append({"experiment": "two-squares", "quantity": "ITM mean ARI > PTM mean ARI",
+        rows.append({"experiment": key, "quantity": "ITM mean ARI > PTM mean ARI",
                      "ours": f"{itm['mean_adjusted_rand_index']:.3f} vs {ptm['mean_adjusted_rand_index']:.3f}",
                      "thesis": "ITM closer to truth", "agrees": bool(better)})
     for k, key in (("itm-exact", "itm"), ("ptm", "ptm")):
         if r.get(k):
-            rows.append({"experiment": "two-squares", "quantity": f"{key.upper()} distinct samples",
+            rows.append({"experiment": key, "quantity": f"{key.upper()} distinct samples",
                          "ours": r[k]["distinct_samples"], "thesis": th[key]["distinct_samples"],
                          "agrees": None})
     data_out = {k: {kk: vv for kk, vv in v.items() if kk not in ("log_likelihood", "log_joint", "adjusted_rand_index",
                                                                  "variation_of_information", "data")}
                 for k, v in r.items() if v}
     return Section(markdown="\n".join(lines), data=data_out, figures=figures, summary_rows=rows)
+
+
+def _summarise_two_squares(scale: str, results: dict, out_dir: Path) -> Section:
+    return _summarise_maps(scale, results, out_dir, key="two-squares", title="Two Squares", section="7.5.1",
+                           thesis=THESIS_TWO_SQUARES, true_places=8, figs=("fig. 7.8", "figs. 7.9-7.10", "fig. 7.11"),
+                           note="layout and odometry as documented in `experiments/topological_maps.py`.")
 
 
 TWO_SQUARES = register(Experiment(
@@ -371,7 +390,7 @@ def load_problem(dataset: str, seed: int = 0, cache_dir=None) -> MapProblem:
         from ignota.models import robot_data
 
         ds = robot_data.austin_dataset(seed=seed) if dataset == "austin" else robot_data.csail_dataset(seed=seed)
-        return robot_problem(ds, cache_dir=cache_dir)
+        return robot_problem(ds, cache_dir=cache_dir or default_cache_dir())
     path = Path(dataset)
     if not path.exists():
         raise ValueError(f"unknown data set {dataset!r}: expected two-squares, austin, csail, a CARMEN log or a JSON file")
@@ -379,4 +398,92 @@ def load_problem(dataset: str, seed: int = 0, cache_dir=None) -> MapProblem:
         return json_problem(path)
     from ignota.models import robot_data
 
-    return robot_problem(robot_data.carmen_dataset(path, seed=seed), cache_dir=cache_dir)
+    return robot_problem(robot_data.carmen_dataset(path, seed=seed), cache_dir=cache_dir or default_cache_dir())
+
+
+# ----------------------------------------------------------------------------------------------
+# Austin (thesis 7.5.2): the ACES log, nine places chosen automatically, the laser model
+
+def default_cache_dir() -> Path:
+    """Where pairwise scan-match errors are cached: ``$IGNOTA_CACHE`` or ``~/.cache/ignota``."""
+    import os
+
+    return Path(os.environ.get("IGNOTA_CACHE", Path.home() / ".cache" / "ignota")) / "scan-matches"
+
+
+@dataclass
+class AustinConfig:
+    """Austin (thesis 7.5.2): :func:`ignota.models.robot_data.austin_dataset` (nine places of
+    the ACES log, a 31-step walk drawing real scans, Algorithm 7.1 odometry), the thesis' laser
+    model on IDC match errors (``combine="mean"``) and the odometry model with the odometry's
+    mean as prior mean."""
+
+    iterations: int = 5000
+    num_observations: int = 31
+    """walk length (31, the author's subset; the quick scale uses 12 to keep scan matching short)"""
+    seed: int = 0
+    data_seed: int = 0
+    g: float = 0.5
+    alpha: float = 5.0
+    edge_model: str = "exact"
+    matcher: str = "idc"
+    combine: str = "mean"
+
+
+def run_austin(config: AustinConfig = AustinConfig(), model: str = "itm", robot_dir=None) -> tuple[MapSummary, MapProblem]:
+    from ignota.models import robot_data
+
+    ds = robot_data.austin_dataset(robot_dir, seed=config.data_seed, n_observations=config.num_observations)
+    problem = robot_problem(ds, matcher=config.matcher, combine=config.combine, cache_dir=default_cache_dir())
+    summary, _, _ = fit_map(problem.sensor, problem.observations, model=model, iterations=config.iterations,
+                            seed=config.seed, truth=problem.truth, g=config.g, alpha=config.alpha,
+                            edge_model=config.edge_model)
+    return summary, problem
+
+
+def austin_unit(model: str, iterations: int, num_observations: int = 31, seed: int = 0, data_seed: int = 0) -> dict:
+    kind, edge_model = _MODELS[model]
+    torch.set_num_threads(1)
+    config = AustinConfig(iterations=iterations, num_observations=num_observations, seed=seed, data_seed=data_seed,
+                          edge_model=edge_model)
+    summary, problem = run_austin(config, kind)
+    out = summary.to_json()
+    out["data"] = {"places": list(problem.truth), "odometry": problem.odometry.tolist(),
+                   "positions": problem.positions.tolist()}
+    out["config"] = {**asdict(config), "prior_mean": problem.odometry.mean(0).tolist(), "prior_variance": 10.0,
+                     "variance": 3.0}
+    return out
+
+
+def _austin_units(scale: str) -> list[Unit]:
+    paper = check_scale(scale) == "paper"
+    kwargs = {"iterations": 5000, "num_observations": 31} if paper else {"iterations": 100, "num_observations": 12}
+    return [Unit(key=m, fn=austin_unit, kwargs={"model": m, **kwargs}) for m in _MODELS]
+
+
+def _summarise_austin(scale: str, results: dict, out_dir: Path) -> Section:
+    return _summarise_maps(scale, results, out_dir, key="austin", title="Austin", section="7.5.2",
+                           thesis=THESIS_AUSTIN, true_places=9, figs=("fig. 7.12", "figs. 7.13-7.14", "fig. 7.15"),
+                           note="places, walk and odometry by `ignota.models.robot_data.austin_dataset`, laser model "
+                                "on IDC match errors (`ignota.models.laser`).")
+
+
+def _robot_data_available() -> bool:
+    try:
+        from ignota.models import laser, robot_data  # noqa: F401
+        from ignota.models.robot_data import _shared_robot_dir
+
+        return (Path(_shared_robot_dir()) / "aces-corrected.log.gz").exists()
+    except Exception:  # the laser part is another module's; register Austin only when it runs
+        return False
+
+
+if _robot_data_available():
+    AUSTIN = register(Experiment(
+        name="austin",
+        chapter="ch7",
+        title="Austin: ITM (both network models) and PTM maps of the ACES log with the laser model",
+        units=_austin_units,
+        summarise=_summarise_austin,
+        estimated_seconds=lambda scale: 400.0 if scale == "paper" else 200.0,
+    ))

@@ -4,6 +4,7 @@ quick scale runs end to end with figures and a report section."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from ignota.experiments.registry import experiments
 from ignota.experiments.topological_maps import (
@@ -53,3 +54,14 @@ def test_run_two_squares_is_deterministic():
     a, _ = run_two_squares(TwoSquaresConfig(iterations=15, seed=4), "ptm")
     b, _ = run_two_squares(TwoSquaresConfig(iterations=15, seed=4), "ptm")
     assert a.best_places == b.best_places and a.log_likelihood == b.log_likelihood
+
+
+@pytest.mark.slow
+def test_austin_quick_scale(robot_dir, tmp_path, monkeypatch):
+    # 12 observations (144 scan matches, cached under IGNOTA_CACHE) and a few sweeps
+    from ignota.experiments.topological_maps import AustinConfig, run_austin
+
+    monkeypatch.setenv("IGNOTA_CACHE", str(tmp_path / "cache"))
+    summary, problem = run_austin(AustinConfig(iterations=10, num_observations=12), "itm", robot_dir)
+    assert len(problem.truth) == 12 and summary.iterations == 10
+    assert summary.best_adjusted_rand_index is not None and len(summary.best_places) == 12
