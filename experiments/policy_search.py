@@ -350,8 +350,9 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
         data[f"bounds-{world}"] = b
         rows.append({"experiment": "table-5.3", "quantity": f"{world}: oracle return", "ours": b["oracle"],
                      "thesis": oracle_t, "agrees": abs(b["oracle"] - oracle_t) < 1.0})
-        rows.append({"experiment": "table-5.3", "quantity": f"{world}: random controllers", "ours": b["random_mean"],
-                     "thesis": rand_t, "agrees": abs(b["random_mean"] - rand_t) < 4 * b["random_se"] + 20})
+        rows.append({"experiment": "table-5.3", "quantity": f"{world}: random controllers (within 10%)",
+                     "ours": b["random_mean"], "thesis": rand_t,
+                     "agrees": abs(b["random_mean"] - rand_t) < 0.1 * abs(rand_t)})
     lines += _timing_lines(results, "t53")
     if scale == "quick":
         lines += ["", "_Quick scale: tiny populations, few proposals and a fast cooling schedule; the numbers "
