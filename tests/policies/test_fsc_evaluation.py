@@ -91,3 +91,18 @@ def test_value_is_differentiable(generator):
         fsc.action_weights[1, 0] -= 2 * eps
     down = fsc_value(pomdp, fsc).item()
     assert g[1, 0].item() == pytest.approx((up - down) / (2 * eps), rel=1e-5, abs=1e-8)
+
+
+@pytest.mark.gpu
+def test_exact_value_and_torch_rollouts_on_cuda(generator):
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    from ignota.policies.rollout import rollout_torch
+
+    pomdp = outcome_world()
+    fsc = FSC.random(3, 2, 2, generator)
+    cpu = fsc_value(pomdp, fsc, horizon=40).item()
+    gpu_fsc = FSC(fsc.action_weights.detach().cuda(), fsc.transition_weights.detach().cuda())
+    assert fsc_value(pomdp.to("cuda"), gpu_fsc, horizon=40).item() == pytest.approx(cpu, abs=1e-10)
+    returns, _ = rollout_torch(pomdp, fsc, 20000, generator, max_steps=40, device="cuda")
+    assert abs(returns.mean().item() - cpu) < 4.5 * returns.std().item() / 20000**0.5
