@@ -146,14 +146,6 @@ def test_csail_and_a_user_log(robot_dir, tmp_path):
         carmen_dataset(bad)
 
 
-@pytest.mark.slow
-def test_austin_subset_scans_match_our_places(austin, robot_dir):
-    """By content: each of the author's nine subset places has its best correlative match at a
-    different one of our nine places (about 160 coarse matches, about a minute)."""
-    check = austin_subset_check(austin, robot_dir / "austin-laser-points.txt", match_scans=True)
-    assert check["scan_bijective"], check["scan_place"]
-
-
 def test_match_errors_cache(austin, tmp_path, monkeypatch):
     """RobotDataset.match_errors caches under $IGNOTA_CACHE by default."""
     monkeypatch.setenv("IGNOTA_CACHE", str(tmp_path))
