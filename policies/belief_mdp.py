@@ -1,0 +1,114 @@
+"""The belief-state MDP of a tabular POMDP in the form the planners use (thesis 2.6.1-2.6.2).
+
+Every planner in :mod:`ignota.policies` backs values up through the same two tensors:
+
+- ``reward[a, s]``: the expected immediate reward R[a, s] (thesis rho(s, a), eq. 2.20);
+- ``dynamics[a, o, s, s']`` = T[a, s, s'] O[a, s', o]: so that the *unnormalised* successor of a
+  belief ``b`` is ``tau = b @ dynamics[a, o]``, ``P(o | b, a) = tau.sum()`` and
+  ``SE(b, a, o) = tau / tau.sum()`` (eq. 2.17; the thesis' eq. 2.24 writes ``P(o | b, a)`` as
+  ``sum_s Z(s, o) b(s)``, which omits the transition: see docs/deviations.md).
+
+Terminal states (``pomdp.terminal``) end the episode on entry: the reward of the step that
+enters one is kept, but everything after it is zero. Here that is done by zeroing the rows of
+``reward`` and ``dynamics`` *from* a terminal state and the columns *into* one, so that
+successor beliefs never carry terminal mass and ``tau.sum()`` is the probability of observing
+``o`` *and* continuing. Value functions are then only ever evaluated on live states, and an
+alpha vector backed up here is zero on terminal states.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ignota.models import TabularPOMDP
+
+__all__ = ["BeliefMDP", "live_belief"]
+
+
+@dataclass(frozen=True, eq=False)
+class BeliefMDP:
+    """Backup tensors of a POMDP (see the module docstring).
+
+    Attributes
+    ----------
+    reward : Tensor, shape ``(A, S)``, zero on terminal states
+    dynamics : Tensor, shape ``(A, O, S, S)``, ``T[a, s, s'] O[a, s', o]`` with terminal rows and
+        columns zeroed
+    discount : float
+    live : Tensor of bool, shape ``(S,)``, the non-terminal states
+    live_transition : Tensor, shape ``(A, S, S)``, ``T`` with terminal rows and columns zeroed
+    """
+
+    reward: Tensor
+    dynamics: Tensor
+    discount: float
+    live: Tensor
+    live_transition: Tensor
+
+    @classmethod
+    def from_pomdp(cls, pomdp: TabularPOMDP) -> "BeliefMDP":
+        live = ~pomdp.terminal
+        mask = live.to(pomdp.dtype)
+        reward = pomdp.expected_reward * mask
+        live_t = pomdp.transition * mask[:, None] * mask[None, :]
+        dynamics = torch.einsum("ast,ato->aost", live_t, pomdp.observation)
+        return cls(reward.contiguous(), dynamics.contiguous(), float(pomdp.discount), live, live_t.contiguous())
+
+    @property
+    def num_actions(self) -> int:
+        return self.dynamics.shape[0]
+
+    @property
+    def num_observations(self) -> int:
+        return self.dynamics.shape[1]
+
+    @property
+    def num_states(self) -> int:
+        return self.dynamics.shape[2]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.dynamics.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.dynamics.device
+
+    def successors(self, beliefs: Tensor) -> Tensor:
+        """Unnormalised successors ``tau[..., a, o, s'] = sum_s b(s) T[a, s, s'] O[a, s', o]``.
+
+        Parameters
+        ----------
+        beliefs : Tensor, shape ``batch_shape + (S,)``
+
+        Returns
+        -------
+        Tensor, shape ``batch_shape + (A, O, S)``; ``tau.sum(-1)`` is ``P(o, continue | b, a)``.
+        """
+        return torch.einsum("...s,aost->...aot", beliefs, self.dynamics)
+
+    def immediate_reward(self, beliefs: Tensor) -> Tensor:
+        """``rho(b, a) = sum_s b(s) R[a, s]`` (eq. 2.20), shape ``batch_shape + (A,)``."""
+        return beliefs @ self.reward.T
+
+    def backup_vectors(self, vectors: Tensor) -> Tensor:
+        """``g[a, o, k, s] = sum_{s'} T[a, s, s'] O[a, s', o] alpha_k(s')`` for alpha vectors
+        ``vectors`` of shape ``(K, S)``; returns shape ``(A, O, K, S)`` (the future part of
+        eq. 2.35, before the discount and the reward)."""
+        return torch.einsum("aost,kt->aoks", self.dynamics, vectors)
+
+
+def live_belief(pomdp: TabularPOMDP, belief: Tensor) -> Tensor:
+    """``belief`` with terminal mass removed and renormalised (a running episode is never in a
+    terminal state); shape ``(..., S)``. Raises ``ValueError`` when all mass is terminal."""
+    belief = torch.as_tensor(belief, dtype=pomdp.dtype, device=pomdp.device)
+    if not bool(pomdp.terminal.any()):
+        return belief
+    b = belief * (~pomdp.terminal).to(belief.dtype)
+    total = b.sum(-1, keepdim=True)
+    if bool((total <= 0).any()):
+        raise ValueError("belief puts all its mass on terminal states: the episode is over")
+    return b / total
