@@ -36,12 +36,11 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    import numpy as np
-    import torch
+    from pathlib import Path
 
-    from ignota.experiments.topological_maps import load_problem
-    from ignota.inference.map_summary import fit_map
-
+    if args.dataset not in ("two-squares", "austin", "csail") and not Path(args.dataset).exists():
+        raise CLIError(f"unknown data set {args.dataset!r}: expected two-squares, austin, csail, a CARMEN log or a "
+                       f"JSON file")
     if args.iterations < 1:
         raise CLIError(f"--iterations must be positive, got {args.iterations}")
     if not 0.0 < args.g < 1.0:
@@ -49,6 +48,11 @@ def run(args) -> int:
     if not args.alpha > 0.0:
         raise CLIError(f"--alpha must be positive, got {args.alpha}")
     out = check_writable(args.out, directory=True) if args.out else None
+    import torch
+
+    from ignota.experiments.topological_maps import load_problem
+    from ignota.inference.map_summary import fit_map
+
     torch.set_default_dtype(torch.float64)
     problem = load_problem(args.dataset, seed=args.seed)
     summary, samples, kernel = fit_map(problem.sensor, problem.observations, model=args.model,
