@@ -498,8 +498,8 @@ def austin_subset_check(dataset: RobotDataset, subset_path=None, *, cluster_radi
     The subset's poses are clustered (single linkage, ``cluster_radius``); the clusters with
     at least two scans are the author's places. Their centres are aligned to the dataset's
     place positions by the rigid transform minimising the squared distances, searched over
-    every assignment consistent with nearest neighbours after alignment (each subset cluster
-    tried against each place as an anchor pair, refined by re-assignment). Returns a JSON-ready
+    assignments seeded by two anchor pairs (cluster 0 and one other cluster against every two
+    places) and refined by optimal re-assignment until stable. Returns a JSON-ready
     dict: ``subset_places`` (clusters with >= 2 scans), ``assignment`` (cluster -> place),
     ``rms_residual`` (m), ``rotation`` (rad), ``translation``, ``cluster_sizes``.
 
@@ -532,7 +532,8 @@ def austin_subset_check(dataset: RobotDataset, subset_path=None, *, cluster_radi
     centres = np.array([P[g].mean(0) for g in clusters])
     places = dataset.place_positions
     best = None
-    for a, b in itertools.product(range(len(centres)), range(len(places))):
+    a = 0  # the best alignment maps cluster 0 to some place: anchor it, try every other pair
+    for b in range(len(places)):
         for c, d in itertools.product(range(len(centres)), range(len(places))):
             if c == a or d == b:
                 continue

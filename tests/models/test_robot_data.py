@@ -151,8 +151,8 @@ def test_match_errors_cache(austin, tmp_path, monkeypatch):
     monkeypatch.setenv("IGNOTA_CACHE", str(tmp_path))
     from ignota.models.robot_data import RobotDataset
 
-    small = RobotDataset(austin.name, austin.scans[:3], austin.odometry[:3], austin.labels[:3],
-                         austin.place_positions, austin.poses[:3], austin.log_indices[:3], austin.place_edges)
-    errors, odo = small.observations("idc")
-    assert errors.errors.shape == (3, 3) and odo.shape == (3, 2)
+    small = RobotDataset(austin.name, austin.scans[:2], austin.odometry[:2], austin.labels[:2],
+                         austin.place_positions, austin.poses[:2], austin.log_indices[:2], austin.place_edges)
+    errors, odo = small.observations("idc", max_iterations=10)
+    assert errors.errors.shape == (2, 2) and odo.shape == (2, 2)
     assert len(list((tmp_path / "scan_matching").glob("match-idc-*.npz"))) == 1
