@@ -20,6 +20,15 @@ from ignota.models.robot_data import (
 )
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """2 shared cores: torch's thread pool only adds contention for these small problems."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def test_odometry_without_noise_is_exact():
     p = np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 4.0], [3.0, 4.0], [0.0, 0.0]])
     odo = synthesise_odometry(p, np.random.default_rng(0), turn_sd=0, forward_sd=0, side_sd=0)
