@@ -690,9 +690,10 @@ from pyro.infer.mcmc.mcmc_kernel import MCMCKernel  # noqa: E402
 
 class MapGibbsKernel(MCMCKernel):
     """A collapsed Gibbs sweep as a :class:`pyro.infer.mcmc.mcmc_kernel.MCMCKernel`: ``sample``
-    delegates to :func:`step`. The single site is ``assignment`` (a (T,) long tensor of place
-    labels). Per-sample traces (``log_likelihood``, ``log_joint``, ``num_places``) are kept in
-    :attr:`history`, since ``MCMC`` stores only the sites.
+    delegates to :func:`step`. Sites: ``assignment`` ((T,) place labels, stored as float64
+    because ``MCMC.diagnostics`` needs floating samples; :func:`run_mcmc` returns them as long),
+    ``log_likelihood`` and ``num_places`` (scalars, so that ``MCMC.diagnostics()`` reports their
+    effective sample size). The traces are also kept in :attr:`history` (with ``log_joint``).
 
     Parameters
     ----------
@@ -722,11 +723,16 @@ class MapGibbsKernel(MCMCKernel):
         else:
             self.state = initial_state(self.data, self.generator, self.init)
 
+    def _params(self):
+        return {"assignment": self.state.assignment.to(torch.float64),
+                "log_likelihood": torch.tensor(self.state.log_likelihood, dtype=torch.float64),
+                "num_places": torch.tensor(float(self.state.active.sum()), dtype=torch.float64)}
+
     @property
     def initial_params(self):
         if self.state is None:
             self.setup(0)
-        return {"assignment": self.state.assignment}
+        return self._params()
 
     @initial_params.setter
     def initial_params(self, params):
@@ -736,7 +742,7 @@ class MapGibbsKernel(MCMCKernel):
         self._given = z
 
     def sample(self, params):
-        given = params["assignment"]
+        given = params["assignment"].long()
         if self.state is None or not torch.equal(given, self.state.assignment):
             self.state = _state(given.cpu().numpy().astype(np.int64), self.data, self.state.sweeps if self.state else 0)
         self.state = step(self.state, self.data, self.generator)
@@ -744,7 +750,7 @@ class MapGibbsKernel(MCMCKernel):
             self.history["log_likelihood"].append(self.state.log_likelihood)
             self.history["log_joint"].append(self.state.log_joint)
             self.history["num_places"].append(int(self.state.active.sum()))
-        return {"assignment": self.state.assignment}
+        return self._params()
 
     def logging(self):
         if self.state is None:
@@ -755,16 +761,19 @@ class MapGibbsKernel(MCMCKernel):
         return {"sweeps": self.state.sweeps if self.state else 0}
 
 
-def run_mcmc(kernel: MapGibbsKernel, num_samples: int, warmup_steps: int = 0, progress: bool = False) -> torch.Tensor:
+def run_mcmc(kernel: MapGibbsKernel, num_samples: int, warmup_steps: int = 0, progress: bool = False,
+             return_mcmc: bool = False):
     """Run ``kernel`` under :class:`pyro.infer.MCMC`; returns the samples of ``assignment``,
-    shape ``(num_samples, T)`` (long), and leaves the traces in ``kernel.history``."""
+    shape ``(num_samples, T)`` (long), and leaves the traces in ``kernel.history``; with
+    ``return_mcmc`` also the ``MCMC`` object (for ``.diagnostics()`` and ``.summary()``)."""
     from pyro.infer import MCMC
 
     if num_samples < 1:
         raise ValueError(f"run_mcmc: num_samples must be positive, got {num_samples}")
     mcmc = MCMC(kernel, num_samples=int(num_samples), warmup_steps=int(warmup_steps), disable_progbar=not progress)
     mcmc.run()
-    return mcmc.get_samples()["assignment"].long()
+    samples = mcmc.get_samples()["assignment"].long()
+    return (samples, mcmc) if return_mcmc else samples
 
 
 __all__ += ["MapGibbsKernel", "run_mcmc"]

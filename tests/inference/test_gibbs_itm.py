@@ -97,3 +97,14 @@ def test_compiled_log_likelihood_equals_sensor_marginals():
     generic = MapData(**{**data.__dict__, "conjugate": None})
     for z in ([0, 1, 0, 1, 2], [3, 3, 3, 3, 3], [0, 1, 2, 3, 0]):
         assert log_joint_parts(np.array(z), data)[0] == pytest.approx(log_joint_parts(np.array(z), generic)[0], rel=1e-12)
+
+
+def test_runs_under_pyro_mcmc_with_diagnostics():
+    from ignota.inference.map_gibbs import run_mcmc
+
+    kernel = ITMGibbs(_sensor(), OBS, g=0.5, capacity=4, seed=0)
+    samples, mcmc = run_mcmc(kernel, 40, warmup_steps=5, return_mcmc=True)
+    assert samples.shape == (40, 5) and samples.dtype == torch.long
+    diag = mcmc.diagnostics()
+    assert "log_likelihood" in diag and "n_eff" in diag["log_likelihood"]
+    assert torch.allclose(mcmc.get_samples()["log_likelihood"], torch.tensor(kernel.history["log_likelihood"]))
