@@ -200,18 +200,15 @@ def hsvi_run(problem: str, gap: float, time_limit: float) -> dict:
     if not path.exists():
         return _skipped(path)
     pomdp = read_pomdp(path)
-    trace: list[tuple[float, float, float]] = []
     start = time.perf_counter()
-
-    def progress(lower: float, upper: float) -> None:
-        trace.append((time.perf_counter() - start, float(lower), float(upper)))
-
-    result = hsvi(pomdp, gap=gap, time_limit=time_limit, progress=progress)
-    seconds = time.perf_counter() - start
+    result = hsvi(pomdp, gap=gap, time_limit=time_limit)
+    seconds = time.perf_counter() - start  # includes building the initial bounds
+    setup = seconds - result.seconds
     lower, upper = float(result.lower), float(result.upper)
-    trace.append((seconds, lower, upper))
+    trace = [(setup + t["seconds"], float(t["lower"]), float(t["upper"])) for t in result.trace]
     return {"problem": problem, "file": path.name, "lower": lower, "upper": upper, "seconds": seconds,
-            "converged": upper - lower <= gap, "gap_target": gap, "time_limit": time_limit, "trace": trace,
+            "converged": bool(result.converged), "gap_target": gap, "time_limit": time_limit, "trace": trace,
+            "trials": result.trials, "alpha_vectors": len(result.alpha), "upper_points": result.upper_points,
             "states": pomdp.num_states, "actions": pomdp.num_actions, "observations": pomdp.num_observations}
 
 
@@ -304,12 +301,11 @@ def _bounds_at(trace: list, seconds: float) -> tuple[float, float] | None:
 
 
 def _save_figure(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
+    """Write a :class:`matplotlib.figure.Figure` atomically (no pyplot: the backend of a notebook
+    that calls the summary is left alone)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.png")
     fig.savefig(tmp, dpi=100)
-    plt.close(fig)
     os.replace(tmp, path)
     return path
 
@@ -361,7 +357,7 @@ def _horizon_section(r: dict | None, rows: list) -> list[str]:
         ok = None if ref is None else (abs(row["exact"] - ref) < 1e-4 and abs(row["lookahead"] - ref) < 1e-4)
         all_ok = all_ok and ok is not False
         lines.append(f"| {row['d']} | {row['exact']:.6f} | {row['vectors']} | {row['lookahead']:.6f} | "
-                     f"{_fmt(ref)} | {'yes' if ok else 'no' if ok is False else '—'} |")
+                     f"{'—' if ref is None else ref} | {'yes' if ok else 'no' if ok is False else '—'} |")
     lines += ["", "The two planners are independent (alpha-vector backups with pruning; a tree of beliefs) and "
               "agree with the reference table to its printed digits" + ("." if all_ok else " EXCEPT where marked 'no'."), ""]
     last = max(r["rows"], key=lambda x: x["d"])
@@ -382,6 +378,8 @@ def _hsvi_section(results: dict[str, dict], rows: list) -> list[str]:
              "| problem | (S, A, O) | ours | seconds | SARSOP | ZMDP | consistent | goal met |",
              "|---|---|---|---|---|---|---|---|"]
     later = []
+    if not any(f"hsvi-{p}" in results for p in REFERENCE):
+        return lines[:2] + ["Not run.", ""]
     for p, ref in REFERENCE.items():
         r = results.get(f"hsvi-{p}")
         if r is None:
@@ -455,16 +453,14 @@ def _mouse_section(r: dict | None, rows: list) -> list[str]:
 
 
 def _figures(results: dict[str, dict], out_dir: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     figures = []
     runs = [(p, results[f"hsvi-{p}"]) for p in REFERENCE
             if f"hsvi-{p}" in results and "skipped" not in results[f"hsvi-{p}"]]
     if runs:
-        fig, axes = plt.subplots(1, len(runs), figsize=(4.2 * len(runs), 3.6), squeeze=False)
+        fig = Figure(figsize=(4.2 * len(runs), 3.6))
+        axes = fig.subplots(1, len(runs), squeeze=False)
         for ax, (p, r) in zip(axes[0], runs):
             t = [max(x[0], 1e-4) for x in r["trace"]]
             ax.step(t, [x[1] for x in r["trace"]], where="post", color="C0", label="HSVI lower")
@@ -486,7 +482,8 @@ def _figures(results: dict[str, dict], out_dir: Path) -> list[Path]:
         figures.append(_save_figure(fig, out_dir / "hsvi-bounds.png"))
     h = results.get("tiger-horizons")
     if h:
-        fig, ax = plt.subplots(figsize=(5, 3.4))
+        fig = Figure(figsize=(5, 3.4))
+        ax = fig.subplots()
         d = [row["d"] for row in h["rows"]]
         ax.plot(d, [row["exact"] for row in h["rows"]], "o-", label="exact VI (d epochs)")
         ax.plot(d, [row["lookahead"] for row in h["rows"]], "x--", label="lookahead (depth d)")
@@ -502,7 +499,8 @@ def _figures(results: dict[str, dict], out_dir: Path) -> list[Path]:
 
         v = np.array(m["values"]).reshape(7, 7)
         pi = np.array(m["policy"]).reshape(7, 7)
-        fig, ax = plt.subplots(figsize=(4.6, 4.2))
+        fig = Figure(figsize=(4.6, 4.2))
+        ax = fig.subplots()
         im = ax.imshow(v, cmap="viridis")
         arrows = {0: (0, -0.3), 1: (0, 0.3), 2: (-0.3, 0), 3: (0.3, 0)}  # up, down, left, right (image rows)
         for r_ in range(7):
