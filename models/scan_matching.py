@@ -607,5 +607,6 @@ def _polish(ref: np.ndarray, new: np.ndarray, T: np.ndarray, device) -> tuple[np
     R, Rm = _pad([ref], device, torch.float64)
     S, Sm = _pad([new], device, torch.float64)
     T0 = torch.as_tensor(np.asarray(T)[None], dtype=torch.float64, device=device)
-    out, it, _ = idc_batch(R, Rm, S, Sm, T0, window=0.05, min_window=0.01, outlier=0.5, min_outlier=0.2)
+    out, it, _ = idc_batch(R, Rm, S, Sm, T0, max_iterations=20, tol=1e-3, window=0.05, min_window=0.01,
+                           outlier=0.5, min_outlier=0.2)
     return out[0].cpu().numpy(), int(it[0])
