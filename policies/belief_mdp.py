@@ -40,6 +40,9 @@ class BeliefMDP:
     discount : float
     live : Tensor of bool, shape ``(S,)``, the non-terminal states
     live_transition : Tensor, shape ``(A, S, S)``, ``T`` with terminal rows and columns zeroed
+    successor_matrix : Tensor, shape ``(S, A O S)``, ``dynamics`` as one matrix (successors of
+        a batch of beliefs in one matmul)
+    backup_matrix : Tensor, shape ``(A, S, O S)``, ``dynamics`` arranged for the alpha backup
     """
 
     reward: Tensor
@@ -47,6 +50,8 @@ class BeliefMDP:
     discount: float
     live: Tensor
     live_transition: Tensor
+    successor_matrix: Tensor
+    backup_matrix: Tensor
 
     @classmethod
     def from_pomdp(cls, pomdp: TabularPOMDP) -> "BeliefMDP":
@@ -55,7 +60,11 @@ class BeliefMDP:
         reward = pomdp.expected_reward * mask
         live_t = pomdp.transition * mask[:, None] * mask[None, :]
         dynamics = torch.einsum("ast,ato->aost", live_t, pomdp.observation)
-        return cls(reward.contiguous(), dynamics.contiguous(), float(pomdp.discount), live, live_t.contiguous())
+        n_a, n_o, n_s = dynamics.shape[0], dynamics.shape[1], dynamics.shape[2]
+        successor = dynamics.permute(2, 0, 1, 3).reshape(n_s, n_a * n_o * n_s).contiguous()
+        backup = dynamics.permute(0, 2, 1, 3).reshape(n_a, n_s, n_o * n_s).contiguous()
+        return cls(reward.contiguous(), dynamics.contiguous(), float(pomdp.discount), live,
+                   live_t.contiguous(), successor, backup)
 
     @property
     def num_actions(self) -> int:
@@ -88,11 +97,18 @@ class BeliefMDP:
         -------
         Tensor, shape ``batch_shape + (A, O, S)``; ``tau.sum(-1)`` is ``P(o, continue | b, a)``.
         """
-        return torch.einsum("...s,aost->...aot", beliefs, self.dynamics)
+        shape = beliefs.shape[:-1]
+        out = beliefs.reshape(-1, self.num_states) @ self.successor_matrix
+        return out.reshape(*shape, self.num_actions, self.num_observations, self.num_states)
 
     def immediate_reward(self, beliefs: Tensor) -> Tensor:
         """``rho(b, a) = sum_s b(s) R[a, s]`` (eq. 2.20), shape ``batch_shape + (A,)``."""
         return beliefs @ self.reward.T
+
+    def backup_chosen(self, chosen: Tensor) -> Tensor:
+        """``sum_{o, s'} T[a, s, s'] O[a, s', o] chosen[a, o, s']`` for ``chosen`` ``(A, O, S)``
+        (one alpha vector per action and observation), shape ``(A, S)``."""
+        return torch.bmm(self.backup_matrix, chosen.reshape(self.num_actions, -1, 1)).squeeze(-1)
 
     def backup_vectors(self, vectors: Tensor) -> Tensor:
         """``g[a, o, k, s] = sum_{s'} T[a, s, s'] O[a, s', o] alpha_k(s')`` for alpha vectors

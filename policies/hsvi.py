@@ -111,19 +111,21 @@ class SawtoothUpperBound:
     def values_at_points(self) -> Tensor:
         return self._delta[: self.size] + self.points @ self.corners
 
-    def __call__(self, beliefs: Tensor, chunk: int = 2_000_000) -> Tensor:
-        """Upper bound at ``beliefs`` ``batch_shape + (S,)``; returns ``batch_shape``."""
+    def __call__(self, beliefs: Tensor, start: int = 0, chunk: int = 2_000_000) -> Tensor:
+        """Upper bound at ``beliefs`` ``batch_shape + (S,)``; returns ``batch_shape``. With
+        ``start`` only the points from index ``start`` on are used (the bound from the points
+        added since, to combine with an earlier value by ``min``)."""
         shape = beliefs.shape[:-1]
         b = beliefs.reshape(-1, beliefs.shape[-1])
         base = b @ self.corners
-        if self.size == 0:
-            return base.reshape(shape)
         n = self.size
+        if n <= start:
+            return base.reshape(shape)
         inv, mask, delta = self._inv[:n], self._mask[:n], self._delta[:n]
         best = torch.zeros_like(base)
         step = max(1, chunk // max(1, b.shape[0] * b.shape[1]))
-        for start in range(0, n, step):
-            sl = slice(start, start + step)
+        for first in range(start, n, step):
+            sl = slice(first, first + step)
             phi = torch.addcmul(mask[sl].unsqueeze(0), b.unsqueeze(1), inv[sl].unsqueeze(0)).amin(-1)  # (M, n)
             best = torch.minimum(best, (phi * delta[sl]).amin(1))
         return (base + best).reshape(shape)
@@ -278,20 +280,31 @@ class HSVI:
     def _upper_q(self, b: Tensor, tau: Tensor) -> Tensor:
         return self.model.immediate_reward(b) + self.model.discount * self.upper_bound(tau).sum(-1)
 
-    def _update(self, b: Tensor) -> None:
-        tau, _ = self._children(b)
+    def _update(self, node: dict) -> None:
+        """Back up both bounds at a trial node, reusing the child bounds computed on the way
+        down and combining them with the vectors and points added since (exact: the lower
+        bound is a max over vectors and the upper bound a min over points)."""
+        b, tau = node["b"], node["tau"]
+        new_vectors = self._vectors[node["n_vectors"]:]
+        k, low = node["k"], node["low"]
+        if new_vectors.shape[0]:
+            vals = tau @ new_vectors.T  # (A, O, K_new)
+            v_new, k_new = vals.max(-1)
+            better = v_new > low
+            k = torch.where(better, k_new + node["n_vectors"], k)
+        up_tau = torch.minimum(node["up"], self.upper(tau, start=node["n_points"]))
         # lower bound: point-based alpha backup at b
-        k = (tau @ self._vectors.T).argmax(-1)  # (A, O)
         chosen = self._vectors[k]  # (A, O, S)
-        cand = self.model.reward + self.model.discount * torch.einsum("aost,aot->as", self.model.dynamics, chosen)
+        cand = self.model.reward + self.model.discount * self.model.backup_chosen(chosen)
         vals = cand @ b
         a = int(vals.argmax())
         if float(vals[a]) > float(self.lower_bound(b)) + 1e-12:
             self._vectors = torch.cat([self._vectors, cand[a : a + 1]])
             self._actions = torch.cat([self._actions, self._actions.new_tensor([a])])
         # upper bound: Bellman backup of the sawtooth at b
-        value = float(self._upper_q(b, tau).max())
-        if value < float(self.upper_bound(b)) - 1e-12:
+        value = float((self.model.immediate_reward(b) + self.model.discount * up_tau.sum(-1)).max())
+        current = min(node["up_b"], float(self.upper(b, start=node["n_points_b"])))
+        if value < current - 1e-12:
             self.upper.add(b, value)
 
     def trial(self, epsilon: float) -> int:
@@ -300,25 +313,34 @@ class HSVI:
         path = []
         b = self.b0
         threshold = epsilon
+        lo, up = self.bounds()
+        n_points_b = self.upper.size
         for _ in range(self.max_depth):
-            lo, up = float(self.lower_bound(b)), float(self.upper_bound(b))
             if up - lo <= threshold:
                 break
-            path.append(b)
             tau, prob = self._children(b)
-            a = int(self._upper_q(b, tau).argmax())
+            n_vec, n_pts = self._vectors.shape[0], self.upper.size
+            vals = tau @ self._vectors.T
+            low, k = vals.max(-1)  # (A, O)
+            up_tau = self.upper_bound(tau)  # (A, O)
+            q = self.model.immediate_reward(b) + gamma * up_tau.sum(-1)
+            a = int(q.argmax())
+            path.append({"b": b, "tau": tau, "k": k, "low": low, "up": up_tau, "n_vectors": n_vec,
+                         "n_points": n_pts, "up_b": up, "n_points_b": n_points_b})
             threshold /= gamma
-            ta, pa = tau[a], prob[a]
-            width = self.upper_bound(ta) - self.lower_bound(ta)  # unnormalised: P(o) * width
-            score = width - pa * threshold
+            pa = prob[a]
+            score = (up_tau[a] - low[a]) - pa * threshold  # unnormalised: P(o) * excess
             score = torch.where(pa > 0, score, torch.full_like(score, -float("inf")))
             o = int(score.argmax())
             if not float(score[o]) > 0:
                 break
-            b = ta[o] / pa[o]
+            p = float(pa[o])
+            b = tau[a, o] / p
+            lo, up = float(low[a, o]) / p, float(up_tau[a, o]) / p
+            n_points_b = n_pts
         for node in reversed(path):
             self._update(node)
-        self._visited.extend(path)
+        self._visited.extend(node["b"] for node in path)
         return len(path)
 
     def prune(self) -> None:

@@ -1,0 +1,107 @@
+"""AlphaVectors: evaluation, pruning against brute force and the LP, and pomdp-solve's .alpha files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.policies.alpha_vectors import (
+    AlphaVectors,
+    find_witness,
+    pair_dominated,
+    pointwise_dominated,
+    prune,
+    read_alpha,
+    write_alpha,
+)
+
+
+def _simplex_grid(s: int, n: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(7)
+    e = -torch.log(torch.rand(n, s, generator=g))
+    return torch.cat([torch.eye(s), e / e.sum(1, keepdim=True)])
+
+
+def test_values_best_action(generator):
+    v = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.4, 0.4]])
+    alpha = AlphaVectors(v, torch.tensor([2, 0, 1]))
+    b = torch.tensor([[1.0, 0.0], [0.5, 0.5], [0.2, 0.8]])
+    assert torch.allclose(alpha.values(b), torch.tensor([1.0, 0.5, 0.8]))
+    assert alpha.best(b).tolist() == [0, 0, 1]
+    assert alpha.action(torch.tensor([0.1, 0.9])) == 0
+    assert alpha.values(torch.tensor([0.5, 0.5])).shape == ()
+    with pytest.raises(ValueError, match="shape"):
+        alpha.values(torch.ones(3))
+    with pytest.raises(ValueError, match="actions"):
+        AlphaVectors(v, torch.tensor([0, 1]))
+
+
+@pytest.mark.parametrize("states", [2, 3, 5])
+def test_prune_keeps_the_surface_and_only_useful_vectors(states):
+    g = torch.Generator().manual_seed(states)
+    v = torch.rand(40, states, generator=g)
+    keep = prune(v)
+    grid = _simplex_grid(states, 4000)
+    # same upper surface (brute force on many beliefs)
+    assert torch.allclose((grid @ v.T).max(1).values, (grid @ v[keep].T).max(1).values, atol=1e-9)
+    # every kept vector is strictly best somewhere (the LP finds a witness against the others)
+    vn = v.numpy()
+    for i in keep.tolist():
+        others = np.delete(vn[keep.numpy()], keep.tolist().index(i), axis=0)
+        assert find_witness(vn[i], others) is not None
+    # every dropped vector has no witness against the full set minus itself
+    for i in set(range(40)) - set(keep.tolist()):
+        assert find_witness(vn[i], vn[keep.numpy()]) is None
+
+
+def test_pointwise_and_pair_dominance():
+    v = torch.tensor([[1.0, 1.0], [1.0, 1.0], [0.5, 0.9], [2.0, 0.0], [0.0, 2.0]])
+    assert pointwise_dominated(v).tolist() == [False, True, True, False, False]
+    # (0.9, 0.9) lies below the mixture of (2, 0) and (0, 2); (1.1, 1.1) does not
+    others = torch.tensor([[2.0, 0.0], [0.0, 2.0]])
+    assert pair_dominated(torch.tensor([[0.9, 0.9], [1.1, 1.1]]), others).tolist() == [True, False]
+
+
+def test_pair_dominance_is_exact_for_two_states():
+    g = torch.Generator().manual_seed(3)
+    cand = torch.rand(200, 2, generator=g)
+    others = torch.rand(6, 2, generator=g) + 0.2
+    by_pairs = pair_dominated(cand, others, tolerance=0.0)
+    by_lp = torch.tensor([find_witness(c.numpy(), others.numpy(), tolerance=1e-12) is None for c in cand])
+    assert torch.equal(by_pairs, by_lp)
+
+
+def test_read_shared_alpha_files(pomdp_dir):
+    a1 = read_alpha(pomdp_dir / "ejs1.initial.alpha")
+    assert a1.vectors.tolist() == [[2.0, 1.0, 0.0]] and a1.actions.tolist() == [0]
+    a4 = read_alpha(pomdp_dir / "ejs4.initial.alpha", num_states=3)
+    assert a4.vectors.tolist() == [[0.0, -3.5, 0.0]] and a4.actions.tolist() == [0]
+
+
+def test_write_read_round_trip(tmp_path, generator):
+    alpha = AlphaVectors(torch.randn(5, 4, generator=generator), torch.tensor([0, 3, 1, 1, 2]))
+    path = tmp_path / "out.alpha"
+    write_alpha(alpha, path)
+    back = read_alpha(path)
+    assert torch.equal(back.vectors, alpha.vectors) and torch.equal(back.actions, alpha.actions)
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+@pytest.mark.parametrize(
+    "text, where, what",
+    [
+        ("0\n1.0 2.0\n\nx\n1 2\n", ":4:", "integer action"),
+        ("0\n1.0 2.0\n\n1\n1.0 2.0 3.0\n", ":5:", "expected 2"),
+        ("0\n1.0 abc\n", ":2:", "expected a number"),
+        ("0 1\n1.0 2.0\n", ":1:", "action line"),
+        ("0\n1.0 2.0\n1\n", ":3:", "incomplete"),
+        ("\n\n", "", "no alpha vectors"),
+    ],
+)
+def test_read_errors_name_file_and_line(tmp_path, text, where, what):
+    path = tmp_path / "bad.alpha"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=what) as err:
+        read_alpha(path)
+    assert str(path) + where in str(err.value)

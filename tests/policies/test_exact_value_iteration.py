@@ -1,0 +1,108 @@
+"""Exact POMDP value iteration: the finite-horizon Tiger values of ../shared/reference/values.md,
+Monahan's enumeration == incremental pruning, brute-force recursion, and V(b0) on tiger.95."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ignota.models import TabularPOMDP
+from ignota.models.worlds import tiger
+from ignota.policies.exact_value_iteration import exact_value_iteration
+
+# ../shared/reference/values.md: Tiger, discount 0.95, accuracy 0.85, b = (0.5, 0.5)
+TIGER_FINITE = {1: -1.0, 2: -1.95, 3: 2.3098, 4: 1.795544, 5: 2.763096, 10: 6.693368}
+TIGER_95 = 19.371368  # pomdp-solve, incremental pruning, 9 vectors
+
+
+def random_pomdp(seed: int, s: int = 3, a: int = 2, o: int = 2, discount: float = 0.9, terminal=None) -> TabularPOMDP:
+    g = torch.Generator().manual_seed(seed)
+    t = torch.rand(a, s, s, generator=g) ** 3
+    z = torch.rand(a, s, o, generator=g) ** 2
+    r = torch.randn(a, s, generator=g)
+    return TabularPOMDP.from_arrays(t / t.sum(-1, keepdim=True), z / z.sum(-1, keepdim=True), r,
+                                    discount=discount, terminal=terminal)
+
+
+def brute_force_value(pomdp: TabularPOMDP, belief: torch.Tensor, depth: int) -> float:
+    """V_depth(b) by plain recursion over actions and observations (no terminal states)."""
+    if depth == 0:
+        return 0.0
+    best = -float("inf")
+    for a in range(pomdp.num_actions):
+        q = float(belief @ pomdp.expected_reward[a])
+        predicted = belief @ pomdp.transition[a]
+        for o in range(pomdp.num_observations):
+            joint = predicted * pomdp.observation[a, :, o]
+            p = float(joint.sum())
+            if p > 0:
+                q += pomdp.discount * p * brute_force_value(pomdp, joint / p, depth - 1)
+        best = max(best, q)
+    return best
+
+
+@pytest.mark.parametrize("method", ["incremental", "enumeration"])
+def test_tiger_finite_horizon_reference(method):
+    p = tiger()
+    for d, expected in TIGER_FINITE.items():
+        if method == "enumeration" and d > 5:
+            continue
+        r = exact_value_iteration(p, horizon=d, method=method)
+        assert r.converged and r.epochs == d
+        assert r.value(p.initial_belief) == pytest.approx(expected, abs=5e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_monahan_equals_incremental_pruning_and_brute_force(seed):
+    p = random_pomdp(seed)
+    g = torch.Generator().manual_seed(100 + seed)
+    e = -torch.log(torch.rand(8, 3, generator=g))
+    beliefs = e / e.sum(1, keepdim=True)
+    for d in (1, 2, 3):
+        ip = exact_value_iteration(p, horizon=d, method="incremental")
+        mo = exact_value_iteration(p, horizon=d, method="enumeration")
+        assert len(ip.alpha) == len(mo.alpha)
+        assert torch.allclose(ip.alpha.values(beliefs), mo.alpha.values(beliefs), atol=1e-9)
+        brute = torch.tensor([brute_force_value(p, b, d) for b in beliefs])
+        assert torch.allclose(ip.alpha.values(beliefs), brute, atol=1e-9)
+
+
+def test_terminal_states_have_zero_future():
+    p = random_pomdp(4, s=3, terminal=[False, False, True])
+    r = exact_value_iteration(p, horizon=3)
+    assert torch.all(r.alpha.vectors[:, 2] == 0)
+    # entering the terminal state keeps the reward of that step only: compare with a copy in
+    # which the terminal state is absorbing with zero reward
+    t = p.transition.clone()
+    t[:, 2] = 0.0
+    t[:, 2, 2] = 1.0
+    r_ = p.expected_reward.clone()
+    r_[:, 2] = 0.0
+    q = TabularPOMDP.from_arrays(t, p.observation, r_, discount=p.discount)
+    b = torch.tensor([0.3, 0.7, 0.0])
+    assert r.value(b) == pytest.approx(brute_force_value(q, b, 3), abs=1e-9)
+
+
+def test_epsilon_stopping_and_errors():
+    p = random_pomdp(5, discount=0.5)
+    r = exact_value_iteration(p, epsilon=1e-8)
+    assert r.converged and r.residual < 1e-8
+    # V_t is then within epsilon * gamma / (1 - gamma) of V*: one more exact epoch moves it little
+    more = exact_value_iteration(p, horizon=1, initial=r.alpha)
+    b = torch.tensor([0.2, 0.5, 0.3])
+    assert abs(more.value(b) - r.value(b)) < 1e-8
+    with pytest.raises(ValueError, match="method"):
+        exact_value_iteration(p, horizon=1, method="witness")
+    with pytest.raises(ValueError, match="horizon"):
+        exact_value_iteration(p, horizon=-1)
+
+
+@pytest.mark.slow
+def test_tiger95_converges_to_pomdp_solve_value(pomdp_dir):
+    from ignota.models import read_pomdp
+
+    p = read_pomdp(pomdp_dir / "tiger.95.POMDP")
+    r = exact_value_iteration(p, epsilon=1e-6)
+    assert r.converged
+    assert r.value(p.initial_belief) == pytest.approx(TIGER_95, abs=1e-4)
+    assert len(r.alpha) == 9
