@@ -112,3 +112,11 @@ def test_units_run_under_a_float32_default_dtype():
     finally:
         torch.set_default_dtype(old)
     assert len(r["l1"]) == 3 and len(t["returns"]) == 3
+
+
+def test_mmaze_quick_unit_with_hsvi():
+    cfg = dataclasses.replace(bp.MMazeConfig.quick(), hsvi_time_limit=0.5)
+    unit = [u for u in bp._mmaze_units("quick", cfg) if u.key == "strong-exploring-rep00"][0]
+    r = unit.fn(**unit.kwargs)
+    assert r["hsvi_lower"] <= r["hsvi_upper"] + 1e-9
+    assert r["return"] <= bp.OPTIMAL_RETURN + 1e-3
