@@ -633,9 +633,39 @@ def initial_state(data: MapData, generator: torch.Generator, init: str = "random
     return _state(z, data, 0)
 
 
+def _label_swaps(z: np.ndarray, data: MapData, generator: torch.Generator) -> None:
+    """ITM only: Metropolis-Hastings moves that swap two labels, one proposal per place in use.
+
+    Labels matter in the ITM (``q_j = g^j``) and single-site Gibbs moves a whole place to
+    another label only through unlikely intermediate states. The proposal picks ``i`` among the
+    labels in use and ``j`` among all others and exchanges them; it is symmetric (the swap keeps
+    the number of labels in use and is its own inverse), the sensor factor is unchanged, so the
+    acceptance probability is ``min(1, p_net(z') / p_net(z))``. In place on ``z``."""
+    K = data.capacity
+    exact = data.prior.edge_model == "exact"
+    occupied = np.flatnonzero(np.bincount(z, minlength=K))
+    if K < 2:
+        return
+    u = torch.rand(3 * len(occupied), generator=generator, dtype=torch.float64).numpy()
+    current = _itm_log_prior(z, data.q, data.log_q, data.log_start, data.pb, exact)
+    for r in range(len(occupied)):
+        used = np.flatnonzero(np.bincount(z, minlength=K))
+        i = int(used[min(int(u[3 * r] * len(used)), len(used) - 1)])
+        j = min(int(u[3 * r + 1] * (K - 1)), K - 2)
+        j += j >= i
+        proposal = z.copy()
+        proposal[z == i] = j
+        proposal[z == j] = i
+        new = _itm_log_prior(proposal, data.q, data.log_q, data.log_start, data.pb, exact)
+        if math.log(max(u[3 * r + 2], 1e-300)) < new - current:
+            z[:] = proposal
+            current = new
+
+
 def step(state: MapState, data: MapData, generator: torch.Generator, compiled: bool = True) -> MapState:
-    """One Gibbs sweep over the observations in order ``0..T-1``; a pure function of its inputs
-    (the generator supplies T uniforms). With a sensor that has a :meth:`conjugate_form` the
+    """One Gibbs sweep over the observations in order ``0..T-1`` (for the ITM followed by label
+    swaps, :func:`_label_swaps`); a pure function of its inputs (randomness only from the
+    generator). With a sensor that has a :meth:`conjugate_form` the
     whole sweep is compiled (``compiled=False`` forces the generic path through the sensor
     object's methods; both draw the same samples)."""
     sensor, d = data.sensor, data.data
@@ -649,6 +679,8 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
         exact = is_itm and data.prior.edge_model == "exact"
         alpha = 0.0 if is_itm else float(data.prior.alpha)
         _sweep_conjugate(z, u, K, *data.conjugate, is_itm, exact, alpha, data.q, data.log_q, data.log_start, data.pb)
+        if is_itm:
+            _label_swaps(z, data, generator)
         return _state(z, data, state.sweeps + 1)
     stats = sensor.empty_stats(d, K)
     for t in range(T):
@@ -679,6 +711,8 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
         sensor.add(stats, d, k, t)
         if not is_itm:
             sizes[k] += 1.0
+    if is_itm:
+        _label_swaps(z, data, generator)
     return _state(z, data, state.sweeps + 1)
 
 
