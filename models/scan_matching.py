@@ -450,8 +450,10 @@ class CorrelativeTable:
         table.view(-1).scatter_reduce_(0, flat, val.reshape(-1), reduce="amax")
         self.tables = [table]
         for k in self.blocks[1:]:
+            # the k x k sliding maximum, separably: along x, then along y
             padded = torch.nn.functional.pad(table[None, None], (0, k - 1, 0, k - 1))
-            self.tables.append(torch.nn.functional.max_pool2d(padded, kernel_size=k, stride=1)[0, 0].contiguous())
+            rows = torch.nn.functional.max_pool2d(padded, kernel_size=(k, 1), stride=1)
+            self.tables.append(torch.nn.functional.max_pool2d(rows, kernel_size=(1, k), stride=1)[0, 0].contiguous())
 
     @property
     def fine(self) -> torch.Tensor:

@@ -165,3 +165,13 @@ def test_idc_is_trapped_by_a_large_rotation(aces_scan):
     new = _moved_copy(aces_scan, T, np.random.default_rng(2))
     r = idc(aces_scan, new)
     assert abs(r.transform[2] - T[2]) > 0.5 and r.error > 10 * correlative_match(aces_scan, new).error
+
+
+def test_bound_tables_are_block_maxima():
+    """Each pyramid level holds the k x k sliding maximum of the fine table (direct pooling)."""
+    ref = _raycast((2.0, 1.5, 0.2))
+    table = CorrelativeTable(ref, resolution=0.1, sigma=0.15, max_shift=1.0, coarse_factor=3, levels=3)
+    f = table.fine[None, None]
+    for k, level in zip(table.blocks, table.tables):
+        direct = torch.nn.functional.max_pool2d(torch.nn.functional.pad(f, (0, k - 1, 0, k - 1)), k, stride=1)[0, 0]
+        assert torch.equal(direct, level)
