@@ -17,7 +17,9 @@ whose units are independent problems:
   probability p, so the number of attempts per move is geometric), the exact value of its
   greedy policy (a linear solve) and a Monte Carlo estimate of it.
 
-The ``.POMDP`` files are read from ``../shared/data/pomdp`` (the repository's sibling
+Every unit computes in float64 whatever torch's default dtype (the runner's worker processes keep
+torch's float32 default, in which value iteration to 1e-10 and the reference digits are out of
+reach). The ``.POMDP`` files are read from ``../shared/data/pomdp`` (the repository's sibling
 ``shared``; the environment variable ``IGNOTA_SHARED`` overrides it); a unit whose file is absent
 returns ``{"skipped": reason}``. The thesis itself prints no numbers for these problems (its
 chapter 2 is expository), so the comparison is with the reference solvers.
@@ -32,6 +34,7 @@ import math
 import os
 import time
 from collections import deque
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -88,6 +91,19 @@ def shared_dir() -> Path:
     """The shared data folder: ``$IGNOTA_SHARED`` or the repository's sibling ``shared``."""
     env = os.environ.get("IGNOTA_SHARED")
     return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared"
+
+
+@contextmanager
+def _float64():
+    """Build worlds in float64: some world functions take ``dtype=`` but build through
+    ``TabularPOMDP.from_arrays``, which uses torch's default dtype, so the probabilities
+    (0.9, 0.85) would be rounded to float32 before any cast."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(old)
 
 
 def _pomdp_file(name: str) -> Path:
@@ -159,7 +175,7 @@ def exact_run(file: str, epsilon: float, time_limit: float | None) -> dict:
     path = _pomdp_file(file)
     if not path.exists():
         return _skipped(path)
-    pomdp = read_pomdp(path)
+    pomdp = read_pomdp(path).to(dtype=torch.float64)
     result = exact_value_iteration(pomdp, epsilon=epsilon, time_limit=time_limit)
     return {"file": file, "value": result.value(pomdp.initial_belief), "vectors": len(result.alpha),
             "epochs": result.epochs, "residual": result.residual, "converged": result.converged,
@@ -174,7 +190,8 @@ def horizon_run(horizons: list[int]) -> dict:
     from ignota.policies.lookahead import LookaheadPolicy
 
     torch.set_num_threads(1)
-    world = make_world("tiger", discount=0.95, accuracy=0.85, dtype=torch.float64)
+    with _float64():
+        world = make_world("tiger", discount=0.95, accuracy=0.85)
     rows = []
     for d in horizons:
         start = time.perf_counter()
@@ -199,7 +216,7 @@ def hsvi_run(problem: str, gap: float, time_limit: float) -> dict:
     path = _pomdp_file(REFERENCE[problem]["file"])
     if not path.exists():
         return _skipped(path)
-    pomdp = read_pomdp(path)
+    pomdp = read_pomdp(path).to(dtype=torch.float64)
     start = time.perf_counter()
     result = hsvi(pomdp, gap=gap, time_limit=time_limit)
     seconds = time.perf_counter() - start  # includes building the initial bounds
@@ -248,7 +265,8 @@ def mouse_maze_run(discount: float, success: float, episodes: int, seed: int) ->
     from ignota.policies.value_iteration import evaluate_policy, simulate_state_policy, value_iteration
 
     torch.set_num_threads(1)
-    world = make_world("mouse-maze-mdp", discount=discount, success=success, dtype=torch.float64)
+    with _float64():
+        world = make_world("mouse-maze-mdp", discount=discount, success=success)
     start = time.perf_counter()
     result = value_iteration(world, epsilon=1e-10)
     seconds = time.perf_counter() - start

@@ -115,3 +115,25 @@ def test_quick_scale_units_as_registered(tmp_path, pomdp_dir):
     results = {u.key: u.fn(**u.kwargs) for u in pl._units("quick")}
     section = pl._summarise("quick", results, tmp_path)
     assert "19.371368" in section.markdown and len(section.summary_rows) >= 5
+
+
+@pytest.fixture
+def float32_default():
+    """The runner's worker processes keep torch's float32 default (conftest sets float64)."""
+    import torch
+
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float32)
+    yield
+    torch.set_default_dtype(old)
+
+
+def test_units_compute_in_float64_whatever_the_default(float32_default, pomdp_dir):
+    m = pl.mouse_maze_run(0.95, 0.9, 200, seed=0)
+    assert m["value"] == pytest.approx(m["closed_form"], abs=1e-8)
+    h = pl.horizon_run([4, 5])
+    assert [round(r["exact"], 6) for r in h["rows"]] == [pl.TIGER_HORIZON_REFERENCE[4], pl.TIGER_HORIZON_REFERENCE[5]]
+    assert [round(r["lookahead"], 6) for r in h["rows"]] == [pl.TIGER_HORIZON_REFERENCE[4], pl.TIGER_HORIZON_REFERENCE[5]]
+    pytest.importorskip("ignota.policies.hsvi")
+    r = pl.hsvi_run("tiger.95", 0.01, 20.0)
+    assert r["lower"] - 1e-6 <= pl.TIGER_EXACT <= r["upper"] + 1e-6
