@@ -463,6 +463,12 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
     if incremental:
         for t in range(T - 1):
             _net_change(z[t], z[t + 1], 1, trans, m, nd, sumlogq, valid, logq)
+    # PTM: labels above the highest in use + 1 have weight 0 (new places take the lowest free
+    # label), so the loops stop there: O(places) per update instead of O(capacity)
+    hi = 0
+    for t in range(T):
+        if z[t] > hi:
+            hi = z[t]
     for t in range(T):
         k0 = z[t]
         for d in range(Db):
@@ -470,6 +476,9 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
         for d in range(Dg):
             sums[k0, d] -= gauss[t, d]
         n[k0] -= 1.0
+        while hi > 0 and n[hi] == 0.0:
+            hi -= 1
+        Kp = K if is_itm else min(K, hi + 2)
         if incremental:
             if t > 0:
                 _net_change(z[t - 1], k0, -1, trans, m, nd, sumlogq, valid, logq)
@@ -483,7 +492,7 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
             _itm_conditional(z, t, q, logq, log_start, pb, exact, out)
         else:
             free = -1
-            for k in range(K):
+            for k in range(Kp):
                 if n[k] > 0.0:
                     out[k] = math.log(n[k])
                 else:
@@ -493,7 +502,7 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
             out[free] = log_alpha
         empty_lp = np.nan
         best = -np.inf
-        for k in range(K):
+        for k in range(Kp):
             if out[k] == -np.inf:
                 logw[k] = -np.inf
                 continue
@@ -516,13 +525,13 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
             if logw[k] > best:
                 best = logw[k]
         total = 0.0
-        for k in range(K):
+        for k in range(Kp):
             logw[k] = math.exp(logw[k] - best)
             total += logw[k]
         target = u[t] * total
         acc = 0.0
-        knew = K - 1
-        for k in range(K):
+        knew = Kp - 1
+        for k in range(Kp):
             acc += logw[k]
             if acc > target:
                 knew = k
@@ -540,6 +549,8 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
         for d in range(Dg):
             sums[knew, d] += gauss[t, d]
         n[knew] += 1.0
+        if knew > hi:
+            hi = knew
 
 
 @numba.njit(cache=True)
