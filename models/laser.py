@@ -206,6 +206,7 @@ def pairwise_match_errors(
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
         os.close(fd)
         np.savez(tmp, errors=errors, transforms=transforms, matched_fraction=frac)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     return result
 
