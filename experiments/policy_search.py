@@ -20,6 +20,7 @@ and, as the "agrees" flag, a Welch test of our runs against the thesis' printed 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -143,7 +144,9 @@ def annealing_run(world: str, population: int, cloning: float, jumping: float, g
                            cloning=cloning, jumping=jumping, gaps=gaps,
                            initial_temperature=cfg.initial_temperature, final_temperature=cfg.final_temperature,
                            cooling=cfg.cooling, max_steps=cfg.max_steps, tau=cfg.tau, gaps_step_size=cfg.gaps_step_size)
+    cpu0 = time.process_time()
     result = population_annealing(pomdp, acfg, torch.Generator().manual_seed(seed), progress=False)
+    cpu_seconds = time.process_time() - cpu0
     best = result.best_index
     member = result.population.member(best)
     with torch.no_grad():
@@ -154,7 +157,7 @@ def annealing_run(world: str, population: int, cloning: float, jumping: float, g
             exact_inf = None
     out = result.to_json()
     out.update({
-        "world": world, "population": population, "seed": seed,
+        "world": world, "population": population, "seed": seed, "cpu_seconds": cpu_seconds,
         "best_exact_value": exact, "best_exact_value_infinite_horizon": exact_inf,
         "history": [{k: h[k] for k in ("temperature", "acceptance_rate", "best_estimated_return",
                                        "mean_estimated_return", "env_steps")} for h in result.history],

@@ -393,6 +393,9 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
             stopped = None  # the loop below re-checks the (possibly larger) limit
     else:
         pop = initial_population.clone() if initial_population is not None else _initial_population(config, n_a, n_o)
+        if bool((pop.initial_states != 0).any()):
+            raise ValueError("initial_population: the annealing kernel starts every controller in internal state 0; "
+                             f"got initial_states {pop.initial_states.tolist()}")
         if pop.population != config.population or pop.max_states != config.max_states:
             raise ValueError(f"initial_population has {pop.population} members of capacity {pop.max_states}, "
                              f"config expects {config.population} and {config.max_states}")
