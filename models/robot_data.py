@@ -20,8 +20,8 @@ are it applied to the shared logs):
    lies at least ``min_separation`` from every centre accepted so far; stop after ``n_places``
    centres (all qualifying ones when ``n_places`` is None). Each centre is then moved to the
    mean position of the scans in its disc (one mean-shift step). In ACES this picks the nine
-   corridor crossings and corners of its 2 x 2 grid of corridors, which is what the thesis'
-   nine places look like in its figs. 7.12-7.13.
+   corridor crossings and corners of its 2 x 2 grid of corridors (the thesis: nine places in a
+   40 m x 40 m building; its figures are not in our copy of the text).
 3. **Observations.** A scan belongs to a place when it lies within ``radius`` of its centre
    (``min_separation >= 2 radius`` makes that unique). A visit to a place lasts from the robot's
    arrival until it reaches a different place (so consecutive visits are to different places),
@@ -34,15 +34,17 @@ are it applied to the shared logs):
    graph joins places the log goes between directly; a random walk on it, starting at the
    log's first place and redrawn until it visits every place and no place more often than it
    has scans, observes at each step a real scan drawn without replacement from the place's
-   disc, so that a longer data set than the single traversal is available. The log walk (step 3) is kept as ``walk="log"``.
+   disc, so that a longer data set than the single traversal is available. The log walk
+   (step 3) is kept as ``walk="log"``.
 4. **Odometry** is synthesised with Algorithm 7.1 (:func:`synthesise_odometry`) as the robot
    moving exactly between the true positions of consecutive observations (the corrected
    scan poses), its readings corrupted by turn, forward and sideways noise.
 
 The author's own 31-scan Austin subset (``austin-laser-points.txt``) is the cross-check: its
-poses are in a different, drifted frame (raw odometry of the original Radish log), so
-:func:`austin_subset_check` clusters them and aligns them to the chosen places by the rigid
-transform that best superimposes the two sets of centres.
+poses are in a different frame (apparently drifting raw odometry), so
+:func:`austin_subset_check` clusters them (nine clusters of 2-5 scans, as we have nine places)
+and aligns the cluster centres rigidly to our places, or, with ``match_scans``, matches the
+clusters' scans against ours by content; docs/deviations.md reports what agrees and what not.
 """
 
 from __future__ import annotations
