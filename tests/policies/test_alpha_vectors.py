@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from tests.policies._threads import one_thread  # noqa: F401 (autouse fixture)
+
 from ignota.policies.alpha_vectors import (
     AlphaVectors,
     find_witness,

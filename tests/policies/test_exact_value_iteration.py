@@ -6,6 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+from tests.policies._threads import one_thread  # noqa: F401 (autouse fixture)
+
 from ignota.models import TabularPOMDP
 from ignota.models.worlds import tiger
 from ignota.policies.exact_value_iteration import exact_value_iteration

@@ -1,0 +1,164 @@
+"""HSVI: bounds bracket exact values at every trial, close to the requested gap, reach the
+reference values, and the lower-bound policy earns its lower bound in the gymnasium view."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.models import TabularPOMDP
+from ignota.models.worlds import tiger
+from ignota.policies.exact_value_iteration import exact_value_iteration
+from ignota.policies.hsvi import HSVI, SawtoothUpperBound, fast_informed_bound, hsvi
+from ignota.policies.belief_mdp import BeliefMDP
+from tests.policies._threads import one_thread  # noqa: F401 (autouse fixture)
+
+TIGER_95 = 19.371368  # pomdp-solve (../shared/reference/values.md)
+GRID_4X3_95 = (1.88988, 1.89085)  # SARSOP's final bounds on 4x3.95
+
+
+def random_pomdp(seed, s=3, a=2, o=2, discount=0.7):
+    g = torch.Generator().manual_seed(seed)
+    t = torch.rand(a, s, s, generator=g) ** 3
+    z = torch.rand(a, s, o, generator=g) ** 2
+    r = torch.randn(a, s, generator=g)
+    return TabularPOMDP.from_arrays(t / t.sum(-1, keepdim=True), z / z.sum(-1, keepdim=True), r, discount=discount)
+
+
+def _beliefs(s, n, seed):
+    g = torch.Generator().manual_seed(seed)
+    e = -torch.log(torch.rand(n, s, generator=g))
+    return torch.cat([torch.eye(s), e / e.sum(1, keepdim=True)])
+
+
+def test_tiger_bounds_bracket_exact_value_every_trial():
+    p = tiger()
+    solver = HSVI(p)
+    for _ in range(400):
+        lo, up = solver.bounds()
+        assert lo <= TIGER_95 + 1e-9 <= up + 2e-9
+        if up - lo <= 0.01:
+            break
+        solver.run(gap=0.01, max_trials=solver.trials + 1)
+    lo, up = solver.bounds()
+    assert up - lo <= 0.01
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_bounds_bracket_exact_vi_at_many_beliefs(seed):
+    """Against exact value iteration (converged) on a small random POMDP, at b0 and elsewhere."""
+    p = random_pomdp(seed)
+    exact = exact_value_iteration(p, epsilon=1e-9).alpha
+    solver = HSVI(p)
+    pts = _beliefs(3, 200, seed)
+    slack = 1e-9 * p.discount / (1 - p.discount) + 1e-9
+    for trials in (0, 1, 5, 20, 80):
+        solver.run(gap=1e-4, max_trials=trials)
+        v = exact.values(pts)
+        assert (solver.lower_bound(pts) <= v + slack).all()
+        assert (solver.upper_bound(pts) >= v - slack).all()
+    lo, up = solver.bounds()
+    assert up - lo <= 1e-4 or solver.trials == 80
+
+
+def test_fib_tighter_than_mdp_and_sawtooth_interpolates():
+    from ignota.policies.value_iteration import value_iteration
+
+    p = tiger()
+    model = BeliefMDP.from_pomdp(p)
+    q = fast_informed_bound(p, model)
+    mdp = value_iteration(p).q_values
+    assert (q <= mdp + 1e-6).all()
+    ub = SawtoothUpperBound(q.max(0).values)
+    b = torch.tensor([0.5, 0.5])
+    ub.add(b, 20.0)
+    assert float(ub(b)) == pytest.approx(20.0)
+    assert float(ub(2 * b)) == pytest.approx(40.0)  # positively homogeneous
+    corner = torch.tensor([1.0, 0.0])
+    assert float(ub(corner)) == pytest.approx(float(q.max(0).values[0]))
+
+
+def test_tiger_closes_within_gap_and_deterministic():
+    p = tiger()
+    r1 = hsvi(p, gap=0.01, time_limit=60)
+    assert r1.converged and r1.gap <= 0.01
+    assert r1.lower <= TIGER_95 <= r1.upper
+    assert r1.trace[0]["trials"] == 0 and r1.trace[-1]["upper"] == r1.upper
+    r2 = hsvi(p, gap=0.01, time_limit=60)
+    assert r2.trials == r1.trials and torch.equal(r2.alpha.vectors, r1.alpha.vectors)
+
+
+def test_lower_bound_policy_earns_its_bound_in_gym_env():
+    """Simulate the lower-bound policy in POMDPEnv for H = 50 steps and close each return with
+    ``gamma^H L(b_H)`` (the policy's value from b_H is at least L(b_H), so the mean of this
+    estimate is at most the policy's value). It must not fall below L(b0): tested with a
+    one-sided 3-sigma margin, failure rate about 0.13 % if the bound held with equality."""
+    from ignota.models import belief_update, initial_belief_given
+    from ignota.models.gym_env import POMDPEnv
+
+    p = tiger()
+    r = hsvi(p, gap=0.5, time_limit=60)
+    horizon = 50
+    env = POMDPEnv(p, max_steps=horizon)
+    returns = []
+    for episode in range(100):
+        obs, _ = env.reset(seed=1000 + episode)
+        b = initial_belief_given(p, obs)
+        total, disc = 0.0, 1.0
+        for _ in range(horizon):
+            a = r.alpha.action(b)
+            obs, reward, terminated, truncated, _ = env.step(a)
+            total += disc * reward
+            disc *= p.discount
+            b, _ = belief_update(p, b, a, obs)
+            if terminated or truncated:
+                break
+        returns.append(total + disc * float(r.alpha.values(b)))
+    returns = np.array(returns)
+    margin = 3 * returns.std(ddof=1) / math.sqrt(len(returns))
+    assert returns.mean() >= r.lower - margin
+
+
+@pytest.mark.slow
+def test_4x3_reaches_reference_within_bounds(pomdp_dir):
+    from ignota.models import read_pomdp
+
+    p = read_pomdp(pomdp_dir / "4x3.95.POMDP")
+    r = hsvi(p, gap=0.01, time_limit=120)
+    assert r.converged
+    assert r.lower <= GRID_4X3_95[1] and r.upper >= GRID_4X3_95[0]
+
+
+def test_4x3_bounds_bracket_reference_quick(pomdp_dir):
+    from ignota.models import read_pomdp
+
+    p = read_pomdp(pomdp_dir / "4x3.95.POMDP")
+    r = hsvi(p, gap=0.05, time_limit=30)
+    assert r.lower <= GRID_4X3_95[1] and r.upper >= GRID_4X3_95[0]
+    assert r.converged
+
+
+# SARSOP after 60 s (../shared/reference/values.md), hallway with the raw file's reset convention
+SARSOP_60 = {"hallway.pomdp": (0.9941, 1.2064), "hallway2.pomdp": (0.3569, 0.9035), "tiger-grid.pomdp": (2.2553, 2.5315)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(SARSOP_60))
+def test_large_problems_bracket_sarsop(pomdp_dir, name):
+    from ignota.models import read_pomdp
+
+    p = read_pomdp(pomdp_dir / name)
+    r = hsvi(p, gap=1e-3, time_limit=60)
+    lo_ref, up_ref = SARSOP_60[name]
+    # both are valid bounds on the same V*(b0): the intervals must overlap
+    assert r.lower <= up_ref + 1e-6 and r.upper >= lo_ref - 1e-6
+
+
+def test_errors():
+    with pytest.raises(ValueError, match="discount"):
+        HSVI(tiger(discount=1.0))
+    with pytest.raises(ValueError, match="gap"):
+        hsvi(tiger(), gap=0.0)
