@@ -15,6 +15,7 @@ COMMANDS: list[str] = [
     "learn",
     "map",
     "anneal",
+    "solve",
 ]
 
 

@@ -1,0 +1,157 @@
+"""``ignota solve SOURCE --method value-iteration|exact|hsvi [--gap G] [--time-limit SECONDS]
+[--horizon H] [--json] [--out FILE.alpha]``: bounds on V(b0) from a planner (thesis 2.4-2.6).
+
+What ``lower`` and ``upper`` mean (both bound the optimal V*(b0), or the optimal
+``H``-step value with ``--horizon``):
+
+- ``hsvi``: HSVI's lower (alpha vectors) and upper (sawtooth) bounds when it stopped.
+- ``exact``: exact value iteration; ``lower == upper == V_t(b0)`` when it converged or ran
+  ``--horizon`` epochs; when ``--time-limit`` stopped it first, ``V_t(b0) -/+ r gamma/(1-gamma)``
+  with ``r`` the last Bellman residual.
+- ``value-iteration``: ``upper`` is the MDP value ``sum_s b0(s) V_MDP(s)`` (full observability
+  can only help); ``lower`` is the best blind policy ("always do a", the value of a policy that
+  ignores observations), exact at ``b0``. ``--out`` writes the blind policies' vectors.
+"""
+
+from __future__ import annotations
+
+import time
+
+from ignota.commands import CLIError, add_common, check_writable
+
+METHODS = ("value-iteration", "exact", "hsvi")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("solve", help="plan in a known POMDP: bounds on V(b0)",
+                       description="Solve SOURCE with MDP value iteration, exact POMDP value iteration "
+                                   "(incremental pruning) or HSVI, and report bounds on the value of the "
+                                   "initial belief. HSVI prints its bounds against time on stderr.")
+    p.add_argument("source", metavar="SOURCE", help="built-in world name or path to a .POMDP file")
+    p.add_argument("--method", choices=METHODS, default="hsvi", help="planner (default hsvi)")
+    p.add_argument("--gap", type=float, default=0.01, metavar="G",
+                   help="hsvi: stop when upper - lower <= G at b0 (default 0.01)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="stop after this many seconds (default: 60 for hsvi, none otherwise)")
+    p.add_argument("--horizon", type=int, default=None, metavar="H",
+                   help="exact, value-iteration: the H-step value instead of the infinite-horizon one")
+    p.add_argument("--epsilon", type=float, default=1e-6, metavar="E",
+                   help="exact, value-iteration: stop when the Bellman residual is below E (default 1e-6)")
+    p.add_argument("--out", default=None, metavar="FILE.alpha",
+                   help="write the lower-bound alpha vectors in pomdp-solve's .alpha format")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    add_common(p, seed=False)
+    p.set_defaults(func=run)
+
+
+def _check(args) -> None:
+    if not args.gap > 0:
+        raise CLIError(f"--gap must be positive, got {args.gap}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise CLIError(f"--time-limit must be positive, got {args.time_limit}")
+    if args.horizon is not None and args.horizon < 0:
+        raise CLIError(f"--horizon must be non-negative, got {args.horizon}")
+    if args.horizon is not None and args.method == "hsvi":
+        raise CLIError("--horizon applies to --method exact and value-iteration, not hsvi")
+    if not args.epsilon > 0:
+        raise CLIError(f"--epsilon must be positive, got {args.epsilon}")
+
+
+def _blind(pomdp, horizon: int | None):
+    """Blind-policy alpha vectors ``(A, S)``: infinite horizon, or ``horizon`` steps."""
+    import torch
+
+    from ignota.policies.alpha_vectors import AlphaVectors
+    from ignota.policies.belief_mdp import BeliefMDP
+    from ignota.policies.hsvi import blind_lower_bound
+
+    model = BeliefMDP.from_pomdp(pomdp)
+    if horizon is None:
+        return blind_lower_bound(model)
+    v = torch.zeros_like(model.reward)
+    for _ in range(horizon):
+        v = model.reward + model.discount * torch.bmm(model.live_transition, v.unsqueeze(-1)).squeeze(-1)
+    return AlphaVectors(v, torch.arange(model.num_actions))
+
+
+def run(args) -> int:
+    import torch
+
+    from ignota.cli import print_json
+    from ignota.models.sources import load_source
+
+    _check(args)
+    out = check_writable(args.out) if args.out else None
+    pomdp = load_source(args.source).to(dtype=torch.float64)  # planning in double precision
+    torch.set_num_threads(1)  # small tensors: the thread pool only adds latency
+    b0 = pomdp.initial_belief
+    start = time.perf_counter()
+    info: dict = {}
+    if args.method == "hsvi":
+        from ignota.policies.hsvi import hsvi
+
+        if not 0 < pomdp.discount < 1:
+            raise CLIError(f"hsvi needs a discount in (0, 1); {args.source} has {pomdp.discount}")
+        limit = 60.0 if args.time_limit is None else args.time_limit
+        result = hsvi(pomdp, gap=args.gap, time_limit=limit, progress=not args.quiet)
+        lower, upper, converged, alpha = result.lower, result.upper, result.converged, result.alpha
+        info = {"trials": result.trials, "upper_points": result.upper_points, "gap_target": args.gap,
+                "time_limit": limit}
+    elif args.method == "exact":
+        from ignota.policies.exact_value_iteration import exact_value_iteration
+
+        if args.horizon is None and pomdp.discount >= 1:
+            raise CLIError(f"{args.source} is undiscounted: exact value iteration needs --horizon")
+        result = exact_value_iteration(pomdp, horizon=args.horizon, epsilon=args.epsilon,
+                                       time_limit=args.time_limit)
+        alpha = result.alpha
+        value = float(alpha.values(b0))
+        converged = result.converged
+        if converged or args.horizon is not None:
+            lower = upper = value
+        else:
+            slack = result.residual * pomdp.discount / (1 - pomdp.discount)
+            lower, upper = value - slack, value + slack
+        info = {"epochs": result.epochs, "residual": result.residual}
+    else:
+        from ignota.policies.value_iteration import value_iteration
+
+        if args.horizon is None and pomdp.discount >= 1:
+            raise CLIError(f"{args.source} is undiscounted: value iteration here needs --horizon")
+        if args.horizon is None:
+            mdp = value_iteration(pomdp, epsilon=args.epsilon, raise_on_failure=False)
+            slack = args.epsilon * pomdp.discount / (1 - pomdp.discount)
+            upper = float(b0 @ mdp.values) + slack
+            converged = bool(mdp.converged)
+            info = {"iterations": mdp.iterations}
+        else:
+            from ignota.policies.value_iteration import one_value_iteration
+
+            v = torch.zeros(pomdp.num_states, dtype=pomdp.dtype)
+            for _ in range(args.horizon):
+                _, v, _ = one_value_iteration(pomdp.transition, pomdp.expected_reward, v,
+                                              pomdp.discount, pomdp.terminal)
+            upper = float(b0 @ v)
+            converged = True
+            info = {"iterations": args.horizon}
+        alpha = _blind(pomdp, args.horizon)
+        lower = float(alpha.values(b0))
+    seconds = time.perf_counter() - start
+    if out is not None:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)  # check_writable allows missing folders
+            alpha.write(out)
+        except OSError as error:
+            raise CLIError(f"cannot write {out}: {error.strerror or error}") from None
+    summary = {"source": args.source, "method": args.method, "lower": lower, "upper": upper,
+               "seconds": seconds, "converged": converged, "alpha_vectors": len(alpha),
+               "discount": pomdp.discount, **info}
+    if args.out:
+        summary["out"] = str(out)
+    if args.json:
+        print_json(summary)
+    else:
+        state = "converged" if converged else "stopped"
+        print(f"{pomdp.name} ({args.method}): V(b0) in [{lower:.6f}, {upper:.6f}], {state} after {seconds:.2f} s, "
+              f"{len(alpha)} alpha vectors" + (f", written to {out}" if out else ""))
+    return 0

@@ -1,0 +1,71 @@
+"""``ignota solve SOURCE --method value-iteration|exact|hsvi``: JSON contract, bounds against
+the reference values, the .alpha output, and user errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from ignota.policies.alpha_vectors import read_alpha
+
+from ._run import assert_user_error, ignota, in_process
+
+TIGER_95 = 19.371368  # ../shared/reference/values.md (pomdp-solve)
+
+
+def _json(result):
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 1
+    return json.loads(lines[0])
+
+
+def test_hsvi_json_and_alpha_out(tmp_path, pomdp_dir):
+    out = tmp_path / "sub" / "tiger.alpha"
+    summary = _json(ignota("solve", pomdp_dir / "tiger.95.POMDP", "--method", "hsvi", "--gap", "0.05",
+                           "--time-limit", "60", "--json", "--out", out))
+    for key in ("lower", "upper", "seconds", "converged"):
+        assert key in summary
+    assert summary["converged"] is True
+    assert summary["lower"] <= TIGER_95 <= summary["upper"]
+    assert summary["upper"] - summary["lower"] <= 0.05
+    alpha = read_alpha(out, num_states=2)
+    assert len(alpha) == summary["alpha_vectors"]
+    assert float(alpha.values([0.5, 0.5])) == pytest.approx(summary["lower"], abs=1e-9)
+
+
+def test_exact_finite_horizon_and_value_iteration_bounds():
+    exact = _json(ignota("solve", "tiger", "--method", "exact", "--horizon", "5", "--json"))
+    assert exact["lower"] == exact["upper"] == pytest.approx(2.763096, abs=1e-6)
+    assert exact["converged"] is True
+    vi = _json(ignota("solve", "tiger", "--method", "value-iteration", "--json"))
+    # the MDP value bounds V* above, the best blind policy below
+    assert vi["lower"] <= TIGER_95 <= vi["upper"]
+    assert vi["upper"] == pytest.approx(10 / (1 - 0.95), rel=1e-6)  # always open the safe door
+
+
+def test_text_output_and_progress_on_stderr():
+    result = ignota("solve", "tiger", "--method", "hsvi", "--gap", "0.5", "--time-limit", "30")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("tiger (hsvi): V(b0) in [")
+    assert "hsvi tiger:" in result.stderr  # bounds against time
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--gap", "0"], "--gap must be positive"),
+        (["--time-limit", "-1"], "--time-limit must be positive"),
+        (["--method", "hsvi", "--horizon", "3"], "--horizon applies to"),
+        (["--method", "exact", "--horizon", "-2"], "--horizon must be non-negative"),
+    ],
+)
+def test_user_errors(capsys, args, message):
+    assert_user_error(in_process(capsys, "solve", "tiger", *args), "ignota solve: error:", message)
+
+
+def test_bad_source_and_unwritable_out(tmp_path, capsys):
+    assert_user_error(in_process(capsys, "solve", tmp_path / "missing.POMDP"), "neither a built-in world")
+    (tmp_path / "dir.alpha").mkdir()
+    assert_user_error(in_process(capsys, "solve", "tiger", "--out", tmp_path / "dir.alpha"), "is a directory")
