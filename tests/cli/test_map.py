@@ -23,9 +23,8 @@ def test_two_squares_json_and_out(tmp_path):
         assert (tmp_path / "o" / name).stat().st_size > 0
     samples = json.loads((tmp_path / "o" / "samples.json").read_text())
     assert len(samples["assignment"]) == 30 and len(samples["assignment"][0]) == 39
-    # same seed, same numbers
-    again = json.loads(ignota("map", "two-squares", "--model", "itm", "--iterations", "30", "--seed", "1", "--json").stdout)
-    assert again["best_places"] == out["best_places"] and again["distinct_samples"] == out["distinct_samples"]
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["best_places"] == out["best_places"]  # (determinism: tests/experiments/test_topological_maps.py)
 
 
 def test_json_dataset_without_truth_gives_null_ari(tmp_path):
