@@ -101,6 +101,7 @@ class SawtoothUpperBound:
         self._inv = corners.new_zeros(capacity, n_s)  # 1/b_i(s) where positive, else 0
         self._mask = corners.new_zeros(capacity, n_s)  # 0 where b_i(s) > 0, else inf
         self._delta = corners.new_zeros(capacity)  # v_i - c . b_i  (<= 0)
+        self._support = corners.new_zeros(capacity, n_s)  # 1 where b_i(s) > 0
         self.size = 0
 
     @property
@@ -121,31 +122,39 @@ class SawtoothUpperBound:
         n = self.size
         if n <= start:
             return base.reshape(shape)
-        inv, mask, delta = self._inv[:n], self._mask[:n], self._delta[:n]
+        inv, mask, delta = self._inv[start:n], self._mask[start:n], self._delta[start:n]
+        # phi_i(b) > 0 only where supp(b_i) lies inside supp(b): count the states of supp(b_i)
+        # outside supp(b) with one matmul, and interpolate only over the pairs that qualify
+        # (beliefs are sparse in the navigation problems, so few do)
+        outside = self._support[start:n] @ (b <= 0).to(b.dtype).T  # (n, M)
+        pairs = torch.nonzero(outside.T == 0)  # (P, 2): (query m, point i)
+        if pairs.shape[0] == 0:
+            return base.reshape(shape)
         best = torch.zeros_like(base)
-        step = max(1, chunk // max(1, b.shape[0] * b.shape[1]))
-        for first in range(start, n, step):
-            sl = slice(first, first + step)
-            phi = torch.addcmul(mask[sl].unsqueeze(0), b.unsqueeze(1), inv[sl].unsqueeze(0)).amin(-1)  # (M, n)
-            best = torch.minimum(best, (phi * delta[sl]).amin(1))
+        for first in range(0, pairs.shape[0], max(1, chunk // b.shape[1])):
+            m, i = pairs[first:first + chunk // b.shape[1]].unbind(1)
+            phi = torch.addcmul(mask[i], b[m], inv[i]).amin(-1)
+            best.scatter_reduce_(0, m, phi * delta[i], reduce="amin")
         return (base + best).reshape(shape)
 
     def add(self, belief: Tensor, value: float) -> None:
         if self.size == self._points.shape[0]:
             grow = lambda t: torch.cat([t, torch.zeros_like(t)])  # noqa: E731
-            self._points, self._inv, self._mask, self._delta = map(grow, (self._points, self._inv, self._mask, self._delta))
+            self._points, self._inv, self._mask, self._delta, self._support = map(
+                grow, (self._points, self._inv, self._mask, self._delta, self._support))
         i = self.size
         pos = belief > 0
         self._points[i] = belief
         self._inv[i] = torch.where(pos, 1.0 / torch.where(pos, belief, torch.ones_like(belief)), torch.zeros_like(belief))
         self._mask[i] = torch.where(pos, torch.zeros_like(belief), torch.full_like(belief, float("inf")))
         self._delta[i] = value - float(belief @ self.corners)
+        self._support[i] = pos.to(belief.dtype)
         self.size += 1
 
     def keep(self, index: Tensor) -> None:
         """Keep only the points ``index`` (LongTensor)."""
         k = index.numel()
-        for name in ("_points", "_inv", "_mask", "_delta"):
+        for name in ("_points", "_inv", "_mask", "_delta", "_support"):
             t = getattr(self, name)
             t[:k] = t[index].clone()
         self.size = k
@@ -249,6 +258,7 @@ class HSVI:
         self.trace: list[dict] = []
         self.seconds = 0.0
         self._visited: list[Tensor] = []
+        self._pruned_sizes = (0, 0)
 
     # ---------------------------------------------------------------- bounds
     @property
@@ -280,6 +290,18 @@ class HSVI:
     def _upper_q(self, b: Tensor, tau: Tensor) -> Tensor:
         return self.model.immediate_reward(b) + self.model.discount * self.upper_bound(tau).sum(-1)
 
+    def _sparse_upper(self, tau: Tensor, live: Tensor, start: int = 0) -> Tensor:
+        """Upper bound at the unnormalised successors ``tau`` ``(A, O, S)``, evaluated only at the
+        flat indices ``live`` (the others have probability zero, hence value zero)."""
+        flat = tau.reshape(-1, tau.shape[-1])[live]
+        out = tau.new_zeros(tau.shape[0] * tau.shape[1])
+        if start == 0:
+            out[live] = self.upper_bound(flat)
+        else:
+            out[live] = self.upper(flat, start=start)
+            out[~torch.isin(torch.arange(out.numel(), device=out.device), live)] = float("inf")
+        return out.reshape(tau.shape[:2])
+
     def _update(self, node: dict) -> None:
         """Back up both bounds at a trial node, reusing the child bounds computed on the way
         down and combining them with the vectors and points added since (exact: the lower
@@ -292,7 +314,7 @@ class HSVI:
             v_new, k_new = vals.max(-1)
             better = v_new > low
             k = torch.where(better, k_new + node["n_vectors"], k)
-        up_tau = torch.minimum(node["up"], self.upper(tau, start=node["n_points"]))
+        up_tau = torch.minimum(node["up"], self._sparse_upper(tau, node["live"], start=node["n_points"]))
         # lower bound: point-based alpha backup at b
         chosen = self._vectors[k]  # (A, O, S)
         cand = self.model.reward + self.model.discount * self.model.backup_chosen(chosen)
@@ -322,10 +344,11 @@ class HSVI:
             n_vec, n_pts = self._vectors.shape[0], self.upper.size
             vals = tau @ self._vectors.T
             low, k = vals.max(-1)  # (A, O)
-            up_tau = self.upper_bound(tau)  # (A, O)
+            live = torch.nonzero(prob.reshape(-1) > 0).squeeze(1)  # children that can occur
+            up_tau = self._sparse_upper(tau, live)  # (A, O), zero where P(o | b, a) = 0
             q = self.model.immediate_reward(b) + gamma * up_tau.sum(-1)
             a = int(q.argmax())
-            path.append({"b": b, "tau": tau, "k": k, "low": low, "up": up_tau, "n_vectors": n_vec,
+            path.append({"b": b, "tau": tau, "live": live, "k": k, "low": low, "up": up_tau, "n_vectors": n_vec,
                          "n_points": n_pts, "up_b": up, "n_points_b": n_points_b})
             threshold /= gamma
             pa = prob[a]
@@ -382,8 +405,11 @@ class HSVI:
                 eps = max(gap, self.zeta * (up - lo))
                 self.trial(eps)
                 self.trials += 1
-                if self.prune_every and self.trials % self.prune_every == 0:
+                if (self.prune_every and self.trials % self.prune_every == 0) or \
+                        self.upper.size > 1.3 * self._pruned_sizes[0] + 20 or \
+                        self._vectors.shape[0] > 1.3 * self._pruned_sizes[1] + 20:
                     self.prune()
+                    self._pruned_sizes = (self.upper.size, self._vectors.shape[0])
                 lo, up = self.bounds()
                 converged = up - lo <= gap
                 now = time.perf_counter() - start
