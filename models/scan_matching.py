@@ -23,7 +23,8 @@ shape ``(n, 2)`` (``LaserScan.points()``). The pose of scan ``b`` relative to sc
   found exactly by Olson's multi-resolution branch and bound: a coarse table whose cells hold
   the maximum of the fine table over the ``k x k`` block of translations they stand for bounds
   every fine score in that block, so coarse candidates are expanded best-first until no bound
-  beats the best fine score (three levels, blocks of 16, 4 and 1 cells, by default). Optionally refined by IDC from the grid optimum.
+  beats the best fine score (three levels, blocks of 16, 4 and 1 cells, by default).
+  Optionally refined by IDC from the grid optimum.
 
 The match error (thesis: "the squared error between scans normalised by the number of
 corresponding points") is the mean over the new scan's points of the squared distance to the

@@ -112,12 +112,13 @@ def test_bad_input():
         idc(np.random.default_rng(0).normal(size=(5, 2)), np.random.default_rng(1).normal(size=(5, 2)), initial=(1, 2))
 
 
-def test_branch_and_bound_equals_brute_force():
-    """The two-level search returns the best score over the whole (dtheta, dx, dy) grid."""
+@pytest.mark.parametrize("levels", [2, 3])
+def test_branch_and_bound_equals_brute_force(levels):
+    """The multi-level search returns the best score over the whole (dtheta, dx, dy) grid."""
     rng = np.random.default_rng(3)
     ref = _raycast((2.0, 1.5, 0.2))
     new = _moved_copy(ref, (0.4, -0.3, 0.25), rng, noise=0.03)
-    table = CorrelativeTable(ref, resolution=0.1, sigma=0.15, max_shift=0.6, coarse_factor=3)
+    table = CorrelativeTable(ref, resolution=0.1, sigma=0.15, max_shift=0.6, coarse_factor=3, levels=levels)
     r = correlative_match(ref, new, table=table, translation_window=0.6, rotation_window=0.3,
                           rotation_step=0.05, refine=False)
     best = -math.inf
