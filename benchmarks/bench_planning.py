@@ -1,0 +1,165 @@
+"""Planning benchmarks (issue 3): HSVI, exact value iteration and lookahead against the reference
+solvers of ../shared/reference/values.md.
+
+    .venv/bin/python benchmarks/bench_planning.py [--quick] [--exact-limit SECONDS]
+
+Prints, per problem, our figures beside SARSOP's and ZMDP's (C++; measured on this kind of
+machine, not in this run) as ratios:
+
+- HSVI on tiger.95 and 4x3.95: seconds to gap 0.01 (reference: SARSOP 0.01 / 0.09 s, ZMDP
+  0.03 / 0.03 s; goal: within 1 s);
+- HSVI on hallway, hallway2, tiger-grid: bounds at 10, 30 and 60 s (goal: lower bound within 5 %
+  of SARSOP's at 60 s, gap no wider);
+- exact value iteration (incremental pruning) on tiger.95: seconds to converge (pomdp-solve
+  about 1.8 s), V(b0) and the number of vectors;
+- depth-7 lookahead per decision on the chapter 6 4x3 (``grid-4x3``, discount 0.75), and on
+  4x3.95 for comparison, against depth 3 in the same run (the baseline).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("IGNOTA_SHARED", ROOT.parent / "shared")) / "data" / "pomdp"
+
+SARSOP_SMALL = {"tiger.95.POMDP": 0.01, "4x3.95.POMDP": 0.09}
+ZMDP_SMALL = {"tiger.95.POMDP": 0.03, "4x3.95.POMDP": 0.03}
+# lower, upper at 10, 30, 60 s
+SARSOP_LARGE = {
+    "hallway.pomdp": {10: (0.972, 1.219), 30: (0.988, 1.209), 60: (0.9941, 1.2064)},
+    "hallway2.pomdp": {10: (0.297, 0.924), 30: (0.339, 0.908), 60: (0.3569, 0.9035)},
+    "tiger-grid.pomdp": {10: (2.158, 2.541), 30: (2.239, 2.534), 60: (2.2553, 2.5315)},
+}
+ZMDP_LARGE = {
+    "hallway.pomdp": {10: (0.862, 1.208), 30: (0.913, 1.203), 60: (0.9259, 1.1995)},
+    "hallway2.pomdp": {10: (0.298, 0.907), 30: (0.314, 0.899), 60: (0.3302, 0.8941)},
+    "tiger-grid.pomdp": {10: (1.845, 2.538), 30: (1.970, 2.535), 60: (2.0472, 2.5294)},
+}
+
+
+def _bounds_at(trace: list[dict], t: float) -> tuple[float, float]:
+    last = trace[0]
+    for row in trace:
+        if row["seconds"] > t:
+            break
+        last = row
+    return last["lower"], last["upper"]
+
+
+def bench_small(results: dict) -> None:
+    from ignota.models import read_pomdp
+    from ignota.policies.hsvi import hsvi
+
+    print("\nHSVI, time to gap 0.01 at b0 (SARSOP, ZMDP: C++, from values.md)")
+    print(f"{'problem':16s} {'ours s':>8s} {'bounds':>24s} {'trials':>7s} {'vs SARSOP':>10s} {'vs ZMDP':>9s} goal 1 s")
+    for name in SARSOP_SMALL:
+        p = read_pomdp(DATA / name)
+        start = time.perf_counter()
+        r = hsvi(p, gap=0.01, time_limit=120)
+        total = time.perf_counter() - start  # includes the FIB/MDP initial bounds
+        ratio_s, ratio_z = total / SARSOP_SMALL[name], total / ZMDP_SMALL[name]
+        print(f"{name:16s} {total:8.2f} [{r.lower:10.5f}, {r.upper:10.5f}] {r.trials:7d} {ratio_s:9.0f}x {ratio_z:8.0f}x "
+              f"{'met' if total <= 1 and r.converged else 'missed'}")
+        results[name] = {"seconds": total, "run_seconds": r.seconds, "lower": r.lower, "upper": r.upper,
+                         "trials": r.trials, "converged": r.converged}
+
+
+def bench_large(results: dict, limit: float) -> None:
+    from ignota.models import read_pomdp
+    from ignota.policies.hsvi import hsvi
+
+    print(f"\nHSVI anytime bounds (limit {limit:g} s), beside SARSOP and ZMDP HSVI2")
+    for name, ref in SARSOP_LARGE.items():
+        p = read_pomdp(DATA / name)
+        r = hsvi(p, gap=1e-3, time_limit=limit)
+        rows = {}
+        for t in (10, 30, 60):
+            if t > limit + 1e-9:
+                continue
+            lo, up = _bounds_at(r.trace, t)
+            s_lo, s_up = ref[t]
+            z_lo, z_up = ZMDP_LARGE[name][t]
+            rows[t] = {"lower": lo, "upper": up}
+            print(f"{name:16s} {t:3d} s  ours [{lo:.4f}, {up:.4f}] gap {up - lo:.4f} | SARSOP [{s_lo:.4f}, {s_up:.4f}] "
+                  f"gap {s_up - s_lo:.4f} | ZMDP [{z_lo:.4f}, {z_up:.4f}] | lower/SARSOP {lo / s_lo:.3f}, "
+                  f"gap/SARSOP {(up - lo) / (s_up - s_lo):.2f}")
+        results[name] = {"bounds": rows, "trials": r.trials, "alpha_vectors": len(r.alpha),
+                         "upper_points": r.upper_points}
+        if limit >= 60:
+            lo, up = rows[60]["lower"], rows[60]["upper"]
+            s_lo, s_up = ref[60]
+            print(f"{'':16s} goal at 60 s: lower within 5 % of SARSOP: {'met' if lo >= 0.95 * s_lo else 'missed'}"
+                  f" ({100 * (1 - lo / s_lo):.1f} % below); gap no wider: {'met' if up - lo <= s_up - s_lo else 'missed'}")
+
+
+def bench_exact(results: dict, limit: float) -> None:
+    from ignota.models import read_pomdp
+    from ignota.policies.exact_value_iteration import exact_value_iteration
+
+    p = read_pomdp(DATA / "tiger.95.POMDP")
+    r = exact_value_iteration(p, epsilon=1e-6, time_limit=limit)
+    v = float(r.alpha.values(p.initial_belief))
+    print(f"\nexact VI (incremental pruning) on tiger.95: {r.seconds:.1f} s, {r.epochs} epochs, "
+          f"{len(r.alpha)} vectors (peak {max(r.sizes)}), V(b0) = {v:.6f} (pomdp-solve 19.371368, 9 vectors, 1.8 s): "
+          f"{r.seconds / 1.8:.0f}x pomdp-solve's time, converged {r.converged}")
+    results["exact tiger.95"] = {"seconds": r.seconds, "epochs": r.epochs, "vectors": len(r.alpha),
+                                 "peak": max(r.sizes), "value": v, "converged": r.converged}
+
+
+def bench_lookahead(results: dict, repeats: int) -> None:
+    from ignota.models import read_pomdp
+    from ignota.models.worlds import make_world
+    from ignota.policies.lookahead import LookaheadPolicy
+
+    print("\nlookahead per decision at b0 (median of repeats; baseline depth 3 in the same run)")
+    for label, p in [("grid-4x3 (ch. 6, 0.75)", make_world("grid-4x3")),
+                     ("4x3.95 at 0.75", read_pomdp(DATA / "4x3.95.POMDP").replace(discount=0.75))]:
+        times = {}
+        for depth in (3, 7):
+            policy = LookaheadPolicy(p, depth)
+            runs = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                policy.action(p.initial_belief)
+                runs.append(time.perf_counter() - start)
+            times[depth] = sorted(runs)[len(runs) // 2]
+        print(f"{label:24s} depth 3 {1000 * times[3]:8.1f} ms, depth 7 {1000 * times[7]:8.1f} ms "
+              f"({times[7] / times[3]:.0f}x depth 3); goal well under 1 s: {'met' if times[7] < 0.5 else 'missed'}")
+        results[f"lookahead {label}"] = {"depth3": times[3], "depth7": times[7]}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="10 s HSVI runs, exact VI for 30 s")
+    parser.add_argument("--exact-limit", type=float, default=1200.0, help="time limit of exact VI (s)")
+    parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    torch.set_default_dtype(torch.float64)
+    if not DATA.exists():
+        print(f"shared data not found at {DATA}", file=sys.stderr)
+        return 1
+    print(f"one torch thread; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at start")
+    results: dict = {}
+    bench_lookahead(results, 3 if args.quick else 7)
+    bench_small(results)
+    bench_large(results, 10.0 if args.quick else 60.0)
+    bench_exact(results, 30.0 if args.quick else args.exact_limit)
+    print(f"\nload average {os.getloadavg()[0]:.1f} at the end")
+    if args.json:
+        tmp = Path(args.json).with_suffix(".tmp")
+        tmp.write_text(json.dumps(results, indent=1))
+        os.replace(tmp, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
