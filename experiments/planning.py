@@ -477,9 +477,13 @@ def _figures(results: dict[str, dict], out_dir: Path) -> list[Path]:
     runs = [(p, results[f"hsvi-{p}"]) for p in REFERENCE
             if f"hsvi-{p}" in results and "skipped" not in results[f"hsvi-{p}"]]
     if runs:
-        fig = Figure(figsize=(4.2 * len(runs), 3.6))
-        axes = fig.subplots(1, len(runs), squeeze=False)
-        for ax, (p, r) in zip(axes[0], runs):
+        cols = min(3, len(runs))
+        rows_ = math.ceil(len(runs) / cols)
+        fig = Figure(figsize=(4.4 * cols, 3.6 * rows_))
+        axes = fig.subplots(rows_, cols, squeeze=False).ravel()
+        for ax in axes[len(runs):]:
+            ax.set_visible(False)
+        for ax, (p, r) in zip(axes, runs):
             t = [max(x[0], 1e-4) for x in r["trace"]]
             ax.step(t, [x[1] for x in r["trace"]], where="post", color="C0", label="HSVI lower")
             ax.step(t, [x[2] for x in r["trace"]], where="post", color="C3", label="HSVI upper")
