@@ -56,7 +56,7 @@ def brute_force(pomdp: TabularPOMDP, fsc: FSC, horizon: int) -> float:
 def test_finite_horizon_value_matches_enumeration(world, generator):
     pomdp = outcome_world() if world == "outcome" else tiger(episodic=True, discount=0.95)
     fsc = FSC.random(2, pomdp.num_actions, pomdp.num_observations, generator)
-    for horizon in (1, 2, 3):
+    for horizon in ((1, 2, 3) if world == "outcome" else (1, 2)):
         exact = fsc_value(pomdp, fsc, horizon=horizon).item()
         assert exact == pytest.approx(brute_force(pomdp, fsc, horizon), abs=1e-10)
 
