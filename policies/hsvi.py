@@ -235,10 +235,13 @@ class HSVI:
     pomdp : TabularPOMDP (discount below 1)
     zeta : trial precision factor (HSVI2): ``eps = max(gap, zeta * width(b0))``
     max_depth : cap on the trial depth
-    prune_every : prune both bounds every this many trials
+    prune_every : prune both bounds every this many trials (and whenever they grew by 30 %)
+    sweeps : before each pruning, back the lower bound up at the last 400 visited beliefs in one
+        batch (:meth:`sweep`)
     """
 
-    def __init__(self, pomdp: TabularPOMDP, zeta: float = 0.5, max_depth: int = 500, prune_every: int = 50):
+    def __init__(self, pomdp: TabularPOMDP, zeta: float = 0.5, max_depth: int = 500, prune_every: int = 50,
+                 sweeps: bool = True):
         if not 0.0 < pomdp.discount < 1.0:
             raise ValueError(f"HSVI needs a discount in (0, 1), got {pomdp.discount}")
         if not 0.0 < zeta <= 1.0:
@@ -248,6 +251,7 @@ class HSVI:
         self.zeta = zeta
         self.max_depth = int(max_depth)
         self.prune_every = int(prune_every)
+        self.sweeps = bool(sweeps)
         self.b0 = live_belief(pomdp, pomdp.initial_belief)
         blind = blind_lower_bound(self.model)
         self._vectors = blind.vectors.clone()
@@ -366,6 +370,35 @@ class HSVI:
         self._visited.extend(node["b"] for node in path)
         return len(path)
 
+    def sweep(self, max_beliefs: int = 400, chunk: int = 4_000_000) -> int:
+        """Point-based backups of the lower bound at the most recently visited beliefs, all at
+        once (vectorised over beliefs, actions and observations: thesis eq. 2.35-2.37 restricted
+        to each belief); keeps the vectors that raise the bound at their belief. Returns how
+        many were added."""
+        if not self._visited:
+            return 0
+        pts = torch.stack(self._visited[-max_beliefs:])  # (N, S)
+        n_a, n_o, n_s = self.model.num_actions, self.model.num_observations, self.model.num_states
+        tau = self.model.successors(pts)  # (N, A, O, S)
+        k_n = self._vectors.shape[0]
+        step = max(1, chunk // max(1, n_a * n_o * k_n))
+        best = []
+        for start in range(0, pts.shape[0], step):
+            best.append((tau[start:start + step] @ self._vectors.T).argmax(-1))  # (n, A, O)
+        k = torch.cat(best)
+        chosen = self._vectors[k]  # (N, A, O, S)
+        future = torch.einsum("asx,nax->nas", self.model.backup_matrix, chosen.reshape(pts.shape[0], n_a, n_o * n_s))
+        cand = self.model.reward.unsqueeze(0) + self.model.discount * future  # (N, A, S)
+        vals = (cand * pts.unsqueeze(1)).sum(-1)  # (N, A)
+        a = vals.argmax(1)
+        new = cand[torch.arange(pts.shape[0]), a]  # (N, S)
+        gain = vals.max(1).values - self.lower_bound(pts)
+        keep = gain > 1e-9
+        if bool(keep.any()):
+            self._vectors = torch.cat([self._vectors, new[keep]])
+            self._actions = torch.cat([self._actions, a[keep]])
+        return int(keep.sum())
+
     def prune(self) -> None:
         """Keep the lower-bound vectors that are best at some visited belief or at ``b0``
         (passive bounded pruning, HSVI2); drop redundant upper points."""
@@ -408,6 +441,8 @@ class HSVI:
                 if (self.prune_every and self.trials % self.prune_every == 0) or \
                         self.upper.size > 1.3 * self._pruned_sizes[0] + 20 or \
                         self._vectors.shape[0] > 1.3 * self._pruned_sizes[1] + 20:
+                    if self.sweeps:
+                        self.sweep()
                     self.prune()
                     self._pruned_sizes = (self.upper.size, self._vectors.shape[0])
                 lo, up = self.bounds()
