@@ -78,7 +78,6 @@ def test_unknown_problem_is_an_error():
 
 
 def test_hsvi_small_problems_reach_the_reference(pomdp_dir):
-    pytest.importorskip("ignota.policies.hsvi")
     for problem in ("tiger.95", "4x3.95"):
         r = pl.hsvi_run(problem, 0.01, 20.0)
         ref = pl.REFERENCE[problem]["sarsop"][-1]
@@ -91,7 +90,6 @@ def test_hsvi_small_problems_reach_the_reference(pomdp_dir):
 
 
 def test_summary_has_the_reference_numbers_and_figures(tmp_path, pomdp_dir):
-    pytest.importorskip("ignota.policies.hsvi")
     cfg = dataclasses.replace(pl.PlanningConfig.quick(), exact_time_limit=1.0, horizons=(1, 3, 10),
                               hsvi_small_time_limit=20.0, mouse_episodes=500)
     results = {u.key: u.fn(**u.kwargs) for u in pl._units("quick", cfg)}
@@ -134,6 +132,5 @@ def test_units_compute_in_float64_whatever_the_default(float32_default, pomdp_di
     h = pl.horizon_run([4, 5])
     assert [round(r["exact"], 6) for r in h["rows"]] == [pl.TIGER_HORIZON_REFERENCE[4], pl.TIGER_HORIZON_REFERENCE[5]]
     assert [round(r["lookahead"], 6) for r in h["rows"]] == [pl.TIGER_HORIZON_REFERENCE[4], pl.TIGER_HORIZON_REFERENCE[5]]
-    pytest.importorskip("ignota.policies.hsvi")
     r = pl.hsvi_run("tiger.95", 0.01, 20.0)
     assert r["lower"] - 1e-6 <= pl.TIGER_EXACT <= r["upper"] + 1e-6
