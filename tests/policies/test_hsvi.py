@@ -162,3 +162,13 @@ def test_errors():
         HSVI(tiger(discount=1.0))
     with pytest.raises(ValueError, match="gap"):
         hsvi(tiger(), gap=0.0)
+
+
+@pytest.mark.gpu
+def test_cuda_runs_the_same_trials():
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    p = tiger()
+    cpu = hsvi(p, gap=0.1, max_trials=20)
+    gpu = hsvi(p.to("cuda"), gap=0.1, max_trials=20)
+    assert gpu.lower == pytest.approx(cpu.lower, abs=1e-8) and gpu.upper == pytest.approx(cpu.upper, abs=1e-8)

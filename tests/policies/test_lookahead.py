@@ -112,3 +112,13 @@ def test_grid_4x3_depth_7_runs_and_errors():
         LookaheadPolicy(p, 0)
     with pytest.raises(ValueError, match="distinct beliefs"):
         lookahead(BeliefMDP.from_pomdp(p), p.initial_belief, 7, max_nodes=100)
+
+
+@pytest.mark.gpu
+def test_cuda_matches_cpu():
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    p = make_world("grid-4x3")
+    cpu = LookaheadPolicy(p, 5).q_values(p.initial_belief)
+    gpu = LookaheadPolicy(p.to("cuda"), 5).q_values(p.initial_belief.to("cuda"))
+    assert torch.allclose(gpu.cpu(), cpu, atol=1e-10)
