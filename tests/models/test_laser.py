@@ -186,3 +186,25 @@ def test_austin_runs_through_the_itm_and_ptm_samplers(austin_small, combine):
             members = np.flatnonzero(z == place).tolist()
             want += sensor.log_marginal(k1.data.data, members)
         assert log_joint_parts(z1[-1], k1.data)[0] == pytest.approx(want, rel=1e-10)
+
+
+def test_ptm_sampler_with_the_sum_laser_model_matches_the_exact_posterior():
+    """combine="sum" defines a joint, so the PTM Gibbs kernel's samples follow its exact
+    posterior by enumeration (5 observations; 4000 thinned samples; failure rate 1e-3 by
+    tests/inference/map_exact.tv_bound)."""
+    from ignota.inference.gibbs_ptm import PTMGibbs
+    from tests.inference.map_exact import empirical, exact_partition_posterior, sample_partitions, tv, tv_bound
+
+    rng = np.random.default_rng(7)
+    e = _random_errors(rng, 5)
+    e[0, 1] = e[1, 0] = e[2, 3] = e[3, 2] = 0.01  # two likely pairs
+    sensor = LaserSensor(combine="sum")
+    kernel = PTMGibbs(sensor, e, alpha=1.0, seed=5)
+    exact = exact_partition_posterior(kernel.data, 5, labelled=False)
+    n = 4000
+    emp = empirical(sample_partitions(kernel, n))
+    bound = tv_bound(exact, n)
+    assert tv(emp, exact) < bound
+    # negative control: the thesis' "mean" model samples something else (TV about 0.27)
+    other = PTMGibbs(LaserSensor(combine="mean"), e, alpha=1.0, seed=5)
+    assert tv(empirical(sample_partitions(other, n)), exact) > bound
