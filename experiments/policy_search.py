@@ -371,12 +371,15 @@ def _timing_lines(results: dict[str, dict], prefix: str) -> list[str]:
     per = {}
     for k, r in results.items():
         if k.startswith(prefix + "-") and "seconds" in r:
-            per.setdefault((r["world"], r["population"]), []).append(r["seconds"])
+            per.setdefault((r["world"], r["population"]), []).append((r["seconds"], r.get("cpu_seconds")))
     if not per:
         return []
-    out = ["", "Seconds per run (one core): " + ", ".join(
-        f"{w} pop {p}: {np.mean(v):.1f}" for (w, p), v in sorted(per.items()))]
-    return out
+    def fmt(v):
+        cpu = [c for _, c in v if c is not None]
+        text = f"{np.mean([w for w, _ in v]):.1f} s wall"
+        return text + (f", {np.mean(cpu):.1f} s CPU" if cpu else "")
+    return ["", "Mean time per run (one thread each): " + "; ".join(
+        f"{w} pop {p}: {fmt(v)}" for (w, p), v in sorted(per.items()))]
 
 
 def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str, dict],
