@@ -421,8 +421,17 @@ def _hsvi_section(results: dict[str, dict], rows: list) -> list[str]:
                      f"{r['seconds']:.2f} | {_interval(sar[1], sar[2])} in {sar[0]:g} s | "
                      f"{_interval(zm[1], zm[2])} in {zm[0]:g} s | {'yes' if consistent else 'NO'} | "
                      f"{'yes' if goal else 'no'} |")
-        rows.append({"experiment": "planning", "quantity": f"HSVI bounds on V(b0), {p}", "ours": _interval(lo, hi),
-                     "thesis": f"SARSOP {_interval(sar[1], sar[2])}", "agrees": consistent})
+        rows.append({"experiment": "planning", "quantity": f"HSVI bounds on V(b0), {p} (overlap SARSOP and ZMDP)",
+                     "ours": _interval(lo, hi), "thesis": f"SARSOP {_interval(sar[1], sar[2])}", "agrees": consistent})
+        if small:
+            rows.append({"experiment": "planning", "quantity": f"HSVI speed goal, {p}",
+                         "ours": f"gap {hi - lo:.3g} in {r['seconds']:.2f} s", "thesis": "gap 0.01 within 1 s (issue 3)",
+                         "agrees": goal})
+        else:
+            rows.append({"experiment": "planning", "quantity": f"HSVI 60-s goal, {p}",
+                         "ours": f"lower {lo:.4g}, gap {hi - lo:.3g}",
+                         "thesis": f"lower >= {0.95 * sar[1]:.4g} (95% of SARSOP's), gap <= {sar[2] - sar[1]:.3g}",
+                         "agrees": goal})
         if not small:
             at = {t: _bounds_at(r["trace"], t) for t in (10, 30)}
             refs = {t: ([x for x in ref["sarsop"] if x[0] == t] + [None])[0] for t in (10, 30)}

@@ -105,7 +105,10 @@ def test_summary_has_the_reference_numbers_and_figures(tmp_path, pomdp_dir):
     # the time-limited exact run is neither claimed to agree nor to disagree
     exact_row = next(r for r in section.summary_rows if r["quantity"].startswith("exact VI"))
     assert exact_row["agrees"] is None
-    assert all(r["agrees"] for r in section.summary_rows if r["quantity"].startswith(("HSVI", "mouse", "Tiger")))
+    assert all(r["agrees"] for r in section.summary_rows if r["quantity"].startswith(("HSVI bounds", "mouse", "Tiger")))
+    # the speed goals are reported as measured, agreeing or not
+    goals = [r for r in section.summary_rows if r["quantity"].startswith("HSVI speed goal")]
+    assert len(goals) == 2 and all(isinstance(r["agrees"], bool) for r in goals)
 
 
 @pytest.mark.slow
