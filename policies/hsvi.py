@@ -23,8 +23,11 @@ and the lower-bound policy are available at any point.
 HSVI2 refinements (Smith and Simmons 2005) used here: the trial precision is
 ``eps = max(gap, zeta (U(b0) - L(b0)))`` with ``zeta = 0.5`` (a trial only has to shrink the
 current gap, so early trials stay shallow); the lower bound is pruned to the vectors that are
-best at some stored belief, and upper points that no longer improve on the others are dropped.
-All bound evaluations are batched in torch over the ``A x O`` successors of a belief.
+best at some visited belief, and upper points that no longer improve on the others are dropped;
+before each pruning the lower bound is backed up at the last 400 visited beliefs in one batch
+(:meth:`HSVI.sweep`). Bound evaluations are batched in torch over the ``A x O`` successors of a
+belief; the sawtooth only visits the points whose support lies inside the query's (the others
+contribute nothing), which is what makes it cheap on the sparse beliefs of navigation problems.
 """
 
 from __future__ import annotations
