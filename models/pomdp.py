@@ -43,6 +43,10 @@ __all__ = [
 
 DEFAULT_TOLERANCE = 1e-6
 
+#: Models are float64 unless their tensors say otherwise: planners and learners compare values to
+#: many digits, and a user's float32 default (torch's own) must not silently coarsen a world.
+DEFAULT_DTYPE = torch.float64
+
 
 class POMDPError(ValueError):
     """A model's tensors are inconsistent (wrong shape, negative or unnormalised probabilities)."""
@@ -123,7 +127,7 @@ class TabularPOMDP:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         t = torch.as_tensor(self.transition)
         if not t.is_floating_point():
-            t = t.to(torch.get_default_dtype())
+            t = t.to(DEFAULT_DTYPE)
         dtype, device = t.dtype, t.device
         conv = lambda x: torch.as_tensor(x, dtype=dtype, device=device)  # noqa: E731
         set_("transition", t)
@@ -224,9 +228,13 @@ class TabularPOMDP:
     ) -> "TabularPOMDP":
         """Build from array-likes; ``observation`` may be ``(S, O)`` (the thesis' Z) or ``(A, S, O)``;
         ``reward`` may be ``(A, S)``, ``(A, S, S)`` or ``(A, S, S, O)``; ``initial_belief``
-        defaults to uniform. With a ``Z`` of shape ``(S, O)`` the first observation of an episode
+        defaults to uniform. The floating type is ``dtype`` if given, else that of a floating
+        ``transition`` tensor, else float64 (never torch's global default). With a ``Z`` of shape ``(S, O)`` the first observation of an episode
         is drawn from ``Z`` unless ``initial_observation`` is given."""
-        t = torch.as_tensor(transition, dtype=kwargs.pop("dtype", torch.get_default_dtype()))
+        dtype = kwargs.pop("dtype", None)
+        if dtype is None:
+            dtype = transition.dtype if torch.is_tensor(transition) and transition.is_floating_point() else DEFAULT_DTYPE
+        t = torch.as_tensor(transition, dtype=dtype)
         if t.dim() != 3:
             raise POMDPError(f"transition must have shape (A, S, S), got {tuple(t.shape)}")
         n_actions, n_states = t.shape[0], t.shape[1]

@@ -122,7 +122,7 @@ def barrier_maze(
     """
     if not 0.0 < success <= 1.0:
         raise ValueError(f"success must lie in (0, 1], got {success}")
-    dtype = dtype or torch.get_default_dtype()
+    dtype = dtype or torch.float64
     cells = layout.cells()
     index = {cell: i for i, cell in enumerate(cells)}
     starts = layout.starts if starts is None else tuple(starts)

@@ -68,3 +68,19 @@ def test_expected_reward_from_outcome_dependent_reward():
     brute = torch.einsum("ast,ato,asto->as", T, O, R)
     assert torch.allclose(m.expected_reward, brute)
     assert m.reward_depends_on_outcome
+
+
+def test_worlds_are_float64_whatever_the_global_default():
+    """A user's float32 default must not coarsen a world (runner workers start in float32)."""
+    from ignota.models.worlds import WORLDS, make_world
+
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float32)
+    try:
+        for name in WORLDS:
+            assert make_world(name).dtype == torch.float64, name
+        m32 = TabularPOMDP.from_arrays(torch.full((1, 2, 2), 0.5, dtype=torch.float32),
+                                       torch.full((2, 2), 0.5), torch.zeros(1, 2))
+        assert m32.dtype == torch.float32  # a float32 tensor keeps its type
+    finally:
+        torch.set_default_dtype(old)
