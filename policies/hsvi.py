@@ -126,6 +126,9 @@ class SawtoothUpperBound:
         if n <= start:
             return base.reshape(shape)
         inv, mask, delta = self._inv[start:n], self._mask[start:n], self._delta[start:n]
+        if b.shape[0] * (n - start) * b.shape[1] <= 100_000:  # small: one dense pass is cheaper
+            phi = torch.addcmul(mask.unsqueeze(0), b.unsqueeze(1), inv.unsqueeze(0)).amin(-1)  # (M, n)
+            return (base + (phi * delta).amin(1).clamp(max=0.0)).reshape(shape)
         # phi_i(b) > 0 only where supp(b_i) lies inside supp(b): count the states of supp(b_i)
         # outside supp(b) with one matmul, and interpolate only over the pairs that qualify
         # (beliefs are sparse in the navigation problems, so few do)
