@@ -21,8 +21,24 @@ DESCRIPTION = """\
 ignota: learning and acting in unknown, partially observable worlds.
 
 SOURCE, wherever a subcommand takes one, is a built-in world's name (see `ignota worlds`)
-or a path to a Cassandra .POMDP file. Options shared by all subcommands: --seed S (every run
-is reproducible from its seed), --json (one JSON object on stdout), --out PATH.
+or a path to a Cassandra .POMDP file. The subcommands share one style of options:
+  --seed S    every run is reproducible from its seed (default 0)
+  --json      print one JSON object on stdout instead of text
+  --out PATH  where results go (a file or a folder, as the subcommand says)
+User errors print one line on stderr and exit with status 2.
+"""
+
+EPILOG = """\
+a typical session:
+  ignota info tiger --json                         what is in a world
+  ignota solve tiger --method hsvi --gap 0.01      plan in the known model (ch. 2)
+  ignota anneal load-unload --json                 search FSC policies without a model (ch. 5)
+  ignota simulate tiger --episodes 50 --out ep.jsonl
+  ignota learn ep.jsonl --states 2 --method vbem   learn the model back from data (ch. 6)
+  ignota map two-squares --model itm --json        a topological map from robot data (ch. 7)
+  ignota reproduce all --scale quick --out results every thesis table and figure, with report.md
+
+`ignota COMMAND --help` describes each subcommand's options.
 """
 
 
@@ -30,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ignota",
         description=DESCRIPTION,
+        epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"ignota {__version__}")

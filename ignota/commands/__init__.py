@@ -8,14 +8,14 @@ from pathlib import Path
 #: Subcommand modules, in the order ``ignota --help`` lists them. Add a module here when you
 #: add ``ignota/commands/<name>.py`` (it must define ``register(subparsers)``).
 COMMANDS: list[str] = [
-    "worlds",
-    "info",
-    "simulate",
-    "reproduce",
-    "learn",
-    "map",
-    "anneal",
-    "solve",
+    "worlds",     # models: the built-in worlds
+    "info",       # models: summarise a world or .POMDP file
+    "simulate",   # models: episodes to JSONL (thesis eq. 6.8 order)
+    "solve",      # ch. 2: value iteration, exact VI, HSVI
+    "anneal",     # ch. 5: population simulated annealing of FSCs
+    "learn",      # ch. 6: Baum-Welch and VBEM from episodes
+    "map",        # ch. 7: topological maps by collapsed Gibbs sampling
+    "reproduce",  # every thesis table and figure, with a report
 ]
 
 
