@@ -193,6 +193,83 @@ def find_witness(alpha: np.ndarray, others: np.ndarray, tolerance: float = 1e-9)
     return None
 
 
+def _upper_envelope_2(vectors: Tensor, tolerance: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Exact pruning of a two-state set without linear programs (the belief simplex is the
+    interval ``x = b(1)`` in ``[0, 1]`` and each vector the line ``v_0 + (v_1 - v_0) x``).
+
+    The upper envelope over the real line is found by a sorted sweep (the convex-hull trick;
+    lines of equal slope keep the highest, the lowest index among exact duplicates; lines that
+    only touch the envelope at a point are dropped), after qhull (``scipy.spatial.ConvexHull`` of
+    the dual points ``(slope, intercept)``) has removed the lines that cannot be on it. The lines
+    whose envelope interval misses ``[0, 1]`` are dropped, and then, smallest first, every line
+    whose margin ``max_x f_i(x) - max(f_prev(x), f_next(x))`` over ``[0, 1]`` against its
+    surviving neighbours is at most ``tolerance`` (the witness LP's criterion, :func:`find_witness`).
+
+    Returns the kept row indices (ordered by slope) and their witness positions ``x`` (the
+    argmax of the margin), both ``(H,)``.
+    """
+    v = vectors.detach().cpu().numpy().astype(np.float64, copy=False)
+    k = v.shape[0]
+    c = v[:, 0].copy()
+    m = v[:, 1] - v[:, 0]
+    cand = np.arange(k)
+    if k > 32:
+        pts = np.stack([m, c], 1)
+        try:
+            from scipy.spatial import ConvexHull, QhullError
+            cand = np.sort(ConvexHull(pts).vertices)
+        except (QhullError, ValueError):  # all points collinear or too few distinct ones
+            cand = np.arange(k)
+    # sort by slope, then intercept descending, then index
+    order = cand[np.lexsort((cand, -c[cand], m[cand]))]
+    stack: list[int] = []
+    ms, cs = m.tolist(), c.tolist()
+    for i in order.tolist():
+        mi, ci = ms[i], cs[i]
+        if stack and ms[stack[-1]] == mi:
+            continue  # the top has the same slope and an intercept at least as high
+        while len(stack) >= 2:
+            a, b = stack[-2], stack[-1]
+            # b is never strictly above both a and i when x(a, i) <= x(a, b)
+            if (cs[a] - ci) * (ms[b] - ms[a]) <= (cs[a] - cs[b]) * (mi - ms[a]):
+                stack.pop()
+            else:
+                break
+        stack.append(i)
+    h = np.asarray(stack, dtype=np.int64)
+    if h.size > 1:  # drop lines whose envelope interval misses [0, 1]
+        hm, hc = m[h], c[h]
+        x = (hc[:-1] - hc[1:]) / (hm[1:] - hm[:-1])  # breakpoints, increasing
+        left = np.concatenate([[-np.inf], x])
+        right = np.concatenate([x, [np.inf]])
+        h = h[(right > 0.0) & (left < 1.0)]
+    h = h.tolist()
+
+    def margins(h: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        n = len(h)
+        if n == 1:
+            return np.array([np.inf]), np.array([0.5 if m[h[0]] == 0 else float(m[h[0]] > 0)])
+        hm, hc = m[h], c[h]
+        pm = np.concatenate([[np.nan], hm[:-1]]); pc = np.concatenate([[np.nan], hc[:-1]])
+        nm = np.concatenate([hm[1:], [np.nan]]); nc = np.concatenate([hc[1:], [np.nan]])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xpn = np.clip((pc - nc) / (nm - pm), 0.0, 1.0)
+        xs = np.stack([np.zeros(n), np.ones(n), np.where(np.isnan(xpn), 0.0, xpn)], 1)  # (n, 3)
+        fi = hc[:, None] + hm[:, None] * xs
+        fp = np.where(np.isnan(pm)[:, None], -np.inf, pc[:, None] + pm[:, None] * xs)
+        fn = np.where(np.isnan(nm)[:, None], -np.inf, nc[:, None] + nm[:, None] * xs)
+        d = fi - np.maximum(fp, fn)
+        j = d.argmax(1)
+        return d[np.arange(n), j], xs[np.arange(n), j]
+
+    while True:
+        mg, wx = margins(h)
+        worst = int(mg.argmin())
+        if len(h) == 1 or mg[worst] > tolerance:
+            return np.asarray(h, dtype=np.int64), wx
+        h.pop(worst)
+
+
 def _sample_beliefs(num_states: int, dtype, device, count: int = 256) -> Tensor:
     """Corners, centre and ``count`` fixed Dirichlet(1) points of the simplex (seeded: the same
     points every call)."""
@@ -208,7 +285,8 @@ def prune(vectors: Tensor, tolerance: float = 1e-9, beliefs: Tensor | None = Non
     """Indices (sorted LongTensor) of a minimal subset of ``vectors`` ``(K, S)`` with the same
     upper surface over the belief simplex (thesis 2.6.3, the ``prune`` of eq. 2.37).
 
-    Lark's filtering: vectors that are best at the simplex corners, its centre, fixed random
+    Two states: the exact upper envelope of lines by a sorted sweep, no linear program
+    (:func:`_upper_envelope_2`). Otherwise Lark's filtering: vectors that are best at the simplex corners, its centre, fixed random
     points or the optional ``beliefs`` ``(N, S)`` are kept; the rest are dropped when a kept
     vector or a mixture of two (:func:`pair_dominated`) lies above them, and otherwise tested by
     :func:`find_witness` against the kept set; where a witness belief is found, the best
@@ -221,10 +299,33 @@ def prune(vectors: Tensor, tolerance: float = 1e-9, beliefs: Tensor | None = Non
         idx = torch.arange(k_all, device=vectors.device)
         return (idx, vectors.new_zeros(0, s)) if return_witnesses else idx
     v = vectors
+    if s == 2:
+        rows, x = _upper_envelope_2(v, tolerance)
+        order = torch.as_tensor(rows, dtype=torch.long, device=v.device)
+        if not return_witnesses:
+            return torch.sort(order).values
+        xt = torch.as_tensor(x, dtype=v.dtype, device=v.device)
+        witnesses = torch.stack([1.0 - xt, xt], 1)
+        order, perm = torch.sort(order)
+        return order, witnesses[perm]
+    return _lark_prune(v, tolerance, beliefs, return_witnesses)
+
+
+def _lark_prune(v: Tensor, tolerance: float, beliefs: Tensor | None, return_witnesses: bool):
+    """Lark's filter with witness linear programs (the body of :func:`prune` for any ``S``)."""
+    k_all, s = v.shape
+    if k_all <= 1:
+        idx = torch.arange(k_all, device=v.device)
+        return (idx, v.new_zeros(0, s)) if return_witnesses else idx
     points = _sample_beliefs(s, v.dtype, v.device)
     if beliefs is not None and beliefs.numel():
         points = torch.cat([points, beliefs.to(dtype=v.dtype, device=v.device)])
-    best = (points @ v.T).argmax(1)
+    # a vector is certainly useful where it beats every other by more than the tolerance (a
+    # vector merely tied for best at a sample point may be weakly dominated: it goes to the LP)
+    top = (points @ v.T).topk(2, dim=1)
+    strict = top.values[:, 0] - top.values[:, 1] > tolerance
+    points = points[strict]
+    best = top.indices[strict, 0]
     kept_t, first = torch.unique(best, return_inverse=True)
     kept = kept_t.tolist()
     witness_rows = [points[(first == i).nonzero()[0, 0]] for i in range(len(kept))]
@@ -235,7 +336,7 @@ def prune(vectors: Tensor, tolerance: float = 1e-9, beliefs: Tensor | None = Non
         w = v[kept_t]
         single = (w.unsqueeze(0) >= v[rest].unsqueeze(1) - tolerance).all(-1).any(1)
         rest = rest[~single]
-    if rest.numel():
+    if rest.numel() and kept_t.numel():
         rest = rest[~_local_pair_dominated(v[rest], v[kept_t], points, tolerance)]
     vn = v.detach().cpu().numpy()
     candidates = rest.tolist()
@@ -248,7 +349,11 @@ def prune(vectors: Tensor, tolerance: float = 1e-9, beliefs: Tensor | None = Non
         if witness is None:
             continue
         pool = candidates + [i]
-        j = pool[int(np.argmax(vn[pool] @ witness))]
+        score = vn[pool] @ witness
+        # ties at the witness go to the highest value at the centre: a vector weakly dominated
+        # by another tied one is never chosen
+        tied = np.flatnonzero(score == score.max())
+        j = pool[int(tied[np.argmax(vn[pool][tied].sum(1))])]
         if j != i:
             candidates.remove(j)
             candidates.append(i)
