@@ -25,8 +25,9 @@ HSVI2 refinements (Smith and Simmons 2005) used here: the trial precision is
 current gap, so early trials stay shallow); the lower bound is pruned to the vectors that are
 best at some visited belief, and upper points that no longer improve on the others are dropped;
 before each pruning the lower bound is backed up at the last 400 visited beliefs in one batch
-(:meth:`HSVI.sweep`). Bound evaluations are batched in torch over the ``A x O`` successors of a
-belief; the sawtooth only visits the points whose support lies inside the query's (the others
+(:meth:`HSVI.sweep`). Bound evaluations are batched over the ``A x O`` successors of a belief, in
+numpy on CPU copies of the model (a trial node is a few tiny products, where torch's
+per-operation overhead dominated: see :class:`HSVI`); the sawtooth only visits the points whose support lies inside the query's (the others
 contribute nothing), which is what makes it cheap on the sparse beliefs of navigation problems.
 """
 
@@ -37,7 +38,9 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 from torch import Tensor
 
 from ignota.models import TabularPOMDP
@@ -48,6 +51,11 @@ from .belief_mdp import BeliefMDP, live_belief
 __all__ = ["HSVI", "HSVIResult", "hsvi", "blind_lower_bound", "fast_informed_bound", "SawtoothUpperBound"]
 
 log = logging.getLogger(__name__)
+
+
+def _numpy(t: Tensor) -> np.ndarray:
+    """A CPU numpy copy (or view, on CPU) of ``t``."""
+    return t.detach().cpu().numpy()
 
 
 # --------------------------------------------------------------------------- initial bounds
@@ -94,75 +102,103 @@ class SawtoothUpperBound:
 
     ``U(b) = c . b + min(0, min_i phi_i(b) (v_i - c . b_i))`` with corner values ``c`` ``(S,)``;
     positively homogeneous, so unnormalised beliefs may be passed. Points are stored in
-    preallocated tensors that double when full.
+    preallocated CPU numpy arrays (float64 as ``corners``) that double when full: the solver's
+    per-node evaluations are on a handful of beliefs, where torch's per-operation overhead
+    dominated; :meth:`__call__` takes and returns tensors on ``corners``' device (CUDA
+    included), :meth:`evaluate` works on numpy arrays. Large batches go through torch on
+    zero-copy CPU views (the support-filtered path below).
     """
 
     def __init__(self, corners: Tensor, capacity: int = 256):
         self.corners = corners
-        n_s = corners.shape[0]
-        self._points = corners.new_zeros(capacity, n_s)
-        self._inv = corners.new_zeros(capacity, n_s)  # 1/b_i(s) where positive, else 0
-        self._mask = corners.new_zeros(capacity, n_s)  # 0 where b_i(s) > 0, else inf
-        self._delta = corners.new_zeros(capacity)  # v_i - c . b_i  (<= 0)
-        self._support = corners.new_zeros(capacity, n_s)  # 1 where b_i(s) > 0
+        c = corners.detach().cpu().numpy()
+        self._c = c
+        n_s = c.shape[0]
+        self._points = np.zeros((capacity, n_s), c.dtype)
+        # stored state-major, (S, capacity), so that the min over states in the sawtooth is an
+        # elementwise minimum of contiguous slabs (numpy reduces a short last axis slowly)
+        self._inv = np.zeros((n_s, capacity), c.dtype)  # 1/b_i(s) where positive, else 0
+        self._mask = np.zeros((n_s, capacity), c.dtype)  # 0 where b_i(s) > 0, else inf
+        self._delta = np.zeros(capacity, c.dtype)  # v_i - c . b_i  (<= 0)
+        self._support = np.zeros((capacity, n_s), c.dtype)  # 1 where b_i(s) > 0
         self.size = 0
+
+    def _out(self, array: np.ndarray) -> Tensor:
+        return torch.from_numpy(np.array(array)).to(self.corners.device)
 
     @property
     def points(self) -> Tensor:
-        return self._points[: self.size]
+        return self._out(self._points[: self.size])
 
     @property
     def values_at_points(self) -> Tensor:
-        return self._delta[: self.size] + self.points @ self.corners
+        n = self.size
+        return self._out(self._delta[:n] + self._points[:n] @ self._c)
 
     def __call__(self, beliefs: Tensor, start: int = 0, chunk: int = 2_000_000) -> Tensor:
         """Upper bound at ``beliefs`` ``batch_shape + (S,)``; returns ``batch_shape``. With
         ``start`` only the points from index ``start`` on are used (the bound from the points
         added since, to combine with an earlier value by ``min``)."""
-        shape = beliefs.shape[:-1]
-        b = beliefs.reshape(-1, beliefs.shape[-1])
-        base = b @ self.corners
+        b = beliefs.detach().cpu().numpy().reshape(-1, beliefs.shape[-1])
+        out = self.evaluate(b, start, chunk)
+        return torch.from_numpy(out).to(beliefs.device).reshape(beliefs.shape[:-1])
+
+    def evaluate(self, b: np.ndarray, start: int = 0, chunk: int = 2_000_000) -> np.ndarray:
+        """:meth:`__call__` on a numpy array ``b`` ``(M, S)``; returns ``(M,)``."""
+        base = b @ self._c
         n = self.size
         if n <= start:
-            return base.reshape(shape)
-        inv, mask, delta = self._inv[start:n], self._mask[start:n], self._delta[start:n]
+            return base
+        inv, mask, delta = self._inv[:, start:n], self._mask[:, start:n], self._delta[start:n]
         if b.shape[0] * (n - start) * b.shape[1] <= 100_000:  # small: one dense pass is cheaper
-            phi = torch.addcmul(mask.unsqueeze(0), b.unsqueeze(1), inv.unsqueeze(0)).amin(-1)  # (M, n)
-            return (base + (phi * delta).amin(1).clamp(max=0.0)).reshape(shape)
+            phi = (b.T[:, :, None] * inv[:, None, :] + mask[:, None, :]).min(0)  # (M, n)
+            return base + np.minimum((phi * delta).min(1), 0.0)
         # phi_i(b) > 0 only where supp(b_i) lies inside supp(b): count the states of supp(b_i)
         # outside supp(b) with one matmul, and interpolate only over the pairs that qualify
         # (beliefs are sparse in the navigation problems, so few do)
-        outside = self._support[start:n] @ (b <= 0).to(b.dtype).T  # (n, M)
+        tb = torch.from_numpy(b)
+        tinv, tmask, tdelta = torch.from_numpy(inv).T, torch.from_numpy(mask).T, torch.from_numpy(delta)
+        outside = torch.from_numpy(self._support[start:n]) @ (tb <= 0).to(tb.dtype).T  # (n, M)
         pairs = torch.nonzero(outside.T == 0)  # (P, 2): (query m, point i)
         if pairs.shape[0] == 0:
-            return base.reshape(shape)
-        best = torch.zeros_like(base)
-        for first in range(0, pairs.shape[0], max(1, chunk // b.shape[1])):
-            m, i = pairs[first:first + chunk // b.shape[1]].unbind(1)
-            phi = torch.addcmul(mask[i], b[m], inv[i]).amin(-1)
-            best.scatter_reduce_(0, m, phi * delta[i], reduce="amin")
-        return (base + best).reshape(shape)
+            return base
+        best = torch.zeros(b.shape[0], dtype=tb.dtype)
+        step = max(1, chunk // b.shape[1])
+        for first in range(0, pairs.shape[0], step):
+            m, i = pairs[first:first + step].unbind(1)
+            phi = torch.addcmul(tmask[i], tb[m], tinv[i]).amin(-1)
+            best.scatter_reduce_(0, m, phi * tdelta[i], reduce="amin")
+        return base + best.numpy()
 
-    def add(self, belief: Tensor, value: float) -> None:
+    def add(self, belief: Tensor | np.ndarray, value: float) -> None:
+        """Add the point ``belief`` ``(S,)`` with upper value ``value``."""
+        if isinstance(belief, Tensor):
+            belief = belief.detach().cpu().numpy()
         if self.size == self._points.shape[0]:
-            grow = lambda t: torch.cat([t, torch.zeros_like(t)])  # noqa: E731
-            self._points, self._inv, self._mask, self._delta, self._support = map(
-                grow, (self._points, self._inv, self._mask, self._delta, self._support))
+            grow = lambda t, axis=0: np.concatenate([t, np.zeros_like(t)], axis=axis)  # noqa: E731
+            self._points, self._delta, self._support = map(grow, (self._points, self._delta, self._support))
+            self._inv, self._mask = grow(self._inv, 1), grow(self._mask, 1)
         i = self.size
         pos = belief > 0
         self._points[i] = belief
-        self._inv[i] = torch.where(pos, 1.0 / torch.where(pos, belief, torch.ones_like(belief)), torch.zeros_like(belief))
-        self._mask[i] = torch.where(pos, torch.zeros_like(belief), torch.full_like(belief, float("inf")))
-        self._delta[i] = value - float(belief @ self.corners)
-        self._support[i] = pos.to(belief.dtype)
+        self._inv[:, i] = 0.0
+        self._inv[pos, i] = 1.0 / belief[pos]
+        self._mask[:, i] = np.inf
+        self._mask[pos, i] = 0.0
+        self._delta[i] = value - float(belief @ self._c)
+        self._support[i] = pos
         self.size += 1
 
-    def keep(self, index: Tensor) -> None:
-        """Keep only the points ``index`` (LongTensor)."""
-        k = index.numel()
-        for name in ("_points", "_inv", "_mask", "_delta", "_support"):
+    def keep(self, index: Tensor | np.ndarray) -> None:
+        """Keep only the points ``index`` (integer indices)."""
+        index = index.cpu().numpy() if isinstance(index, Tensor) else np.asarray(index)
+        k = index.shape[0]
+        for name in ("_points", "_delta", "_support"):
             t = getattr(self, name)
-            t[:k] = t[index].clone()
+            t[:k] = t[index]
+        for name in ("_inv", "_mask"):
+            t = getattr(self, name)
+            t[:, :k] = t[:, index]
         self.size = k
 
     def prune(self) -> int:
@@ -171,26 +207,29 @@ class SawtoothUpperBound:
         n = self.size
         if n < 2:
             return 0
-        pts = self.points
-        vals = self.values_at_points
-        keep = torch.ones(n, dtype=torch.bool, device=pts.device)
-        base = pts @ self.corners
-        phi = torch.addcmul(self._mask[:n].unsqueeze(0), pts.unsqueeze(1), self._inv[:n].unsqueeze(0)).amin(-1)
-        others = phi * self._delta[:n].unsqueeze(0)  # (n, n): point j's bound at point i
-        others.fill_diagonal_(0.0)
+        pts = self._points[:n]
+        base = pts @ self._c
+        vals = self._delta[:n] + base
+        keep = np.ones(n, dtype=bool)
+        # (n, n): point j's bound at point i, chunked over i to bound the (rows, n, S) temporary
+        others = np.empty((n, n), pts.dtype)
+        rows = max(1, 4_000_000 // max(1, n * pts.shape[1]))
+        for first in range(0, n, rows):
+            phi = (pts[first:first + rows].T[:, :, None] * self._inv[:, None, :n] + self._mask[:, None, :n]).min(0)
+            others[first:first + rows] = phi * self._delta[None, :n]
+        np.fill_diagonal(others, 0.0)
         # point i is redundant when some other point's sawtooth reaches its value
-        redundant = (base + others.amin(1)) <= vals + 1e-12
+        redundant = (base + others.min(1)) <= vals + 1e-12
         # of two mutually redundant (identical) points keep the first
-        order = torch.arange(n, device=pts.device)
-        for i in torch.nonzero(redundant).squeeze(1).tolist():
+        for i in np.flatnonzero(redundant).tolist():
             j = int(others[i].argmin())
-            if redundant[j] and keep[j] and j > i and torch.allclose(pts[i], pts[j]):
+            if redundant[j] and keep[j] and j > i and np.allclose(pts[i], pts[j]):
                 continue
             keep[i] = False
         keep[~redundant] = True
         dropped = int((~keep).sum())
         if dropped:
-            self.keep(order[keep])
+            self.keep(np.flatnonzero(keep))
         return dropped
 
 
@@ -236,6 +275,14 @@ class HSVIResult:
 class HSVI:
     """An HSVI solver with anytime access (see the module docstring).
 
+    The bounds may live on any device (the model's tensors, the FIB and the blind vectors are
+    computed on ``pomdp``'s device), but the trial bookkeeping (successors of one belief, its
+    bounds, the backups along a path) runs on CPU numpy copies: these are a few small products
+    per node, where torch's per-operation overhead (and a GPU's launch latency) cost more than
+    the arithmetic. Batched work (sweeps, large sawtooth batches) goes through torch on
+    zero-copy CPU views; :meth:`lower_bound`, :meth:`upper_bound` and :attr:`alpha` return
+    tensors on ``pomdp``'s device.
+
     Parameters
     ----------
     pomdp : TabularPOMDP (discount below 1)
@@ -260,56 +307,86 @@ class HSVI:
         self.sweeps = bool(sweeps)
         self.b0 = live_belief(pomdp, pomdp.initial_belief)
         blind = blind_lower_bound(self.model)
-        self._vectors = blind.vectors.clone()
-        self._actions = blind.actions.clone()
         self.fib = fast_informed_bound(pomdp, self.model)
         self.upper = SawtoothUpperBound(self.fib.max(0).values)
+        # CPU numpy working copies (see the class docstring)
+        m = self.model
+        self._device = m.device
+        self._gamma = m.discount
+        self._shape = (m.num_actions, m.num_observations, m.num_states)
+        self._reward = _numpy(m.reward)  # (A, S)
+        self._succ = _numpy(m.successor_matrix)  # (S, A O S)
+        self._backup = _numpy(m.backup_matrix)  # (A, S, O S)
+        self._fib = _numpy(self.fib)  # (A, S)
+        self._b0 = _numpy(self.b0)
+        self._vec = _numpy(blind.vectors).copy()  # (capacity, S); the first _n_vec rows are the bound
+        self._act = _numpy(blind.actions).astype(np.int64)
+        self._n_vec = self._vec.shape[0]
         self.trials = 0
         self.trace: list[dict] = []
         self.seconds = 0.0
-        self._visited: list[Tensor] = []
+        self._visited: list[np.ndarray] = []
         self._pruned_sizes = (0, 0)
 
     # ---------------------------------------------------------------- bounds
     @property
+    def _vectors(self) -> np.ndarray:
+        return self._vec[: self._n_vec]
+
+    def _append(self, vectors: np.ndarray, actions: np.ndarray) -> None:
+        n, k = self._n_vec, vectors.shape[0]
+        if n + k > self._vec.shape[0]:
+            cap = max(2 * self._vec.shape[0], n + k)
+            vec, act = np.zeros((cap, self._vec.shape[1]), self._vec.dtype), np.zeros(cap, np.int64)
+            vec[:n], act[:n] = self._vec[:n], self._act[:n]
+            self._vec, self._act = vec, act
+        self._vec[n:n + k], self._act[n:n + k] = vectors, actions
+        self._n_vec = n + k
+
+    @property
     def alpha(self) -> AlphaVectors:
-        return AlphaVectors(self._vectors, self._actions)
+        n = self._n_vec
+        return AlphaVectors(torch.from_numpy(self._vec[:n].copy()).to(self._device),
+                            torch.from_numpy(self._act[:n].copy()).to(self._device))
+
+    def _lower(self, b: np.ndarray) -> np.ndarray:
+        return (b @ self._vectors.T).max(-1)
+
+    def _upper(self, b: np.ndarray) -> np.ndarray:
+        """``min(FIB, sawtooth)`` at ``b`` ``(M, S)``; returns ``(M,)``."""
+        return np.minimum((b @ self._fib.T).max(-1), self.upper.evaluate(b))
 
     def lower_bound(self, beliefs: Tensor) -> Tensor:
         """``L(b)`` for ``beliefs`` ``batch_shape + (S,)`` (unnormalised allowed)."""
-        return (beliefs @ self._vectors.T).max(-1).values
+        b = _numpy(beliefs).reshape(-1, beliefs.shape[-1])
+        return torch.from_numpy(self._lower(b)).to(beliefs.device).reshape(beliefs.shape[:-1])
 
     def upper_bound(self, beliefs: Tensor) -> Tensor:
         """``U(b) = min(FIB(b), sawtooth(b))`` for ``beliefs`` ``batch_shape + (S,)``."""
-        fib = (beliefs @ self.fib.T).max(-1).values
-        return torch.minimum(fib, self.upper(beliefs))
+        b = _numpy(beliefs).reshape(-1, beliefs.shape[-1])
+        return torch.from_numpy(self._upper(b)).to(beliefs.device).reshape(beliefs.shape[:-1])
 
     def bounds(self) -> tuple[float, float]:
         """``(L(b0), U(b0))``."""
-        return float(self.lower_bound(self.b0)), float(self.upper_bound(self.b0))
+        b = self._b0[None]
+        return float(self._lower(b)[0]), float(self._upper(b)[0])
 
     def policy(self):
         """The lower-bound policy now: ``belief -> action``."""
         return self.alpha.action
 
     # ---------------------------------------------------------------- backups
-    def _children(self, b: Tensor) -> tuple[Tensor, Tensor]:
-        tau = self.model.successors(b)  # (A, O, S)
-        return tau, tau.sum(-1)
-
-    def _upper_q(self, b: Tensor, tau: Tensor) -> Tensor:
-        return self.model.immediate_reward(b) + self.model.discount * self.upper_bound(tau).sum(-1)
-
-    def _sparse_upper(self, tau: Tensor, live: Tensor, start: int = 0) -> Tensor:
+    def _sparse_upper(self, tau: np.ndarray, live: np.ndarray, start: int = 0) -> np.ndarray:
         """Upper bound at the unnormalised successors ``tau`` ``(A, O, S)``, evaluated only at the
-        flat indices ``live`` (the others have probability zero, hence value zero)."""
+        flat indices ``live`` (the others have probability zero, hence value zero; with
+        ``start``, the bound of the points from ``start`` on, infinite off ``live``)."""
         flat = tau.reshape(-1, tau.shape[-1])[live]
-        out = tau.new_zeros(tau.shape[0] * tau.shape[1])
         if start == 0:
-            out[live] = self.upper_bound(flat)
+            out = np.zeros(tau.shape[0] * tau.shape[1], tau.dtype)
+            out[live] = self._upper(flat)
         else:
-            out[live] = self.upper(flat, start=start)
-            out[~torch.isin(torch.arange(out.numel(), device=out.device), live)] = float("inf")
+            out = np.full(tau.shape[0] * tau.shape[1], np.inf, tau.dtype)
+            out[live] = self.upper.evaluate(flat, start)
         return out.reshape(tau.shape[:2])
 
     def _update(self, node: dict) -> None:
@@ -317,55 +394,58 @@ class HSVI:
         down and combining them with the vectors and points added since (exact: the lower
         bound is a max over vectors and the upper bound a min over points)."""
         b, tau = node["b"], node["tau"]
-        new_vectors = self._vectors[node["n_vectors"]:]
+        n_a, n_o, n_s = self._shape
+        n_old = node["n_vectors"]
         k, low = node["k"], node["low"]
-        if new_vectors.shape[0]:
-            vals = tau @ new_vectors.T  # (A, O, K_new)
-            v_new, k_new = vals.max(-1)
-            better = v_new > low
-            k = torch.where(better, k_new + node["n_vectors"], k)
-        up_tau = torch.minimum(node["up"], self._sparse_upper(tau, node["live"], start=node["n_points"]))
-        # lower bound: point-based alpha backup at b
-        chosen = self._vectors[k]  # (A, O, S)
-        cand = self.model.reward + self.model.discount * self.model.backup_chosen(chosen)
+        if self._n_vec > n_old:
+            vals = tau @ self._vec[n_old:self._n_vec].T  # (A, O, K_new)
+            k_new = vals.argmax(-1)
+            better = np.take_along_axis(vals, k_new[..., None], -1)[..., 0] > low
+            k = np.where(better, k_new + n_old, k)
+        up_tau = np.minimum(node["up"], self._sparse_upper(tau, node["live"], start=node["n_points"]))
+        # lower bound: point-based alpha backup at b (eq. 2.35-2.37 at one belief)
+        chosen = self._vec[k].reshape(n_a, n_o * n_s, 1)  # (A, O S, 1)
+        cand = self._reward + self._gamma * np.matmul(self._backup, chosen)[..., 0]  # (A, S)
         vals = cand @ b
         a = int(vals.argmax())
-        if float(vals[a]) > float(self.lower_bound(b)) + 1e-12:
-            self._vectors = torch.cat([self._vectors, cand[a : a + 1]])
-            self._actions = torch.cat([self._actions, self._actions.new_tensor([a])])
+        if vals[a] > float(self._lower(b[None])[0]) + 1e-12:
+            self._append(cand[a:a + 1], np.array([a]))
         # upper bound: Bellman backup of the sawtooth at b
-        value = float((self.model.immediate_reward(b) + self.model.discount * up_tau.sum(-1)).max())
-        current = min(node["up_b"], float(self.upper(b, start=node["n_points_b"])))
+        value = float((self._reward @ b + self._gamma * up_tau.sum(-1)).max())
+        current = min(node["up_b"], float(self.upper.evaluate(b[None], node["n_points_b"])[0]))
         if value < current - 1e-12:
             self.upper.add(b, value)
 
     def trial(self, epsilon: float) -> int:
         """One trial from ``b0`` with precision ``epsilon``; returns its depth."""
-        gamma = self.model.discount
+        gamma = self._gamma
+        shape = self._shape
         path = []
-        b = self.b0
+        b = self._b0
         threshold = epsilon
         lo, up = self.bounds()
         n_points_b = self.upper.size
         for _ in range(self.max_depth):
             if up - lo <= threshold:
                 break
-            tau, prob = self._children(b)
-            n_vec, n_pts = self._vectors.shape[0], self.upper.size
+            tau = (b @ self._succ).reshape(shape)  # (A, O, S) unnormalised successors
+            prob = tau.sum(-1)
+            n_vec, n_pts = self._n_vec, self.upper.size
             vals = tau @ self._vectors.T
-            low, k = vals.max(-1)  # (A, O)
-            live = torch.nonzero(prob.reshape(-1) > 0).squeeze(1)  # children that can occur
+            k = vals.argmax(-1)  # (A, O)
+            low = np.take_along_axis(vals, k[..., None], -1)[..., 0]
+            live = np.flatnonzero(prob.reshape(-1) > 0)  # children that can occur
             up_tau = self._sparse_upper(tau, live)  # (A, O), zero where P(o | b, a) = 0
-            q = self.model.immediate_reward(b) + gamma * up_tau.sum(-1)
+            q = self._reward @ b + gamma * up_tau.sum(-1)
             a = int(q.argmax())
             path.append({"b": b, "tau": tau, "live": live, "k": k, "low": low, "up": up_tau, "n_vectors": n_vec,
                          "n_points": n_pts, "up_b": up, "n_points_b": n_points_b})
             threshold /= gamma
             pa = prob[a]
             score = (up_tau[a] - low[a]) - pa * threshold  # unnormalised: P(o) * excess
-            score = torch.where(pa > 0, score, torch.full_like(score, -float("inf")))
+            score = np.where(pa > 0, score, -np.inf)
             o = int(score.argmax())
-            if not float(score[o]) > 0:
+            if not score[o] > 0:
                 break
             p = float(pa[o])
             b = tau[a, o] / p
@@ -380,40 +460,42 @@ class HSVI:
         """Point-based backups of the lower bound at the most recently visited beliefs, all at
         once (vectorised over beliefs, actions and observations: thesis eq. 2.35-2.37 restricted
         to each belief); keeps the vectors that raise the bound at their belief. Returns how
-        many were added."""
+        many were added. Runs in torch on CPU views of the working arrays."""
         if not self._visited:
             return 0
-        pts = torch.stack(self._visited[-max_beliefs:])  # (N, S)
-        n_a, n_o, n_s = self.model.num_actions, self.model.num_observations, self.model.num_states
-        tau = self.model.successors(pts)  # (N, A, O, S)
-        k_n = self._vectors.shape[0]
+        pts = torch.from_numpy(np.stack(self._visited[-max_beliefs:]))  # (N, S)
+        n_a, n_o, n_s = self._shape
+        vectors = torch.from_numpy(self._vectors)
+        tau = (pts @ torch.from_numpy(self._succ)).reshape(-1, n_a, n_o, n_s)  # (N, A, O, S)
+        k_n = vectors.shape[0]
         step = max(1, chunk // max(1, n_a * n_o * k_n))
         best = []
         for start in range(0, pts.shape[0], step):
-            best.append((tau[start:start + step] @ self._vectors.T).argmax(-1))  # (n, A, O)
+            best.append((tau[start:start + step] @ vectors.T).argmax(-1))  # (n, A, O)
         k = torch.cat(best)
-        chosen = self._vectors[k]  # (N, A, O, S)
-        future = torch.einsum("asx,nax->nas", self.model.backup_matrix, chosen.reshape(pts.shape[0], n_a, n_o * n_s))
-        cand = self.model.reward.unsqueeze(0) + self.model.discount * future  # (N, A, S)
+        chosen = vectors[k]  # (N, A, O, S)
+        future = torch.einsum("asx,nax->nas", torch.from_numpy(self._backup),
+                              chosen.reshape(pts.shape[0], n_a, n_o * n_s))
+        cand = torch.from_numpy(self._reward).unsqueeze(0) + self._gamma * future  # (N, A, S)
         vals = (cand * pts.unsqueeze(1)).sum(-1)  # (N, A)
         a = vals.argmax(1)
         new = cand[torch.arange(pts.shape[0]), a]  # (N, S)
-        gain = vals.max(1).values - self.lower_bound(pts)
+        gain = vals.max(1).values - (pts @ vectors.T).max(-1).values
         keep = gain > 1e-9
         if bool(keep.any()):
-            self._vectors = torch.cat([self._vectors, new[keep]])
-            self._actions = torch.cat([self._actions, a[keep]])
+            self._append(new[keep].numpy(), a[keep].numpy())
         return int(keep.sum())
 
     def prune(self) -> None:
         """Keep the lower-bound vectors that are best at some visited belief or at ``b0``
         (passive bounded pruning, HSVI2); drop redundant upper points."""
         if self._visited:
-            pts = torch.stack(self._visited[-20000:] + [self.b0])
-            best = torch.unique((pts @ self._vectors.T).argmax(1))
-            n_blind = self.model.num_actions
-            keep = torch.unique(torch.cat([torch.arange(n_blind, device=best.device), best]))
-            self._vectors, self._actions = self._vectors[keep], self._actions[keep]
+            pts = np.stack(self._visited[-20000:] + [self._b0])
+            best = np.unique((pts @ self._vectors.T).argmax(1))
+            keep = np.unique(np.concatenate([np.arange(self._shape[0]), best]))
+            vec, act = self._vec[keep], self._act[keep]
+            self._n_vec = keep.shape[0]
+            self._vec[: self._n_vec], self._act[: self._n_vec] = vec, act
             if len(self._visited) > 20000:
                 self._visited = self._visited[-20000:]
         self.upper.prune()
@@ -434,7 +516,9 @@ class HSVI:
         lo, up = self.bounds()
         self._record(base, lo, up)
         converged = up - lo <= gap
-        with torch.no_grad():
+        # one BLAS thread for numpy: the per-node products are tiny, and OpenBLAS's thread
+        # hand-off cost 2-3x the run time on tiger.95 and 4x3.95 (torch keeps its own setting)
+        with torch.no_grad(), threadpool_limits(limits=1, user_api="blas"):
             while not converged:
                 elapsed = time.perf_counter() - start
                 if time_limit is not None and elapsed >= time_limit:
