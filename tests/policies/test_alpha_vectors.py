@@ -10,6 +10,7 @@ from tests.policies._threads import one_thread  # noqa: F401 (autouse fixture)
 
 from ignota.policies.alpha_vectors import (
     AlphaVectors,
+    _lark_prune,
     find_witness,
     pair_dominated,
     pointwise_dominated,
@@ -55,6 +56,72 @@ def test_prune_keeps_the_surface_and_only_useful_vectors(states):
     # every dropped vector has no witness against the full set minus itself
     for i in set(range(40)) - set(keep.tolist()):
         assert find_witness(vn[i], vn[keep.numpy()]) is None
+
+
+
+def _lp_only_prune(v: torch.Tensor, tolerance: float = 1e-9) -> set:
+    """The reference: exact duplicates and pointwise-dominated rows dropped, then a vector kept
+    iff the witness LP finds it beating every other remaining row by more than ``tolerance``."""
+    rest = torch.nonzero(~pointwise_dominated(v, tolerance=0.0)).squeeze(1).tolist()
+    vn = v.numpy()
+    kept = [i for i in rest if find_witness(vn[i], vn[[j for j in rest if j != i]], tolerance) is not None]
+    return {tuple(r) for r in vn[kept].tolist()}
+
+
+def _line_set(g: torch.Generator, k: int, states: int, ties: bool) -> torch.Tensor:
+    """Random vectors with (optionally) values on a coarse grid (ties, concurrent lines, shared
+    corners), exact duplicates and vectors shifted below others."""
+    v = torch.randn(k, states, generator=g)
+    if ties:
+        v = torch.round(v * 4) / 4
+    return torch.cat([v, v[: k // 2], v[:3] - 0.1, v[3:5] - torch.tensor([0.0] * (states - 1) + [0.5])])
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_two_state_envelope_equals_lp_prune(ties):
+    g = torch.Generator().manual_seed(11 + ties)
+    grid = _simplex_grid(2, 2000)
+    for trial in range(40):
+        v = _line_set(g, int(torch.randint(5, 120, (1,), generator=g)), 2, ties)
+        keep, witnesses = prune(v, return_witnesses=True)  # two states: the sorted sweep
+        assert {tuple(r) for r in v[keep].tolist()} == _lp_only_prune(v), trial
+        assert len(keep) == len({tuple(r) for r in v[keep].tolist()})  # no duplicate kept
+        assert torch.allclose((grid @ v.T).max(1).values, (grid @ v[keep].T).max(1).values, atol=1e-12)
+        # each kept vector beats all the others at its witness belief
+        vals = witnesses @ v[keep].T
+        own = vals.diagonal().clone()
+        vals.fill_diagonal_(-float("inf"))
+        assert bool((own > vals.max(1).values + 1e-9).all()) or len(keep) == 1
+        # the same set as the general Lark filter with witness LPs
+        lark = _lark_prune(v, 1e-9, None, False)
+        assert {tuple(r) for r in v[lark].tolist()} == {tuple(r) for r in v[keep].tolist()}
+
+
+def test_two_state_envelope_large_sets_and_degenerate_inputs():
+    g = torch.Generator().manual_seed(5)
+    v = torch.randn(5000, 2, generator=g)  # the qhull pre-filter path
+    keep = prune(v)
+    assert {tuple(r) for r in v[keep].tolist()} == {tuple(r) for r in v[_lark_prune(v, 1e-9, None, False)].tolist()}
+    same = torch.ones(50, 2)  # all equal: one survives, the first
+    assert prune(same).tolist() == [0]
+    parallel = torch.stack([torch.linspace(0, 1, 60), torch.linspace(0, 1, 60) + 1.0], 1)  # collinear duals
+    assert prune(parallel).tolist() == [59]
+    # three lines through one point: the middle one only touches the envelope and is dropped
+    fan = torch.tensor([[0.0, 2.0], [1.0, 1.0], [2.0, 0.0]])
+    assert prune(fan).tolist() == [0, 2]
+    # a line better than the rest by less than the tolerance is dropped
+    close = torch.tensor([[0.0, 1.0], [1.0, 0.0], [0.5 + 5e-10, 0.5 + 5e-10]])
+    assert prune(close).tolist() == [0, 1]
+
+
+@pytest.mark.parametrize("states", [3, 4])
+@pytest.mark.parametrize("ties", [False, True])
+def test_lark_filters_keep_exactly_the_lp_prune_set(states, ties):
+    g = torch.Generator().manual_seed(20 * states + ties)
+    for trial in range(6):
+        v = _line_set(g, 30, states, ties)
+        keep = prune(v)
+        assert {tuple(r) for r in v[keep].tolist()} == _lp_only_prune(v), trial
 
 
 def test_pointwise_and_pair_dominance():

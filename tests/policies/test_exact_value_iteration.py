@@ -99,7 +99,17 @@ def test_epsilon_stopping_and_errors():
         exact_value_iteration(p, horizon=-1)
 
 
-@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_two_state_problems_match_brute_force(seed):
+    """Two states take the LP-free envelope prune; values against plain recursion."""
+    p = random_pomdp(10 + seed, s=2, a=3, o=3)
+    beliefs = torch.stack([torch.linspace(0, 1, 11), 1 - torch.linspace(0, 1, 11)], 1)
+    for d in (1, 2, 3):
+        r = exact_value_iteration(p, horizon=d)
+        brute = torch.tensor([brute_force_value(p, b, d) for b in beliefs])
+        assert torch.allclose(r.alpha.values(beliefs), brute, atol=1e-9)
+
+
 def test_tiger95_converges_to_pomdp_solve_value(pomdp_dir):
     from ignota.models import read_pomdp
 
