@@ -400,7 +400,7 @@ class HSVI:
         if self._n_vec > n_old:
             vals = tau @ self._vec[n_old:self._n_vec].T  # (A, O, K_new)
             k_new = vals.argmax(-1)
-            better = np.take_along_axis(vals, k_new[..., None], -1)[..., 0] > low
+            better = vals.max(-1) > low
             k = np.where(better, k_new + n_old, k)
         up_tau = np.minimum(node["up"], self._sparse_upper(tau, node["live"], start=node["n_points"]))
         # lower bound: point-based alpha backup at b (eq. 2.35-2.37 at one belief)
@@ -433,7 +433,7 @@ class HSVI:
             n_vec, n_pts = self._n_vec, self.upper.size
             vals = tau @ self._vectors.T
             k = vals.argmax(-1)  # (A, O)
-            low = np.take_along_axis(vals, k[..., None], -1)[..., 0]
+            low = vals.max(-1)
             live = np.flatnonzero(prob.reshape(-1) > 0)  # children that can occur
             up_tau = self._sparse_upper(tau, live)  # (A, O), zero where P(o | b, a) = 0
             q = self._reward @ b + gamma * up_tau.sum(-1)
@@ -463,16 +463,17 @@ class HSVI:
         many were added. Runs in torch on CPU views of the working arrays."""
         if not self._visited:
             return 0
-        pts = torch.from_numpy(np.stack(self._visited[-max_beliefs:]))  # (N, S)
+        pts_np = np.stack(self._visited[-max_beliefs:])  # (N, S)
+        pts = torch.from_numpy(pts_np)
         n_a, n_o, n_s = self._shape
         vectors = torch.from_numpy(self._vectors)
-        tau = (pts @ torch.from_numpy(self._succ)).reshape(-1, n_a, n_o, n_s)  # (N, A, O, S)
+        tau = (pts_np @ self._succ).reshape(-1, n_a, n_o, n_s)  # (N, A, O, S)
         k_n = vectors.shape[0]
         step = max(1, chunk // max(1, n_a * n_o * k_n))
         best = []
         for start in range(0, pts.shape[0], step):
-            best.append((tau[start:start + step] @ vectors.T).argmax(-1))  # (n, A, O)
-        k = torch.cat(best)
+            best.append((tau[start:start + step] @ self._vectors.T).argmax(-1))  # (n, A, O)
+        k = torch.from_numpy(np.concatenate(best))
         chosen = vectors[k]  # (N, A, O, S)
         future = torch.einsum("asx,nax->nas", torch.from_numpy(self._backup),
                               chosen.reshape(pts.shape[0], n_a, n_o * n_s))
