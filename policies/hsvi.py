@@ -398,7 +398,7 @@ class HSVI:
         n_old = node["n_vectors"]
         k, low = node["k"], node["low"]
         if self._n_vec > n_old:
-            vals = tau @ self._vec[n_old:self._n_vec].T  # (A, O, K_new)
+            vals = (tau.reshape(-1, n_s) @ self._vec[n_old:self._n_vec].T).reshape(n_a, n_o, -1)  # (A, O, K_new)
             k_new = vals.argmax(-1)
             better = vals.max(-1) > low
             k = np.where(better, k_new + n_old, k)
@@ -431,7 +431,7 @@ class HSVI:
             tau = (b @ self._succ).reshape(shape)  # (A, O, S) unnormalised successors
             prob = tau.sum(-1)
             n_vec, n_pts = self._n_vec, self.upper.size
-            vals = tau @ self._vectors.T
+            vals = (tau.reshape(-1, shape[2]) @ self._vectors.T).reshape(shape[0], shape[1], -1)
             k = vals.argmax(-1)  # (A, O)
             low = vals.max(-1)
             live = np.flatnonzero(prob.reshape(-1) > 0)  # children that can occur
@@ -472,7 +472,8 @@ class HSVI:
         step = max(1, chunk // max(1, n_a * n_o * k_n))
         best = []
         for start in range(0, pts.shape[0], step):
-            best.append((tau[start:start + step] @ self._vectors.T).argmax(-1))  # (n, A, O)
+            part = tau[start:start + step]  # one (n A O, S) x (S, K) product, not n A small ones
+            best.append((part.reshape(-1, n_s) @ self._vectors.T).argmax(-1).reshape(part.shape[:3]))  # (n, A, O)
         k = torch.from_numpy(np.concatenate(best))
         chosen = vectors[k]  # (N, A, O, S)
         future = torch.einsum("asx,nax->nas", torch.from_numpy(self._backup),
@@ -531,7 +532,7 @@ class HSVI:
                 self.trials += 1
                 if (self.prune_every and self.trials % self.prune_every == 0) or \
                         self.upper.size > 1.3 * self._pruned_sizes[0] + 20 or \
-                        self._vectors.shape[0] > 1.3 * self._pruned_sizes[1] + 20:
+                        self._n_vec > 1.3 * self._pruned_sizes[1] + 20:
                     if self.sweeps:
                         self.sweep()
                     self.prune()
