@@ -9,8 +9,10 @@ separated by blank lines.
 Pruning (thesis 2.6.3: "pruning can be performed by solving a linear program"):
 :func:`pointwise_dominated` removes duplicates and vectors dominated state by state,
 :func:`prune` removes every vector that is not strictly best at some belief, by the witness
-linear program of Cassandra (1998) in Lark's filtering form (vectors found best at sampled
-beliefs are kept without a linear program).
+linear program of Cassandra (1998) in Lark's filtering form (vectors found best by more than
+the tolerance at sampled beliefs are kept without a linear program). With two states no linear
+program is needed: the useful vectors are the lines of the upper envelope over the interval
+``b(1) in [0, 1]``, found by a sorted sweep (:func:`_upper_envelope_2`).
 """
 
 from __future__ import annotations

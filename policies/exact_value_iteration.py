@@ -13,7 +13,9 @@ the t-step one:
 ``method="enumeration"`` is Monahan's algorithm: the whole cross sum is built and pruned once.
 ``method="incremental"`` is incremental pruning (Cassandra, Littman and Zhang 1997):
 ``Gamma^a = prune(... prune(prune(Gamma^{a,1} (+) Gamma^{a,2}) (+) Gamma^{a,3}) ...)``.
-Both give the same value function (the pruned set is unique up to ties).
+Both give the same value function (the pruned set is unique up to ties). Two-state problems
+(Tiger) are pruned without linear programs by the exact upper envelope of lines
+(:func:`ignota.policies.alpha_vectors.prune`); tiger.95 converges in about a second.
 
 Stopping: after ``horizon`` epochs, or when the Bellman residual ``max_b |V_t(b) - V_{t-1}(b)|``
 is below ``epsilon``. The residual is bounded without linear programs as pomdp-solve's "weak"
