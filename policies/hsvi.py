@@ -221,9 +221,10 @@ class SawtoothUpperBound:
         # point i is redundant when some other point's sawtooth reaches its value
         redundant = (base + others.min(1)) <= vals + 1e-12
         # of two mutually redundant (identical) points keep the first
+        nearest = others.argmin(1)
         for i in np.flatnonzero(redundant).tolist():
-            j = int(others[i].argmin())
-            if redundant[j] and keep[j] and j > i and np.allclose(pts[i], pts[j]):
+            j = int(nearest[i])
+            if redundant[j] and keep[j] and j > i and bool(np.all(np.abs(pts[i] - pts[j]) <= 1e-8 + 1e-5 * np.abs(pts[j]))):
                 continue
             keep[i] = False
         keep[~redundant] = True
@@ -325,7 +326,8 @@ class HSVI:
         self.trials = 0
         self.trace: list[dict] = []
         self.seconds = 0.0
-        self._visited: list[np.ndarray] = []
+        self._visited = np.zeros((1024, m.num_states), self._b0.dtype)  # the first _n_visited rows
+        self._n_visited = 0
         self._pruned_sizes = (0, 0)
 
     # ---------------------------------------------------------------- bounds
@@ -453,17 +455,29 @@ class HSVI:
             n_points_b = n_pts
         for node in reversed(path):
             self._update(node)
-        self._visited.extend(node["b"] for node in path)
+        self._remember([node["b"] for node in path])
         return len(path)
+
+    def _remember(self, beliefs: list[np.ndarray]) -> None:
+        """Append ``beliefs`` to the visited beliefs (a buffer that doubles when full)."""
+        n, k = self._n_visited, len(beliefs)
+        if not k:
+            return
+        if n + k > self._visited.shape[0]:
+            grown = np.zeros((max(2 * self._visited.shape[0], n + k), self._visited.shape[1]), self._visited.dtype)
+            grown[:n] = self._visited[:n]
+            self._visited = grown
+        self._visited[n:n + k] = beliefs
+        self._n_visited = n + k
 
     def sweep(self, max_beliefs: int = 400, chunk: int = 4_000_000) -> int:
         """Point-based backups of the lower bound at the most recently visited beliefs, all at
         once (vectorised over beliefs, actions and observations: thesis eq. 2.35-2.37 restricted
         to each belief); keeps the vectors that raise the bound at their belief. Returns how
         many were added. Runs in torch on CPU views of the working arrays."""
-        if not self._visited:
+        if not self._n_visited:
             return 0
-        pts_np = np.stack(self._visited[-max_beliefs:])  # (N, S)
+        pts_np = self._visited[max(0, self._n_visited - max_beliefs):self._n_visited]  # (N, S)
         pts = torch.from_numpy(pts_np)
         n_a, n_o, n_s = self._shape
         vectors = torch.from_numpy(self._vectors)
@@ -491,15 +505,17 @@ class HSVI:
     def prune(self) -> None:
         """Keep the lower-bound vectors that are best at some visited belief or at ``b0``
         (passive bounded pruning, HSVI2); drop redundant upper points."""
-        if self._visited:
-            pts = np.stack(self._visited[-20000:] + [self._b0])
+        if self._n_visited:
+            n = self._n_visited
+            if n > 20000:  # keep the last 20000
+                self._visited[:20000] = self._visited[n - 20000:n].copy()
+                self._n_visited = n = 20000
+            pts = np.concatenate([self._visited[:n], self._b0[None]])
             best = np.unique((pts @ self._vectors.T).argmax(1))
             keep = np.unique(np.concatenate([np.arange(self._shape[0]), best]))
             vec, act = self._vec[keep], self._act[keep]
             self._n_vec = keep.shape[0]
             self._vec[: self._n_vec], self._act[: self._n_vec] = vec, act
-            if len(self._visited) > 20000:
-                self._visited = self._visited[-20000:]
         self.upper.prune()
 
     # ---------------------------------------------------------------- driver
