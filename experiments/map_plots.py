@@ -5,15 +5,14 @@ over the number of places (fig. 7.11); log-likelihood traces; agreement with the
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Sequence
 
-import matplotlib
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.patches import Circle
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from .plotting import new_figure, save_figure
 
 __all__ = ["draw_map", "save_map", "save_places_histogram", "save_traces"]
 
@@ -40,7 +39,7 @@ def draw_map(ax, odometry, places, edges=None, sensor=None, title: str = "", tru
     connection intensities over the places in order of first appearance."""
     odometry = np.asarray(odometry, dtype=float)[:, :2]
     canon, centres, radii = _place_geometry(odometry, places, sensor)
-    colours = plt.cm.tab20(np.linspace(0, 1, max(len(canon), 2)))
+    colours = colormaps["tab20"](np.linspace(0, 1, max(len(canon), 2)))
     if edges is not None:
         e = np.asarray(edges, dtype=float)
         for i in range(len(canon)):
@@ -51,7 +50,7 @@ def draw_map(ax, odometry, places, edges=None, sensor=None, title: str = "", tru
     for i, k in enumerate(canon):
         pts = odometry[z == k]
         ax.scatter(pts[:, 0], pts[:, 1], marker="x", s=25, color=colours[i % len(colours)], zorder=3)
-        ax.add_patch(plt.Circle(centres[i], radii[i], fill=False, color=colours[i % len(colours)], lw=1.2, zorder=2))
+        ax.add_patch(Circle(centres[i], radii[i], fill=False, color=colours[i % len(colours)], lw=1.2, zorder=2))
     if truth_positions is not None:
         tp = np.asarray(truth_positions)
         ax.scatter(tp[:, 0], tp[:, 1], marker="o", s=12, color="grey", zorder=0)
@@ -62,24 +61,18 @@ def draw_map(ax, odometry, places, edges=None, sensor=None, title: str = "", tru
 
 
 def _save(fig, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path)
 
 
 def save_map(path, odometry, places, edges=None, sensor=None, title: str = "", truth_positions=None) -> Path:
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = new_figure(figsize=(6, 4))
     draw_map(ax, odometry, places, edges, sensor, title, truth_positions)
     return _save(fig, path)
 
 
 def save_places_histogram(path, histograms: dict[str, dict], truth: int | None = None, title: str = "") -> Path:
     """Bars of the number of samples with each number of places, one series per model."""
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = new_figure(figsize=(6, 3.5))
     keys = sorted({int(k) for h in histograms.values() for k in h})
     width = 0.8 / max(len(histograms), 1)
     for i, (name, h) in enumerate(histograms.items()):
@@ -95,7 +88,7 @@ def save_places_histogram(path, histograms: dict[str, dict], truth: int | None =
 
 
 def save_traces(path, traces: dict[str, Sequence[float]], ylabel: str = "log-likelihood", title: str = "") -> Path:
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = new_figure(figsize=(6, 3.5))
     for name, tr in traces.items():
         ax.plot(np.asarray(tr), lw=0.6, label=name)
     ax.set_xlabel("iteration")
