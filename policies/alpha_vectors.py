@@ -169,6 +169,30 @@ def _local_pair_dominated(candidates: Tensor, others: Tensor, points: Tensor, to
     return ((lo <= hi) & ok).flatten(1).any(1)
 
 
+def _ascent_beliefs(candidates: Tensor, others: Tensor, points: Tensor, steps: int = 40) -> Tensor:
+    """Beliefs ``(M, S)`` where a candidate ``(C, S)`` beats every row of ``others`` ``(K, S)``,
+    found by exponentiated-gradient ascent of ``b . c - max_k b . beta_k`` over the simplex from
+    the sample point ``points`` ``(P, S)`` where it comes closest (a heuristic: it may miss a
+    witness, never invents one; the caller keeps only vectors strictly best at what it returns)."""
+    surface = (points @ others.T).max(1).values
+    b = points[(candidates @ points.T - surface).argmax(1)].clamp(min=1e-12)  # (C, S)
+    b = b / b.sum(1, keepdim=True)
+    scale = float((others.amax(0) - others.amin(0)).max().clamp(min=1e-12))
+    eta = 4.0 / scale
+    best_gap = torch.full((candidates.shape[0],), -float("inf"), dtype=b.dtype, device=b.device)
+    best_b = b.clone()
+    for _ in range(steps):
+        vals = b @ others.T  # (C, K)
+        mx, arg = vals.max(1)
+        gap = (b * candidates).sum(1) - mx
+        better = gap > best_gap
+        best_gap = torch.where(better, gap, best_gap)
+        best_b[better] = b[better]
+        b = b * torch.exp(eta * (candidates - others[arg]))
+        b = b / b.sum(1, keepdim=True)
+    return best_b[best_gap > 0]
+
+
 def find_witness(alpha: np.ndarray, others: np.ndarray, tolerance: float = 1e-9) -> np.ndarray | None:
     """A belief where ``alpha`` beats every row of ``others`` by more than ``tolerance``, or None.
 
@@ -340,12 +364,28 @@ def _lark_prune(v: Tensor, tolerance: float, beliefs: Tensor | None, return_witn
         rest = rest[~single]
     if rest.numel() and kept_t.numel():
         rest = rest[~_local_pair_dominated(v[rest], v[kept_t], points, tolerance)]
+    if rest.numel() and kept_t.numel():
+        # most remaining candidates are useful: look for their witness beliefs by mirror ascent
+        # (vectorised over candidates) before any LP; the strict best at a belief found is kept
+        found = _ascent_beliefs(v[rest], v[kept_t], points)
+        if found.shape[0]:
+            top = (found @ v.T).topk(2, dim=1)
+            ok = top.values[:, 0] - top.values[:, 1] > tolerance
+            new_best, where = top.indices[ok, 0], found[ok]
+            for b_idx, row in zip(new_best.tolist(), where):
+                if b_idx not in kept:
+                    kept.append(b_idx)
+                    witness_rows.append(row)
+            rest_list = [i for i in rest.tolist() if i not in set(kept)]
+            rest = torch.tensor(rest_list, dtype=torch.long, device=v.device)
     vn = v.detach().cpu().numpy()
+    lp_points = _sample_beliefs(s, v.dtype, v.device)
     candidates = rest.tolist()
     while candidates:
         i = candidates.pop()
         kv = v[kept]
-        if bool((kv >= v[i] - tolerance).all(-1).any()) or bool(pair_dominated(v[i:i + 1], kv, tolerance)[0]):
+        if bool((kv >= v[i] - tolerance).all(-1).any()) or (
+                bool(kept) and bool(_local_pair_dominated(v[i:i + 1], kv, lp_points, tolerance)[0])):
             continue
         witness = find_witness(vn[i], vn[kept], tolerance)
         if witness is None:

@@ -10,6 +10,7 @@ from tests.policies._threads import one_thread  # noqa: F401 (autouse fixture)
 
 from ignota.policies.alpha_vectors import (
     AlphaVectors,
+    _ascent_beliefs,
     _lark_prune,
     find_witness,
     pair_dominated,
@@ -122,6 +123,28 @@ def test_lark_filters_keep_exactly_the_lp_prune_set(states, ties):
         v = _line_set(g, 30, states, ties)
         keep = prune(v)
         assert {tuple(r) for r in v[keep].tolist()} == _lp_only_prune(v), trial
+
+
+
+def test_ascent_beliefs_are_true_witnesses():
+    g = torch.Generator().manual_seed(9)
+    others = torch.rand(12, 5, generator=g)
+    cand = torch.rand(40, 5, generator=g) * 0.9 + 0.05
+    points = _simplex_grid(5, 50)
+    found = _ascent_beliefs(cand, others, points)
+    assert found.shape[0] > 0
+    assert torch.allclose(found.sum(1), torch.ones(found.shape[0])) and bool((found >= 0).all())
+    # each belief returned is one where some candidate beats every row of others
+    assert bool(((found @ cand.T).max(1).values > (found @ others.T).max(1).values).all())
+
+
+def test_lark_filters_on_a_value_function_like_set():
+    """Many useful vectors with small regions (where the sample points miss most of them)."""
+    g = torch.Generator().manual_seed(31)
+    b = _simplex_grid(4, 60)[4:]
+    v = torch.cat([b * 2.0 - (b * b).sum(1, keepdim=True), torch.rand(30, 4, generator=g) * 0.3])  # tangents of |b|^2
+    keep = prune(v)
+    assert {tuple(r) for r in v[keep].tolist()} == _lp_only_prune(v)
 
 
 def test_pointwise_and_pair_dominance():
