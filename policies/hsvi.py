@@ -27,8 +27,9 @@ best at some visited belief, and upper points that no longer improve on the othe
 before each pruning the lower bound is backed up at the last 400 visited beliefs in one batch
 (:meth:`HSVI.sweep`). Bound evaluations are batched over the ``A x O`` successors of a belief, in
 numpy on CPU copies of the model (a trial node is a few tiny products, where torch's
-per-operation overhead dominated: see :class:`HSVI`); the sawtooth only visits the points whose support lies inside the query's (the others
-contribute nothing), which is what makes it cheap on the sparse beliefs of navigation problems.
+per-operation overhead dominated: see :class:`HSVI`); on large batches the sawtooth only
+visits the points whose support lies inside the query's (the others contribute nothing), which
+is what makes it cheap on the sparse beliefs of navigation problems.
 """
 
 from __future__ import annotations

@@ -172,3 +172,37 @@ def test_cuda_runs_the_same_trials():
     cpu = hsvi(p, gap=0.1, max_trials=20)
     gpu = hsvi(p.to("cuda"), gap=0.1, max_trials=20)
     assert gpu.lower == pytest.approx(cpu.lower, abs=1e-8) and gpu.upper == pytest.approx(cpu.upper, abs=1e-8)
+
+
+def test_sawtooth_dense_and_support_filtered_paths_match_brute_force():
+    """Both evaluation paths of the sawtooth (dense for small batches, support-filtered torch
+    pairs for large ones) against the formula evaluated point by point, on sparse beliefs."""
+    rng = np.random.default_rng(3)
+    n_s = 12
+    corners = torch.from_numpy(rng.uniform(5.0, 10.0, n_s))
+    ub = SawtoothUpperBound(corners, capacity=4)  # also exercises the doubling
+
+    def sparse_beliefs(n):
+        b = rng.exponential(size=(n, n_s)) * (rng.uniform(size=(n, n_s)) < 0.4)
+        b[np.arange(n), rng.integers(0, n_s, n)] += 0.5
+        return b / b.sum(1, keepdims=True)
+
+    pts = sparse_beliefs(300)
+    for p in pts:
+        ub.add(torch.from_numpy(p), float(p @ corners.numpy()) - rng.uniform(0.0, 2.0))
+    c, vals = corners.numpy(), ub.values_at_points.numpy()
+
+    def brute(b):
+        best = 0.0
+        for p, v in zip(pts, vals):
+            phi = min(b[s] / p[s] for s in range(n_s) if p[s] > 0)
+            best = min(best, phi * (v - p @ c))
+        return b @ c + best
+
+    queries = np.concatenate([sparse_beliefs(40), pts[:5]])
+    want = np.array([brute(b) for b in queries])
+    small = np.array([ub.evaluate(b[None])[0] for b in queries])  # 1 x 300 x 12: dense path
+    large = ub.evaluate(queries)  # 45 x 300 x 12 > 1e5: support-filtered path
+    assert np.allclose(small, want, atol=1e-12) and np.allclose(large, want, atol=1e-12)
+    assert torch.allclose(ub(torch.from_numpy(queries)), torch.from_numpy(want), atol=1e-12)
+    assert (ub.evaluate(pts[:5]) <= vals[:5] + 1e-12).all()  # never above a stored point
