@@ -314,7 +314,8 @@ def prune(vectors: Tensor, tolerance: float = 1e-9, beliefs: Tensor | None = Non
     Two states: the exact upper envelope of lines by a sorted sweep, no linear program
     (:func:`_upper_envelope_2`). Otherwise Lark's filtering: vectors that are best at the simplex corners, its centre, fixed random
     points or the optional ``beliefs`` ``(N, S)`` are kept; the rest are dropped when a kept
-    vector or a mixture of two (:func:`pair_dominated`) lies above them, and otherwise tested by
+    vector or a mixture of two (:func:`pair_dominated`) lies above them; witness beliefs are
+    sought for the rest by mirror ascent (:func:`_ascent_beliefs`, no LP), and the remaining ones are tested by
     :func:`find_witness` against the kept set; where a witness belief is found, the best
     remaining candidate there is kept. Vectors within ``tolerance`` of the surface everywhere
     are dropped. With ``return_witnesses`` also returns the beliefs ``(M, S)`` at which kept
