@@ -58,7 +58,8 @@ def test_closed_form_edge_cases():
 
 
 def test_exact_run_time_limited_brackets_pomdp_solve(pomdp_dir):
-    r = pl.exact_run("tiger.95.POMDP", 1e-6, time_limit=1.0)
+    # tiger.95 converges in about 1 s (272 epochs), so 0.02 s stops it well before the end
+    r = pl.exact_run("tiger.95.POMDP", 1e-6, time_limit=0.02)
     assert not r["converged"] and r["epochs"] >= 1
     # V_t is within residual * gamma / (1 - gamma) of V*, so the reference must lie in that bracket
     assert abs(r["value"] - pl.TIGER_EXACT) <= r["error_bound"] + 1e-6
