@@ -284,12 +284,9 @@ def _f(x, digits: int = 2) -> str:
 
 
 def _figure(path: Path, labels: list[str], ours: list[dict], thesis: list[tuple[float, float]], title: str) -> Path:
-    import matplotlib
+    from ignota.experiments.plotting import new_figure, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(max(5, 1.2 * len(labels)), 3.5))
+    fig, ax = new_figure(figsize=(max(5, 1.2 * len(labels)), 3.5))
     x = np.arange(len(labels))
     ax.errorbar(x - 0.12, [t[0] for t in thesis], yerr=[t[1] for t in thesis], fmt="s", label="thesis", capsize=3)
     ax.errorbar(x + 0.12, [o["mean"] if o["mean"] is not None else np.nan for o in ours],
@@ -299,11 +296,7 @@ def _figure(path: Path, labels: list[str], ours: list[dict], thesis: list[tuple[
     ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def _row_summary(rows_in: list[dict]) -> tuple[dict, dict, dict]:
