@@ -63,12 +63,9 @@ def _mean_sd(values) -> tuple[float, float]:
 
 def _plot(path: Path, curves: dict[str, tuple[list[float], list[float]]], xlabel: str, ylabel: str, title: str) -> Path:
     """Mean curves with a shaded band of +- one standard error."""
-    import matplotlib
+    from ignota.experiments.plotting import new_figure, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = new_figure(figsize=(6.4, 4.0))
     for label, (mean, se) in curves.items():
         x = list(range(1, len(mean) + 1))
         ax.plot(x, mean, label=label)
@@ -78,12 +75,7 @@ def _plot(path: Path, curves: dict[str, tuple[list[float], list[float]]], xlabel
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def _curve(runs: list[list[float]]) -> tuple[list[float], list[float]]:
@@ -870,12 +862,9 @@ def _mmaze_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
         lines.append(f"| {prior} | " + " | ".join(row) + " |")
     figures = []
     if cells:
-        import matplotlib
+        from ignota.experiments.plotting import new_figure, save_figure
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        fig, ax = new_figure(figsize=(6.4, 3.6))
         labels = [f"{p}\n{q}" for p in cfg.priors for q in cfg.policies]
         ours = [data[f"{p}/{q}"]["optimal"] / max(data[f"{p}/{q}"]["runs"], 1) for p in cfg.priors for q in cfg.policies]
         thesis = [THESIS_TABLE_6_3[(p, q)] / 40 for p in cfg.priors for q in cfg.policies]
@@ -888,13 +877,7 @@ def _mmaze_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
         ax.set_title("M-Maze: runs reaching -3.95 (thesis Table 6.3)")
         ax.legend()
         fig.tight_layout()
-        path = out_dir / "table-6.3-mmaze-optimal.png"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.stem + ".tmp.png")
-        fig.savefig(tmp, dpi=100)
-        plt.close(fig)
-        tmp.replace(path)
-        figures.append(path)
+        figures.append(save_figure(fig, out_dir / "table-6.3-mmaze-optimal.png", dpi=100))
     return Section("\n".join(lines) + "\n", data, figures, rows)
 
 
