@@ -321,11 +321,9 @@ def _bounds_at(trace: list, seconds: float) -> tuple[float, float] | None:
 def _save_figure(fig, path: Path) -> Path:
     """Write a :class:`matplotlib.figure.Figure` atomically (no pyplot: the backend of a notebook
     that calls the summary is left alone)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    os.replace(tmp, path)
-    return path
+    from ignota.experiments.plotting import save_figure
+
+    return save_figure(fig, path, dpi=100)
 
 
 def _exact_section(r: dict | None, rows: list) -> list[str]:

@@ -25,28 +25,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
+from ignota.models.atomic import write_text_atomic
+
 from .registry import Experiment, Section, Unit, check_scale, select
 
 __all__ = ["ResultStore", "run_units", "reproduce", "write_json_atomic", "write_text_atomic"]
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_json_atomic(path: Path, obj) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=1, sort_keys=False, default=_json_default) + "\n")
+    write_text_atomic(path, json.dumps(obj, indent=1, sort_keys=False, default=_json_default) + "\n", make_parents=True)
 
 
 def _json_default(obj):
@@ -262,11 +249,11 @@ def reproduce(
         folder = out / e.name
         folder.mkdir(parents=True, exist_ok=True)
         section = e.summarise(scale, results.get(e.name, {}), folder)
-        write_text_atomic(folder / "section.md", section.markdown)
+        write_text_atomic(folder / "section.md", section.markdown, make_parents=True)
         write_json_atomic(folder / "data.json", {"experiment": e.name, "scale": scale, "data": section.data})
         sections.append((e, section))
     report = out / "report.md"
-    write_text_atomic(report, render_report(sections, scale, out))
+    write_text_atomic(report, render_report(sections, scale, out), make_parents=True)
     return report
 
 

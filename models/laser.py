@@ -31,7 +31,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -39,6 +38,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from .atomic import atomic_path
 from .scan_matching import (
     CorrelativeTable,
     _pad,
@@ -202,12 +202,8 @@ def pairwise_match_errors(
         bar.close()
     result = MatchErrors(errors, transforms, frac, method, settings)
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
-        os.close(fd)
-        np.savez(tmp, errors=errors, transforms=transforms, matched_fraction=frac)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
+        with atomic_path(path, suffix=".npz", make_parents=True) as tmp:
+            np.savez(tmp, errors=errors, transforms=transforms, matched_fraction=frac)
     return result
 
 

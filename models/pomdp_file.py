@@ -30,7 +30,6 @@ import itertools
 import math
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -674,15 +673,6 @@ def _write_table(out: list[str], key: str, table: np.ndarray, columns: int) -> N
 def write_pomdp(pomdp: TabularPOMDP, path: str | os.PathLike, **options) -> Path:
     """Write :func:`format_pomdp` of ``pomdp`` to ``path`` atomically (a temporary file, then
     ``os.replace``); ``options`` go to :func:`format_pomdp`. Returns the path."""
-    path = Path(path)
-    text = format_pomdp(pomdp, **options)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    from .atomic import write_text_atomic
+
+    return write_text_atomic(path, format_pomdp(pomdp, **options))

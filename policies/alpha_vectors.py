@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +26,8 @@ import numpy as np
 import torch
 from scipy.optimize import linprog
 from torch import Tensor
+
+from ignota.models.atomic import write_text_atomic
 
 __all__ = ["AlphaVectors", "pointwise_dominated", "pair_dominated", "prune", "find_witness", "read_alpha", "write_alpha"]
 
@@ -417,15 +418,7 @@ def write_alpha(alpha: AlphaVectors, path: str | os.PathLike) -> None:
         lines.append(str(int(a)))
         lines.append(" ".join(repr(float(x)) for x in vec))
         lines.append("")
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write("\n".join(lines))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_text_atomic(path, "\n".join(lines))
 
 
 def read_alpha(path: str | os.PathLike, num_states: int | None = None) -> AlphaVectors:

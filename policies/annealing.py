@@ -31,7 +31,6 @@ be checkpointed (atomically) and a run resumed from it gives the same numbers.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import os
@@ -43,6 +42,8 @@ import numpy as np
 import torch
 from numba import njit, prange
 from torch import Tensor
+
+from ignota.models.atomic import atomic_path
 
 from .fsc import FSCPopulation
 from .rollout import (
@@ -345,9 +346,8 @@ def _resumable(config: dict) -> dict:
 
 
 def _save_checkpoint(path: Path, state: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
 
 
 def population_annealing(world, config: AnnealingConfig | None = None, generator: torch.Generator | None = None,

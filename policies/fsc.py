@@ -150,11 +150,9 @@ def write_pg(fsc: FSC, path: str | Path, tolerance: float = 1e-9) -> Path:
     for m in order:
         nxt = " ".join(str(new_index[int(best_c.indices[m, o])]) for o in range(fsc.num_observations))
         lines.append(f"{new_index[m]} {int(best_a.indices[m])}  {nxt}")
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
-    return path
+    from ignota.models.atomic import write_text_atomic
+
+    return write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 class FSCPopulation:

@@ -4,9 +4,9 @@ sample topological maps (thesis chapter 7) and summarise them."""
 from __future__ import annotations
 
 import json
-import os
 
 from ignota.commands import CLIError, add_common, check_writable
+from ignota.models.atomic import write_text_atomic
 
 
 JSON_FORMAT = """A JSON data set is one object with "obstacle" (a list of T lists of 0/1 readings, any
@@ -98,6 +98,4 @@ def run(args) -> int:
 
 
 def _write_json(path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(obj))
