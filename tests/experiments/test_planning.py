@@ -103,9 +103,10 @@ def test_summary_has_the_reference_numbers_and_figures(tmp_path, pomdp_dir):
     quantities = [r["quantity"] for r in section.summary_rows]
     assert "exact VI V(b0), tiger.95" in quantities and "mouse maze V(46), value iteration" in quantities
     assert all(r["experiment"] == "planning" for r in section.summary_rows)
-    # the time-limited exact run is neither claimed to agree nor to disagree
+    # a converged exact run agrees with pomdp-solve; one stopped by its time limit is neither
+    # claimed to agree nor to disagree (tiger.95 converges in about a second, so either can happen)
     exact_row = next(r for r in section.summary_rows if r["quantity"].startswith("exact VI"))
-    assert exact_row["agrees"] is None
+    assert exact_row["agrees"] is (True if results["exact-tiger.95"]["converged"] else None)
     assert all(r["agrees"] for r in section.summary_rows if r["quantity"].startswith(("HSVI bounds", "mouse", "Tiger")))
     # the speed goals are reported as measured, agreeing or not
     goals = [r for r in section.summary_rows if r["quantity"].startswith("HSVI speed goal")]
