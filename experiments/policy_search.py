@@ -14,7 +14,8 @@ them, since a 10-episode estimate kept as the quality of the incumbent is biased
 
 Significance: Welch's t-test at 0.05 on the per-run numbers for the claims of 5.4 (cloning
 helps) and 5.5 (GAPS with cloning beats GAPS without; the GAPS/perturbation hybrid beats GAPS),
-and, as the "agrees" flag, a Welch test of our runs against the thesis' printed mean, sd and runs.
+and, as the "agrees" flag, a Welch test of our runs against the thesis' printed mean, sd and runs
+(at paper scale only: the quick protocol is too small to be compared with the thesis' rows).
 """
 
 from __future__ import annotations
@@ -321,7 +322,8 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
             continue
         est, exact, pooled = _row_summary(got)
         pval = _welch_vs_thesis(est, mean, sd, runs)
-        agrees = None if pval is None else pval > 0.05
+        # only the thesis' protocol (paper scale, the same population) is compared with its row
+        agrees = None if (pval is None or scale != "paper" or p != pop) else pval > 0.05
         lines.append(f"| {world} | {p} [{pop}] | {est['n']} [{runs}] | {_f(est['best'], 1)} [{best}] | {_f(est['worst'], 1)} [{worst}] "
                      f"| {_f(est['mean'])} [{mean}] | {_f(est['sd'])} [{sd}] | {_f(exact['mean'])} | {_f(exact['sd'])} | {optimal} "
                      f"| {_f(pval, 3)} |")
@@ -329,7 +331,7 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
         data[key] = {"estimated": est, "exact": exact, "final_population": pooled, "welch_p_vs_thesis": pval,
                      "seconds_mean": float(np.mean([r["seconds"] for r in got])),
                      "env_steps_mean": float(np.mean([r["env_steps"] for r in got]))}
-        rows.append({"experiment": "table-5.3", "quantity": f"{world} pop {p}: mean best estimated return",
+        rows.append({"experiment": "table-5.3", "quantity": f"{world} pop {p} [thesis pop {pop}]: mean best estimated return",
                      "ours": est["mean"], "thesis": mean, "agrees": agrees})
         labels.append(f"{world}\npop {p}")
         ours.append(est)
@@ -393,8 +395,9 @@ def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str
                      f"| {_f(est['worst'], 1)} [{mn}] | {_f(est['mean'])} [{mean}] | {_f(est['sd'])} [{sd}] "
                      f"| {_f(exact['mean'])} | {_f(exact['sd'])} | {_f(pval, 3)} |")
         data[f"{world}-{variant}"] = {"estimated": est, "exact": exact, "final_population": pooled, "welch_p_vs_thesis": pval}
+        comparable = pval is not None and scale == "paper" and p == pop
         rows.append({"experiment": name, "quantity": f"{world} {variant}: mean best estimated return",
-                     "ours": est["mean"], "thesis": mean, "agrees": None if pval is None else pval > 0.05})
+                     "ours": est["mean"], "thesis": mean, "agrees": pval > 0.05 if comparable else None})
         labels.append(f"{world}\n{variant}")
         ours.append(est)
         thesis.append((mean, sd))
@@ -411,7 +414,7 @@ def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str
         data[f"claim-{world}-{better}-vs-{worse}"] = {"t_estimated": t_e, "p_estimated": p_e, "t_exact": t_x,
                                                       "p_exact": p_x, "holds": holds}
         rows.append({"experiment": name, "quantity": f"{world}: {better} beats {worse} (Welch 0.05)",
-                     "ours": holds, "thesis": True, "agrees": None if holds is None else holds})
+                     "ours": holds, "thesis": True, "agrees": None if (holds is None or scale != "paper") else holds})
     lines += _timing_lines(results, prefix)
     if scale == "quick":
         lines += ["", "_Quick scale: tiny populations, few proposals and a fast cooling schedule; the numbers "

@@ -270,10 +270,10 @@ def _summarise_maps(scale: str, results: dict, out_dir: Path, *, key: str, title
         rows.append({"experiment": key, "quantity": "ITM mean ARI > PTM mean ARI",
                      "ours": f"{itm['mean_adjusted_rand_index']:.3f} vs {ptm['mean_adjusted_rand_index']:.3f}",
                      "thesis": "ITM closer to truth", "agrees": bool(better)})
-    for k, key in (("itm-exact", "itm"), ("ptm", "ptm")):
+    for k, model in (("itm-exact", "itm"), ("ptm", "ptm")):
         if r.get(k):
-            rows.append({"experiment": key, "quantity": f"{key.upper()} distinct samples",
-                         "ours": r[k]["distinct_samples"], "thesis": th[key]["distinct_samples"],
+            rows.append({"experiment": key, "quantity": f"{model.upper()} distinct samples",
+                         "ours": r[k]["distinct_samples"], "thesis": th[model]["distinct_samples"],
                          "agrees": None})
     data_out = {k: {kk: vv for kk, vv in v.items() if kk not in ("log_likelihood", "log_joint", "adjusted_rand_index",
                                                                  "variation_of_information", "data")}
