@@ -617,8 +617,9 @@ def _grid_summarise(scale: str, results: dict[str, dict], out_dir: Path, config:
         lines.append(f"| {p} | {prior_l1:.2f} | {start:.2f} | {ts} | {end:.2f} | {te} | {mr:.3f} |")
         data["l1"][str(p)] = {"mean": l1[p][0], "se": l1[p][1], "prior": prior_l1}
         data["returns"][str(p)] = {"mean": ret[p][0], "se": ret[p][1]}
+        # END is after the thesis' 50 episodes only at paper scale; quick runs stop earlier
         rows.append({"experiment": "table-6.1", "quantity": f"L1 END, p = {p}", "ours": round(end, 2), "thesis": te,
-                     "agrees": abs(end - te) <= 0.1 * te})
+                     "agrees": abs(end - te) <= 0.1 * te if scale == "paper" else None})
     if by_p:
         base = _grid_nonterminal_base()
         lines += ["",
