@@ -46,3 +46,14 @@ def pomdp_dir() -> Path:
 @pytest.fixture
 def robot_dir() -> Path:
     return require_shared(ROBOT_DIR)
+
+
+@pytest.fixture
+def one_thread():
+    """One intra-op torch thread for tests of small tensors: on the 2 shared cores torch's thread
+    pool stalls for milliseconds per op. The setting is restored afterwards. Use it with
+    ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -16,12 +16,7 @@ from ignota.models.laser import LaserSensor, MatchErrors, pairwise_match_errors
 from ignota.models.scan_matching import idc, transform_points
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _scan_family(rng, k=4):

@@ -6,8 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from tests.policies._threads import one_thread  # noqa: F401 (autouse fixture)
-
 from ignota.policies.alpha_vectors import (
     AlphaVectors,
     _ascent_beliefs,
@@ -19,6 +17,8 @@ from ignota.policies.alpha_vectors import (
     read_alpha,
     write_alpha,
 )
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _simplex_grid(s: int, n: int) -> torch.Tensor:

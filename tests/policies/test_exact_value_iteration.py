@@ -6,11 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from tests.policies._threads import one_thread  # noqa: F401 (autouse fixture)
-
 from ignota.models import TabularPOMDP
 from ignota.models.worlds import tiger
 from ignota.policies.exact_value_iteration import exact_value_iteration
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 # ../shared/reference/values.md: Tiger, discount 0.95, accuracy 0.85, b = (0.5, 0.5)
 TIGER_FINITE = {1: -1.0, 2: -1.95, 3: 2.3098, 4: 1.795544, 5: 2.763096, 10: 6.693368}

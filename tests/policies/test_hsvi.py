@@ -14,7 +14,8 @@ from ignota.models.worlds import tiger
 from ignota.policies.exact_value_iteration import exact_value_iteration
 from ignota.policies.hsvi import HSVI, SawtoothUpperBound, fast_informed_bound, hsvi
 from ignota.policies.belief_mdp import BeliefMDP
-from tests.policies._threads import one_thread  # noqa: F401 (autouse fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 TIGER_95 = 19.371368  # pomdp-solve (../shared/reference/values.md)
 GRID_4X3_95 = (1.88988, 1.89085)  # SARSOP's final bounds on 4x3.95

@@ -6,14 +6,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-from tests.policies._threads import one_thread  # noqa: F401 (autouse fixture)
-
 from ignota.models import BeliefAgent, TabularPOMDP, sample_episodes
 from ignota.models.worlds import make_world, tiger
 from ignota.policies.alpha_vectors import AlphaVectors
 from ignota.policies.belief_mdp import BeliefMDP
 from ignota.policies.exact_value_iteration import exact_value_iteration
 from ignota.policies.lookahead import LookaheadPolicy, lookahead
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 TIGER_FINITE = {1: -1.0, 2: -1.95, 3: 2.3098, 4: 1.795544, 5: 2.763096, 10: 6.693368}
 
