@@ -1,2 +1,82 @@
 """Posteriors over models: forward-backward, Baum-Welch, variational Bayesian EM, the
-Bayes-adaptive baseline and the collapsed Gibbs kernels (``ignota.inference``)."""
+Bayes-adaptive baseline and the collapsed Gibbs kernels (``ignota.inference``).
+
+The public names of the submodules are importable from here, loaded on first use (so that
+``import ignota.inference`` stays cheap): ``from ignota.inference import ...``. A function named like its
+submodule (``vbem``, ``hsvi``, ...) is not among them, since Python binds the submodule to that
+name once it is imported: use ``from ignota.inference.vbem import vbem`` for those.
+"""
+
+from importlib import import_module
+
+#: public name -> submodule that defines it (checked against the submodules' ``__all__`` by
+#: ``tests/test_package.py``)
+_EXPORTS = {
+    # bapomdp
+    "HyperBelief": "bapomdp",
+    "BayesAdaptivePOMDP": "bapomdp",
+    "BAPOMDPAgent": "bapomdp",
+    "dirichlet_multinomial_log_prob": "bapomdp",
+    # baum_welch
+    "BoundDecreasedError": "baum_welch",
+    "ConvergenceMonitor": "baum_welch",
+    "EMResult": "baum_welch",
+    "e_step": "baum_welch",
+    "m_step": "baum_welch",
+    "REWARD_TREATMENTS": "baum_welch",
+    "prepare_rewards": "baum_welch",
+    "with_known": "baum_welch",
+    # forward_backward
+    "ForwardBackwardResult": "forward_backward",
+    "expected_counts": "forward_backward",
+    "transition_counts": "forward_backward",
+    "check_episode_tensors": "forward_backward",
+    # fully_observable
+    "observed_counts": "fully_observable",
+    "maximum_likelihood": "fully_observable",
+    "add_one": "fully_observable",
+    "dirichlet_posterior": "fully_observable",
+    # gibbs_itm
+    "ITMGibbs": "gibbs_itm",
+    # gibbs_ptm
+    "PTMGibbs": "gibbs_ptm",
+    # map_gibbs
+    "MapData": "map_gibbs",
+    "MapState": "map_gibbs",
+    "make_data": "map_gibbs",
+    "initial_state": "map_gibbs",
+    "step": "map_gibbs",
+    "log_joint_parts": "map_gibbs",
+    "itm_log_conditional": "map_gibbs",
+    "MapGibbsKernel": "map_gibbs",
+    "run_mcmc": "map_gibbs",
+    # map_summary
+    "MapSummary": "map_summary",
+    "adjusted_rand_index": "map_summary",
+    "variation_of_information": "map_summary",
+    "edge_probabilities": "map_summary",
+    "summarise_samples": "map_summary",
+    "fit_map": "map_summary",
+    # vbem
+    "VBEMResult": "vbem",
+    "vb_e_step": "vbem",
+    "vb_m_step": "vbem",
+    "lower_bound": "vbem",
+    "VariationalPosterior": "vbem",
+    "model_and_guide": "vbem",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -1,2 +1,93 @@
 """Acting: planners (value iteration, exact POMDP value iteration, lookahead, HSVI), FSC
-modules, rollouts, GAPS and population annealing (``ignota.policies``)."""
+modules, rollouts, GAPS and population annealing (``ignota.policies``).
+
+The public names of the submodules are importable from here, loaded on first use (so that
+``import ignota.policies`` stays cheap): ``from ignota.policies import ...``. A function named like its
+submodule (``hsvi``, ``gaps``, ``lookahead``, ...) is not among them, since Python binds the
+submodule to that name once it is imported: use ``from ignota.policies.hsvi import hsvi`` for those.
+"""
+
+from importlib import import_module
+
+#: public name -> submodule that defines it (checked against the submodules' ``__all__`` by
+#: ``tests/test_package.py``)
+_EXPORTS = {
+    # alpha_vectors
+    "AlphaVectors": "alpha_vectors",
+    "pointwise_dominated": "alpha_vectors",
+    "pair_dominated": "alpha_vectors",
+    "prune": "alpha_vectors",
+    "find_witness": "alpha_vectors",
+    "read_alpha": "alpha_vectors",
+    "write_alpha": "alpha_vectors",
+    # annealing
+    "AnnealingConfig": "annealing",
+    "AnnealingResult": "annealing",
+    "population_annealing": "annealing",
+    "cloning_weights": "annealing",
+    "OPERATORS": "annealing",
+    # bapomdp_lookahead
+    "BAPOMDPLookahead": "bapomdp_lookahead",
+    # belief_mdp
+    "BeliefMDP": "belief_mdp",
+    "live_belief": "belief_mdp",
+    # exact_value_iteration
+    "ExactResult": "exact_value_iteration",
+    "exact_backup": "exact_value_iteration",
+    # fsc
+    "FSC": "fsc",
+    "FSCPopulation": "fsc",
+    "write_pg": "fsc",
+    # fsc_evaluation
+    "chain_matrices": "fsc_evaluation",
+    "fsc_state_values": "fsc_evaluation",
+    "fsc_value": "fsc_evaluation",
+    "population_values": "fsc_evaluation",
+    # gaps
+    "GAPSEstimate": "gaps",
+    "gaps_gradient": "gaps",
+    "gaps_step": "gaps",
+    # hsvi
+    "HSVI": "hsvi",
+    "HSVIResult": "hsvi",
+    "blind_lower_bound": "hsvi",
+    "fast_informed_bound": "hsvi",
+    "SawtoothUpperBound": "hsvi",
+    # lookahead
+    "LookaheadPolicy": "lookahead",
+    "Leaf": "lookahead",
+    # rollout
+    "WorldTables": "rollout",
+    "world_tables": "rollout",
+    "RolloutResult": "rollout",
+    "rollout_python": "rollout",
+    "rollout_torch": "rollout",
+    "seed_streams": "rollout",
+    "policy_arrays": "rollout",
+    # value_iteration
+    "ValueIterationResult": "value_iteration",
+    "NotConvergedError": "value_iteration",
+    "one_value_iteration": "value_iteration",
+    "evaluate_policy": "value_iteration",
+    "expected_return": "value_iteration",
+    "qmdp_action": "value_iteration",
+    "QMDPPolicy": "value_iteration",
+    "StatePolicyAgent": "value_iteration",
+    "OracleRollouts": "value_iteration",
+    "simulate_state_policy": "value_iteration",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))
