@@ -102,6 +102,10 @@ class AnnealingConfig:
     """Weights of a jumped-to controller are U[jump_low, jump_high] (5.3.2)."""
     acceptance: str = "text"
     """``"text"``: min(1, temp / |d|) as 5.3.3 describes; ``"metropolis"``: exp(d / temp)."""
+    reestimate: bool = False
+    """False: the incumbent ``s`` keeps the estimate it was accepted with. True: ``quality(s)`` is
+    re-estimated from ``episodes`` fresh episodes at every proposal, as Algorithm 5.1 calls it
+    (twice the episodes; a lucky estimate no longer shields the incumbent)."""
     max_iterations: int | None = None
     """Stop after this many temperature steps (None: only the schedule and the stopping rule)."""
 
@@ -211,7 +215,7 @@ def _estimate(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s
 def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
                pop_aw, pop_tw, pop_sizes, pop_q, clone_cdf, temp, proposals, episodes, max_steps,
                p_clone, p_jump, p_gaps, min_states, max_states, tau, step_size, jump_low, jump_high,
-               metropolis, rng, out_aw, out_tw, out_sizes, out_q, accepted, env_steps, op_tries, op_accepts):
+               metropolis, reestimate, rng, out_aw, out_tw, out_sizes, out_q, accepted, env_steps, op_tries, op_accepts):
     n_pop = pop_sizes.shape[0]
     n_max = pop_aw.shape[1]
     n_a = pop_aw.shape[2]
@@ -233,6 +237,12 @@ def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_
         buf_a = np.empty(max_steps + 1, np.int64)
         buf_o = np.empty(max_steps + 1, np.int64)
         buf_r = np.empty(max_steps + 1, np.float64)
+        cur_prob_a = np.zeros_like(cur_aw)
+        cur_cum_a = np.ones_like(cur_aw)
+        cur_prob_c = np.zeros_like(cur_tw)
+        cur_cum_c = np.ones_like(cur_tw)
+        if reestimate:
+            _policy_tables(cur_aw, cur_tw, cur_size, tau, cur_prob_a, cur_cum_a, cur_prob_c, cur_cum_c)
         steps = 0
         n_acc = 0
         for _j in range(proposals):
@@ -311,6 +321,10 @@ def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_
                              episodes, max_steps, rng, i)
             steps += k
             op_tries[i, op] += 1
+            if reestimate:
+                cur_q, k = _estimate(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma, cur_cum_a,
+                                     cur_cum_c, 0, episodes, max_steps, rng, i)
+                steps += k
             d = q - cur_q
             accept = d >= 0.0
             if not accept:
@@ -326,6 +340,9 @@ def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_
                 cur_size = prop_size
                 cur_aw[:, :] = prop_aw
                 cur_tw[:, :, :] = prop_tw
+                if reestimate:
+                    cur_cum_a[:, :] = cum_a
+                    cur_cum_c[:, :, :] = cum_c
         out_aw[i] = cur_aw
         out_tw[i] = cur_tw
         out_sizes[i] = cur_size
@@ -436,7 +453,7 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
         _iteration(*w, aw, tw, sizes, q, clone_cdf, temperature, config.proposals, config.episodes,
                    config.max_steps, config.cloning, config.jumping, config.gaps, config.min_states,
                    config.max_states, tau, config.gaps_step_size, config.jump_low, config.jump_high,
-                   config.acceptance == "metropolis", rng, out_aw, out_tw, out_sizes, out_q, accepted, steps,
+                   config.acceptance == "metropolis", config.reestimate, rng, out_aw, out_tw, out_sizes, out_q, accepted, steps,
                    op_tries, op_accepts)
         aw, tw, sizes, q = out_aw, out_tw, out_sizes, out_q
         env_steps_total += int(steps.sum())

@@ -51,3 +51,13 @@ def test_anneal_user_errors(args, part, capsys):
 
 def test_anneal_user_error_end_to_end():
     assert_user_error(ignota("anneal", "tiger", "--episodes", "0"), "episodes")
+
+
+def test_anneal_reestimate_option(capsys):
+    base = ("anneal", "tiger", *QUICK, "--max-iterations", 1, "--max-steps", 20, "--seed", 1, "--json", "--quiet")
+    kept = in_process(capsys, *base)
+    fresh = in_process(capsys, *base, "--reestimate")
+    assert kept.returncode == 0 and fresh.returncode == 0, (kept.stderr, fresh.stderr)
+    kept, fresh = json.loads(kept.stdout), json.loads(fresh.stdout)
+    assert kept["config"]["reestimate"] is False and fresh["config"]["reestimate"] is True
+    assert fresh["env_steps"] > 1.5 * kept["env_steps"]  # the incumbent's episodes too

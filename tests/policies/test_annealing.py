@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from ignota.models import TabularPOMDP
 from ignota.models.worlds import tiger
 from ignota.policies.annealing import AnnealingConfig, cloning_weights, population_annealing
 from ignota.policies.fsc import FSCPopulation
@@ -130,3 +131,32 @@ def test_finds_the_optimum_of_a_small_goal_task(generator):
     exact = population_values(world, res.population)
     assert res.estimated_returns.max().item() == -4.0
     assert exact.max().item() > -4.1
+
+
+def coin_world() -> TabularPOMDP:
+    """One step, then the episode ends with reward +1 or -1 by a fair coin, whatever the action:
+    every controller's value is exactly 0, so any estimate above 0 is luck."""
+    T = torch.tensor([[0.0, 0.5, 0.5], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
+    O = torch.ones(2, 3, 1)
+    R = torch.tensor([0.0, 1.0, -1.0])[None, None, :, None].expand(2, 3, 3, 1)
+    return TabularPOMDP(T, O, R, torch.tensor([1.0, 0.0, 0.0]), 1.0, terminal=torch.tensor([False, True, True]))
+
+
+@pytest.mark.parametrize("reestimate", [False, True])
+def test_reestimate_scores_the_incumbent_afresh(reestimate, generator):
+    # Population 8, 60 proposals of 4 episodes each at a tiny temperature (pure hill climbing).
+    # Kept scores ratchet to the luckiest estimate, +1 (4 heads: P = 1/16 per proposal, so a
+    # chain misses it with probability (15/16)^60 = 0.02, all 8 chains 1e-14). Fresh scores of
+    # the incumbent stay near the true value 0. Each proposal costs 4 episodes of one step, plus
+    # 4 more for the incumbent when re-estimating: the step counts are exact.
+    cfg = AnnealingConfig(population=8, proposals=60, episodes=4, initial_temperature=1e-9,
+                          final_temperature=1e-12, max_iterations=1, reestimate=reestimate)
+    res = population_annealing(coin_world(), cfg, generator)
+    assert res.history[0]["env_steps"] == 8 * 60 * 4 * (2 if reestimate else 1)
+    mean = float(res.estimated_returns.mean())
+    if reestimate:
+        # each final score is one fresh comparison's winner: over 20 seeds the mean was 0.31
+        # (sd 0.12), so 0.75 fails with probability about 2e-4 (the seed here is fixed)
+        assert mean < 0.75
+    else:
+        assert mean == 1.0
