@@ -349,6 +349,19 @@ def _tiger_units(scale: str, config: TigerConfig | None = None) -> list[Unit]:
 _TIGER_LABELS = {"vbem": "VBEM (MAP model, 3-step lookahead)", "bapomdp": "BAPOMDP (Most Probable, 16)"}
 
 
+def _block_means(runs: list[dict], lo: int, hi: int) -> list[float]:
+    """Each run's mean return over episodes ``lo..hi-1``."""
+    return [sum(r["returns"][lo:hi]) / (hi - lo) for r in runs]
+
+
+def _welch_p(a: list[float], b: list[float]) -> float:
+    """Two-sided Welch's t-test p-value (1.0 when both samples are constant and equal)."""
+    from scipy.stats import ttest_ind
+
+    p = float(ttest_ind(a, b, equal_var=False).pvalue)
+    return 1.0 if math.isnan(p) else p
+
+
 def _tiger_summarise(scale: str, results: dict[str, dict], out_dir: Path, config: TigerConfig | None = None) -> Section:
     cfg = config or TigerConfig.for_scale(scale)
     by_method = {m: [r for r in results.values() if r.get("method") == m] for m in ("vbem", "bapomdp")}
@@ -366,6 +379,7 @@ def _tiger_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
     n_ep = min((len(c[0]) for c in curves.values()), default=0)
     width = max(1, min(10, n_ep // 5)) if n_ep else 1
     blocks = [(lo, min(lo + width, n_ep)) for lo in range(0, n_ep, width)]
+    both = len(curves) == 2 and all(len(rs) > 1 for rs in by_method.values())
     lines = [
         f"Tiger (thesis 6.4.1, fig. 6.1): only O[listen] unknown, prior psi_0 = {cfg.prior}, true accuracy "
         f"{cfg.accuracy}, discount {cfg.discount}, {cfg.depth}-step lookahead, {cfg.episodes} episodes per run, "
@@ -378,8 +392,8 @@ def _tiger_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
         "error) and the learned listening accuracy at the block's end (true 0.85).",
         "",
         "| episodes | " + " | ".join(f"{_TIGER_LABELS[m]} return" for m in curves) + " | "
-        + " | ".join(f"{m} accuracy" for m in acc) + " |",
-        "|---|" + "---|" * (2 * len(curves)),
+        + " | ".join(f"{m} accuracy" for m in acc) + (" | Welch p |" if both else " |"),
+        "|---|" + "---|" * (2 * len(curves) + both),
     ]
     for lo, hi in blocks:
         row = []
@@ -387,6 +401,8 @@ def _tiger_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
             bm, bsd = _mean_sd([sum(r["returns"][lo:hi]) / (hi - lo) for r in rs])
             row.append(f"{bm:.3f} ± {bsd / math.sqrt(len(rs)) if len(rs) > 1 else 0.0:.3f}")
         row += [f"{acc[m][0][hi - 1]:.3f}" for m in acc]
+        if both:
+            row.append(f"{_welch_p(*(_block_means(by_method[m], lo, hi) for m in ('vbem', 'bapomdp'))):.2g}")
         lines.append(f"| {lo + 1}-{hi} | " + " | ".join(row) + " |")
     data = {"curves": {m: {"mean": c[0], "se": c[1]} for m, c in curves.items()},
             "accuracy": {m: {"mean": c[0], "se": c[1]} for m, c in acc.items()},
@@ -407,6 +423,31 @@ def _tiger_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
         rows.append({"experiment": "fig-6.1", "quantity": "mean return VBEM - BAPOMDP (Tiger)",
                      "ours": round(diff, 3), "thesis": "> 0 (plot only)",
                      "agrees": True if diff > 2 * se else False if diff < -2 * se else None})
+        seeds = [[r["seed"] for r in by_method[m]] for m in ("vbem", "bapomdp")]
+        if both and seeds[0] == seeds[1]:
+            from scipy.stats import ttest_rel
+
+            paired = ttest_rel(per_run["vbem"], per_run["bapomdp"])
+            lines += ["", f"Paired by run (run r of both methods starts from the same seed): t = "
+                      f"{paired.statistic:.2f}, two-sided p = {paired.pvalue:.2g}."]
+            data["mean_return"]["paired_t"] = float(paired.statistic)
+            data["mean_return"]["paired_p"] = float(paired.pvalue)
+        if both and blocks:
+            lo, hi = blocks[0]
+            first = [_block_means(by_method[m], lo, hi) for m in ("vbem", "bapomdp")]
+            d_first = sum(first[0]) / len(first[0]) - sum(first[1]) / len(first[1])
+            p_first = _welch_p(*first)
+            late = [_block_means(by_method[m], hi, n_ep) for m in ("vbem", "bapomdp")] if hi < n_ep else None
+            text = (f"Episodes {lo + 1}-{hi}, while the learners still know little: VBEM - BAPOMDP = {d_first:+.3f} "
+                    f"(Welch p = {p_first:.2g}).")
+            if late:
+                d_late = sum(late[0]) / len(late[0]) - sum(late[1]) / len(late[1])
+                text += f" Episodes {hi + 1}-{n_ep}: {d_late:+.3f} (Welch p = {_welch_p(*late):.2g})."
+            lines += ["", text]
+            data["first_block"] = {"episodes": [lo + 1, hi], "difference": d_first, "welch_p": p_first}
+            rows.append({"experiment": "fig-6.1", "quantity": f"mean return VBEM - BAPOMDP, episodes {lo + 1}-{hi} (Tiger)",
+                         "ours": round(d_first, 3), "thesis": "> 0 (plot only)",
+                         "agrees": (d_first > 0) if p_first < 0.05 else None})
     return Section("\n".join(lines) + "\n", data, figures, rows)
 
 
