@@ -97,6 +97,8 @@ class PolicySearchConfig:
     """Boltzmann temperature of the controllers (not given in the thesis)."""
     gaps_step_size: float = 0.001
     """GAPS step size alpha (not given in the thesis)."""
+    cloning_source: str = "iteration-start"
+    """Whom cloning copies (see :class:`~ignota.policies.annealing.AnnealingConfig`)."""
     reestimate: bool = False
     """Re-estimate the incumbent's return at every proposal (Algorithm 5.1 read literally;
     see :class:`~ignota.policies.annealing.AnnealingConfig`)."""
@@ -148,7 +150,7 @@ def annealing_run(world: str, population: int, cloning: float, jumping: float, g
                            cloning=cloning, jumping=jumping, gaps=gaps,
                            initial_temperature=cfg.initial_temperature, final_temperature=cfg.final_temperature,
                            cooling=cfg.cooling, max_steps=cfg.max_steps, tau=cfg.tau, gaps_step_size=cfg.gaps_step_size,
-                           reestimate=cfg.reestimate)
+                           reestimate=cfg.reestimate, cloning_source=cfg.cloning_source)
     cpu0 = time.process_time()
     result = population_annealing(pomdp, acfg, torch.Generator().manual_seed(seed), progress=False)
     cpu_seconds = time.process_time() - cpu0

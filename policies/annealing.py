@@ -24,7 +24,8 @@ multiplied by ``cooling`` until it reaches ``final_temperature``.
 
 All chains of an iteration are independent given ``p`` (cloning reads the population at the
 start of the iteration), so one compiled kernel runs them in parallel, each chain with its own
-random stream: the result does not depend on the thread count. Between iterations the state can
+random stream: the result does not depend on the thread count. ``cloning_source="current"``
+instead runs the chains one after another, cloning from members in their new state. Between iterations the state can
 be checkpointed (atomically) and a run resumed from it gives the same numbers.
 """
 
@@ -64,6 +65,7 @@ log = logging.getLogger(__name__)
 
 OPERATORS = ("cloning", "jumping", "gaps", "perturbation")
 ACCEPTANCE = ("text", "metropolis")
+CLONING_SOURCES = ("iteration-start", "current")
 
 
 @dataclass
@@ -102,6 +104,12 @@ class AnnealingConfig:
     """Weights of a jumped-to controller are U[jump_low, jump_high] (5.3.2)."""
     acceptance: str = "text"
     """``"text"``: min(1, temp / |d|) as 5.3.3 describes; ``"metropolis"``: exp(d / temp)."""
+    cloning_source: str = "iteration-start"
+    """Whom cloning copies. ``"iteration-start"``: the population as it was when the iteration
+    began (Algorithm 5.1 builds ``p'`` from an unchanged ``p``; the chains are independent and run
+    in parallel). ``"current"``: members are processed one after another and a clone copies
+    members already processed in this iteration in their new state (``p`` updated in place, a
+    sequential implementation's reading); cloning weights follow the current estimates."""
     reestimate: bool = False
     """False: the incumbent ``s`` keeps the estimate it was accepted with. True: ``quality(s)`` is
     re-estimated from ``episodes`` fresh episodes at every proposal, as Algorithm 5.1 calls it
@@ -131,6 +139,8 @@ class AnnealingConfig:
         need(self.tau > 0, f"tau must be positive, got {self.tau}")
         need(self.jump_low <= self.jump_high, f"need jump_low <= jump_high, got {self.jump_low}, {self.jump_high}")
         need(self.acceptance in ACCEPTANCE, f"acceptance must be one of {ACCEPTANCE}, got {self.acceptance!r}")
+        need(self.cloning_source in CLONING_SOURCES,
+             f"cloning_source must be one of {CLONING_SOURCES}, got {self.cloning_source!r}")
         need(self.max_iterations is None or self.max_iterations >= 0, f"max_iterations must be >= 0, got {self.max_iterations}")
         return self
 
@@ -215,12 +225,12 @@ def _estimate(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s
 def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
                pop_aw, pop_tw, pop_sizes, pop_q, clone_cdf, temp, proposals, episodes, max_steps,
                p_clone, p_jump, p_gaps, min_states, max_states, tau, step_size, jump_low, jump_high,
-               metropolis, reestimate, rng, out_aw, out_tw, out_sizes, out_q, accepted, env_steps, op_tries, op_accepts):
+               metropolis, reestimate, first, last, rng, out_aw, out_tw, out_sizes, out_q, accepted, env_steps, op_tries, op_accepts):
     n_pop = pop_sizes.shape[0]
     n_max = pop_aw.shape[1]
     n_a = pop_aw.shape[2]
     n_o = pop_tw.shape[2]
-    for i in prange(n_pop):
+    for i in prange(first, last):
         cur_aw = pop_aw[i].copy()
         cur_tw = pop_tw[i].copy()
         cur_size = pop_sizes[i]
@@ -450,11 +460,23 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
         steps = np.zeros(n_pop, dtype=np.int64)
         op_tries = np.zeros((n_pop, 4), dtype=np.int64)
         op_accepts = np.zeros((n_pop, 4), dtype=np.int64)
-        _iteration(*w, aw, tw, sizes, q, clone_cdf, temperature, config.proposals, config.episodes,
-                   config.max_steps, config.cloning, config.jumping, config.gaps, config.min_states,
-                   config.max_states, tau, config.gaps_step_size, config.jump_low, config.jump_high,
-                   config.acceptance == "metropolis", config.reestimate, rng, out_aw, out_tw, out_sizes, out_q, accepted, steps,
-                   op_tries, op_accepts)
+        def run(pop_aw, pop_tw, pop_sizes, pop_q, cdf, first, last):
+            _iteration(*w, pop_aw, pop_tw, pop_sizes, pop_q, cdf, temperature, config.proposals, config.episodes,
+                       config.max_steps, config.cloning, config.jumping, config.gaps, config.min_states,
+                       config.max_states, tau, config.gaps_step_size, config.jump_low, config.jump_high,
+                       config.acceptance == "metropolis", config.reestimate, first, last, rng, out_aw, out_tw,
+                       out_sizes, out_q, accepted, steps, op_tries, op_accepts)
+
+        if config.cloning_source == "current":
+            # one member at a time; a member's new state is visible to the members after it
+            live_aw, live_tw, live_sizes, live_q = aw.copy(), tw.copy(), sizes.copy(), q.copy()
+            for i in range(n_pop):
+                cdf = np.cumsum(cloning_weights(live_q))
+                cdf[-1] = 1.0
+                run(live_aw, live_tw, live_sizes, live_q, cdf, i, i + 1)
+                live_aw[i], live_tw[i], live_sizes[i], live_q[i] = out_aw[i], out_tw[i], out_sizes[i], out_q[i]
+        else:
+            run(aw, tw, sizes, q, clone_cdf, 0, n_pop)
         aw, tw, sizes, q = out_aw, out_tw, out_sizes, out_q
         env_steps_total += int(steps.sum())
         iteration += 1

@@ -33,6 +33,8 @@ def register(sub) -> None:
     p.add_argument("--gaps-step-size", type=float, default=0.001, metavar="ALPHA", help="GAPS step size (default 0.001)")
     p.add_argument("--acceptance", choices=("text", "metropolis"), default="text",
                    help="worse proposals accepted with min(1, temp/|d|) (text of 5.3.3, default) or exp(d/temp)")
+    p.add_argument("--cloning-source", choices=("iteration-start", "current"), default="iteration-start",
+                   help="cloning copies the population as the iteration began (default) or as it is now")
     p.add_argument("--reestimate", action="store_true",
                    help="re-estimate the incumbent's return at every proposal (Algorithm 5.1 read literally)")
     p.add_argument("--max-iterations", type=int, default=None, metavar="N", help="stop after N temperature steps")
@@ -65,7 +67,7 @@ def run(args) -> int:
         cloning=args.cloning, jumping=args.jumping, gaps=args.gaps, initial_temperature=args.initial_temperature,
         final_temperature=args.final_temperature, cooling=args.cooling, max_steps=args.max_steps, tau=args.tau,
         gaps_step_size=args.gaps_step_size, acceptance=args.acceptance, max_iterations=args.max_iterations,
-        reestimate=args.reestimate)
+        reestimate=args.reestimate, cloning_source=args.cloning_source)
     config.validate()  # ValueError -> one line, exit status 2
     pomdp = load_source(args.source).to("cpu", torch.float64)
     if not args.quiet:

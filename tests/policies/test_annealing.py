@@ -160,3 +160,21 @@ def test_reestimate_scores_the_incumbent_afresh(reestimate, generator):
         assert mean < 0.75
     else:
         assert mean == 1.0
+
+
+def test_cloning_from_the_current_population(generator):
+    # Without cloning the chains never meet, so processing them one at a time changes nothing.
+    base = dict(population=4, proposals=30, episodes=3, cooling=0.3, max_iterations=3, max_steps=40)
+    world = tiger(episodic=True, discount=0.95)
+    runs = {src: population_annealing(world, AnnealingConfig(cloning=0.0, cloning_source=src, **base),
+                                      torch.Generator().manual_seed(3))
+            for src in ("iteration-start", "current")}
+    a, b = runs["iteration-start"], runs["current"]
+    assert torch.equal(a.estimated_returns, b.estimated_returns) and a.env_steps == b.env_steps
+    assert torch.equal(a.population.action_weights, b.population.action_weights)
+    # With cloning they differ, and each is reproducible from its seed.
+    once, twice = (population_annealing(world, AnnealingConfig(cloning=0.5, cloning_source="current", **base),
+                                        torch.Generator().manual_seed(3)) for _ in range(2))
+    start = population_annealing(world, AnnealingConfig(cloning=0.5, **base), torch.Generator().manual_seed(3))
+    assert torch.equal(once.estimated_returns, twice.estimated_returns)
+    assert not torch.equal(once.population.action_weights, start.population.action_weights)
