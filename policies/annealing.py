@@ -25,8 +25,9 @@ multiplied by ``cooling`` until it reaches ``final_temperature``.
 All chains of an iteration are independent given ``p`` (cloning reads the population at the
 start of the iteration), so one compiled kernel runs them in parallel, each chain with its own
 random stream: the result does not depend on the thread count. ``cloning_source="current"``
-instead runs the chains one after another, cloning from members in their new state. Between iterations the state can
-be checkpointed (atomically) and a run resumed from it gives the same numbers.
+instead runs the chains one after another, cloning from members in their new state. Between
+iterations the state can be checkpointed (atomically) and a run resumed from it gives the same
+numbers.
 """
 
 from __future__ import annotations
@@ -408,7 +409,9 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
     stopped = None
     if ckpt is not None and resume and ckpt.exists():
         state = torch.load(ckpt, weights_only=False)
-        if _resumable(state["config"]) != _resumable(dataclasses.asdict(config)):
+        # fields added after a checkpoint was written take their defaults
+        saved = {**dataclasses.asdict(AnnealingConfig()), **state["config"]}
+        if _resumable(saved) != _resumable(dataclasses.asdict(config)):
             raise ValueError(f"checkpoint {ckpt} was written with a different config; remove it or pass resume=False")
         pop = FSCPopulation.from_state_dict(state["population"])
         q = np.asarray(state["estimated_returns"], dtype=np.float64)

@@ -178,3 +178,18 @@ def test_cloning_from_the_current_population(generator):
     start = population_annealing(world, AnnealingConfig(cloning=0.5, **base), torch.Generator().manual_seed(3))
     assert torch.equal(once.estimated_returns, twice.estimated_returns)
     assert not torch.equal(once.population.action_weights, start.population.action_weights)
+
+
+def test_resume_from_a_checkpoint_written_before_new_config_fields(tmp_path):
+    world = world_tables(outcome_world())
+    cfg = AnnealingConfig(population=3, proposals=10, episodes=2, initial_temperature=1.0, max_iterations=4)
+    full = population_annealing(world, cfg, torch.Generator().manual_seed(2))
+    ckpt = tmp_path / "old.pt"
+    population_annealing(world, AnnealingConfig(**{**cfg.__dict__, "max_iterations": 2}),
+                         torch.Generator().manual_seed(2), checkpoint=ckpt)
+    state = torch.load(ckpt, weights_only=False)
+    for key in ("reestimate", "cloning_source"):  # as written by the first release
+        del state["config"][key]
+    torch.save(state, ckpt)
+    resumed = population_annealing(world, cfg, torch.Generator().manual_seed(0), checkpoint=ckpt)
+    assert torch.equal(resumed.estimated_returns, full.estimated_returns)
