@@ -7,7 +7,7 @@ submodule (``hsvi``, ``gaps``, ``lookahead``, ...) is not among them, since Pyth
 submodule to that name once it is imported: use ``from ignota.policies.hsvi import hsvi`` for those.
 """
 
-from importlib import import_module
+from ignota._lazy import lazy_exports
 
 #: public name -> submodule that defines it (checked against the submodules' ``__all__`` by
 #: ``tests/test_package.py``)
@@ -79,15 +79,4 @@ _EXPORTS = {
 
 __all__ = list(_EXPORTS)
 
-
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
