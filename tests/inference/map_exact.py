@@ -52,3 +52,14 @@ def tv(p: dict, q: dict) -> float:
 def sample_partitions(kernel, n: int, thin: int = 2, warmup: int = 50):
     samples = run_mcmc(kernel, n * thin, warmup_steps=warmup)
     return samples[thin - 1::thin]
+
+
+def sampled_within_bound(kernel, exact: dict, n: int) -> tuple[dict, float]:
+    """Draw ``n`` thinned samples of ``kernel``, check that their empirical distribution is within
+    :func:`tv_bound` of ``exact`` in total variation, and return ``(empirical, bound)`` (for the
+    tests' negative controls against the same bound)."""
+    emp = empirical(sample_partitions(kernel, n))
+    bound = tv_bound(exact, n)
+    distance = tv(emp, exact)
+    assert distance < bound, f"TV {distance:.4f} to the exact posterior is not below the bound {bound:.4f}"
+    return emp, bound

@@ -12,7 +12,7 @@ from ignota.inference.map_gibbs import itm_log_conditional, log_joint_parts, mak
 from ignota.models.itm import ITMPrior
 from ignota.models.sensors import ObstacleSensor, OdometrySensor, ProductSensor
 
-from .map_exact import empirical, exact_partition_posterior, sample_partitions, tv, tv_bound
+from .map_exact import exact_partition_posterior, sampled_within_bound, tv
 
 
 def _sensor():
@@ -51,9 +51,7 @@ def test_samples_match_exact_posterior(edge_model):
     kernel = ITMGibbs(sensor, OBS, g=0.5, capacity=3, edge_model=edge_model, seed=5)
     exact = exact_partition_posterior(kernel.data, 3)
     n = 8000
-    emp = empirical(sample_partitions(kernel, n))
-    bound = tv_bound(exact, n)
-    assert tv(emp, exact) < bound
+    emp, bound = sampled_within_bound(kernel, exact, n)
     # the check has power: the other edge model's posterior is far outside the bound
     other = "thesis" if edge_model == "exact" else "exact"
     wrong = exact_partition_posterior(make_data(sensor, OBS, ITMPrior(0.5, 3, other)), 3)

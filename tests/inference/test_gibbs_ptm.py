@@ -6,7 +6,7 @@ from ignota.inference.gibbs_ptm import PTMGibbs
 from ignota.inference.map_gibbs import make_data
 from ignota.models.itm import ITMPrior
 
-from .map_exact import empirical, exact_partition_posterior, sample_partitions, tv, tv_bound
+from .map_exact import exact_partition_posterior, sampled_within_bound, tv
 from .test_gibbs_itm import OBS, _sensor
 
 
@@ -16,8 +16,6 @@ def test_samples_match_exact_posterior():
     kernel = PTMGibbs(sensor, OBS, alpha=1.5, seed=3)
     exact = exact_partition_posterior(kernel.data, 5, labelled=False)
     n = 8000
-    emp = empirical(sample_partitions(kernel, n))
-    bound = tv_bound(exact, n)
-    assert tv(emp, exact) < bound
+    emp, bound = sampled_within_bound(kernel, exact, n)
     wrong = exact_partition_posterior(make_data(sensor, OBS, ITMPrior(0.5, 3, "exact")), 3)
     assert tv(emp, wrong) > bound

@@ -188,7 +188,7 @@ def test_ptm_sampler_with_the_sum_laser_model_matches_the_exact_posterior():
     posterior by enumeration (5 observations; 4000 thinned samples; failure rate 1e-3 by
     tests/inference/map_exact.tv_bound)."""
     from ignota.inference.gibbs_ptm import PTMGibbs
-    from tests.inference.map_exact import empirical, exact_partition_posterior, sample_partitions, tv, tv_bound
+    from tests.inference.map_exact import empirical, exact_partition_posterior, sample_partitions, sampled_within_bound, tv
 
     rng = np.random.default_rng(7)
     e = _random_errors(rng, 5)
@@ -197,9 +197,7 @@ def test_ptm_sampler_with_the_sum_laser_model_matches_the_exact_posterior():
     kernel = PTMGibbs(sensor, e, alpha=1.0, seed=5)
     exact = exact_partition_posterior(kernel.data, 5, labelled=False)
     n = 4000
-    emp = empirical(sample_partitions(kernel, n))
-    bound = tv_bound(exact, n)
-    assert tv(emp, exact) < bound
+    emp, bound = sampled_within_bound(kernel, exact, n)
     # negative control: the thesis' "mean" model samples something else (TV about 0.27)
     other = PTMGibbs(LaserSensor(combine="mean"), e, alpha=1.0, seed=5)
     assert tv(empirical(sample_partitions(other, n)), exact) > bound
