@@ -59,6 +59,16 @@ def _numpy(t: Tensor) -> np.ndarray:
     return t.detach().cpu().numpy()
 
 
+def _with_room(array: np.ndarray, used: int, extra: int) -> np.ndarray:
+    """``array`` if ``extra`` more rows fit after its first ``used``; else a zeroed array of at
+    least twice the rows holding those ``used`` rows (buffers that double when full)."""
+    if used + extra <= array.shape[0]:
+        return array
+    grown = np.zeros((max(2 * array.shape[0], used + extra),) + array.shape[1:], array.dtype)
+    grown[:used] = array[:used]
+    return grown
+
+
 # --------------------------------------------------------------------------- initial bounds
 def blind_lower_bound(model: BeliefMDP) -> AlphaVectors:
     """The blind-policy vectors ``alpha_a = (I - gamma T_a)^{-1} R_a`` (one per action), each the
@@ -338,11 +348,7 @@ class HSVI:
 
     def _append(self, vectors: np.ndarray, actions: np.ndarray) -> None:
         n, k = self._n_vec, vectors.shape[0]
-        if n + k > self._vec.shape[0]:
-            cap = max(2 * self._vec.shape[0], n + k)
-            vec, act = np.zeros((cap, self._vec.shape[1]), self._vec.dtype), np.zeros(cap, np.int64)
-            vec[:n], act[:n] = self._vec[:n], self._act[:n]
-            self._vec, self._act = vec, act
+        self._vec, self._act = _with_room(self._vec, n, k), _with_room(self._act, n, k)
         self._vec[n:n + k], self._act[n:n + k] = vectors, actions
         self._n_vec = n + k
 
@@ -464,10 +470,7 @@ class HSVI:
         n, k = self._n_visited, len(beliefs)
         if not k:
             return
-        if n + k > self._visited.shape[0]:
-            grown = np.zeros((max(2 * self._visited.shape[0], n + k), self._visited.shape[1]), self._visited.dtype)
-            grown[:n] = self._visited[:n]
-            self._visited = grown
+        self._visited = _with_room(self._visited, n, k)
         self._visited[n:n + k] = beliefs
         self._n_visited = n + k
 
