@@ -340,11 +340,9 @@ def prune(vectors: Tensor, tolerance: float = 1e-9, beliefs: Tensor | None = Non
 
 
 def _lark_prune(v: Tensor, tolerance: float, beliefs: Tensor | None, return_witnesses: bool):
-    """Lark's filter with witness linear programs (the body of :func:`prune` for any ``S``)."""
+    """Lark's filter with witness linear programs (the body of :func:`prune` for any ``S``, given
+    at least two vectors)."""
     k_all, s = v.shape
-    if k_all <= 1:
-        idx = torch.arange(k_all, device=v.device)
-        return (idx, v.new_zeros(0, s)) if return_witnesses else idx
     points = _sample_beliefs(s, v.dtype, v.device)
     if beliefs is not None and beliefs.numel():
         points = torch.cat([points, beliefs.to(dtype=v.dtype, device=v.device)])
@@ -378,7 +376,8 @@ def _lark_prune(v: Tensor, tolerance: float, beliefs: Tensor | None, return_witn
                 if b_idx not in kept:
                     kept.append(b_idx)
                     witness_rows.append(row)
-            rest_list = [i for i in rest.tolist() if i not in set(kept)]
+            kept_set = set(kept)
+            rest_list = [i for i in rest.tolist() if i not in kept_set]
             rest = torch.tensor(rest_list, dtype=torch.long, device=v.device)
     vn = v.detach().cpu().numpy()
     lp_points = _sample_beliefs(s, v.dtype, v.device)
