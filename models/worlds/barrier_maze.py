@@ -30,7 +30,7 @@ from importlib import resources
 
 import torch
 
-from ..pomdp import TabularPOMDP
+from ..pomdp import DEFAULT_DTYPE, TabularPOMDP
 
 __all__ = ["BarrierLayout", "load_layout", "parse_layout", "barrier_maze", "format_code", "NEIGHBOURS8", "MOVES"]
 
@@ -122,7 +122,7 @@ def barrier_maze(
     """
     if not 0.0 < success <= 1.0:
         raise ValueError(f"success must lie in (0, 1], got {success}")
-    dtype = dtype or torch.float64
+    dtype = dtype or DEFAULT_DTYPE
     cells = layout.cells()
     index = {cell: i for i, cell in enumerate(cells)}
     starts = layout.starts if starts is None else tuple(starts)

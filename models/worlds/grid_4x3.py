@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..pomdp import TabularPOMDP
+from ..pomdp import DEFAULT_DTYPE, TabularPOMDP
 
 __all__ = ["grid_4x3", "GRID_4X3_CELLS"]
 
@@ -46,7 +46,7 @@ def grid_4x3(discount: float = 0.75, success: float = 0.8, dtype: torch.dtype | 
     """
     if not 0.0 <= success <= 1.0:
         raise ValueError(f"success must lie in [0, 1], got {success}")
-    dtype = dtype or torch.float64
+    dtype = dtype or DEFAULT_DTYPE
     index = {cell: i for i, cell in enumerate(GRID_4X3_CELLS)}
     n = len(GRID_4X3_CELLS)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..pomdp import TabularPOMDP
+from ..pomdp import DEFAULT_DTYPE, TabularPOMDP
 
 __all__ = ["load_unload", "LENGTH"]
 
@@ -28,7 +28,7 @@ def load_unload(discount: float = 1.0, dtype: torch.dtype | None = None) -> Tabu
     - Termination: unloading (entering ``"0-loaded"``). Start: ``"0-unloaded"``. Undiscounted
       by default; the best total is 3 x -1 + 1 + 3 x -1 + 1 = -4.
     """
-    dtype = dtype or torch.float64
+    dtype = dtype or DEFAULT_DTYPE
     n = 2 * LENGTH
     state = lambda pos, loaded: pos + LENGTH * int(loaded)  # noqa: E731
     T = torch.zeros(2, n, n, dtype=dtype)

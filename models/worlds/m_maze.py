@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..pomdp import TabularPOMDP
+from ..pomdp import DEFAULT_DTYPE, TabularPOMDP
 
 __all__ = ["m_maze", "M_MAZE_CELLS"]
 
@@ -36,7 +36,7 @@ def m_maze(discount: float = 1.0, dtype: torch.dtype | None = None) -> TabularPO
       is 5 x -1 + 1 = -4 (up 2, across 2, down 2). Thesis 6.4.3's optimal return -3.95
       (Table 6.2) is this path discounted at 0.99: use ``m_maze(discount=0.99)`` there.
     """
-    dtype = dtype or torch.float64
+    dtype = dtype or DEFAULT_DTYPE
     index = {cell: i for i, cell in enumerate(M_MAZE_CELLS)}
     n = len(M_MAZE_CELLS)
     T = torch.zeros(len(_ACTIONS), n, n, dtype=dtype)

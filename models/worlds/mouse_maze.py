@@ -19,7 +19,7 @@ from importlib import resources
 
 import torch
 
-from ..pomdp import TabularPOMDP
+from ..pomdp import DEFAULT_DTYPE, TabularPOMDP
 
 __all__ = ["mouse_maze", "mouse_maze_mdp", "mouse_maze_walls", "SIZE", "START", "CHEESE"]
 
@@ -96,7 +96,7 @@ def mouse_maze(flip: float = 0.0, discount: float = 0.95, success: float = 0.9,
     """
     if not 0.0 <= flip <= 1.0:
         raise ValueError(f"flip must lie in [0, 1], got {flip}")
-    dtype = dtype or torch.float64
+    dtype = dtype or DEFAULT_DTYPE
     walls, T, R, b0, terminal = _mdp_parts(success, dtype)
     Z = torch.zeros(SIZE * SIZE, 16, dtype=dtype)
     for square, wall in walls.items():
@@ -117,7 +117,7 @@ def mouse_maze_mdp(discount: float = 0.95, success: float = 0.9,
                    dtype: torch.dtype | None = None) -> TabularPOMDP:
     """The mouse maze as a fully observable MDP (thesis 2.3.3): as :func:`mouse_maze` but the
     observation is the state itself (49 observations, ``"1"`` to ``"49"``)."""
-    dtype = dtype or torch.float64
+    dtype = dtype or DEFAULT_DTYPE
     _, T, R, b0, terminal = _mdp_parts(success, dtype)
     names = [str(k) for k in range(1, SIZE * SIZE + 1)]
     return TabularPOMDP.from_arrays(

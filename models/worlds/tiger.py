@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..pomdp import TabularPOMDP
+from ..pomdp import DEFAULT_DTYPE, TabularPOMDP
 
 
 def tiger(discount: float = 0.95, accuracy: float = 0.85, episodic: bool = False,
@@ -21,7 +21,7 @@ def tiger(discount: float = 0.95, accuracy: float = 0.85, episodic: bool = False
       episode ends when the agent opens a door") opening a door moves to an absorbing terminal
       state ``done``.
     """
-    dtype = dtype or torch.float64
+    dtype = dtype or DEFAULT_DTYPE
     p = accuracy
     if not 0.0 <= p <= 1.0:
         raise ValueError(f"accuracy must lie in [0, 1], got {p}")
