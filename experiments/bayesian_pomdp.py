@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -397,12 +397,13 @@ def _tiger_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
     ]
     for lo, hi in blocks:
         row = []
+        means = {m: _block_means(rs, lo, hi) for m, rs in by_method.items()}
         for m, rs in by_method.items():
-            bm, bsd = _mean_sd([sum(r["returns"][lo:hi]) / (hi - lo) for r in rs])
+            bm, bsd = _mean_sd(means[m])
             row.append(f"{bm:.3f} ± {bsd / math.sqrt(len(rs)) if len(rs) > 1 else 0.0:.3f}")
         row += [f"{acc[m][0][hi - 1]:.3f}" for m in acc]
         if both:
-            row.append(f"{_welch_p(*(_block_means(by_method[m], lo, hi) for m in ('vbem', 'bapomdp'))):.2g}")
+            row.append(f"{_welch_p(means['vbem'], means['bapomdp']):.2g}")
         lines.append(f"| {lo + 1}-{hi} | " + " | ".join(row) + " |")
     data = {"curves": {m: {"mean": c[0], "se": c[1]} for m, c in curves.items()},
             "accuracy": {m: {"mean": c[0], "se": c[1]} for m, c in acc.items()},

@@ -60,14 +60,10 @@ def draw_map(ax, odometry, places, edges=None, sensor=None, title: str = "", tru
     ax.set_ylabel("y (m)")
 
 
-def _save(fig, path: Path) -> Path:
-    return save_figure(fig, path)
-
-
 def save_map(path, odometry, places, edges=None, sensor=None, title: str = "", truth_positions=None) -> Path:
     fig, ax = new_figure(figsize=(6, 4))
     draw_map(ax, odometry, places, edges, sensor, title, truth_positions)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def save_places_histogram(path, histograms: dict[str, dict], truth: int | None = None, title: str = "") -> Path:
@@ -84,7 +80,7 @@ def save_places_histogram(path, histograms: dict[str, dict], truth: int | None =
     ax.set_ylabel("samples")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def save_traces(path, traces: dict[str, Sequence[float]], ylabel: str = "log-likelihood", title: str = "") -> Path:
@@ -95,4 +91,4 @@ def save_traces(path, traces: dict[str, Sequence[float]], ylabel: str = "log-lik
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 from matplotlib.figure import Figure
 
+from ignota.models.atomic import atomic_path
+
 __all__ = ["new_figure", "save_figure"]
 
 
@@ -19,8 +21,6 @@ def new_figure(figsize: tuple[float, float] = (6.4, 4.0), nrows: int = 1, ncols:
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
     """Save ``fig`` as PNG at ``path`` atomically (a temporary file, then ``os.replace``)."""
-    from ignota.models.atomic import atomic_path
-
     with atomic_path(path, suffix=".png", make_parents=True) as tmp:
         fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png")
     return Path(path)

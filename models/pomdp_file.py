@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .atomic import write_text_atomic
 from .pomdp import POMDPError, TabularPOMDP
 
 __all__ = ["POMDPParseError", "parse_pomdp", "read_pomdp", "format_pomdp", "write_pomdp"]
@@ -673,6 +674,4 @@ def _write_table(out: list[str], key: str, table: np.ndarray, columns: int) -> N
 def write_pomdp(pomdp: TabularPOMDP, path: str | os.PathLike, **options) -> Path:
     """Write :func:`format_pomdp` of ``pomdp`` to ``path`` atomically (a temporary file, then
     ``os.replace``); ``options`` go to :func:`format_pomdp`. Returns the path."""
-    from .atomic import write_text_atomic
-
     return write_text_atomic(path, format_pomdp(pomdp, **options))

@@ -25,6 +25,8 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
+from ignota.models.atomic import write_text_atomic
+
 __all__ = ["FSC", "FSCPopulation", "write_pg"]
 
 
@@ -150,8 +152,6 @@ def write_pg(fsc: FSC, path: str | Path, tolerance: float = 1e-9) -> Path:
     for m in order:
         nxt = " ".join(str(new_index[int(best_c.indices[m, o])]) for o in range(fsc.num_observations))
         lines.append(f"{new_index[m]} {int(best_a.indices[m])}  {nxt}")
-    from ignota.models.atomic import write_text_atomic
-
     return write_text_atomic(path, "\n".join(lines) + "\n")
 
 
