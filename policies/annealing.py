@@ -228,7 +228,6 @@ def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_
                p_clone, p_jump, p_gaps, min_states, max_states, tau, step_size, jump_low, jump_high,
                metropolis, reestimate, first, last, rng, out_aw, out_tw, out_sizes, out_q, accepted, env_steps, op_tries, op_accepts):
     n_pop = pop_sizes.shape[0]
-    n_max = pop_aw.shape[1]
     n_a = pop_aw.shape[2]
     n_o = pop_tw.shape[2]
     for i in prange(first, last):

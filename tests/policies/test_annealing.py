@@ -7,7 +7,6 @@ import torch
 from ignota.models import TabularPOMDP
 from ignota.models.worlds import tiger
 from ignota.policies.annealing import AnnealingConfig, cloning_weights, population_annealing
-from ignota.policies.fsc import FSCPopulation
 from ignota.policies.fsc_evaluation import population_values
 from ignota.policies.rollout import set_threads, world_tables
 
