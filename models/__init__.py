@@ -1,12 +1,9 @@
 """What a world and a prior are: the tabular POMDP type, file formats, benchmark worlds,
 the Pyro generative models and the sensor models (``ignota.models``)."""
 
-from .pomdp import (
-    Agent,
-    BeliefAgent,
+from .pomdp import (  # first: pomdp.py imports the agent protocol from agents.py at its end
     Episode,
     POMDPError,
-    RandomAgent,
     TabularPOMDP,
     belief_update,
     check_pomdp,
@@ -14,12 +11,14 @@ from .pomdp import (
     sample_episode,
     sample_episodes,
 )
+from .agents import Agent, BeliefAgent, BeliefPolicy, RandomAgent, as_agent  # noqa: I001
 from .pomdp_file import POMDPParseError, format_pomdp, parse_pomdp, read_pomdp, write_pomdp
 
 # The gymnasium view is imported on first use (it imports gymnasium and every world, and
-# registers the worlds' gymnasium ids): ``from ignota.models import make_env`` works, and so
-# does ``gymnasium.make("ignota.models.gym_env:ignota/Tiger-v0")``.
-_GYM_EXPORTS = ("POMDPEnv", "make_env", "register_envs", "env_id")
+# registers the worlds' gymnasium ids): ``from ignota.models import make_env`` works. The ids
+# themselves are registered by ``import ignota`` (ignota/_gym_ids.py), so that
+# ``gymnasium.make("ignota:ignota/Tiger-v0")`` needs no other import.
+_GYM_EXPORTS = ("POMDPEnv", "make_env", "register_envs", "env_id", "run_episode")
 
 
 def __getattr__(name):
@@ -39,9 +38,12 @@ __all__ = [
     "parse_pomdp",
     "read_pomdp",
     "register_envs",
+    "run_episode",
     "write_pomdp",
     "Agent",
     "BeliefAgent",
+    "BeliefPolicy",
+    "as_agent",
     "Episode",
     "POMDPError",
     "RandomAgent",

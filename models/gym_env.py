@@ -11,9 +11,11 @@ An episode follows thesis eq. 6.8: ``reset`` gives the first observation
 have been taken (1000 by default). ``info`` holds the hidden ``state`` (its index,
 ``state_name`` and whether it is ``terminal``) and the number of ``steps`` taken, never a belief.
 
-Every built-in world is registered on import as ``ignota/<CamelName>-v0`` (``tiger`` ->
-``ignota/Tiger-v0``, ``grid-4x3`` -> ``ignota/Grid4x3-v0``); :func:`make_env` opens a world or a
-``.POMDP`` file directly.
+Every built-in world is registered as ``ignota/<CamelName>-v0`` (``tiger`` ->
+``ignota/Tiger-v0``, ``grid-4x3`` -> ``ignota/Grid4x3-v0``) by ``import ignota``, hence
+``gymnasium.make("ignota:ignota/Tiger-v0")`` in a fresh interpreter; :func:`make_env` opens a
+world or a ``.POMDP`` file directly. :func:`run_episode` drives an environment with an
+:class:`~ignota.models.Agent`, the same agent :func:`~ignota.models.sample_episode` drives.
 """
 
 from __future__ import annotations
@@ -28,11 +30,12 @@ from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 from gymnasium.error import ResetNeeded
 
-from .pomdp import TabularPOMDP
+from ignota._gym_ids import NAMESPACE, env_id, register
 
-__all__ = ["POMDPEnv", "make_env", "register_envs", "env_id", "NAMESPACE"]
+from .agents import Agent
+from .pomdp import Episode, TabularPOMDP
 
-NAMESPACE = "ignota"
+__all__ = ["POMDPEnv", "make_env", "register_envs", "env_id", "run_episode", "NAMESPACE"]
 
 
 def _cumulative(probs: np.ndarray) -> np.ndarray:
@@ -142,12 +145,6 @@ class POMDPEnv(gymnasium.Env):
                 f"hidden state {p.state_names[self._state]}\n")
 
 
-def env_id(world: str, version: int = 0) -> str:
-    """The gymnasium id of a built-in world: ``small-maze-stochastic`` -> ``ignota/SmallMazeStochastic-v0``."""
-    camel = "".join(part[:1].upper() + part[1:] for part in world.replace("_", "-").split("-") if part)
-    return f"{NAMESPACE}/{camel}-v{version}"
-
-
 def make_env(source: str | os.PathLike | TabularPOMDP, max_steps: int = 1000,
              render_mode: str | None = None, **world_options) -> POMDPEnv:
     """A :class:`POMDPEnv` for a built-in world's name, a ``.POMDP`` path or a model.
@@ -177,24 +174,42 @@ def register_envs() -> list[str]:
     """Register every world in :data:`ignota.models.worlds.WORLDS` with gymnasium (ids from
     :func:`env_id`; worlds already registered are left alone). Returns the ids.
 
-    ``gymnasium.make("ignota/Tiger-v0", max_steps=200)`` then builds the environment; world
-    options pass through ``make`` as keyword arguments too.
+    ``import ignota`` has registered the worlds it lists already; this adds any world since added
+    to ``WORLDS``. ``gymnasium.make("ignota/Tiger-v0", max_steps=200)`` then builds the
+    environment; world options pass through ``make`` as keyword arguments too.
     """
     from .worlds import WORLDS
 
-    ids = []
-    for world in WORLDS:
-        ident = env_id(world)
-        if ident not in gymnasium.registry:
-            gymnasium.register(
-                id=ident,
-                entry_point=make_env,
-                kwargs={"source": world},
-                max_episode_steps=None,
-                disable_env_checker=False,
-            )
-        ids.append(ident)
-    return ids
+    return register(tuple(WORLDS))
+
+
+def run_episode(env: gymnasium.Env, agent: Agent, generator: torch.Generator, seed: int | None = None,
+                max_steps: int | None = None) -> Episode:
+    """One episode of ``agent`` in a gymnasium environment with discrete observations and actions:
+    ``agent.reset(o_1)``, then ``act`` / ``step`` / ``observe`` until the environment terminates
+    or truncates (or ``max_steps`` actions). The agent draws from ``generator``, the environment
+    from its own ``reset(seed=seed)``. ``Episode.states`` holds ``info["state"]`` where the
+    environment reports it (a :class:`POMDPEnv` does), else stays empty."""
+    obs, info = env.reset(seed=seed)
+    state = info.get("state")
+    ep = Episode([int(obs)], [], [], [] if state is None else [int(state)])
+    agent.reset(int(obs), generator)
+    steps = 0
+    while max_steps is None or steps < max_steps:
+        action = int(agent.act(generator))
+        obs, reward, terminated, truncated, info = env.step(action)
+        ep.actions.append(action)
+        ep.rewards.append(float(reward))
+        ep.observations.append(int(obs))
+        if info.get("state") is not None and ep.states:
+            ep.states.append(int(info["state"]))
+        agent.observe(action, int(obs), float(reward))
+        steps += 1
+        if terminated or truncated:
+            ep.terminated, ep.truncated = bool(terminated), bool(truncated)
+            return ep
+    ep.truncated = True
+    return ep
 
 
 register_envs()

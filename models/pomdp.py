@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence
+from typing import Sequence
 
 import torch
 from torch import Tensor
@@ -404,52 +404,6 @@ class Episode:
         }
 
 
-class Agent(Protocol):
-    """What :func:`sample_episode` drives: ``reset`` with the first observation, then alternately
-    ``act`` (choose an action) and ``observe`` (the action's observation and reward)."""
-
-    def reset(self, observation: int, generator: torch.Generator) -> None: ...
-
-    def act(self, generator: torch.Generator) -> int: ...
-
-    def observe(self, action: int, observation: int, reward: float) -> None: ...
-
-
-class RandomAgent:
-    """Chooses actions uniformly at random."""
-
-    def __init__(self, num_actions: int):
-        self.num_actions = num_actions
-
-    def reset(self, observation: int, generator: torch.Generator) -> None:
-        pass
-
-    def act(self, generator: torch.Generator) -> int:
-        return int(torch.randint(self.num_actions, (), generator=generator))
-
-    def observe(self, action: int, observation: int, reward: float) -> None:
-        pass
-
-
-class BeliefAgent:
-    """Tracks the belief with :func:`belief_update` and acts by ``choose(belief) -> action``:
-    the common interface of the planners in ``ignota.policies``."""
-
-    def __init__(self, pomdp: TabularPOMDP, choose):
-        self.pomdp = pomdp
-        self.choose = choose
-        self.belief = pomdp.initial_belief
-
-    def reset(self, observation: int, generator: torch.Generator) -> None:
-        self.belief = initial_belief_given(self.pomdp, observation)
-
-    def act(self, generator: torch.Generator) -> int:
-        return int(self.choose(self.belief))
-
-    def observe(self, action: int, observation: int, reward: float) -> None:
-        self.belief, _ = belief_update(self.pomdp, self.belief, action, observation)
-
-
 def _categorical(probs: Tensor, generator: torch.Generator) -> int:
     return int(torch.multinomial(probs, 1, generator=generator).item())
 
@@ -506,3 +460,7 @@ def sample_episodes(
 ) -> list[Episode]:
     """``num_episodes`` independent episodes from one generator (same seed, same episodes)."""
     return [sample_episode(pomdp, agent, generator, max_steps) for _ in range(num_episodes)]
+
+
+# the agent protocol lives in agents.py (imported here last: agents.py uses belief_update)
+from .agents import Agent, BeliefAgent, RandomAgent  # noqa: E402

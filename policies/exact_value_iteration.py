@@ -67,6 +67,10 @@ class ExactResult:
     def value(self, belief) -> float:
         return float(self.alpha.values(belief))
 
+    def action(self, belief) -> int:
+        """The greedy action of the last epoch's value function at one belief ``(S,)``."""
+        return self.alpha.action(belief)
+
 
 def _cross_sum(x: Tensor, y: Tensor) -> Tensor:
     """``{a + b : a in x, b in y}`` for ``x`` ``(K, S)`` and ``y`` ``(L, S)``, shape ``(K L, S)``."""

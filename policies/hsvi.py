@@ -277,6 +277,10 @@ class HSVIResult:
         """``belief (S,) -> action``: greedy on the lower bound (usable with ``BeliefAgent``)."""
         return self.alpha.action
 
+    def action(self, belief) -> int:
+        """The greedy action on the lower bound at one belief ``(S,)``."""
+        return self.alpha.action(belief)
+
     def to_json(self) -> dict:
         return {"lower": self.lower, "upper": self.upper, "converged": self.converged,
                 "seconds": self.seconds, "trials": self.trials, "alpha_vectors": len(self.alpha),
@@ -383,6 +387,10 @@ class HSVI:
     def policy(self):
         """The lower-bound policy now: ``belief -> action``."""
         return self.alpha.action
+
+    def action(self, belief) -> int:
+        """The greedy action on the lower bound now, at one belief ``(S,)``."""
+        return self.alpha.action(belief)
 
     # ---------------------------------------------------------------- backups
     def _sparse_upper(self, tau: np.ndarray, live: np.ndarray, start: int = 0) -> np.ndarray:

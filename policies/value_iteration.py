@@ -74,6 +74,11 @@ class ValueIterationResult:
     residual: float
     discount: float
 
+    def action(self, belief: Tensor) -> int:
+        """The QMDP action at one belief ``(S,)`` (at a one-hot belief, ``policy[s]``), so that
+        ``ignota.models.BeliefAgent(pomdp, result)`` acts on a POMDP."""
+        return int(qmdp_action(self.q_values, belief))
+
 
 def _mdp_tensors(pomdp: TabularPOMDP, discount: float | None) -> tuple[Tensor, Tensor, Tensor, float]:
     if not isinstance(pomdp, TabularPOMDP):
@@ -277,8 +282,11 @@ class QMDPPolicy:
         self.pomdp = pomdp
         self.result = result if result is not None else value_iteration(pomdp, **vi_options)
 
-    def __call__(self, belief: Tensor) -> int:
+    def action(self, belief: Tensor) -> int:
+        """``argmax_a sum_s b(s) Q(a, s)`` at one belief ``(S,)``."""
         return int(qmdp_action(self.result.q_values, belief))
+
+    __call__ = action
 
     def value(self, belief: Tensor) -> Tensor:
         """The QMDP upper bound ``max_a sum_s b(s) Q(a, s)``, shape ``batch_shape``."""

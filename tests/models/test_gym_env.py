@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import gymnasium
 import numpy as np
 import pytest
@@ -59,6 +62,24 @@ def test_every_world_is_registered():
     assert env_id("small-maze-stochastic") == "ignota/SmallMazeStochastic-v0"
     env = gymnasium.make("ignota/Tiger-v0", max_steps=7, discount=0.5, accuracy=0.6)
     assert env.unwrapped.max_steps == 7 and env.unwrapped.pomdp.discount == 0.5
+
+
+def test_import_ignota_registers_every_world_without_torch():
+    """``import ignota`` lists the worlds itself (no torch import): the list must be WORLDS'."""
+    from ignota._gym_ids import WORLD_NAMES
+
+    assert WORLD_NAMES == tuple(WORLDS)
+    code = ("import sys, ignota, gymnasium; assert 'torch' not in sys.modules, 'torch imported'; "
+            "from ignota._gym_ids import WORLD_NAMES, env_id; "
+            "assert all(env_id(w) in gymnasium.registry for w in WORLD_NAMES); "
+            "env = gymnasium.make('ignota/Grid4x3-v0', max_steps=3); print(env.reset(seed=0)[0])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    # gymnasium 1.x's module:id form imports ignota, then finds the id, in a fresh interpreter
+    code = "import gymnasium; env = gymnasium.make('ignota:ignota/Tiger-v0'); print(type(env.unwrapped).__name__)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "POMDPEnv"
 
 
 def test_files_open_as_environments(pomdp_dir, tmp_path):
