@@ -10,7 +10,7 @@ no torch import until an environment is made), so ``gymnasium.make("ignota:ignot
 works with no other import.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"  # the one source of the version (pyproject.toml reads it); CHANGELOG.md
 
 __all__ = ["__version__"]
 
