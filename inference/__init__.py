@@ -26,11 +26,26 @@ _EXPORTS = {
     "REWARD_TREATMENTS": "baum_welch",
     "prepare_rewards": "baum_welch",
     "with_known": "baum_welch",
+    # estep
+    "learned_reward": "estep",
     # forward_backward
     "ForwardBackwardResult": "forward_backward",
     "expected_counts": "forward_backward",
     "transition_counts": "forward_backward",
     "check_episode_tensors": "forward_backward",
+    "log_likelihood": "forward_backward",
+    "choose_method": "forward_backward",
+    "METHODS": "forward_backward",
+    # viterbi
+    "decode": "viterbi",
+    # fb_numba
+    "forward_backward_kernel": "fb_numba",
+    "viterbi_kernel": "fb_numba",
+    # fb_scan
+    "log_matmul": "fb_scan",
+    "scan_log_likelihood": "fb_scan",
+    "scan_forward_backward": "fb_scan",
+    "step_matrices": "fb_scan",
     # fully_observable
     "observed_counts": "fully_observable",
     "maximum_likelihood": "fully_observable",

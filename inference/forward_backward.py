@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["ForwardBackwardResult", "forward_backward", "expected_counts", "transition_counts", "check_episode_tensors"]
+__all__ = ["ForwardBackwardResult", "forward_backward", "log_likelihood", "choose_method", "METHODS", "expected_counts",
+           "transition_counts", "check_episode_tensors"]
 
 
 @dataclass(frozen=True)
@@ -101,21 +102,147 @@ def transition_counts(before: Tensor, after: Tensor, actions: Tensor, num_action
     return out
 
 
+#: The implementations of :func:`forward_backward` (``method=``).
+METHODS = ("auto", "numba", "scan", "loop")
+
+#: The compiled kernel's cost grows as B * S^2 per time step, the loop's batched products pay
+#: a fixed per-step cost first: below this many B * S^2 per step the compiled kernel wins on
+#: the CPU (measured with benchmarks/bench_forward_backward.py, see benchmarks/README.md).
+NUMBA_MAX_WORK_PER_STEP = 40_000
+
+#: The scan holds about four ``(B, T, S, S)`` tensors; above this many elements the loop is used.
+SCAN_MAX_ELEMENTS = 2 ** 27
+
+
+def _numba_available() -> bool:
+    try:
+        import numba  # noqa: F401
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return False
+    return True
+
+
+def choose_method(batch: int, steps: int, states: int, device: torch.device | str = "cpu",
+                  requires_grad: bool = False) -> str:
+    """Which implementation ``method="auto"`` runs for ``batch`` episodes of ``steps`` steps and
+    ``states`` states: "scan" where gradients are needed (the only differentiable one) or on a
+    GPU when its tensors fit; on the CPU "numba" (the compiled kernel) while B * S^2 per step
+    is below :data:`NUMBA_MAX_WORK_PER_STEP`, else "loop" (batched matrix products per step)."""
+    device = torch.device(device)
+    if requires_grad:
+        return "scan"
+    if device.type != "cpu":
+        return "scan" if 4 * batch * steps * states * states <= SCAN_MAX_ELEMENTS else "loop"
+    if _numba_available() and batch * states * states <= NUMBA_MAX_WORK_PER_STEP:
+        return "numba"
+    return "loop"
+
+
 def forward_backward(
     initial: Tensor,
     transition: Tensor,
     likelihood: Tensor,
     actions: Tensor,
     lengths: Tensor | None = None,
+    method: str = "auto",
 ) -> ForwardBackwardResult:
     """Scaled forward-backward conditioned on actions (thesis eq. 6.13-6.23, 6.32-6.33).
 
-    See :func:`_forward_backward` for the recursion; this wrapper runs it under
-    ``torch.inference_mode`` (less per-operation overhead in the time loop; the recursion is not
-    differentiable anyway) and returns ordinary tensors."""
+    ``method`` (:data:`METHODS`): "loop", the reference recursion of :func:`_forward_backward`
+    (a Python loop over time, batched over episodes, run under ``torch.inference_mode``);
+    "numba", the compiled kernel of :mod:`.fb_numba` (CPU); "scan", the log-space parallel scan
+    of :mod:`.fb_scan` (posteriors as gradients; any device); "auto", :func:`choose_method`.
+    All return ordinary tensors in the likelihood's dtype and device; for a differentiable
+    log-likelihood use :func:`log_likelihood`."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "auto":
+        method = choose_method(likelihood.shape[0], likelihood.shape[1] if likelihood.dim() == 3 else 1,
+                               transition.shape[-1], likelihood.device)
+    if method == "numba":
+        return _forward_backward_numba(initial, transition, likelihood, actions, lengths)
+    if method == "scan":
+        return _forward_backward_scan(initial, transition, likelihood, actions, lengths)
     with torch.inference_mode():
         res = _forward_backward(initial, transition, likelihood, actions, lengths)
     return _plain(res)
+
+
+def _checked(initial, transition, likelihood, actions, lengths):
+    """The argument checks shared by the implementations; returns (actions, lengths)."""
+    if transition.dim() != 3 or transition.shape[1] != transition.shape[2]:
+        raise ValueError(f"transition must have shape (A, S, S), got {tuple(transition.shape)}")
+    A, S, _ = transition.shape
+    actions = torch.as_tensor(actions, dtype=torch.long, device=likelihood.device)
+    lengths = check_episode_tensors(likelihood, actions, lengths, A)
+    B, T, S_l = likelihood.shape
+    if S_l != S:
+        raise ValueError(f"likelihood has {S_l} states, transition {S}")
+    if initial.shape not in ((S,), (B, S)):
+        raise ValueError(f"initial must have shape (S={S},) or (B={B}, S={S}), got {tuple(initial.shape)}")
+    return actions, lengths
+
+
+def _zero_probability(b: int, t: int) -> ValueError:
+    return ValueError(
+        f"episode {b} has probability zero (or non-finite) at step {t} under these parameters: "
+        "its observation there is impossible; smooth the parameters or check the data"
+    )
+
+
+def _forward_backward_numba(initial, transition, likelihood, actions, lengths) -> ForwardBackwardResult:
+    import numpy as np
+
+    from .fb_numba import forward_backward_kernel
+
+    actions, lengths = _checked(initial, transition, likelihood, actions, lengths)
+    dtype, device = likelihood.dtype, likelihood.device
+    B, T, S = likelihood.shape
+    np64 = lambda x: np.ascontiguousarray(x.detach().to("cpu", torch.float64).numpy())  # noqa: E731
+    acts = actions.clamp(0, transition.shape[0] - 1) if actions.numel() else actions
+    ll, gamma, xi, init_counts, status = forward_backward_kernel(
+        np64(initial.expand(B, S)), np64(transition), np64(likelihood),
+        np.ascontiguousarray(acts.cpu().numpy()), np.ascontiguousarray(lengths.cpu().numpy()))
+    if status[0] >= 0:
+        raise _zero_probability(int(status[0]), int(status[1]))
+    out = lambda x: torch.from_numpy(x).to(device=device, dtype=dtype)  # noqa: E731
+    return ForwardBackwardResult(out(ll), out(gamma), out(xi), out(init_counts))
+
+
+def _forward_backward_scan(initial, transition, likelihood, actions, lengths) -> ForwardBackwardResult:
+    from .fb_scan import scan_forward_backward
+
+    actions, lengths = _checked(initial, transition, likelihood, actions, lengths)
+    A, S = transition.shape[0], transition.shape[-1]
+    B, T, _ = likelihood.shape
+    ll, gamma, xi = scan_forward_backward(initial.log(), transition.log(), likelihood.log(), actions, lengths)
+    if not bool(torch.isfinite(ll).all()):
+        # the scan has no per-step normalisers: the reference recursion on that episode names the step
+        b = int(torch.nonzero(~torch.isfinite(ll))[0, 0])
+        n = int(lengths[b])
+        one = initial if initial.dim() == 1 else initial[b:b + 1]
+        try:
+            forward_backward(one, transition, likelihood[b:b + 1, :n], actions[b:b + 1, :n - 1], method="loop")
+        except ValueError as error:
+            raise ValueError(str(error).replace("episode 0 ", f"episode {b} ", 1)) from None
+        raise _zero_probability(b, 0)
+    if T > 1:
+        valid = torch.arange(T - 1, device=actions.device) < (lengths - 1).unsqueeze(1)
+        a = torch.where(valid, actions, torch.zeros_like(actions)).reshape(-1)
+        counts = xi.new_zeros(A, S, S).index_add_(0, a, xi.reshape(-1, S, S))
+    else:
+        counts = xi.new_zeros(A, S, S)
+    return ForwardBackwardResult(ll, gamma, counts, gamma[:, 0].sum(0))
+
+
+def log_likelihood(initial: Tensor, transition: Tensor, likelihood: Tensor, actions: Tensor,
+                   lengths: Tensor | None = None) -> Tensor:
+    """ln P(o | a) per episode, shape ``(B,)``, differentiable (the log-space scan of
+    :mod:`.fb_scan` on the logs of these probability tensors; shapes as :func:`forward_backward`)."""
+    from .fb_scan import scan_log_likelihood
+
+    actions, lengths = _checked(initial, transition, likelihood, actions, lengths)
+    return scan_log_likelihood(initial.log(), transition.log(), likelihood.log(), actions, lengths)
 
 
 def _plain(res: ForwardBackwardResult) -> ForwardBackwardResult:
@@ -267,7 +394,7 @@ def _forward_backward(
 
 
 def expected_counts(params, batch, reward_symbols: Tensor | None = None, occupancy_rewards: bool = False,
-                    keep_posterior: bool = False):
+                    keep_posterior: bool = False, method: str = "auto"):
     """The E-step over a POMDP: forward-backward on ``params`` (a
     :class:`~ignota.models.bayes_pomdp.POMDPParameters`, possibly sub-normalised) and ``batch``
     (an :class:`~ignota.models.bayes_pomdp.EpisodeBatch`), returning
@@ -275,22 +402,31 @@ def expected_counts(params, batch, reward_symbols: Tensor | None = None, occupan
     (eq. 6.29-6.34, 6.41-6.43), the summed log-likelihood (or VB log-normaliser), and with
     ``occupancy_rewards`` the reward distributed over states by occupancy (thesis 6.3.3,
     "Incorporating Rewards": R[a, s] = sum_t gamma_t(s) [a_t = a] r_t / sum_t gamma_t(s) [a_t = a]).
+    ``method`` picks the forward-backward (:func:`forward_backward`).
     """
-    with torch.inference_mode():
-        counts = _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_posterior)
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "auto":
+        method = choose_method(batch.num_episodes, batch.max_length, params.num_states, batch.device)
+    context = torch.inference_mode() if method == "loop" else torch.no_grad()
+    with context:
+        counts = _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_posterior, method)
     # ordinary tensors out (inference tensors refuse later in-place updates and autograd)
     return type(counts)(**{f.name: None if getattr(counts, f.name) is None else getattr(counts, f.name).clone()
                            for f in dataclasses.fields(counts)})
 
 
-def _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_posterior):
+def _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_posterior, method="loop"):
     from ignota.models.bayes_pomdp import ExpectedCounts
 
     A, S, O = params.num_actions, params.num_states, params.num_observations
     if params.reward is not None and reward_symbols is None:
         reward_symbols = batch.reward_symbols()
     lik = params.likelihood(batch, reward_symbols)
-    res = _forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths)
+    if method == "loop":
+        res = _forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths)
+    else:
+        res = forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths, method)
     gamma = res.posterior  # (B, T, S), zero past the end
     obs = batch.observations
     dtype = gamma.dtype

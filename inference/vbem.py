@@ -41,7 +41,7 @@ from ignota.models.bayes_pomdp import (
     bayes_pomdp_model,
 )
 
-from .baum_welch import ConvergenceMonitor, baum_welch, e_step, prepare_rewards, with_known
+from .estep import ConvergenceMonitor, e_step, prepare_rewards, with_known
 
 __all__ = ["VBEMResult", "vbem", "vb_e_step", "vb_m_step", "lower_bound", "VariationalPosterior", "model_and_guide"]
 
@@ -182,6 +182,8 @@ def vbem(
                                             num_rewards=0 if prior.reward is None else prior.reward.shape[-1],
                                             dtype=prior.transition.dtype, device=batch.device)
         if init_baum_welch:
+            from .baum_welch import baum_welch  # the algorithm as an initialiser, not the data path
+
             bw = baum_welch(batch, S, init=params, iterations=baum_welch_iterations, tolerance=tolerance,
                             tied=prior.tied, fixed=fixed, known=known,
                             rewards="observation" if rewards == "observation" else None)

@@ -195,3 +195,113 @@ def test_expected_counts_against_enumeration():
         torch.testing.assert_close(getattr(got, name), table, atol=1e-10, rtol=0)
     torch.testing.assert_close(got.reward_sum, r_sum, atol=1e-10, rtol=0)
     torch.testing.assert_close(got.reward_weight, r_w, atol=1e-10, rtol=0)
+
+
+# ------------------------------------------------------------------ the compiled and scan paths
+IMPLEMENTATIONS = ("numba", "scan")
+
+
+def _compare(a, b, tol=1e-8):
+    for name in ("log_likelihood", "posterior", "transition_counts", "initial_counts"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=tol, rtol=0, msg=name)
+
+
+@pytest.mark.parametrize("method", IMPLEMENTATIONS)
+@pytest.mark.parametrize("B,T,S,A,O", [(1, 1, 3, 2, 2), (5, 9, 4, 3, 3), (3, 6, 2, 1, 2)])
+def test_fast_paths_match_the_reference_on_batches(generator, method, B, T, S, A, O):
+    init, trans, emis, obs, acts = random_problem(generator, B, T, S, A, O)
+    lengths = torch.randint(1, T + 1, (B,), generator=generator)
+    lengths[0] = T
+    lik = emis.T[obs]
+    ref = forward_backward(init, trans, lik, acts, lengths, method="loop")
+    _compare(forward_backward(init, trans, lik, acts, lengths, method=method), ref)
+    # per-episode initial beliefs and sub-normalised (VB) parameters
+    per = torch.rand(B, S, generator=generator) + 0.1
+    _compare(forward_backward(per, trans * 0.8, lik * 0.6, acts, lengths, method=method),
+             forward_backward(per, trans * 0.8, lik * 0.6, acts, lengths, method="loop"))
+
+
+def test_fast_paths_handle_zero_transitions(generator):
+    """Deterministic rows (Tiger's listen keeps the state): zeros in T must not give NaN."""
+    init, trans, emis, obs, acts = random_problem(generator, 3, 12, 3, 2, 3)
+    trans = trans.clone()
+    trans[0] = torch.eye(3)
+    lik = emis.T[obs]
+    ref = forward_backward(init, trans, lik, acts, method="loop")
+    for method in IMPLEMENTATIONS:
+        _compare(forward_backward(init, trans, lik, acts, method=method), ref)
+
+
+def test_fast_paths_on_one_long_sequence(generator):
+    init, trans, emis, obs, acts = random_problem(generator, 1, 100_000, 3, 2, 4)
+    lik = emis.T[obs]
+    ref = forward_backward(init, trans, lik, acts, method="loop")
+    for method in IMPLEMENTATIONS:
+        res = forward_backward(init, trans, lik, acts, method=method)
+        # the log-likelihood is a sum of 10^5 terms: 1e-8 relative
+        assert res.log_likelihood.item() == pytest.approx(ref.log_likelihood.item(), rel=1e-12, abs=1e-8)
+        torch.testing.assert_close(res.posterior, ref.posterior, atol=1e-8, rtol=0)
+        torch.testing.assert_close(res.transition_counts, ref.transition_counts, atol=1e-8, rtol=1e-12)
+
+
+@pytest.mark.parametrize("method", IMPLEMENTATIONS)
+def test_fast_paths_name_the_impossible_step(generator, method):
+    init, trans, emis, obs, acts = random_problem(generator, 2, 4, 3, 2, 3)
+    lik = emis.T[obs].clone()
+    lik[1, 2] = 0
+    with pytest.raises(ValueError, match="episode 1 has probability zero .* step 2"):
+        forward_backward(init, trans, lik, acts, method=method)
+    with pytest.raises(ValueError, match="method must be one of"):
+        forward_backward(init, trans, lik, acts, method="fast")
+
+
+def test_scan_log_likelihood_gradients_match_finite_differences(generator):
+    from ignota.inference.forward_backward import log_likelihood
+
+    init, trans, emis, obs, acts = random_problem(generator, 3, 7, 3, 2, 3)
+    lengths = torch.tensor([7, 4, 1])
+    lik = emis.T[obs]
+    params = [init.clone().requires_grad_(True), trans.clone().requires_grad_(True), lik.clone().requires_grad_(True)]
+    f = lambda i, t, l: log_likelihood(i, t, l, acts, lengths).sum()  # noqa: E731
+    torch.testing.assert_close(f(*params).detach(), forward_backward(init, trans, lik, acts, lengths).log_likelihood.sum())
+    assert torch.autograd.gradcheck(f, params, eps=1e-6, atol=1e-7)
+    # and d ln P / d ln L_t(s) is the posterior gamma_t(s) (the identity the scan's posteriors use)
+    (g,) = torch.autograd.grad(f(*params), params[2])
+    torch.testing.assert_close(g * lik, forward_backward(init, trans, lik, acts, lengths).posterior)
+
+
+def test_choose_method():
+    from ignota.inference.forward_backward import choose_method
+
+    assert choose_method(1, 100_000, 11) == "numba"
+    assert choose_method(100, 1000, 200) == "loop"
+    assert choose_method(100, 1000, 11, requires_grad=True) == "scan"
+    assert choose_method(100, 300, 11, device="cuda") == "scan"
+
+
+# ------------------------------------------------------------------ Viterbi
+@pytest.mark.parametrize("method", ["numba", "loop"])
+def test_viterbi_against_enumeration(generator, method):
+    from ignota.inference.viterbi import viterbi
+
+    B, T, S, A, O = 4, 5, 3, 2, 3
+    init, trans, emis, obs, acts = random_problem(generator, B, T, S, A, O)
+    trans = trans.clone()
+    trans[1, 0] = torch.tensor([0.0, 0.3, 0.7])  # a zero transition
+    lengths = torch.tensor([5, 1, 3, 4])
+    lik = emis.T[obs]
+    paths, best = viterbi(init, trans, lik, acts, lengths, method=method)
+    for b in range(B):
+        n = int(lengths[b])
+
+        def logp(seq):
+            v = math.log(init[seq[0]]) + math.log(lik[b, 0, seq[0]])
+            for t in range(1, n):
+                p = trans[acts[b, t - 1], seq[t - 1], seq[t]].item()
+                v += (math.log(p) if p > 0 else -math.inf) + math.log(lik[b, t, seq[t]])
+            return v
+
+        seq = max(itertools.product(range(S), repeat=n), key=logp)
+        assert paths[b, :n].tolist() == list(seq)
+        assert paths[b, n:].abs().sum().item() == 0
+        assert best[b].item() == pytest.approx(logp(seq), abs=1e-10)

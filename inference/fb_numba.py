@@ -1,0 +1,170 @@
+"""Compiled (numba) kernels for the action-conditioned HMM recursions on the CPU.
+
+The same scaled recursion as :func:`ignota.inference.forward_backward.forward_backward`'s
+reference loop (thesis eq. 6.13-6.23, 6.32-6.33), one episode after another, each step a plain
+O(S^2) loop: no per-step Python or dispatch overhead, so it is the fast path for long sequences
+and small or moderate state counts (at large S and many episodes the reference loop's batched
+matrix products win; :func:`~ignota.inference.forward_backward.choose_method` picks).
+
+Arrays are NumPy float64 / int64, C-contiguous, batch-major (the torch wrappers convert):
+
+- ``initial[b, s]`` (B, S); ``transition[a, s, s']`` (A, S, S); ``likelihood[b, t, s]`` (B, T, S)
+- ``actions[b, t]`` (B, T - 1); ``lengths[b]`` (B,)
+
+Numba compiles on first use (cached on disk, ``cache=True``); importing this module does not.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["forward_backward_kernel", "viterbi_kernel"]
+
+_KERNELS: dict = {}
+
+
+def _compile():
+    if _KERNELS:
+        return _KERNELS
+    import numba
+
+    @numba.njit(cache=True, nogil=True)
+    def fb(initial, transition, likelihood, actions, lengths, gamma, log_lik, xi, init_counts, status):
+        B, T, S = likelihood.shape
+        alpha_scale = np.empty(T)
+        beta = np.empty(S)
+        new_beta = np.empty(S)
+        w = np.empty(S)
+        for b in range(B):
+            n = lengths[b]
+            alpha = gamma[b]  # (T, S): alpha_hat_t, turned into gamma_t in the backward pass
+            s = 0.0
+            for j in range(S):
+                v = initial[b, j] * likelihood[b, 0, j]
+                alpha[0, j] = v
+                s += v
+            if not (s > 0.0) or not np.isfinite(s):
+                status[0] = b
+                status[1] = 0
+                return
+            alpha_scale[0] = s
+            for j in range(S):
+                alpha[0, j] /= s
+            for t in range(1, n):
+                a = actions[b, t - 1]
+                for j in range(S):
+                    alpha[t, j] = 0.0
+                for i in range(S):
+                    ai = alpha[t - 1, i]
+                    if ai != 0.0:
+                        for j in range(S):
+                            alpha[t, j] += ai * transition[a, i, j]
+                s = 0.0
+                for j in range(S):
+                    v = alpha[t, j] * likelihood[b, t, j]
+                    alpha[t, j] = v
+                    s += v
+                if not (s > 0.0) or not np.isfinite(s):
+                    status[0] = b
+                    status[1] = t
+                    return
+                alpha_scale[t] = s
+                inv = 1.0 / s
+                for j in range(S):
+                    alpha[t, j] *= inv
+            ll = 0.0
+            for t in range(n):
+                ll += np.log(alpha_scale[t])
+            log_lik[b] = ll
+            for j in range(S):
+                beta[j] = 1.0
+            for t in range(n - 1, 0, -1):
+                a = actions[b, t - 1]
+                inv = 1.0 / alpha_scale[t]
+                for j in range(S):
+                    w[j] = likelihood[b, t, j] * beta[j] * inv
+                for i in range(S):
+                    ai = alpha[t - 1, i]
+                    acc = 0.0
+                    for j in range(S):
+                        v = transition[a, i, j] * w[j]
+                        acc += v
+                        xi[a, i, j] += ai * v
+                    new_beta[i] = acc
+                for j in range(S):
+                    alpha[t, j] *= beta[j]
+                    beta[j] = new_beta[j]
+            for j in range(S):
+                alpha[0, j] *= beta[j]
+                init_counts[j] += alpha[0, j]
+            for t in range(n, T):
+                for j in range(S):
+                    alpha[t, j] = 0.0
+
+    @numba.njit(cache=True, nogil=True)
+    def vit(log_initial, log_transition, log_likelihood, actions, lengths, paths, best):
+        B, T, S = log_likelihood.shape
+        delta = np.empty(S)
+        new = np.empty(S)
+        back = np.empty((T, S), dtype=np.int64)
+        for b in range(B):
+            n = lengths[b]
+            for j in range(S):
+                delta[j] = log_initial[b, j] + log_likelihood[b, 0, j]
+            for t in range(1, n):
+                a = actions[b, t - 1]
+                for j in range(S):
+                    m = -np.inf
+                    arg = 0
+                    for i in range(S):
+                        v = delta[i] + log_transition[a, i, j]
+                        if v > m:
+                            m = v
+                            arg = i
+                    new[j] = m + log_likelihood[b, t, j]
+                    back[t, j] = arg
+                for j in range(S):
+                    delta[j] = new[j]
+            m = -np.inf
+            arg = 0
+            for j in range(S):
+                if delta[j] > m:
+                    m = delta[j]
+                    arg = j
+            best[b] = m
+            paths[b, n - 1] = arg
+            for t in range(n - 1, 0, -1):
+                arg = back[t, arg]
+                paths[b, t - 1] = arg
+            for t in range(n, T):
+                paths[b, t] = 0
+
+    _KERNELS["fb"] = fb
+    _KERNELS["viterbi"] = vit
+    return _KERNELS
+
+
+def forward_backward_kernel(initial, transition, likelihood, actions, lengths):
+    """Run the compiled forward-backward; returns (log_lik (B,), gamma (B, T, S), xi (A, S, S),
+    initial_counts (S,), status) with ``status = (b, t)`` of the first step of probability zero,
+    or ``(-1, -1)``."""
+    k = _compile()["fb"]
+    B, T, S = likelihood.shape
+    A = transition.shape[0]
+    gamma = np.empty((B, T, S))
+    log_lik = np.zeros(B)
+    xi = np.zeros((A, S, S))
+    init_counts = np.zeros(S)
+    status = np.full(2, -1, dtype=np.int64)
+    k(initial, transition, likelihood, actions, lengths, gamma, log_lik, xi, init_counts, status)
+    return log_lik, gamma, xi, init_counts, status
+
+
+def viterbi_kernel(log_initial, log_transition, log_likelihood, actions, lengths):
+    """Compiled max-product decoding; returns (paths (B, T) int64, best log joint (B,))."""
+    k = _compile()["viterbi"]
+    B, T, S = log_likelihood.shape
+    paths = np.zeros((B, T), dtype=np.int64)
+    best = np.empty(B)
+    k(log_initial, log_transition, log_likelihood, actions, lengths, paths, best)
+    return paths, best
