@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +30,12 @@ from torch import Tensor
 
 from ignota.models.atomic import write_text_atomic
 
-__all__ = ["AlphaVectors", "pointwise_dominated", "pair_dominated", "prune", "find_witness", "read_alpha", "write_alpha"]
+__all__ = ["AlphaVectors", "PruneInterrupted", "pointwise_dominated", "pair_dominated", "prune", "find_witness", "read_alpha", "write_alpha"]
+
+
+class PruneInterrupted(Exception):
+    """:func:`prune` reached its ``deadline`` before it finished (nothing is returned: the
+    caller keeps what it had before the call)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -308,7 +314,7 @@ def _sample_beliefs(num_states: int, dtype, device, count: int = 256) -> Tensor:
 
 
 def prune(vectors: Tensor, tolerance: float = 1e-9, beliefs: Tensor | None = None,
-          return_witnesses: bool = False):
+          return_witnesses: bool = False, deadline: float | None = None):
     """Indices (sorted LongTensor) of a minimal subset of ``vectors`` ``(K, S)`` with the same
     upper surface over the belief simplex (thesis 2.6.3, the ``prune`` of eq. 2.37).
 
@@ -320,7 +326,8 @@ def prune(vectors: Tensor, tolerance: float = 1e-9, beliefs: Tensor | None = Non
     :func:`find_witness` against the kept set; where a witness belief is found, the best
     remaining candidate there is kept. Vectors within ``tolerance`` of the surface everywhere
     are dropped. With ``return_witnesses`` also returns the beliefs ``(M, S)`` at which kept
-    vectors were found best (to seed the next call).
+    vectors were found best (to seed the next call). ``deadline`` (a :func:`time.perf_counter`
+    value) is checked before each linear program: past it :class:`PruneInterrupted` is raised.
     """
     k_all, s = vectors.shape
     if k_all <= 1:
@@ -336,10 +343,11 @@ def prune(vectors: Tensor, tolerance: float = 1e-9, beliefs: Tensor | None = Non
         witnesses = torch.stack([1.0 - xt, xt], 1)
         order, perm = torch.sort(order)
         return order, witnesses[perm]
-    return _lark_prune(v, tolerance, beliefs, return_witnesses)
+    return _lark_prune(v, tolerance, beliefs, return_witnesses, deadline)
 
 
-def _lark_prune(v: Tensor, tolerance: float, beliefs: Tensor | None, return_witnesses: bool):
+def _lark_prune(v: Tensor, tolerance: float, beliefs: Tensor | None, return_witnesses: bool,
+                deadline: float | None = None):
     """Lark's filter with witness linear programs (the body of :func:`prune` for any ``S``, given
     at least two vectors)."""
     k_all, s = v.shape
@@ -383,6 +391,8 @@ def _lark_prune(v: Tensor, tolerance: float, beliefs: Tensor | None, return_witn
     lp_points = _sample_beliefs(s, v.dtype, v.device)
     candidates = rest.tolist()
     while candidates:
+        if deadline is not None and time.perf_counter() > deadline:
+            raise PruneInterrupted(f"pruning stopped at its deadline with {len(candidates)} candidates left")
         i = candidates.pop()
         kv = v[kept]
         if bool((kv >= v[i] - tolerance).all(-1).any()) or (

@@ -18,15 +18,25 @@ Both give the same value function (the pruned set is unique up to ties). Two-sta
 (:func:`ignota.policies.alpha_vectors.prune`); tiger.95 converges in about a second.
 
 Stopping: after ``horizon`` epochs, or when the Bellman residual ``max_b |V_t(b) - V_{t-1}(b)|``
-is below ``epsilon``. The residual is bounded without linear programs as pomdp-solve's "weak"
-criterion does: every vector of one set lies within ``d`` (max norm) of some vector of the other,
-in both directions, so ``|V_t - V_{t-1}| <= d`` everywhere. Then ``V_t`` is within
-``epsilon * gamma / (1 - gamma)`` of ``V*``.
+is below ``epsilon``, or at ``time_limit`` (checked inside an epoch, before each pruning linear
+program and between the stages of the cross sums: an interrupted epoch is dropped and the
+last complete one returned). The residual ``r`` is bounded without linear programs as
+pomdp-solve's "weak" criterion does: every vector of one set lies within ``d`` (max norm) of
+some vector of the other, in both directions, so ``|V_t - V_{t-1}| <= d`` everywhere.
+
+Bounds on ``V*`` (:meth:`ExactResult.bounds`), true whether or not the run converged: pruning
+with tolerance ``delta`` drops only vectors that beat the kept ones by at most ``delta``, so an
+epoch computes ``H V_{t-1} - e <= V_t <= H V_{t-1}`` with ``e = 2 |O| delta`` (``|O|`` prunes of
+the ``Gamma^{a,o}``, ``|O| - 1`` of the partial cross sums, one of the union). Then
+``||V* - V_t|| <= (gamma r + e) / (1 - gamma)`` (from ``V* - V_t = (H V* - H V_t) + (H V_t -
+H V_{t-1}) + (H V_{t-1} - V_t)``). With a horizon ``H``, ``V*_H - e sum_{k<H} gamma^k <= V_H <=
+V*_H``.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -35,7 +45,7 @@ from torch import Tensor
 
 from ignota.models import TabularPOMDP
 
-from .alpha_vectors import AlphaVectors, pointwise_dominated, prune
+from .alpha_vectors import AlphaVectors, PruneInterrupted, pointwise_dominated, prune
 from .belief_mdp import BeliefMDP
 
 __all__ = ["ExactResult", "exact_value_iteration", "exact_backup"]
@@ -55,6 +65,12 @@ class ExactResult:
     converged : bool, residual below epsilon (or the horizon reached)
     seconds : float
     sizes : list of int, the number of vectors after each epoch
+    interrupted : bool, the time limit (or the memory cap) stopped an epoch, which was dropped
+    backup_error : float, ``e``: how far below the exact backup one epoch may be (pruning)
+    discount : float
+    horizon : int or None, the horizon asked for
+    stopped_by : str, ``"converged"``, ``"horizon"``, ``"time limit"``, ``"max epochs"`` or
+        ``"memory"`` (a cross sum above ``max_vectors``)
     """
 
     alpha: AlphaVectors
@@ -63,17 +79,46 @@ class ExactResult:
     converged: bool
     seconds: float
     sizes: list[int] = field(default_factory=list)
+    interrupted: bool = False
+    backup_error: float = 0.0
+    discount: float = 1.0
+    horizon: int | None = None
+    stopped_by: str = "converged"
 
     def value(self, belief) -> float:
         return float(self.alpha.values(belief))
+
+    def bounds(self, belief) -> tuple[float, float]:
+        """``(lower, upper)`` on ``V*(belief)`` (on the ``horizon``-step value with a horizon)
+        from the last complete epoch, its residual and the pruning error (module docstring);
+        ``(-inf, inf)`` when no epoch finished (an infinite-horizon run stopped in its first).
+        True whether the run converged or not."""
+        value = self.value(belief)
+        gamma, e = self.discount, self.backup_error
+        if self.horizon is not None:
+            if self.epochs < self.horizon:  # stopped early: V_t says little about V*_H
+                return -math.inf, math.inf
+            loss = e * sum(gamma**k for k in range(self.epochs))
+            return value - loss, value
+        if not (gamma < 1.0 and math.isfinite(self.residual)):
+            return -math.inf, math.inf
+        slack = (gamma * self.residual + e) / (1.0 - gamma)
+        return value - slack, value + slack
 
     def action(self, belief) -> int:
         """The greedy action of the last epoch's value function at one belief ``(S,)``."""
         return self.alpha.action(belief)
 
 
-def _cross_sum(x: Tensor, y: Tensor) -> Tensor:
-    """``{a + b : a in x, b in y}`` for ``x`` ``(K, S)`` and ``y`` ``(L, S)``, shape ``(K L, S)``."""
+class _TooLarge(Exception):
+    """A cross sum would hold more than the cap on vectors."""
+
+
+def _cross_sum(x: Tensor, y: Tensor, max_vectors: int | None = None) -> Tensor:
+    """``{a + b : a in x, b in y}`` for ``x`` ``(K, S)`` and ``y`` ``(L, S)``, shape ``(K L, S)``;
+    raises :class:`_TooLarge` before allocating more than ``max_vectors`` rows."""
+    if max_vectors is not None and x.shape[0] * y.shape[0] > max_vectors:
+        raise _TooLarge(f"a cross sum of {x.shape[0]} x {y.shape[0]} vectors")
     return (x.unsqueeze(1) + y.unsqueeze(0)).reshape(-1, x.shape[1])
 
 
@@ -82,14 +127,19 @@ class _Pruner:
     the vectors move little from one epoch to the next, so most survivors are found at a pool
     point without a linear program)."""
 
-    def __init__(self, tolerance: float, beliefs: Tensor | None, capacity: int = 2048):
+    def __init__(self, tolerance: float, beliefs: Tensor | None, capacity: int = 2048,
+                 deadline: float | None = None):
         self.tolerance = tolerance
         self.pool = beliefs
         self.capacity = capacity
+        self.deadline = deadline
         self.found: list[Tensor] = []
 
     def __call__(self, vectors: Tensor) -> Tensor:
-        keep, witnesses = prune(vectors, self.tolerance, self.pool, return_witnesses=True)
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            raise PruneInterrupted("the epoch reached its deadline")
+        keep, witnesses = prune(vectors, self.tolerance, self.pool, return_witnesses=True,
+                                deadline=self.deadline)
         self.found.append(witnesses)
         return keep
 
@@ -108,6 +158,7 @@ def exact_backup(
     tolerance: float = 1e-9,
     beliefs: Tensor | None = None,
     pruner: "_Pruner | None" = None,
+    max_vectors: int | None = None,
 ) -> AlphaVectors:
     """One exact epoch ``Gamma_{t-1} -> Gamma_t`` (eq. 2.35-2.37); see the module docstring.
 
@@ -125,7 +176,7 @@ def exact_backup(
             sets = [gamma_ao[a, o][prune_(gamma_ao[a, o])] for o in range(n_o)]
             acc = sets[0]
             for o in range(1, n_o):
-                acc = _cross_sum(acc, sets[o])
+                acc = _cross_sum(acc, sets[o], max_vectors)
                 acc = acc[prune_(acc)]
         else:
             # Monahan: the full cross sum, pruned once below; pointwise-dominated vectors of
@@ -133,7 +184,7 @@ def exact_backup(
             sets = [g[~pointwise_dominated(g)] for g in gamma_ao[a]]
             acc = sets[0]
             for o in range(1, n_o):
-                acc = _cross_sum(acc, sets[o])
+                acc = _cross_sum(acc, sets[o], max_vectors)
         vectors.append(acc)
         actions.append(torch.full((acc.shape[0],), a, dtype=torch.long, device=acc.device))
     union = torch.cat(vectors)
@@ -156,6 +207,7 @@ def exact_value_iteration(
     time_limit: float | None = None,
     tolerance: float = 1e-9,
     max_epochs: int = 100_000,
+    max_vectors: int | None = 2_000_000,
 ) -> ExactResult:
     """Exact value iteration from ``initial`` (default ``V_0 = 0``) (thesis 2.6.3).
 
@@ -166,32 +218,51 @@ def exact_value_iteration(
     epsilon : float, stop when the weak Bellman residual is below it (ignored with ``horizon``)
     method : ``"incremental"`` (incremental pruning) or ``"enumeration"`` (Monahan)
     initial : AlphaVectors ``(K, S)``, optional starting value function
-    time_limit : seconds, optional; stop after the epoch that crosses it (``converged`` False)
-    tolerance : pruning tolerance (a vector must beat the rest by this much somewhere)
+    time_limit : seconds, optional; checked inside an epoch (before each linear program), which
+        is then dropped: the result is the last complete epoch (``interrupted`` True)
+    tolerance : pruning tolerance (a vector must beat the rest by this much somewhere); larger
+        values (pomdp-solve's epsilon pruning) keep fewer vectors, at a cost of at most
+        ``2 |O| tolerance`` per epoch that :meth:`ExactResult.bounds` accounts for
+    max_vectors : cap on the vectors of one cross sum (memory: ``max_vectors * S * 8`` bytes);
+        an epoch that would exceed it is dropped as at the time limit
     """
     if horizon is not None and (int(horizon) != horizon or horizon < 0):
         raise ValueError(f"horizon must be a non-negative integer, got {horizon}")
     if epsilon <= 0:
         raise ValueError(f"epsilon must be positive, got {epsilon}")
+    if not tolerance >= 0:
+        raise ValueError(f"tolerance must be non-negative, got {tolerance}")
     if horizon is None and pomdp.discount >= 1.0:
         raise ValueError("an undiscounted POMDP (discount 1) needs a finite horizon")
+    start = time.perf_counter()
+    deadline = None if time_limit is None else start + time_limit
     model = BeliefMDP.from_pomdp(pomdp)
     if initial is None:
         initial = AlphaVectors(torch.zeros(1, pomdp.num_states, dtype=pomdp.dtype, device=pomdp.device),
                                torch.zeros(1, dtype=torch.long, device=pomdp.device))
     elif initial.num_states != pomdp.num_states:
         raise ValueError(f"initial alpha vectors have {initial.num_states} states, the POMDP {pomdp.num_states}")
-    start = time.perf_counter()
     alpha = initial
     sizes: list[int] = []
     residual = float("inf")
     epochs = 0
     limit = horizon if horizon is not None else max_epochs
     converged = horizon == 0
+    stopped_by = "horizon" if horizon == 0 else "max epochs"
+    interrupted = False
     pool: Tensor | None = None
     while epochs < limit:
-        pruner = _Pruner(tolerance, pool)
-        new = exact_backup(model, alpha, method=method, tolerance=tolerance, pruner=pruner)
+        pruner = _Pruner(tolerance, pool, deadline=deadline)
+        try:
+            new = exact_backup(model, alpha, method=method, tolerance=tolerance, pruner=pruner,
+                               max_vectors=max_vectors)
+        except PruneInterrupted:
+            interrupted, stopped_by = True, "time limit"
+            break
+        except _TooLarge as error:
+            log.info("exact VI epoch %d dropped: %s", epochs + 1, error)
+            interrupted, stopped_by = True, "memory"
+            break
         pool = pruner.witnesses()
         residual = _weak_residual(new.vectors, alpha.vectors)
         alpha = new
@@ -202,9 +273,13 @@ def exact_value_iteration(
                      residual, time.perf_counter() - start)
         if horizon is not None:
             converged = epochs == horizon
+            stopped_by = "horizon"
         elif residual < epsilon:
-            converged = True
+            converged, stopped_by = True, "converged"
             break
-        if time_limit is not None and time.perf_counter() - start > time_limit:
+        if deadline is not None and time.perf_counter() > deadline:
+            stopped_by = "time limit"
             break
-    return ExactResult(alpha, epochs, residual, converged, time.perf_counter() - start, sizes)
+    return ExactResult(alpha, epochs, residual, converged, time.perf_counter() - start, sizes,
+                       interrupted=interrupted, backup_error=2 * model.num_observations * tolerance,
+                       discount=float(pomdp.discount), horizon=horizon, stopped_by=stopped_by)

@@ -54,6 +54,10 @@ __all__ = ["HSVI", "HSVIResult", "hsvi", "blind_lower_bound", "fast_informed_bou
 log = logging.getLogger(__name__)
 
 
+#: smallest belief entry inverted exactly by the sawtooth (see :meth:`SawtoothUpperBound.add`)
+_TINY = 1e-300
+
+
 def _numpy(t: Tensor) -> np.ndarray:
     """A CPU numpy copy (or view, on CPU) of ``t``."""
     return t.detach().cpu().numpy()
@@ -83,21 +87,25 @@ def blind_lower_bound(model: BeliefMDP) -> AlphaVectors:
 
 
 def fast_informed_bound(pomdp: TabularPOMDP, model: BeliefMDP, tolerance: float = 1e-9,
-                        max_iterations: int = 100_000) -> Tensor:
+                        max_iterations: int = 100_000, deadline: float | None = None) -> Tensor:
     """The fast informed bound ``Q[a, s]`` ``(A, S)`` (Hauskrecht 2000):
     ``Q(a, s) = R(a, s) + gamma sum_o max_a' sum_s' T(s, a, s') O(a, s', o) Q(a', s')``.
 
-    Started from the MDP Q-values (an upper bound once raised by their convergence error) and
-    iterated; the operator is monotone and maps upper bounds to upper bounds, so every iterate
-    is an upper bound on ``V*`` and the result is at least as tight as the MDP bound."""
-    from .value_iteration import value_iteration
+    Started from the MDP Q-values by policy iteration
+    (:func:`ignota.policies.value_iteration.policy_iteration`, so any discount below 1 works),
+    raised by their Bellman-residual margin so that they are an upper bound whether or not
+    they converged, and iterated; the operator is monotone and maps upper bounds to upper
+    bounds, so every iterate is an upper bound on ``V*``: stopping early at ``deadline`` (a
+    :func:`time.perf_counter` value) or ``max_iterations`` leaves a valid, looser bound."""
+    from .value_iteration import mdp_upper_margin, policy_iteration
 
-    vi_eps = 1e-9
-    mdp = value_iteration(pomdp, epsilon=vi_eps, max_iterations=max_iterations)
+    mdp = policy_iteration(pomdp, deadline=deadline)
     gamma = model.discount
-    margin = vi_eps * gamma / (1 - gamma) if gamma < 1 else 0.0
+    margin = mdp_upper_margin(mdp)
     q = (mdp.q_values.to(dtype=model.dtype, device=model.device) + margin) * model.live.to(model.dtype)
     for _ in range(max_iterations):
+        if deadline is not None and time.perf_counter() > deadline:
+            break
         # future[a, o, s] = max_a' sum_s' dyn[a, o, s, s'] Q[a', s']
         future = torch.einsum("aost,bt->aosb", model.dynamics, q).max(-1).values
         new = model.reward + gamma * future.sum(1)
@@ -193,7 +201,10 @@ class SawtoothUpperBound:
         pos = belief > 0
         self._points[i] = belief
         self._inv[:, i] = 0.0
-        self._inv[pos, i] = 1.0 / belief[pos]
+        # 1 / b_i(s) overflows to inf for subnormal entries, and b(s) * inf is NaN where the
+        # query has b(s) = 0: the inverse is capped at 1 / _TINY. A smaller inverse only lowers
+        # phi_i, which (v_i - c . b_i <= 0) raises the interpolation: still an upper bound.
+        self._inv[pos, i] = 1.0 / np.maximum(belief[pos], _TINY)
         self._mask[:, i] = np.inf
         self._mask[pos, i] = 0.0
         self._delta[i] = value - float(belief @ self._c)
@@ -307,10 +318,13 @@ class HSVI:
     prune_every : prune both bounds every this many trials (and whenever they grew by 30 %)
     sweeps : before each pruning, back the lower bound up at the last 400 visited beliefs in one
         batch (:meth:`sweep`)
+    deadline : a :func:`time.perf_counter` value by which setup must end: the fast informed
+        bound's iterations stop there (every iterate is an upper bound), so a time limit counts
+        the setup too (:func:`hsvi` passes it)
     """
 
     def __init__(self, pomdp: TabularPOMDP, zeta: float = 0.5, max_depth: int = 500, prune_every: int = 50,
-                 sweeps: bool = True):
+                 sweeps: bool = True, deadline: float | None = None):
         if not 0.0 < pomdp.discount < 1.0:
             raise ValueError(f"HSVI needs a discount in (0, 1), got {pomdp.discount}")
         if not 0.0 < zeta <= 1.0:
@@ -323,7 +337,7 @@ class HSVI:
         self.sweeps = bool(sweeps)
         self.b0 = live_belief(pomdp, pomdp.initial_belief)
         blind = blind_lower_bound(self.model)
-        self.fib = fast_informed_bound(pomdp, self.model)
+        self.fib = fast_informed_bound(pomdp, self.model, deadline=deadline)
         self.upper = SawtoothUpperBound(self.fib.max(0).values)
         # CPU numpy working copies (see the class docstring)
         m = self.model
@@ -433,8 +447,11 @@ class HSVI:
         if value < current - 1e-12:
             self.upper.add(b, value)
 
-    def trial(self, epsilon: float) -> int:
-        """One trial from ``b0`` with precision ``epsilon``; returns its depth."""
+    def trial(self, epsilon: float, deadline: float | None = None) -> int:
+        """One trial from ``b0`` with precision ``epsilon``; returns its depth. With ``deadline``
+        (a :func:`time.perf_counter` value) the descent stops at the first node past it and the
+        backups along the path stop there too: every backup only tightens valid bounds, so the
+        bounds stay true when some are skipped."""
         gamma = self._gamma
         shape = self._shape
         path = []
@@ -444,6 +461,8 @@ class HSVI:
         n_points_b = self.upper.size
         for _ in range(self.max_depth):
             if up - lo <= threshold:
+                break
+            if deadline is not None and path and time.perf_counter() > deadline:
                 break
             tau = (b @ self._succ).reshape(shape)  # (A, O, S) unnormalised successors
             prob = tau.sum(-1)
@@ -469,6 +488,8 @@ class HSVI:
             lo, up = float(low[a, o]) / p, float(up_tau[a, o]) / p
             n_points_b = n_pts
         for node in reversed(path):
+            if deadline is not None and node is not path[0] and time.perf_counter() > deadline:
+                continue  # keep b0's backup (the root) so the trial still counts
             self._update(node)
         self._remember([node["b"] for node in path])
         return len(path)
@@ -541,6 +562,7 @@ class HSVI:
         if time_limit is not None and not time_limit > 0:
             raise ValueError(f"time_limit must be positive, got {time_limit}")
         start = time.perf_counter()
+        deadline = None if time_limit is None else start + time_limit
         base = self.seconds
         last_log = -float("inf")
         lo, up = self.bounds()
@@ -556,9 +578,10 @@ class HSVI:
                 if max_trials is not None and self.trials >= max_trials:
                     break
                 eps = max(gap, self.zeta * (up - lo))
-                self.trial(eps)
+                self.trial(eps, deadline)
                 self.trials += 1
-                if (self.prune_every and self.trials % self.prune_every == 0) or \
+                late = deadline is not None and time.perf_counter() > deadline
+                if not late and (self.prune_every and self.trials % self.prune_every == 0) or \
                         self.upper.size > 1.3 * self._pruned_sizes[0] + 20 or \
                         self._n_vec > 1.3 * self._pruned_sizes[1] + 20:
                     if self.sweeps:
@@ -590,6 +613,17 @@ def hsvi(pomdp: TabularPOMDP, gap: float = 0.01, time_limit: float | None = None
          max_trials: int | None = None, progress: bool = False, **options) -> HSVIResult:
     """Solve ``pomdp`` by HSVI to ``gap`` at ``b0`` or the time limit (see :class:`HSVI`).
 
-    Returns :class:`HSVIResult` (``lower``, ``upper``, ``alpha``, ``converged``, ``trace``,
-    ``policy()``)."""
-    return HSVI(pomdp, **options).run(gap=gap, time_limit=time_limit, max_trials=max_trials, progress=progress)
+    ``time_limit`` counts the setup (the belief-MDP tensors, the blind and fast informed
+    bounds) as well as the trials: the fast informed bound's iterations stop at a third of the
+    limit (near discount 1 they converge slowly; every iterate is an upper bound), and the
+    trials get what is left (at least one trial's root backup is always done).
+    ``seconds`` in the result is the whole time. Returns :class:`HSVIResult` (``lower``,
+    ``upper``, ``alpha``, ``converged``, ``trace``, ``policy()``)."""
+    start = time.perf_counter()
+    # the fast informed bound gets at most a third of the limit (trials tighten the upper bound too)
+    deadline = None if time_limit is None else start + time_limit / 3
+    solver = HSVI(pomdp, deadline=deadline, **options)
+    setup = time.perf_counter() - start
+    solver.seconds = setup
+    left = None if time_limit is None else max(time_limit - setup, 1e-9)
+    return solver.run(gap=gap, time_limit=left, max_trials=max_trials, progress=progress)

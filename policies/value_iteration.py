@@ -29,6 +29,8 @@ __all__ = [
     "ValueIterationResult",
     "NotConvergedError",
     "value_iteration",
+    "policy_iteration",
+    "mdp_upper_margin",
     "one_value_iteration",
     "evaluate_policy",
     "expected_return",
@@ -195,6 +197,58 @@ def value_iteration(
             f"max |V_t - V_t-1| = {residual:.6g}, epsilon = {epsilon:g}, discount = {gamma:g}{hint}"
         )
     return ValueIterationResult(v, q, pi, t, False, residual, gamma)
+
+
+def policy_iteration(pomdp: TabularPOMDP, discount: float | None = None, max_iterations: int = 1000,
+                     deadline: float | None = None) -> ValueIterationResult:
+    """Howard's policy iteration on the MDP underlying ``pomdp`` (thesis 2.4): evaluate the
+    greedy policy exactly by a linear solve (:func:`evaluate_policy`), improve it, repeat until
+    it is stable. Unlike :func:`value_iteration` its cost does not grow as the discount nears 1
+    (0.99999 takes as few iterations as 0.95), so it is the MDP bound of the planners.
+
+    Needs a discount below 1 (with discount 1 a policy that never terminates is singular: use
+    :func:`value_iteration`). ``deadline`` (a :func:`time.perf_counter` value) stops early with
+    the current policy's values (``converged`` False). ``residual`` is the Bellman residual
+    ``max_s |(HV)(s) - V(s)|`` of the values returned, so that ``V* <= V + residual / (1 - gamma)``
+    whatever happened (:func:`mdp_upper_margin`).
+    """
+    import time
+
+    T, R, terminal, gamma = _mdp_tensors(pomdp, discount)
+    if not gamma < 1.0:
+        raise ValueError("policy iteration needs a discount below 1; use value_iteration for discount 1")
+    policy = R.argmax(0)  # greedy on the immediate reward
+    v = evaluate_policy(pomdp, policy, gamma)
+    converged = False
+    t = 0
+    for t in range(1, int(max_iterations) + 1):
+        q, _, greedy = one_value_iteration(T, R, v, gamma, terminal)
+        # switch only where the greedy action is better by more than rounding, so ties never cycle
+        current = q.gather(0, policy.unsqueeze(0)).squeeze(0)
+        better = q.max(0).values > current + 1e-12 * (1.0 + current.abs())
+        if not bool(better.any()):
+            converged = True
+            break
+        policy = torch.where(better, greedy, policy)
+        v = evaluate_policy(pomdp, policy, gamma)
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+    q, hv, _ = one_value_iteration(T, R, v, gamma, terminal)
+    residual = float((hv - v).abs().max())
+    return ValueIterationResult(v, q, q.argmax(0), t, converged, residual, gamma)
+
+
+def mdp_upper_margin(result: ValueIterationResult) -> float:
+    """How much to add to ``result.values`` (and ``q_values``) for an upper bound on the
+    optimal MDP values, converged or not: ``||V* - V|| <= ||HV - V|| / (1 - gamma)`` for the
+    Bellman operator ``H`` and ``V`` the values returned; the Q-values ``Q = R + gamma T V`` are
+    within ``gamma`` times that of ``Q*``. For a value-iteration result ``Q`` is ``H`` of the
+    previous iterate, so the last residual (``V_t - V_{t-1}``) gives ``gamma r / (1 - gamma)``
+    (the two agree up to one more backup)."""
+    gamma = result.discount
+    if not gamma < 1.0:
+        return 0.0 if result.converged else float("inf")
+    return result.residual / (1.0 - gamma)
 
 
 def evaluate_policy(pomdp: TabularPOMDP, policy: Tensor, discount: float | None = None) -> Tensor:

@@ -5,16 +5,27 @@ What ``lower`` and ``upper`` mean (both bound the optimal V*(b0), or the optimal
 ``H``-step value with ``--horizon``):
 
 - ``hsvi``: HSVI's lower (alpha vectors) and upper (sawtooth) bounds when it stopped.
-- ``exact``: exact value iteration; ``lower == upper == V_t(b0)`` when it converged or ran
-  ``--horizon`` epochs; when ``--time-limit`` stopped it first, ``V_t(b0) -/+ r gamma/(1-gamma)``
-  with ``r`` the last Bellman residual.
+- ``exact``: exact value iteration, ``V_t(b0) -/+ (gamma r + e) / (1 - gamma)`` with ``r`` the
+  last epoch's Bellman residual and ``e = 2 |O| tolerance`` what pruning with ``--tolerance``
+  may lose per epoch, converged or not (``--epsilon`` only decides when to stop); with
+  ``--horizon`` and all its epochs run, ``[V_H(b0) - e sum_k gamma^k, V_H(b0)]``. The
+  ``--time-limit`` is checked inside an epoch (an unfinished epoch is dropped). Both ends are
+  then clipped to the ``value-iteration`` bracket below, which is also what a run stopped in
+  its first epoch reports.
 - ``value-iteration``: ``upper`` is the MDP value ``sum_s b0(s) V_MDP(s)`` (full observability
-  can only help); ``lower`` is the best blind policy ("always do a", the value of a policy that
-  ignores observations), exact at ``b0``. ``--out`` writes the blind policies' vectors.
+  can only help) plus the margin of its actual Bellman residual (``r / (1 - gamma)``, converged
+  or not; value iteration, and policy iteration where value iteration would not converge in
+  10,000 backups, e.g. at discount 0.99999); ``lower`` is the best blind policy ("always do
+  a", the value of a policy that ignores observations), exact at ``b0``. ``--out`` writes the
+  blind policies' vectors.
+
+Non-finite bounds are printed as ``null`` in ``--json`` (strict JSON), with a warning on stderr.
 """
 
 from __future__ import annotations
 
+import math
+import sys
 import time
 
 from ignota.commands import CLIError, add_common, check_writable
@@ -37,6 +48,9 @@ def register(sub) -> None:
                    help="exact, value-iteration: the H-step value instead of the infinite-horizon one")
     p.add_argument("--epsilon", type=float, default=1e-6, metavar="E",
                    help="exact, value-iteration: stop when the Bellman residual is below E (default 1e-6)")
+    p.add_argument("--tolerance", type=float, default=1e-9, metavar="D",
+                   help="exact: pruning tolerance (keep a vector only where it beats the others by more than D; "
+                        "larger is faster, and the bounds widen by at most 2 |O| D / (1 - gamma); default 1e-9)")
     p.add_argument("--out", default=None, metavar="FILE.alpha",
                    help="write the lower-bound alpha vectors in pomdp-solve's .alpha format")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -55,6 +69,8 @@ def _check(args) -> None:
         raise CLIError("--horizon applies to --method exact and value-iteration, not hsvi")
     if not args.epsilon > 0:
         raise CLIError(f"--epsilon must be positive, got {args.epsilon}")
+    if not (args.tolerance >= 0 and math.isfinite(args.tolerance)):
+        raise CLIError(f"--tolerance must be a non-negative number, got {args.tolerance}")
 
 
 def _blind(pomdp, horizon: int | None):
@@ -72,6 +88,50 @@ def _blind(pomdp, horizon: int | None):
     for _ in range(horizon):
         v = model.reward + model.discount * torch.bmm(model.live_transition, v.unsqueeze(-1)).squeeze(-1)
     return AlphaVectors(v, torch.arange(model.num_actions))
+
+
+def _mdp_upper(pomdp, horizon: int | None, epsilon: float) -> tuple[float, bool, dict]:
+    """An upper bound on V*(b0) from the underlying MDP: ``(value, converged, info)``."""
+    import torch
+
+    from ignota.policies.value_iteration import (mdp_upper_margin, one_value_iteration, policy_iteration,
+                                                 value_iteration)
+
+    b0 = pomdp.initial_belief
+    if horizon is not None:
+        v = torch.zeros(pomdp.num_states, dtype=pomdp.dtype)
+        for _ in range(horizon):
+            _, v, _ = one_value_iteration(pomdp.transition, pomdp.expected_reward, v, pomdp.discount, pomdp.terminal)
+        return float(b0 @ v), True, {"iterations": horizon}
+    if pomdp.discount < 1 and pomdp.num_states <= 4000:  # exact, whatever the discount
+        mdp, solver = policy_iteration(pomdp), "policy iteration"
+    else:
+        mdp = value_iteration(pomdp, epsilon=epsilon, max_iterations=100_000, raise_on_failure=False)
+        solver = "value iteration"
+    upper = float(b0 @ mdp.values) + mdp_upper_margin(mdp)
+    return upper, bool(mdp.converged), {"iterations": mdp.iterations, "mdp_solver": solver,
+                                        "mdp_residual": mdp.residual}
+
+
+def _finite_or_null(summary: dict) -> dict:
+    """``summary`` with non-finite floats (at any depth) replaced by ``None``, warning once on
+    stderr (strict JSON has no NaN or Infinity)."""
+    bad: list[str] = []
+
+    def clean(value, key):
+        if isinstance(value, float) and not math.isfinite(value):
+            bad.append(key)
+            return None
+        if isinstance(value, dict):
+            return {k: clean(v, k) for k, v in value.items()}
+        if isinstance(value, list):
+            return [clean(v, key) for v in value]
+        return value
+
+    out = clean(summary, "")
+    if bad:
+        print(f"ignota solve: warning: non-finite {', '.join(sorted(set(bad)))} printed as null", file=sys.stderr)
+    return out
 
 
 def run(args) -> int:
@@ -102,38 +162,26 @@ def run(args) -> int:
 
         if args.horizon is None and pomdp.discount >= 1:
             raise CLIError(f"{args.source} is undiscounted: exact value iteration needs --horizon")
+        # the always-true blind / MDP bracket first (the answer when no epoch finishes); its
+        # time counts against the limit
+        mdp_upper, _, _ = _mdp_upper(pomdp, args.horizon, args.epsilon)
+        blind = float(_blind(pomdp, args.horizon).values(b0))
+        left = None if args.time_limit is None else max(args.time_limit - (time.perf_counter() - start), 1e-3)
         result = exact_value_iteration(pomdp, horizon=args.horizon, epsilon=args.epsilon,
-                                       time_limit=args.time_limit)
+                                       time_limit=left, tolerance=args.tolerance)
         alpha = result.alpha
-        value = float(alpha.values(b0))
         converged = result.converged
-        if converged or args.horizon is not None:
-            lower = upper = value
-        else:
-            slack = result.residual * pomdp.discount / (1 - pomdp.discount)
-            lower, upper = value - slack, value + slack
-        info = {"epochs": result.epochs, "residual": result.residual}
+        lower, upper = result.bounds(b0)
+        lower = max(lower, blind)
+        upper = min(upper, mdp_upper)
+        info = {"epochs": result.epochs, "residual": result.residual, "value": result.value(b0),
+                "tolerance": args.tolerance, "stopped_by": result.stopped_by, "interrupted": result.interrupted}
+        if args.time_limit is not None:
+            info["time_limit"] = args.time_limit
     else:
-        from ignota.policies.value_iteration import value_iteration
-
         if args.horizon is None and pomdp.discount >= 1:
             raise CLIError(f"{args.source} is undiscounted: value iteration here needs --horizon")
-        if args.horizon is None:
-            mdp = value_iteration(pomdp, epsilon=args.epsilon, raise_on_failure=False)
-            slack = args.epsilon * pomdp.discount / (1 - pomdp.discount)
-            upper = float(b0 @ mdp.values) + slack
-            converged = bool(mdp.converged)
-            info = {"iterations": mdp.iterations}
-        else:
-            from ignota.policies.value_iteration import one_value_iteration
-
-            v = torch.zeros(pomdp.num_states, dtype=pomdp.dtype)
-            for _ in range(args.horizon):
-                _, v, _ = one_value_iteration(pomdp.transition, pomdp.expected_reward, v,
-                                              pomdp.discount, pomdp.terminal)
-            upper = float(b0 @ v)
-            converged = True
-            info = {"iterations": args.horizon}
+        upper, converged, info = _mdp_upper(pomdp, args.horizon, args.epsilon)
         alpha = _blind(pomdp, args.horizon)
         lower = float(alpha.values(b0))
     seconds = time.perf_counter() - start
@@ -149,7 +197,7 @@ def run(args) -> int:
     if args.out:
         summary["out"] = str(out)
     if args.json:
-        print_json(summary)
+        print_json(_finite_or_null(summary))
     else:
         state = "converged" if converged else "stopped"
         print(f"{pomdp.name} ({args.method}): V(b0) in [{lower:.6f}, {upper:.6f}], {state} after {seconds:.2f} s, "

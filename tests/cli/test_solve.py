@@ -37,7 +37,9 @@ def test_hsvi_json_and_alpha_out(tmp_path, pomdp_dir):
 
 def test_exact_finite_horizon_and_value_iteration_bounds():
     exact = _json(ignota("solve", "tiger", "--method", "exact", "--horizon", "5", "--json"))
-    assert exact["lower"] == exact["upper"] == pytest.approx(2.763096, abs=1e-6)
+    # [V_5 - pruning loss, V_5]: the loss of --tolerance 1e-9 is a few 1e-8
+    assert exact["lower"] <= exact["upper"] == pytest.approx(2.763096, abs=1e-6)
+    assert exact["upper"] - exact["lower"] < 1e-7
     assert exact["converged"] is True
     vi = _json(ignota("solve", "tiger", "--method", "value-iteration", "--json"))
     # the MDP value bounds V* above, the best blind policy below
