@@ -192,3 +192,57 @@ def test_resume_from_a_checkpoint_written_before_new_config_fields(tmp_path):
     torch.save(state, ckpt)
     resumed = population_annealing(world, cfg, torch.Generator().manual_seed(0), checkpoint=ckpt)
     assert torch.equal(resumed.estimated_returns, full.estimated_returns)
+
+
+def test_gaps_operator_ascends_with_the_step_it_is_given(generator):
+    # Every proposal is one GAPS step from the same controller, accepted at temperature 1e12, so
+    # (new - old) / alpha is the kernel's GAPS estimate. Averaged over 16 members of 1000 episodes
+    # it must point along the exact gradient of the 10-step value (cosine > 0.95; measured 0.9997)
+    # with the same length (projection ratio 0.8..1.25; measured 1.008). Descent (+= to -=) gives
+    # cosine -1, a 10x step a ratio near 10.
+    from ignota.policies.fsc import FSC, FSCPopulation
+    from ignota.policies.fsc_evaluation import fsc_value
+
+    pomdp, horizon, alpha = outcome_world(), 10, 0.01
+    fsc = FSC.random(2, 2, 2, torch.Generator().manual_seed(1))
+    fsc_value(pomdp, fsc, horizon=horizon).backward()
+    exact = torch.cat([fsc.action_weights.grad.flatten(), fsc.transition_weights.grad.flatten()])
+    start = FSCPopulation.from_fscs([fsc] * 16)
+    cfg = AnnealingConfig(population=16, proposals=1, episodes=1000, cloning=0.0, jumping=0.0, gaps=1.0,
+                          initial_temperature=1e12, max_iterations=1, max_steps=horizon, initial_states=2,
+                          max_states=2, gaps_step_size=alpha)
+    res = population_annealing(pomdp, cfg, generator, initial_population=start)
+    step = torch.cat([(res.population.action_weights - start.action_weights).flatten(1),
+                      (res.population.transition_weights - start.transition_weights).flatten(1)], 1) / alpha
+    mean = step.detach().mean(0)
+    cosine = float(mean @ exact / (mean.norm() * exact.norm()))
+    ratio = float(mean @ exact / (exact @ exact))
+    assert cosine > 0.95, (cosine, mean, exact)
+    assert 0.8 < ratio < 1.25, ratio
+
+
+def choice_world() -> TabularPOMDP:
+    """One step: action 0 earns +1, action 1 earns -1, then the episode ends."""
+    T = torch.tensor([0.0, 1.0])[None, None, :].expand(2, 2, 2)
+    O = torch.ones(2, 2, 1)
+    R = torch.tensor([1.0, -1.0])[:, None, None, None].expand(2, 2, 2, 1)
+    return TabularPOMDP(T, O, R, torch.tensor([1.0, 0.0]), 1.0, terminal=torch.tensor([False, True]))
+
+
+def test_cloning_copies_members_by_their_returns(generator):
+    # 20 members choose action 0 (return +1), 20 action 1 (return -1), each with probability
+    # 1 - 2e-9. One cloning proposal each, all accepted: cloning_weights gives the good half
+    # 2.05 / 2.1 = 97.6% of the draws (39 of 40 expected, sd 1.0); cloning that ignored the
+    # returns would give 20 (sd 3.2). 32 or more good copies fails under the returns' weights
+    # with probability < 1e-9, and passes uniform cloning with probability about 1e-4.
+    from ignota.policies.fsc import FSCPopulation
+
+    aw = torch.zeros(40, 1, 2)
+    aw[:20, 0, 0], aw[20:, 0, 1] = 10.0, 10.0
+    start = FSCPopulation(aw, torch.zeros(40, 1, 1, 1), torch.ones(40, dtype=torch.long))
+    cfg = AnnealingConfig(population=40, proposals=1, episodes=5, cloning=1.0, jumping=0.0, initial_temperature=1e12,
+                          max_iterations=1, max_states=1)
+    res = population_annealing(choice_world(), cfg, generator, initial_population=start)
+    good = int((res.population.action_weights[:, 0, 0] > 0).sum())
+    assert good >= 32, good
+    assert res.history[0]["operator_accepts"]["cloning"] == 40
