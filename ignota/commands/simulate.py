@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
+import sys
+from pathlib import Path
 
 from ignota.commands import CLIError, add_common, check_writable
+from ignota.models.atomic import STDOUT, atomic_path, resolve_target
 
 POLICIES = ("random",)
 
@@ -20,7 +21,8 @@ def register(sub) -> None:
     p.add_argument("--episodes", type=int, required=True, metavar="N", help="number of episodes")
     p.add_argument("--policy", default="random", choices=POLICIES, help="behaviour policy (default random)")
     p.add_argument("--max-steps", type=int, default=1000, metavar="M", help="step limit per episode (default 1000)")
-    p.add_argument("--out", required=True, metavar="FILE.jsonl", help="output file")
+    p.add_argument("--out", required=True, metavar="FILE.jsonl",
+                   help="output file ('-' for standard output; a symbolic link is written through)")
     add_common(p, json=False)
     p.set_defaults(func=run)
 
@@ -35,21 +37,30 @@ def run(args) -> int:
         raise CLIError(f"--episodes must be non-negative, got {args.episodes}")
     if args.max_steps < 0:
         raise CLIError(f"--max-steps must be non-negative, got {args.max_steps}")
-    out = check_writable(args.out)
+    out = _output(args.out)
     pomdp = load_source(args.source)
     generator = torch.Generator().manual_seed(args.seed)
     agent = RandomAgent(pomdp.num_actions)
-    tmp = out.with_name(out.name + ".tmp")
+    lines = (json.dumps(sample_episode(pomdp, agent, generator, max_steps=args.max_steps).to_json(),
+                        allow_nan=False) + "\n" for _ in range(args.episodes))
+    if out is None:  # --out -: standard output
+        for line in lines:
+            sys.stdout.write(line)
+        sys.stdout.flush()
+        return 0
     try:
         out.parent.mkdir(parents=True, exist_ok=True)  # check_writable allows missing folders
-        with open(tmp, "w") as f:
-            for _ in range(args.episodes):
-                episode = sample_episode(pomdp, agent, generator, max_steps=args.max_steps)
-                f.write(json.dumps(episode.to_json()) + "\n")
-        os.replace(tmp, out)
+        with atomic_path(out) as tmp, open(tmp, "w") as f:
+            f.writelines(lines)
     except OSError as error:
         raise CLIError(f"cannot write {out}: {error.strerror or error}") from None
-    finally:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
     return 0
+
+
+def _output(path: str) -> Path | None:
+    """The file ``--out`` names (None for standard output), checked before any work starts."""
+    if path == STDOUT:
+        return None
+    check_writable(path)
+    resolve_target(path)  # a device or FIFO is refused here, before the episodes are simulated
+    return Path(path)

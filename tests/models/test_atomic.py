@@ -33,3 +33,61 @@ def test_suffix_ends_the_temporary_name(tmp_path):
         assert tmp.name.endswith(".png") and tmp.parent == tmp_path
         tmp.write_bytes(b"x")
     assert (tmp_path / "f.png").read_bytes() == b"x"
+
+
+# --------------------------------------------------------------------------- untrusted destinations (issue 11, item 2)
+import os  # noqa: E402
+
+from ignota.models.atomic import resolve_target, write_output  # noqa: E402
+
+
+def test_a_planted_link_at_the_old_fixed_temporary_name_is_not_followed(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep")
+    (tmp_path / "ep.jsonl.tmp").symlink_to(victim)
+    write_text_atomic(tmp_path / "ep.jsonl", "data")
+    assert victim.read_text() == "keep"
+    assert (tmp_path / "ep.jsonl").read_text() == "data"
+
+
+def test_a_link_the_user_named_is_written_through(tmp_path):
+    (tmp_path / "real").mkdir()
+    target = tmp_path / "real" / "model.txt"
+    target.write_text("old")
+    os.chmod(target, 0o600)
+    link = tmp_path / "link.txt"
+    link.symlink_to(target)
+    write_text_atomic(link, "new")
+    assert link.is_symlink() and os.readlink(link) == str(target)
+    assert target.read_text() == "new"
+    assert oct(os.stat(target).st_mode & 0o777) == oct(0o600)  # the replaced file keeps its mode
+
+
+def test_a_dangling_link_creates_its_target(tmp_path):
+    link = tmp_path / "link.txt"
+    link.symlink_to(tmp_path / "made.txt")
+    write_text_atomic(link, "x")
+    assert link.is_symlink() and (tmp_path / "made.txt").read_text() == "x"
+
+
+@pytest.mark.parametrize("kind", ["device", "fifo", "link-to-device"])
+def test_devices_and_fifos_are_refused(tmp_path, kind):
+    if kind == "fifo":
+        path = tmp_path / "f"
+        os.mkfifo(path)
+    elif kind == "device":
+        path = "/dev/null"
+    else:
+        path = tmp_path / "out"
+        path.symlink_to("/dev/null")
+    with pytest.raises(ValueError, match="not a regular file"):
+        resolve_target(path)
+    with pytest.raises(ValueError, match="not a regular file"):
+        write_text_atomic(path, "x")
+    assert os.path.exists("/dev/null") and not os.path.isfile("/dev/null")
+
+
+def test_dash_is_standard_output(capsys, tmp_path):
+    assert write_output("-", "hello\n") is None
+    assert capsys.readouterr().out == "hello\n"
+    assert write_output(tmp_path / "a", "x").read_text() == "x"
