@@ -12,7 +12,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import sys
+import zipfile
 
 from ignota import __version__
 from ignota.commands import COMMANDS, CLIError
@@ -25,6 +27,7 @@ or a path to a Cassandra .POMDP file. The subcommands share one style of options
   --seed S    every run is reproducible from its seed (default 0)
   --json      print one JSON object on stdout instead of text
   --out PATH  where results go (a file or a folder, as the subcommand says)
+  --max-memory SIZE  refuse inputs whose estimated allocation is over SIZE (default 8G)
 User errors print one line on stderr and exit with status 2.
 """
 
@@ -55,30 +58,92 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMANDS:
         module = importlib.import_module(f"ignota.commands.{name}")
         module.register(sub)
+    for command in sub.choices.values():
+        try:
+            command.add_argument("--max-memory", type=_size, default=None, metavar="SIZE",
+                                 help="refuse an input whose estimated allocation is over SIZE, e.g. 16G "
+                                      "(default 8G, or $IGNOTA_MAX_MEMORY)")
+        except argparse.ArgumentError:  # the subcommand defines its own
+            pass
     return parser
+
+
+def _size(text: str) -> int:
+    from ignota.models.limits import parse_size
+
+    try:
+        return parse_size(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+#: Exceptions that bad or too large input raises from deep inside a reader or a library, reported
+#: like user errors (one line, exit 2) rather than as tracebacks.
+INPUT_ERRORS = (CLIError, ValueError, OSError, KeyError, EOFError, RecursionError, MemoryError,
+                zipfile.BadZipFile)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "max_memory", None) is not None:
+        from ignota.models.limits import set_max_memory
+
+        set_max_memory(args.max_memory)
     try:
         result = args.func(args)
     except KeyboardInterrupt:
         print("ignota: interrupted", file=sys.stderr)
         return 130
-    except (CLIError, ValueError, OSError, KeyError) as error:
-        message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        if isinstance(error, KeyError):
-            message = f"unknown name {message}"
-        print(f"ignota {args.command}: error: {message}", file=sys.stderr)
+    except INPUT_ERRORS as error:
+        print(f"ignota {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
     return int(result or 0)
 
 
+def _one_line(error: BaseException) -> str:
+    """The first line of ``error``'s message, saying what kind of failure it is where the message
+    alone would not."""
+    text = str(error).strip()
+    message = text.splitlines()[0] if text else ""
+    if isinstance(error, KeyError):
+        return f"unknown name {message}"
+    if isinstance(error, MemoryError):
+        return ("out of memory" + (f" ({message})" if message else "")
+                + ": the input is too large for this machine's memory")
+    if isinstance(error, RecursionError):
+        return f"input nested too deeply ({message or 'maximum recursion depth exceeded'})"
+    if isinstance(error, EOFError):
+        return f"unexpected end of input: the file is truncated ({message or 'EOFError'})"
+    if isinstance(error, zipfile.BadZipFile):
+        return f"a damaged archive file ({message or 'BadZipFile'})"
+    return message or type(error).__name__
+
+
 def print_json(obj) -> None:
-    """One JSON object on one line of stdout."""
-    sys.stdout.write(json.dumps(obj, sort_keys=False) + "\n")
+    """One JSON object on one line of stdout, strict JSON (no ``NaN`` or ``Infinity``): a
+    non-finite number is written as ``null``, with a warning on stderr naming where it was."""
+    try:
+        text = json.dumps(obj, sort_keys=False, allow_nan=False)
+    except ValueError:
+        bad: list[str] = []
+        text = json.dumps(_finite_or_null(obj, "", bad), sort_keys=False, allow_nan=False)
+        shown = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+        print(f"ignota: warning: non-finite values written as null in the JSON output: {shown}",
+              file=sys.stderr)
+    sys.stdout.write(text + "\n")
     sys.stdout.flush()
+
+
+def _finite_or_null(obj, where: str, bad: list[str]):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        bad.append(f"{where or '(top)'}={obj}")
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite_or_null(v, f"{where}.{k}" if where else str(k), bad) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_null(v, f"{where}[{i}]", bad) for i, v in enumerate(obj)]
+    return obj
 
 
 if __name__ == "__main__":

@@ -47,6 +47,8 @@ __all__ = [
     "mixed_prior",
     "biased_prior",
     "bayes_pomdp_model",
+    "sample_tables",
+    "HIDDEN",
     "TABLES",
 ]
 
@@ -191,19 +193,31 @@ class EpisodeBatch:
                     raise ValueError(f"{where} {b + 1}: {n} observations need {want} {name}, got {len(seqs[b])}")
         T = max(lengths)
 
-        def pad(seqs, width, dtype):
+        def pad(seqs, width, dtype, name):
             out = torch.zeros(B, width, dtype=dtype)
             for b, s in enumerate(seqs):
                 if len(s):
-                    out[b, : len(s)] = torch.as_tensor(list(s), dtype=dtype)
+                    values = torch.as_tensor(list(s))  # its own dtype first: 0.7 and True are not symbols
+                    if dtype == torch.long and (values.dtype == torch.bool or values.is_floating_point()
+                                                or values.is_complex()):
+                        raise ValueError(f"{where} {b + 1}: {name} must be integers, got {values.dtype} values")
+                    if dtype != torch.long and not bool(torch.isfinite(values.to(dtype)).all()):
+                        t = int(torch.nonzero(~torch.isfinite(values.to(dtype)))[0])
+                        raise ValueError(f"{where} {b + 1}: {name}[{t}] is {values[t].item()}, expected a finite number")
+                    out[b, : len(s)] = values.to(dtype)
             return out
 
         try:
-            obs = pad(observations, T, torch.long)
-            acts = pad(actions, T - 1, torch.long) if actions is not None else torch.zeros(B, T - 1, dtype=torch.long)
-            rew = pad(rewards, T - 1, torch.float64) if rewards is not None else None
-            sts = pad(states, T, torch.long) if states is not None else None
-        except (TypeError, ValueError, RuntimeError) as error:
+            obs = pad(observations, T, torch.long, "observations")
+            acts = (pad(actions, T - 1, torch.long, "actions") if actions is not None
+                    else torch.zeros(B, T - 1, dtype=torch.long))
+            rew = pad(rewards, T - 1, torch.float64, "rewards") if rewards is not None else None
+            sts = pad(states, T, torch.long, "states") if states is not None else None
+        except ValueError as error:
+            if str(error).startswith(where):
+                raise
+            raise ValueError(f"{where}: observations, actions and states must be integers, rewards numbers ({error})") from None
+        except (TypeError, RuntimeError, OverflowError) as error:
             raise ValueError(f"{where}: observations, actions and states must be integers, rewards numbers ({error})") from None
         batch = cls(obs, acts, torch.tensor(lengths, dtype=torch.long), rew, sts, num_observations, num_actions)
         return batch.to(device) if device is not None else batch
@@ -218,27 +232,45 @@ class EpisodeBatch:
                               num_observations, num_actions, device)
 
     @classmethod
-    def from_jsonl(cls, path: str | Path, num_observations: int = 0, num_actions: int = 1,
+    def from_jsonl(cls, path: str | Path, num_observations: int | None = None, num_actions: int | None = None,
                    with_states: bool = False, device=None) -> "EpisodeBatch":
         """From the JSONL that ``ignota simulate`` writes: one object per line with a list
         ``observations`` and optional lists ``actions``, ``rewards`` (and ``states``). Episodes
-        without actions are plain HMM data (one action). Errors name the file and line."""
+        without actions are plain HMM data (one action).
+
+        Every field is checked (integers for symbols, not booleans or floats; finite numbers for
+        rewards; the lengths of eq. 6.8); with ``num_observations`` / ``num_actions`` given, a
+        symbol outside ``0..n-1`` is an error, where without them the counts are one more than the
+        largest symbol. Errors are ``ValueError`` naming the file, line and step."""
         path = Path(path)
-        obs, acts, rews, sts = [], [], [], []
-        with open(path) as f:
-            for line_no, line in enumerate(f, 1):
-                if not line.strip():
-                    continue
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError as error:
-                    raise ValueError(f"{path}:{line_no}: not valid JSON ({error.msg})") from None
-                if not isinstance(rec, dict) or not isinstance(rec.get("observations"), list):
-                    raise ValueError(f"{path}:{line_no}: expected an object with a list 'observations'")
-                obs.append(rec["observations"])
-                acts.append(rec.get("actions"))
-                rews.append(rec.get("rewards"))
-                sts.append(rec.get("states"))
+        obs, acts, rews, sts, lines = [], [], [], [], []
+        try:
+            f = open(path, encoding="utf-8-sig", errors="strict")
+        except IsADirectoryError:
+            raise ValueError(f"{path} is a directory, expected a JSONL file") from None
+        with f:
+            line_no = 0
+            try:
+                for line_no, line in enumerate(f, 1):
+                    if not line.strip():
+                        continue
+                    where = f"{path}:{line_no}"
+                    rec = _json_record(line, where)
+                    where = f"{where}: episode {len(obs) + 1}"
+                    n = _check_symbols(rec.get("observations"), "observations", where, num_observations, None)
+                    obs.append(rec["observations"])
+                    acts.append(rec.get("actions"))
+                    rews.append(rec.get("rewards"))
+                    sts.append(rec.get("states"))
+                    lines.append(line_no)
+                    if acts[-1] is not None:
+                        _check_symbols(acts[-1], "actions", where, num_actions, n - 1)
+                    if rews[-1] is not None:
+                        _check_rewards(rews[-1], where, n - 1)
+                    if sts[-1] is not None and with_states:
+                        _check_symbols(sts[-1], "states", where, None, n)
+            except UnicodeDecodeError as error:
+                raise ValueError(f"{path}:{line_no + 1}: not UTF-8 text ({error.reason})") from None
         if not obs:
             raise ValueError(f"{path}: no episodes")
 
@@ -247,13 +279,55 @@ class EpisodeBatch:
             if not any(present):
                 return None
             if not all(present):
-                line = present.index(False) + 1
-                raise ValueError(f"{path}: episode {line} has no '{name}' but others do")
+                line = lines[present.index(False)]
+                raise ValueError(f"{path}:{line}: this episode has no '{name}' but others do")
             return values
 
         return cls.from_lists(obs, column(acts, "actions"), column(rews, "rewards"),
                               column(sts, "states") if with_states else None,
-                              num_observations, num_actions, device, where=f"{path}: episode")
+                              num_observations or 0, num_actions or 1, device, where=f"{path}: episode")
+
+
+def _json_record(line: str, where: str) -> dict:
+    """One JSONL line as an object; a ``ValueError`` naming ``where`` for anything else."""
+    try:
+        rec = json.loads(line)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{where}:{error.colno}: not valid JSON ({error.msg})") from None
+    except RecursionError:
+        raise ValueError(f"{where}: JSON nested too deeply") from None
+    if not isinstance(rec, dict):
+        raise ValueError(f"{where}: expected a JSON object with a list 'observations', got {type(rec).__name__}")
+    return rec
+
+
+def _check_symbols(values, name: str, where: str, limit: int | None, length: int | None) -> int:
+    """``values`` is a list of non-negative ints (not bools) below ``limit``, of ``length``; returns its length."""
+    if not isinstance(values, list):
+        got = "nothing" if values is None else f"{type(values).__name__} {json.dumps(values)[:40]}"
+        raise ValueError(f"{where}: '{name}' must be a list of integers, got {got}")
+    if length is not None and len(values) != length:
+        raise ValueError(f"{where}: {length + (1 if name == 'actions' else 0)} observations need {length} {name}, "
+                         f"got {len(values)}")
+    if name == "observations" and not values:
+        raise ValueError(f"{where}: an episode needs at least one observation")
+    for t, v in enumerate(values):
+        if type(v) is not int:
+            raise ValueError(f"{where}: {name}[{t}] (step {t}) is {json.dumps(v)[:40]}, expected an integer symbol")
+        if v < 0 or (limit is not None and v >= limit):
+            bound = "non-negative" if limit is None else f"in 0..{limit - 1}"
+            raise ValueError(f"{where}: {name}[{t}] (step {t}) is {v}, expected {bound}")
+    return len(values)
+
+
+def _check_rewards(values, where: str, length: int) -> None:
+    if not isinstance(values, list):
+        raise ValueError(f"{where}: 'rewards' must be a list of numbers, got {type(values).__name__}")
+    if len(values) != length:
+        raise ValueError(f"{where}: {length + 1} observations need {length} rewards, got {len(values)}")
+    for t, v in enumerate(values):
+        if type(v) not in (int, float) or not math.isfinite(v):
+            raise ValueError(f"{where}: rewards[{t}] (step {t}) is {json.dumps(v)[:40]}, expected a finite number")
 
 
 # --------------------------------------------------------------------------- tables
@@ -607,11 +681,41 @@ def biased_prior(true: Tensor, samples: float, bias: float) -> Tensor:
 
 
 # --------------------------------------------------------------------------- Pyro model
-def _combine(name: str, sampled: Tensor, known: _Tables | None, fixed: FixedParts | None) -> Tensor:
-    if fixed is None or known is None:
-        return sampled
-    mask = fixed.mask(name, getattr(known, name)).unsqueeze(-1)
-    return torch.where(mask, getattr(known, name).to(sampled.dtype), sampled)
+#: How :func:`bayes_pomdp_model` treats the hidden states.
+HIDDEN = ("collapsed", "enumerate")
+
+
+def sample_tables(prior: DirichletPrior, known: _Tables | None = None, fixed: FixedParts | None = None) -> dict[str, Tensor]:
+    """The Dirichlet sites of the Bayesian POMDP (thesis eq. 6.1-6.3), one per table, and the
+    tables they make, by name.
+
+    Only learned rows are latent: a table with no fixed rows is one site ``Dirichlet(alpha)``
+    over the whole table (``to_event``, so that it sits outside every plate); a table fixed
+    entirely is no site and takes ``known``'s values; a table with some rows fixed is a site over
+    its learned rows only, shape ``(n_learned, K)`` in row-major order of the table's rows, and
+    the fixed rows take ``known``'s values. Tables keep any batch shape of the sampled values on
+    the left (vectorised particles), so ``transition`` is ``batch + (A, S, S)``."""
+    import pyro
+    import pyro.distributions as dist
+
+    theta = {}
+    for k, a in prior.tables().items():
+        mask = fixed.mask(k, a) if fixed is not None else torch.zeros(a.shape[:-1], dtype=torch.bool, device=a.device)
+        if bool(mask.any()) and known is None:
+            raise ValueError(f"fixed rows of {k} need their values: pass known=POMDPParameters(...)")
+        if bool(mask.all()):
+            theta[k] = getattr(known, k).to(a.dtype)
+            continue
+        if not bool(mask.any()):
+            theta[k] = pyro.sample(k, dist.Dirichlet(a).to_event(a.dim() - 1))
+            continue
+        K = a.shape[-1]
+        free = torch.nonzero(~mask.reshape(-1)).squeeze(1)
+        x = pyro.sample(k, dist.Dirichlet(a.reshape(-1, K)[free]).to_event(1))  # batch + (n_learned, K)
+        base = getattr(known, k).to(x.dtype).reshape(-1, K)
+        full = base.expand(x.shape[:-2] + base.shape).index_copy(-2, free, x)
+        theta[k] = full.reshape(x.shape[:-2] + a.shape)
+    return theta
 
 
 def bayes_pomdp_model(
@@ -620,51 +724,69 @@ def bayes_pomdp_model(
     known: POMDPParameters | None = None,
     fixed: FixedParts | None = None,
     reward_symbols: Tensor | None = None,
+    hidden: str = "collapsed",
 ) -> None:
     """The Bayesian POMDP as a Pyro generative model (thesis 6.2, eq. 6.1-6.3 and 6.26).
 
-    Sites: ``initial``, ``transition``, ``observation`` (``initial_observation``, ``reward`` when
-    the prior has them), each one Dirichlet site over its whole table (``to_event``); then, in the
-    plate ``episodes`` (dim -1), the hidden states ``s_t`` (marked for parallel enumeration, inside
-    ``pyro.markov``), observations ``o_t`` and reward symbols ``r_t`` (when the prior has a reward
-    table). Padded steps past an episode's end keep the state (identity transition) and mask
-    their observations, so that enumeration sums exactly one path there. Rows in ``fixed`` take
-    the values in ``known`` (their Dirichlet site is still sampled but unused: a guide that
-    leaves them at the prior contributes no KL).
+    Sites: the Dirichlet sites of :func:`sample_tables` (``initial``, ``transition``,
+    ``observation``, and ``initial_observation``, ``reward`` when the prior has them; fixed rows
+    are not latent), then, in the plate ``episodes`` (dim -1):
 
-    Score with ``pyro.infer.TraceEnum_ELBO(max_plate_nesting=1)``; decode with
-    ``pyro.infer.infer_discrete``. Shapes: ``batch`` of B episodes of at most T steps.
+    - ``hidden="collapsed"`` (default): one observed site ``observations`` whose distribution
+      (:func:`~ignota.models.action_hmm.episode_likelihood`) sums the hidden chain out in one
+      vectorised pass, a parallel scan over time with each step's transition indexed by its
+      action; the rewards (with a reward table) are scored there too. Cost: a few batched
+      matrix products, not one Pyro site per step.
+    - ``hidden="enumerate"``: the hidden states as sites ``s_t`` (marked for parallel
+      enumeration, inside ``pyro.markov``) with observed ``o_t`` (and ``r_t``), for
+      ``infer_discrete`` and guides that sample the states. Padded steps past an episode's end
+      keep the state (identity transition) and mask their observations.
+
+    Both are batch-shape aware (``TraceEnum_ELBO(vectorize_particles=True)`` works) and score
+    the same: with ``TraceEnum_ELBO(max_plate_nesting=1)`` and the tables conditioned, the loss
+    is minus the forward-backward log-likelihood. Shapes: ``batch`` of B episodes of at most T
+    steps.
     """
     import pyro
     import pyro.distributions as dist
     from pyro import poutine
+    from pyro.ops.indexing import Vindex
 
-    theta = {}
-    for k, a in prior.tables().items():
-        x = pyro.sample(k, dist.Dirichlet(a).to_event(a.dim() - 1))
-        theta[k] = _combine(k, x, known, fixed)
+    from .action_hmm import episode_likelihood
+
+    if hidden not in HIDDEN:
+        raise ValueError(f"hidden must be one of {HIDDEN}, got {hidden!r}")
+    theta = sample_tables(prior, known, fixed)
+    tied = prior.tied
+    obs, acts, lengths = batch.observations, batch.actions, batch.lengths
+    B, Tmax = obs.shape
+    if prior.reward is not None and reward_symbols is None:
+        reward_symbols = batch.reward_symbols()
+    if hidden == "collapsed":
+        with pyro.plate("episodes", B, dim=-1):
+            pyro.sample("observations", episode_likelihood(
+                theta["initial"], theta["transition"], theta["observation"], acts, lengths, tied=tied,
+                initial_observation=theta.get("initial_observation"), reward=theta.get("reward"),
+                reward_symbols=reward_symbols if prior.reward is not None else None), obs=obs)
+        return
     I, T = theta["initial"], theta["transition"]
     A, S = T.shape[-3], T.shape[-1]
     eye = torch.eye(S, dtype=T.dtype, device=T.device).expand(T.shape[:-3] + (1, S, S))
     T_ext = torch.cat([T, eye], -3)  # action A: the padding "action"
     Z = theta["observation"]
-    tied = Z.dim() == 2
-    obs, acts, lengths = batch.observations, batch.actions, batch.lengths
-    B, Tmax = obs.shape
-    if prior.reward is not None and reward_symbols is None:
-        reward_symbols = batch.reward_symbols()
     with pyro.plate("episodes", B, dim=-1):
         s = pyro.sample("s_0", dist.Categorical(I), infer={"enumerate": "parallel"})
         first = Z if tied else theta["initial_observation"]
-        pyro.sample("o_0", dist.Categorical(first[s]), obs=obs[:, 0])
+        pyro.sample("o_0", dist.Categorical(Vindex(first)[..., s, :]), obs=obs[:, 0])
         for t in pyro.markov(range(1, Tmax)):
             inside = t < lengths  # (B,)
             a_prev = torch.where(inside, acts[:, t - 1], torch.full_like(acts[:, t - 1], A))
             if prior.reward is not None:
                 with poutine.mask(mask=inside):
-                    pyro.sample(f"r_{t - 1}", dist.Categorical(theta["reward"][acts[:, t - 1], s]),
+                    pyro.sample(f"r_{t - 1}", dist.Categorical(Vindex(theta["reward"])[..., acts[:, t - 1], s, :]),
                                 obs=reward_symbols[:, t - 1])
-            s = pyro.sample(f"s_{t}", dist.Categorical(T_ext[a_prev, s]), infer={"enumerate": "parallel"})
+            s = pyro.sample(f"s_{t}", dist.Categorical(Vindex(T_ext)[..., a_prev, s, :]),
+                            infer={"enumerate": "parallel"})
             with poutine.mask(mask=inside):
-                row = Z[s] if tied else Z[acts[:, t - 1], s]
+                row = Vindex(Z)[..., s, :] if tied else Vindex(Z)[..., acts[:, t - 1], s, :]
                 pyro.sample(f"o_{t}", dist.Categorical(row), obs=obs[:, t])

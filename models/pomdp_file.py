@@ -232,6 +232,7 @@ class _Parser:
             count = int(tok)
             if count <= 0:
                 raise self.error(f"{name}: needs a positive count, found {tok}")
+            self.check_size(name, count)
             self.pos += 1
             return tuple(str(i) for i in range(count)), False
         names: list[str] = []
@@ -246,6 +247,9 @@ class _Parser:
                 raise self.error(self.bad_keyword())
             if tok in index:
                 raise self.error(f"{name}: name {tok!r} is listed twice")
+            if tok in RESERVED:
+                raise self.error(f"{name}: {tok!r} is a reserved word of the format and cannot be a name "
+                                 f"(the reserved words are {', '.join(sorted(RESERVED))})")
             index[tok] = len(names)
             names.append(tok)
             self.pos += 1
@@ -282,6 +286,23 @@ class _Parser:
             return "state", self.index(self.state_index, "state", "start:", wildcard=False), here
         return "vector", self.numbers(len(names), "start: (one probability per state)"), here
 
+    def check_size(self, field: str, count: int) -> None:
+        """Refuse, before allocating, sizes whose tables would be over the memory limit
+        (:mod:`ignota.models.limits`): the dense float64 T (A*S*S), O (A*S*O), R (A*S), the
+        initial observation (S*O) and belief, and about 100 bytes per state, action and
+        observation name. Sizes not yet declared count as one."""
+        from .limits import check_memory
+
+        sizes = {"states": getattr(self, "S", 1), "actions": getattr(self, "A", 1),
+                 "observations": getattr(self, "O", 1)}
+        sizes[field] = count
+        S, A, O = sizes["states"], sizes["actions"], sizes["observations"]
+        estimate = 8 * (A * S * S + A * S * O + A * S + S * O + S) + 100 * (S + A + O)
+        try:
+            check_memory(estimate, f"a model with {S} states, {A} actions and {O} observations (dense float64 tables)")
+        except ValueError as error:
+            raise self.error(str(error), self.pos) from None
+
     def begin_entries(self, fields: dict) -> None:
         for name in ("states", "actions", "observations"):
             if name not in fields:
@@ -290,6 +311,7 @@ class _Parser:
         fields.setdefault("discount", 1.0)
         fields.setdefault("values", "reward")
         S, A, O = self.S, self.A, self.O
+        self.check_size("states", S)  # named lists were not checked as they were read
         self.T = np.zeros((A, S, S))
         self.Z = np.zeros((A, S, O))
         self.R = np.zeros((A, S, 1, 1))
@@ -410,6 +432,15 @@ class _Parser:
         self.o_source[a, s2] = here
 
     def _expand_reward(self, next_state: bool, observation: bool) -> None:
+        if (next_state and self.R.shape[2] == 1) or (observation and self.R.shape[3] == 1):
+            from .limits import check_memory
+
+            shape = (self.A, self.S, self.S if next_state else self.R.shape[2], self.O if observation else self.R.shape[3])
+            try:
+                check_memory(8 * math.prod(shape), f"an R: entry depending on the next state or observation "
+                                                       f"(reward table {'x'.join(map(str, shape))} in float64)")
+            except ValueError as error:
+                raise self.error(str(error), self.pos - 1) from None
         if next_state and self.R.shape[2] == 1:
             self.R = np.repeat(self.R, self.S, axis=2)
         if observation and self.R.shape[3] == 1:
@@ -497,6 +528,8 @@ def parse_pomdp(text: str, filename: str = "<string>", *, dtype: torch.dtype = t
     """
     if not isinstance(text, str):
         raise TypeError(f"parse_pomdp expects the file's text as str, got {type(text).__name__}")
+    if text.startswith("\ufeff"):  # a UTF-8 byte-order mark, as some editors write
+        text = text[1:]
     parser = _Parser(text, filename)
     fields = parser.parse()
     reward = _compact_reward(parser.R)
@@ -566,7 +599,14 @@ def read_pomdp(path: str | os.PathLike, **options) -> TabularPOMDP:
 
     ``options`` go to :func:`parse_pomdp` (``dtype``, ``device``, ``name``)."""
     path = Path(path)
-    with open(path, encoding="utf-8", errors="replace") as f:
+    from .limits import check_memory
+
+    try:  # the text and its token list take about 12 bytes per byte of file
+        size = os.path.getsize(path)
+    except OSError:
+        size = 0
+    check_memory(12 * size, f"{path} ({size} bytes of text)")
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
         text = f.read()
     options.setdefault("name", path.stem)
     return parse_pomdp(text, filename=str(path), **options)

@@ -14,6 +14,7 @@ import sys
 import time
 
 from ignota.commands import CLIError, add_common, check_writable
+from ignota.models.atomic import STDOUT, resolve_target, write_output
 
 METHODS = ("baum-welch", "vbem")
 
@@ -43,7 +44,14 @@ def register(sub) -> None:
     p.add_argument("--point", choices=("mean", "map"), default="mean",
                    help="VBEM: write the posterior mean (default) or the posterior mode")
     p.add_argument("--discount", type=float, default=0.95, metavar="G", help="discount of the written model (default 0.95)")
-    p.add_argument("--out", metavar="MODEL.POMDP", help="write the learned point model as a .POMDP file")
+    p.add_argument("--out", metavar="MODEL.POMDP",
+                   help="write the learned point model as a .POMDP file ('-' for standard output)")
+    p.add_argument("--num-actions", type=int, default=None, metavar="A",
+                   help="the number of actions: data outside 0..A-1 is an error (default: one more than the "
+                        "largest action in the data)")
+    p.add_argument("--num-observations", type=int, default=None, metavar="O",
+                   help="the number of observations: data outside 0..O-1 is an error (default: one more than "
+                        "the largest observation in the data)")
     add_common(p)
     p.set_defaults(func=run)
 
@@ -70,12 +78,17 @@ def run(args) -> int:
     count = args.prior_count
     if count is not None and (not math.isfinite(count) or count < 0 or (args.method == "vbem" and count == 0)):
         raise CLIError(f"--prior-count must be {'positive' if args.method == 'vbem' else 'non-negative'} and finite, got {count}")
-    out = check_writable(args.out) if args.out else None
-    batch = EpisodeBatch.from_jsonl(args.episodes)
+    out = _output(args.out, args.json)
+    for flag, value in (("--num-actions", args.num_actions), ("--num-observations", args.num_observations)):
+        if value is not None and value < 1:
+            raise CLIError(f"{flag} must be at least 1, got {value}")
+    batch = EpisodeBatch.from_jsonl(args.episodes, num_observations=args.num_observations,
+                                    num_actions=args.num_actions)
     tied = args.observations == "shared"
     rewards = "occupancy" if batch.rewards is not None else None
     generator = torch.Generator().manual_seed(args.seed)
     S, A, O = args.states, batch.num_actions, batch.num_observations
+    check_learning_memory(S, A, O, batch, tied=tied, rewards=rewards is not None)
     def log(iteration: int, value: float, restart: int = 0) -> None:
         # progress lines on stderr (stdout stays one JSON object with --json), every 10 iterations
         if (iteration + 1) % 10 == 0:
@@ -108,7 +121,12 @@ def run(args) -> int:
         from ignota.models.pomdp_file import write_pomdp
 
         pomdp = params.to_pomdp(reward=reward, discount=args.discount, name=f"learned-{args.method}")
-        write_pomdp(pomdp, out, allow_lossy=True)
+        if out == STDOUT:
+            from ignota.models.pomdp_file import format_pomdp
+
+            write_output(STDOUT, format_pomdp(pomdp, allow_lossy=True))
+        else:
+            write_pomdp(pomdp, out, allow_lossy=True)
     summary = {
         "method": args.method,
         "states": S,
@@ -131,7 +149,40 @@ def run(args) -> int:
     else:
         what = "log-likelihood" if args.method == "baum-welch" else "lower bound F"
         print(f"{args.method}: {iterations} iterations in {seconds:.2f} s ({'converged' if converged else 'not converged'}), "
-              f"{what} {trace[-1]:.6g}; log-likelihood of the {point} model {log_likelihood:.6g}")
-        if out is not None:
+              f"{what} {trace[-1]:.6g}; log-likelihood of the {point} model {log_likelihood:.6g}",
+              file=sys.stderr if out == STDOUT else sys.stdout)  # with --out -, stdout holds the model
+        if out is not None and out != STDOUT:
             print(f"wrote {out}")
     return 0
+
+
+def _output(path: str | None, as_json: bool):
+    """``--out`` checked before any work starts: None, ``"-"`` (standard output) or a Path."""
+    if path is None:
+        return None
+    if path == STDOUT:
+        if as_json:
+            raise CLIError("--out - and --json both write standard output: give --out a file, or drop --json")
+        return STDOUT
+    out = check_writable(path)
+    resolve_target(out)  # a device or FIFO is refused here
+    return out
+
+
+def check_learning_memory(S: int, A: int, O: int, batch, *, tied: bool, rewards: bool) -> None:
+    """Refuse (one line, before allocating) a problem whose estimated float64 working set is over
+    the memory limit: the model's tables (transition A*S*S, observation (A+1)*S*O, initial S,
+    reward A*S*K) held about six times over (parameters, expected counts, prior, posterior, the
+    best restart, E-step weights), plus the forward-backward arrays (likelihood, alpha, beta,
+    gamma: 4*T*B*S) and one step's gathered transitions B*S*S."""
+    from ignota.models.limits import check_memory
+
+    B, T = batch.num_episodes, batch.max_length
+    K = 1
+    if rewards:
+        K = int(batch.reward_values().numel())
+    observation = (S if tied else (A + 1) * S) * O
+    tables = A * S * S + observation + S + (A * S * K if rewards else 0)
+    estimate = 8 * (6 * tables + 4 * T * B * S + B * S * S)
+    check_memory(estimate, f"learning with states={S}, actions={A}, observations={O}"
+                           f"{f', reward values={K}' if rewards else ''} on {B} episodes of up to {T} steps")
