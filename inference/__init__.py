@@ -55,6 +55,19 @@ _EXPORTS = {
     "ITMGibbs": "gibbs_itm",
     # gibbs_ptm
     "PTMGibbs": "gibbs_ptm",
+    # io
+    "save_vbem": "io",
+    "load_vbem": "io",
+    "save_em": "io",
+    "load_em": "io",
+    "save_dirichlet": "io",
+    "load_dirichlet": "io",
+    "save_parameters": "io",
+    "load_parameters": "io",
+    "save_hyperbelief": "io",
+    "load_hyperbelief": "io",
+    "save_map_samples": "io",
+    "load_map_samples": "io",
     # map_gibbs
     "MapData": "map_gibbs",
     "MapState": "map_gibbs",
