@@ -36,6 +36,7 @@ _EXPORTS = {
     "exact_backup": "exact_value_iteration",
     # fsc
     "FSC": "fsc",
+    "FSCAgent": "fsc",
     "FSCPopulation": "fsc",
     "write_pg": "fsc",
     # fsc_evaluation
@@ -47,6 +48,11 @@ _EXPORTS = {
     "GAPSEstimate": "gaps",
     "gaps_gradient": "gaps",
     "gaps_step": "gaps",
+    # io
+    "save_population": "io",
+    "load_population": "io",
+    "save_annealing_result": "io",
+    "load_annealing_result": "io",
     # hsvi
     "HSVI": "hsvi",
     "HSVIResult": "hsvi",
@@ -56,6 +62,11 @@ _EXPORTS = {
     # lookahead
     "LookaheadPolicy": "lookahead",
     "Leaf": "lookahead",
+    # policy_files
+    "load_policy": "policy_files",
+    "read_fsc": "policy_files",
+    "write_fsc": "policy_files",
+    "read_pg": "policy_files",
     # rollout
     "WorldTables": "rollout",
     "world_tables": "rollout",

@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from ignota.models.atomic import write_text_atomic
 
-__all__ = ["FSC", "FSCPopulation", "write_pg"]
+__all__ = ["FSC", "FSCAgent", "FSCPopulation", "write_pg"]
 
 
 def _check_tau(tau: float) -> float:
@@ -123,6 +123,69 @@ class FSC(nn.Module):
 
     def extra_repr(self) -> str:
         return f"states={self.num_states}, actions={self.num_actions}, observations={self.num_observations}, tau={self.tau}"
+
+
+class FSCAgent:
+    """An agent (``ignota.models.agents.Agent``) acting with a controller (thesis 4.4.1).
+
+    ``reset`` puts the controller in ``m_0`` (the first observation is not used, as in the
+    rollout engine); ``act`` draws ``a ~ mu_a(m, .)``; ``observe`` moves ``m ~ mu_c(m, o, .)``.
+    The probabilities are read from the module at every ``reset``, so an FSC being trained is
+    followed episode by episode. In a gymnasium loop::
+
+        agent = FSCAgent(fsc, generator)
+        obs, info = env.reset(seed=0)
+        agent.reset(obs)
+        while True:
+            a = agent.act()
+            obs, r, terminated, truncated, info = env.step(a)
+            if terminated or truncated:
+                break
+            agent.observe(a, obs, r)
+
+    Parameters
+    ----------
+    fsc : FSC
+    generator : torch.Generator, used when ``reset``/``act`` are called without one (and for
+        the memory moves of ``observe``, which takes none: the generator of the last ``reset``
+        or ``act`` call is used)
+    """
+
+    def __init__(self, fsc: FSC, generator: torch.Generator | None = None):
+        if not isinstance(fsc, FSC):
+            raise TypeError(f"FSCAgent needs an FSC, got {type(fsc).__name__}")
+        self.fsc = fsc
+        self.generator = generator
+        self.node = fsc.initial_state
+        self._read()
+
+    def _read(self) -> None:
+        with torch.no_grad():
+            mu_a, mu_c = self.fsc()
+        self._mu_a = mu_a.detach().to("cpu", torch.float64)
+        self._mu_c = mu_c.detach().to("cpu", torch.float64)
+
+    def _draw(self, probs: Tensor, generator: torch.Generator | None) -> int:
+        if generator is not None:
+            self.generator = generator
+        if self.generator is None:
+            raise ValueError("FSCAgent needs a torch.Generator: pass one to FSCAgent(fsc, generator) or to reset/act")
+        return int(torch.multinomial(probs, 1, generator=self.generator))
+
+    def reset(self, observation: int | None = None, generator: torch.Generator | None = None) -> None:
+        if generator is not None:
+            self.generator = generator
+        self._read()
+        self.node = self.fsc.initial_state
+
+    def act(self, generator: torch.Generator | None = None) -> int:
+        return self._draw(self._mu_a[self.node], generator)
+
+    def observe(self, action: int, observation: int, reward: float = 0.0) -> None:
+        o = int(observation)
+        if not 0 <= o < self.fsc.num_observations:
+            raise ValueError(f"observation {o} outside 0..{self.fsc.num_observations - 1} of the controller")
+        self.node = self._draw(self._mu_c[self.node, o], None)
 
 
 def write_pg(fsc: FSC, path: str | Path, tolerance: float = 1e-9) -> Path:
