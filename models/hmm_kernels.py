@@ -1,4 +1,5 @@
-"""Compiled (numba) kernels for the action-conditioned HMM recursions on the CPU.
+"""Compiled (numba) kernels for the action-conditioned HMM recursions on the CPU (used by the
+model's likelihood, :mod:`.action_hmm`, and by :mod:`ignota.inference.forward_backward`).
 
 The same scaled recursion as :func:`ignota.inference.forward_backward.forward_backward`'s
 reference loop (thesis eq. 6.13-6.23, 6.32-6.33), one episode after another, each step a plain
@@ -29,7 +30,7 @@ def _compile():
     import numba
 
     @numba.njit(cache=True, nogil=True)
-    def fb(initial, transition, likelihood, actions, lengths, gamma, log_lik, xi, init_counts, status):
+    def fb(initial, transition, likelihood, actions, lengths, weights, gamma, log_lik, xi, init_counts, status):
         B, T, S = likelihood.shape
         alpha_scale = np.empty(T)
         beta = np.empty(S)
@@ -37,6 +38,7 @@ def _compile():
         w = np.empty(S)
         for b in range(B):
             n = lengths[b]
+            wb = weights[b]
             alpha = gamma[b]  # (T, S): alpha_hat_t, turned into gamma_t in the backward pass
             s = 0.0
             for j in range(S):
@@ -84,7 +86,7 @@ def _compile():
                 for j in range(S):
                     w[j] = likelihood[b, t, j] * beta[j] * inv
                 for i in range(S):
-                    ai = alpha[t - 1, i]
+                    ai = alpha[t - 1, i] * wb
                     acc = 0.0
                     for j in range(S):
                         v = transition[a, i, j] * w[j]
@@ -96,7 +98,7 @@ def _compile():
                     beta[j] = new_beta[j]
             for j in range(S):
                 alpha[0, j] *= beta[j]
-                init_counts[j] += alpha[0, j]
+                init_counts[j] += wb * alpha[0, j]
             for t in range(n, T):
                 for j in range(S):
                     alpha[t, j] = 0.0
@@ -144,10 +146,11 @@ def _compile():
     return _KERNELS
 
 
-def forward_backward_kernel(initial, transition, likelihood, actions, lengths):
+def forward_backward_kernel(initial, transition, likelihood, actions, lengths, weights=None):
     """Run the compiled forward-backward; returns (log_lik (B,), gamma (B, T, S), xi (A, S, S),
     initial_counts (S,), status) with ``status = (b, t)`` of the first step of probability zero,
-    or ``(-1, -1)``."""
+    or ``(-1, -1)``. ``weights`` (B,), default 1: the counts xi and initial_counts are
+    sum_b weights[b] * (episode b's counts) (gamma is unweighted)."""
     k = _compile()["fb"]
     B, T, S = likelihood.shape
     A = transition.shape[0]
@@ -156,7 +159,9 @@ def forward_backward_kernel(initial, transition, likelihood, actions, lengths):
     xi = np.zeros((A, S, S))
     init_counts = np.zeros(S)
     status = np.full(2, -1, dtype=np.int64)
-    k(initial, transition, likelihood, actions, lengths, gamma, log_lik, xi, init_counts, status)
+    if weights is None:
+        weights = np.ones(B)
+    k(initial, transition, likelihood, actions, lengths, weights, gamma, log_lik, xi, init_counts, status)
     return log_lik, gamma, xi, init_counts, status
 
 

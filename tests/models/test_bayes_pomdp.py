@@ -36,41 +36,123 @@ def _batch(seed, A=2, O=3, S=3, episodes=4, steps=5, tied=True):
     return EpisodeBatch.from_episodes(eps, num_observations=O, num_actions=A), g
 
 
-def _enum_log_lik(batch, prior, theta, **kw):
+def _site_values(prior, theta, fixed=None):
+    """theta as the model's Dirichlet site values: the learned rows only (sample_tables)."""
+    out = {}
+    for k, a in prior.tables().items():
+        mask = fixed.mask(k, a) if fixed is not None else torch.zeros(a.shape[:-1], dtype=torch.bool)
+        if bool(mask.all()):
+            continue
+        v = getattr(theta, k)
+        out[k] = v if not bool(mask.any()) else v.reshape(-1, v.shape[-1])[~mask.reshape(-1)]
+    return out
+
+
+def _elbo(hidden, **kw):
+    """TraceEnum_ELBO; the collapsed model has no site left to enumerate (its scan sums the
+    states), which Pyro would warn about."""
+    return TraceEnum_ELBO(max_plate_nesting=1, strict_enumeration_warning=hidden != "collapsed", **kw)
+
+
+def _enum_log_lik(batch, prior, theta, hidden="collapsed", **kw):
     """-TraceEnum_ELBO loss of the model with theta conditioned, minus ln p(theta): ln p(o | theta)."""
-    data = theta.tables()
+    data = _site_values(prior, theta, kw.get("fixed"))
     model = poutine.condition(bayes_pomdp_model, data=data)
-    loss = TraceEnum_ELBO(max_plate_nesting=1).loss(model, lambda *a, **k: None, batch, prior, **kw)
-    return -loss - prior.log_prob(theta).item()
+    loss = _elbo(hidden).loss(model, lambda *a, **k: None, batch, prior, hidden=hidden, **kw)
+    trace = poutine.trace(model).get_trace(batch, prior, hidden=hidden, **kw)
+    log_prior = sum(trace.nodes[k]["fn"].log_prob(v).sum().item() for k, v in data.items())
+    return -loss - log_prior
 
 
+def _particle_log_lik(batch, prior, theta, hidden="collapsed", particles=4, **kw):
+    """The same through a point-mass guide with vectorised particles: the site values carry the
+    particle dimension, so the model must be batch-shape aware."""
+    import pyro.distributions as dist
+
+    data = _site_values(prior, theta, kw.get("fixed"))
+
+    def guide(*args, **kwargs):
+        for k, v in data.items():
+            pyro.sample(k, dist.Delta(v, event_dim=v.dim()))
+
+    elbo = _elbo(hidden, num_particles=particles, vectorize_particles=True)
+    loss = elbo.loss(bayes_pomdp_model, guide, batch, prior, hidden=hidden, **kw)
+    trace = poutine.trace(poutine.condition(bayes_pomdp_model, data=data)).get_trace(batch, prior, hidden=hidden, **kw)
+    return -loss - sum(trace.nodes[k]["fn"].log_prob(v).sum().item() for k, v in data.items())
+
+
+HIDDEN = ["collapsed", "enumerate"]
+
+
+@pytest.mark.parametrize("hidden", HIDDEN)
 @pytest.mark.parametrize("tied", [True, False])
-def test_model_scores_like_forward_backward(tied):
+def test_model_scores_like_forward_backward(tied, hidden):
     batch, g = _batch(0, tied=tied)
     assert batch.lengths.tolist()[1] == 2 and batch.lengths.max() > 2  # padding exercised
     prior = DirichletPrior.uniform(3, 2, 3, count=1.3, tied=tied)
     theta = prior.sample(g)
     fb = expected_counts(theta, batch).log_likelihood.item()
-    assert _enum_log_lik(batch, prior, theta) == pytest.approx(fb, abs=1e-9)
+    assert _enum_log_lik(batch, prior, theta, hidden) == pytest.approx(fb, abs=1e-9)
+    assert _particle_log_lik(batch, prior, theta, hidden) == pytest.approx(fb, abs=1e-9)
 
 
-def test_model_with_rewards_as_observations():
+@pytest.mark.parametrize("hidden", HIDDEN)
+def test_model_with_rewards_as_observations(hidden):
     batch, g = _batch(1)
     K = len(batch.reward_values())
     prior = DirichletPrior.uniform(3, 2, 3, count=1.0, num_rewards=K)
     theta = prior.sample(g)
     fb = expected_counts(theta, batch).log_likelihood.item()
-    assert _enum_log_lik(batch, prior, theta) == pytest.approx(fb, abs=1e-9)
+    assert _enum_log_lik(batch, prior, theta, hidden) == pytest.approx(fb, abs=1e-9)
+    assert _particle_log_lik(batch, prior, theta, hidden) == pytest.approx(fb, abs=1e-9)
 
 
-def test_fixed_rows_use_known_values():
-    batch, g = _batch(2)
-    prior = DirichletPrior.uniform(3, 2, 3)
+@pytest.mark.parametrize("hidden", HIDDEN)
+def test_fixed_rows_use_known_values_and_are_not_latent(hidden):
+    batch, g = _batch(2, tied=False)
+    prior = DirichletPrior.uniform(3, 2, 3, tied=False)
     known = prior.sample(g)
     theta = prior.sample(g)
-    fixed = FixedParts(transition=True)
-    fb = expected_counts(known.map(lambda k, v, th: v if k == "transition" else th, theta), batch).log_likelihood.item()
-    assert _enum_log_lik(batch, prior, theta, known=known, fixed=fixed) == pytest.approx(fb, abs=1e-9)
+    obs_rows = torch.zeros(2, 3, dtype=torch.bool)
+    obs_rows[1] = True  # the observation rows of action 1 are known
+    fixed = FixedParts(transition=True, observation=obs_rows)
+    mix = POMDPParameters(theta.initial, known.transition,
+                          torch.where(obs_rows.unsqueeze(-1), known.observation, theta.observation),
+                          theta.initial_observation)
+    fb = expected_counts(mix, batch).log_likelihood.item()
+    assert _enum_log_lik(batch, prior, theta, hidden, known=known, fixed=fixed) == pytest.approx(fb, abs=1e-9)
+    assert _particle_log_lik(batch, prior, theta, hidden, known=known, fixed=fixed) == pytest.approx(fb, abs=1e-9)
+    trace = poutine.trace(bayes_pomdp_model).get_trace(batch, prior, known, fixed, hidden=hidden)
+    assert "transition" not in trace.nodes  # a fixed table is no site
+    assert trace.nodes["observation"]["value"].shape == (3, 3)  # only the three learned rows
+    with pytest.raises(ValueError, match="fixed rows of transition need their values"):
+        bayes_pomdp_model(batch, prior, None, fixed)
+
+
+def test_svi_step_is_fast_on_100_by_300():
+    """One SVI step with TraceEnum_ELBO on 100 episodes x 300 steps, 11 states (the issue's
+    target is under 0.2 s on an idle machine; asserted at 1 s here because the test machine is shared)."""
+    import time
+
+    from pyro.infer import SVI
+    from pyro.infer.autoguide import AutoDelta
+    from pyro.optim import Adam
+
+    g = torch.Generator().manual_seed(0)
+    B, T, S, A, O = 100, 300, 11, 3, 10
+    batch = EpisodeBatch(torch.randint(O, (B, T), generator=g), torch.randint(A, (B, T - 1), generator=g),
+                         torch.full((B,), T), num_observations=O, num_actions=A)
+    prior = DirichletPrior.uniform(S, A, O, tied=False)
+    pyro.clear_param_store()
+    model = lambda: bayes_pomdp_model(batch, prior)  # noqa: E731
+    svi = SVI(model, AutoDelta(model), Adam({"lr": 0.01}), _elbo("collapsed"))
+    svi.step()
+    start = time.perf_counter()
+    loss = svi.step()
+    seconds = time.perf_counter() - start
+    pyro.clear_param_store()
+    assert math.isfinite(loss)
+    assert seconds < 1.0, seconds
 
 
 def test_infer_discrete_decodes_the_viterbi_path():
@@ -82,7 +164,7 @@ def test_infer_discrete_decodes_the_viterbi_path():
     theta = prior.sample(g)
     model = poutine.condition(bayes_pomdp_model, data=theta.tables())
     decoder = infer_discrete(model, first_available_dim=-2, temperature=0)
-    trace = poutine.trace(decoder).get_trace(batch, prior)
+    trace = poutine.trace(decoder).get_trace(batch, prior, hidden="enumerate")
     T = batch.max_length
     path = [int(trace.nodes[f"s_{t}"]["value"].item()) for t in range(T)]
     o, a = batch.observations[0].tolist(), batch.actions[0].tolist()
@@ -160,3 +242,29 @@ def test_batch_indexing_and_single_step_episodes(generator):
     res = vbem(ones, DirichletPrior.uniform(2, 1, 2), generator=generator, iterations=5)
     assert math.isfinite(res.final_bound) and res.counts.transition.sum().item() == 0
     assert res.counts.initial.sum().item() == pytest.approx(3.0)
+
+
+def test_compiled_and_scan_likelihoods_agree_with_gradients(generator):
+    """The model's two likelihood paths: the compiled kernel (Fisher-identity gradients) and the
+    log-space scan (autograd), values and gradients, with a batch of parameters (particles)."""
+    from ignota.models.action_hmm import compiled_log_likelihood, scan_log_likelihood
+
+    P, B, T, S, A = 2, 4, 6, 3, 2
+    init = torch.distributions.Dirichlet(torch.ones(P, 1, S)).sample()
+    trans = torch.distributions.Dirichlet(torch.ones(P, 1, A, S, S)).sample()
+    lik = torch.rand(P, B, T, S, generator=generator) + 0.05
+    acts = torch.randint(A, (B, T - 1), generator=generator)
+    lengths = torch.tensor([6, 2, 1, 5])
+    xs = [x.clone().requires_grad_(True) for x in (init, trans, lik)]
+    ys = [x.clone().requires_grad_(True) for x in (init, trans, lik)]
+    w = torch.rand(P, B, generator=generator)  # unequal upstream gradients exercise the reweighted pass
+    a = compiled_log_likelihood(*xs, acts, lengths)
+    b = scan_log_likelihood(*(y.log() for y in ys), acts, lengths)
+    torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
+    ga = torch.autograd.grad((a * w).sum(), xs)
+    gb = torch.autograd.grad((b * w).sum(), ys)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, atol=1e-9, rtol=0)
+    f = lambda i, t, l: compiled_log_likelihood(i, t, l, acts, lengths)  # noqa: E731
+    assert torch.autograd.gradcheck(f, [x.detach()[:1].clone().requires_grad_(True) for x in (init, trans, lik)],
+                                    eps=1e-6, atol=1e-7)
