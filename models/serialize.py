@@ -19,6 +19,8 @@ floats stand for themselves, lists for lists, and objects tag everything else::
     {"$tuple": [...]}                                            tuple
     {"$dict": [[key, value], ...]}                               dict, any keys, in order
     {"$dataclass": "VBEMResult", "fields": {"posterior": ...}}  dataclass, every field by name
+    {"$state": "FSCPopulation", "state": ...}                    a class with state_dict() and
+                                                                 from_state_dict(), by its state
 
 Loading never runs code from the file: arrays are read with ``allow_pickle=False`` and a
 dataclass is rebuilt only when its name is one of the types the caller allows (each
@@ -93,6 +95,8 @@ def encode(obj: Any, arrays: list[np.ndarray], types: Mapping[str, type]) -> Any
             return [enc(v) for v in x]
         if isinstance(x, dict):
             return {"$dict": [[enc(k), enc(v)] for k, v in x.items()]}
+        if type(x) in names and _has_state(type(x)):
+            return {"$state": names[type(x)], "state": enc(x.state_dict())}
         if dataclasses.is_dataclass(x) and not isinstance(x, type):
             if type(x) not in names:
                 raise TypeError(f"cannot save a {type(x).__name__}: the types this file may hold are "
@@ -137,6 +141,12 @@ def decode(tree: Any, arrays: Mapping[str, np.ndarray], types: Mapping[str, type
             return tuple(dec(v) for v in x["$tuple"])
         if "$dict" in x:
             return {_hashable(dec(k)): dec(v) for k, v in x["$dict"]}
+        if "$state" in x:
+            cls = types.get(x["$state"])
+            if cls is None or not _has_state(cls):
+                raise ValueError(f"the file holds a {x['$state']!r}, which this loader does not read (it reads "
+                                 f"{', '.join(sorted(types)) or 'nothing'})")
+            return cls.from_state_dict(dec(x["state"]))
         if "$dataclass" in x:
             name = x["$dataclass"]
             cls = types.get(name)
@@ -156,6 +166,10 @@ def decode(tree: Any, arrays: Mapping[str, np.ndarray], types: Mapping[str, type
         raise ValueError(f"unexpected entry in the manifest: {x!r:.80}")
 
     return dec(tree)
+
+
+def _has_state(cls: type) -> bool:
+    return callable(getattr(cls, "state_dict", None)) and callable(getattr(cls, "from_state_dict", None))
 
 
 def _hashable(key: Any) -> Any:
@@ -237,6 +251,8 @@ def tree_equal(a: Any, b: Any) -> bool:
         return len(a) == len(b) and all(tree_equal(x, y) for x, y in zip(a, b))
     if isinstance(a, dict):
         return list(a) == list(b) and all(tree_equal(a[k], b[k]) for k in a)
+    if _has_state(type(a)):
+        return tree_equal(a.state_dict(), b.state_dict())
     if dataclasses.is_dataclass(a) and not isinstance(a, type):
         return all(tree_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
     return a == b
