@@ -373,8 +373,40 @@ def _resumable(config: dict) -> dict:
 
 
 def _save_checkpoint(path: Path, state: dict) -> None:
+    """Write ``state`` (tensors, numbers, strings, lists and dicts only: what
+    :func:`_load_checkpoint` reads back with ``weights_only=True``) atomically."""
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
+
+
+#: The fields every checkpoint has had; later fields (config entries) take their defaults.
+_CHECKPOINT_FIELDS = ("config", "population", "estimated_returns", "generator", "history", "env_steps",
+                      "seconds", "iteration", "temperature", "stopped")
+
+
+def _load_checkpoint(path: Path) -> dict:
+    """Read a checkpoint without running code from it: ``torch.load(weights_only=True)`` unpickles
+    only tensors and plain containers, so a crafted file cannot execute anything. A truncated,
+    corrupt or foreign file is a ``ValueError`` naming the file."""
+    import pickle
+    import zipfile
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, TypeError,
+            AttributeError, ImportError, IndexError, KeyError, UnicodeDecodeError, MemoryError) as error:
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        if isinstance(error, pickle.UnpicklingError) and "weights_only" in str(error):
+            first = "it holds objects other than tensors and plain data (refused: loading them could run code)"
+        raise ValueError(f"cannot read checkpoint {path}: not an ignota annealing checkpoint, or truncated or "
+                         f"corrupt ({first[:200]}); remove it or pass another --checkpoint") from None
+    missing = [k for k in _CHECKPOINT_FIELDS if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise ValueError(f"cannot read checkpoint {path}: not an ignota annealing checkpoint (missing "
+                         f"{', '.join(missing)}); remove it or pass another --checkpoint")
+    if not isinstance(state["config"], dict) or not isinstance(state["population"], dict):
+        raise ValueError(f"cannot read checkpoint {path}: its config or population is not a mapping")
+    return state
 
 
 def population_annealing(world, config: AnnealingConfig | None = None, generator: torch.Generator | None = None,
@@ -407,7 +439,7 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
     temperature = config.initial_temperature
     stopped = None
     if ckpt is not None and resume and ckpt.exists():
-        state = torch.load(ckpt, weights_only=False)
+        state = _load_checkpoint(ckpt)
         # fields added after a checkpoint was written take their defaults
         saved = {**dataclasses.asdict(AnnealingConfig()), **state["config"]}
         if _resumable(saved) != _resumable(dataclasses.asdict(config)):
