@@ -14,8 +14,10 @@ them, since a 10-episode estimate kept as the quality of the incumbent is biased
 
 Significance: Welch's t-test at 0.05 on the per-run numbers for the claims of 5.4 (cloning
 helps) and 5.5 (GAPS with cloning beats GAPS without; the GAPS/perturbation hybrid beats GAPS),
-and, as the "agrees" flag, a Welch test of our runs against the thesis' printed mean, sd and runs
-(at paper scale only: the quick protocol is too small to be compared with the thesis' rows).
+and a Welch test of our runs against the thesis' printed mean, sd and runs; the report's verdicts
+(:mod:`ignota.experiments.verdicts`) come from these tests. The quick scale runs the thesis'
+per-run protocol with about a tenth of its runs, on the Load/Unload and M-Maze rows of population
+10 (a Small Maze run takes 400-600 s, a Tunnels run about 1800 s).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import verdicts
 from .registry import Experiment, Section, Unit, check_scale, register
 
 __all__ = [
@@ -77,6 +80,8 @@ VARIANT_NAMES = {
     "sharing": "Information sharing", "no-sharing": "No information sharing",
     "gaps-no-sharing": "GAPS, no information sharing", "gaps": "GAPS", "gaps-perturbation": "GAPS and perturbation",
 }
+#: the worlds of the quick scale (one run of the thesis' protocol takes 10-40 s of CPU there)
+QUICK_WORLDS = ("load-unload", "m-maze")
 #: bounds quoted in 5.4: (random controllers, oracle)
 BOUNDS = {"small-maze-stochastic": (-681.3, -10.0), "tunnels": (-917.8, -33.0)}
 
@@ -113,11 +118,18 @@ class PolicySearchConfig:
 
     @classmethod
     def quick(cls) -> "PolicySearchConfig":
+        """Tiny runs that only show the pipeline works (tests, notebooks)."""
         return cls(proposals=12, episodes=4, cooling=0.4, runs_fraction=0.0, population_override=4)
 
     @classmethod
+    def fewer_runs(cls) -> "PolicySearchConfig":
+        """The thesis' per-run protocol with a tenth of its runs (at least 2 per row): the quick scale
+        of ``ignota reproduce``."""
+        return cls(runs_fraction=0.1)
+
+    @classmethod
     def for_scale(cls, scale: str) -> "PolicySearchConfig":
-        return cls.quick() if check_scale(scale) == "quick" else cls.paper()
+        return cls.fewer_runs() if check_scale(scale) == "quick" else cls.paper()
 
     def runs(self, thesis_runs: int) -> int:
         return max(2, int(round(thesis_runs * self.runs_fraction)))
@@ -224,7 +236,7 @@ def _row_units(prefix: str, world: str, variant: str, population: int, runs: int
 
 def _units_5_3(scale: str, config: PolicySearchConfig | None = None) -> list[Unit]:
     cfg = config or PolicySearchConfig.for_scale(scale)
-    rows = TABLE_5_3 if scale == "paper" or config is not None else [r for r in TABLE_5_3 if r[1] == 10]
+    rows = TABLE_5_3 if scale == "paper" else [r for r in TABLE_5_3 if r[1] == 10 and r[0] in QUICK_WORLDS]
     units = []
     for world, pop, runs, *_ in rows:
         units += _row_units("t53", world, "sharing", pop, runs, cfg)
@@ -324,21 +336,26 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
     for world, pop, runs, best, worst, mean, sd, optimal in TABLE_5_3:
         p = cfg.population(pop)
         got = _collect(results, "t53", world, "sharing", p)
+        key = f"{world} pop {pop}: mean best estimated return"
         if not got:
+            lines.append(f"| {world} | {pop} | 0 [{runs}] | not run at this scale [{best}] | [{worst}] | [{mean}] "
+                         f"| [{sd}] | | | {optimal} | |")
+            rows.append({"experiment": "table-5.3", "quantity": key, "ours": None, "thesis": mean,
+                         **verdicts.matches_row(None, 0)})
             continue
         est, exact, pooled = _row_summary(got)
         pval = _welch_vs_thesis(est, mean, sd, runs)
-        # only the thesis' protocol (paper scale, the same population) is compared with its row
-        agrees = None if (pval is None or scale != "paper" or p != pop) else pval > 0.05
+        # only the thesis' protocol (the same population) is compared with its row
+        agrees = None if (pval is None or p != pop) else pval > 0.05
+        verdict = verdicts.matches_row(pval if p == pop else None, est["n"] if p == pop else 0)
         lines.append(f"| {world} | {p} [{pop}] | {est['n']} [{runs}] | {_f(est['best'], 1)} [{best}] | {_f(est['worst'], 1)} [{worst}] "
                      f"| {_f(est['mean'])} [{mean}] | {_f(est['sd'])} [{sd}] | {_f(exact['mean'])} | {_f(exact['sd'])} | {optimal} "
                      f"| {_f(pval, 3)} |")
-        key = f"{world}-pop{p}"
-        data[key] = {"estimated": est, "exact": exact, "final_population": pooled, "welch_p_vs_thesis": pval,
-                     "seconds_mean": float(np.mean([r["seconds"] for r in got])),
-                     "env_steps_mean": float(np.mean([r["env_steps"] for r in got]))}
-        rows.append({"experiment": "table-5.3", "quantity": f"{world} pop {p} [thesis pop {pop}]: mean best estimated return",
-                     "ours": est["mean"], "thesis": mean, "agrees": agrees})
+        data[f"{world}-pop{p}"] = {"estimated": est, "exact": exact, "final_population": pooled, "welch_p_vs_thesis": pval,
+                                   "seconds_mean": float(np.mean([r["seconds"] for r in got])),
+                                   "env_steps_mean": float(np.mean([r["env_steps"] for r in got]))}
+        rows.append({"experiment": "table-5.3", "key": key, "ours": est["mean"], "thesis": mean, "agrees": agrees,
+                     "quantity": key if p == pop else f"{key} (ours: pop {p})", **verdict})
         labels.append(f"{world}\npop {p}")
         ours.append(est)
         thesis.append((mean, sd))
@@ -352,20 +369,26 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
         lines.append(f"| {world} | {b['random_mean']:.1f} ± {b['random_se']:.1f} ({b['controllers']} controllers) "
                      f"| {rand_t} | {b['oracle']:.2f} | {oracle_t} |")
         data[f"bounds-{world}"] = b
+        oracle_ok = abs(b["oracle"] - oracle_t) < 1.0
+        random_ok = abs(b["random_mean"] - rand_t) < 0.1 * abs(rand_t)
         rows.append({"experiment": "table-5.3", "quantity": f"{world}: oracle return", "ours": b["oracle"],
-                     "thesis": oracle_t, "agrees": abs(b["oracle"] - oracle_t) < 1.0})
+                     "thesis": oracle_t, "agrees": oracle_ok, **verdicts.exact(oracle_ok)})
         rows.append({"experiment": "table-5.3", "quantity": f"{world}: random controllers (within 10%)",
-                     "ours": b["random_mean"], "thesis": rand_t,
-                     "agrees": abs(b["random_mean"] - rand_t) < 0.1 * abs(rand_t)})
+                     "ours": b["random_mean"], "thesis": rand_t, "agrees": random_ok,
+                     **verdicts.from_flag(random_ok, b["controllers"])})
     lines += _timing_lines(results, "t53")
     if scale == "quick":
-        lines += ["", "_Quick scale: tiny populations, few proposals and a fast cooling schedule; the numbers "
-                  "only show that the pipeline runs._"]
+        lines += ["", _QUICK_NOTE]
     figures = []
     if ours:
         out_dir.mkdir(parents=True, exist_ok=True)
         figures.append(_figure(out_dir / "table_5_3.png", labels, ours, thesis, "Table 5.3"))
     return Section("\n".join(lines), data, figures, rows)
+
+
+_QUICK_NOTE = ("_Quick scale: the thesis' per-run protocol (population 10, 1000 proposals, 10 episodes, "
+               "temperature 100 to 0.001 by 0.9) with about a tenth of its runs, Load/Unload and M-Maze only; "
+               "the verdicts say where so few runs cannot decide._")
 
 
 def _timing_lines(results: dict[str, dict], prefix: str) -> list[str]:
@@ -388,11 +411,16 @@ def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str
     lines = [f"### {title}", "",
              "| world | variant | pop. | runs | max | min | mean | sd | exact mean | exact sd | Welch p vs thesis |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    data, rows, labels, ours, thesis, per_run = {}, [], [], [], [], {}
+    data, rows, labels, ours, thesis, per_run, thesis_runs = {}, [], [], [], [], {}, {}
     for world, variant, pop, runs, mx, mn, mean, sd in table:
         p = cfg.population(pop)
         got = _collect(results, prefix, world, variant, p)
+        key = f"{world} {variant}: mean best estimated return"
+        thesis_runs[(world, variant)] = runs
         if not got:
+            lines.append(f"| {world} | {VARIANT_NAMES[variant]} | {pop} | 0 [{runs}] | not run at this scale [{mx}] "
+                         f"| [{mn}] | [{mean}] | [{sd}] | | | |")
+            rows.append({"experiment": name, "quantity": key, "ours": None, "thesis": mean, **verdicts.matches_row(None, 0)})
             continue
         est, exact, pooled = _row_summary(got)
         per_run[(world, variant)] = ([r["best_estimated_return"] for r in got], [r["best_exact_value"] for r in got])
@@ -401,9 +429,10 @@ def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str
                      f"| {_f(est['worst'], 1)} [{mn}] | {_f(est['mean'])} [{mean}] | {_f(est['sd'])} [{sd}] "
                      f"| {_f(exact['mean'])} | {_f(exact['sd'])} | {_f(pval, 3)} |")
         data[f"{world}-{variant}"] = {"estimated": est, "exact": exact, "final_population": pooled, "welch_p_vs_thesis": pval}
-        comparable = pval is not None and scale == "paper" and p == pop
-        rows.append({"experiment": name, "quantity": f"{world} {variant}: mean best estimated return",
-                     "ours": est["mean"], "thesis": mean, "agrees": pval > 0.05 if comparable else None})
+        comparable = pval is not None and p == pop
+        rows.append({"experiment": name, "quantity": key if p == pop else f"{key} (ours: pop {p})", "key": key,
+                     "ours": est["mean"], "thesis": mean, "agrees": pval > 0.05 if comparable else None,
+                     **verdicts.matches_row(pval if comparable else None, est["n"] if comparable else 0)})
         labels.append(f"{world}\n{variant}")
         ours.append(est)
         thesis.append((mean, sd))
@@ -419,12 +448,13 @@ def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str
                      f"| {_f(t_x)} | {_f(p_x, 4)} | {holds} |")
         data[f"claim-{world}-{better}-vs-{worse}"] = {"t_estimated": t_e, "p_estimated": p_e, "t_exact": t_x,
                                                       "p_exact": p_x, "holds": holds}
-        rows.append({"experiment": name, "quantity": f"{world}: {better} beats {worse} (Welch 0.05)",
-                     "ours": holds, "thesis": True, "agrees": None if (holds is None or scale != "paper") else holds})
+        n = min(len(per_run[(world, better)][0]), len(per_run[(world, worse)][0]))
+        rows.append({"experiment": name, "quantity": f"{world}: {better} beats {worse}",
+                     "ours": "-" if t_e is None else f"t = {t_e:.2f}", "thesis": "significant", "agrees": holds,
+                     **verdicts.claim(t_e, p_e, n, min(thesis_runs[(world, better)], thesis_runs[(world, worse)]))})
     lines += _timing_lines(results, prefix)
     if scale == "quick":
-        lines += ["", "_Quick scale: tiny populations, few proposals and a fast cooling schedule; the numbers "
-                  "only show that the pipeline runs._"]
+        lines += ["", _QUICK_NOTE]
     figures = []
     if ours:
         out_dir.mkdir(parents=True, exist_ok=True)

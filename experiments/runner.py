@@ -264,6 +264,8 @@ def _version() -> str:
 
 
 def render_report(sections: Iterable[tuple[Experiment, Section]], scale: str, out: Path) -> str:
+    from .verdicts import RULES, from_flag, paper_figure
+
     sections = list(sections)
     lines = [
         "# ignota: reproduction of *Learning and acting in unknown and uncertain worlds*",
@@ -272,15 +274,26 @@ def render_report(sections: Iterable[tuple[Experiment, Section]], scale: str, ou
         "",
         "## Summary",
         "",
-        "| experiment | quantity | ours | thesis | agrees |",
-        "|---|---|---|---|---|",
+        RULES + " Beside each row: the same claim at the thesis' scale, from the document that records "
+        "that run (`experiments/paper_results.json`), with the command that made it.",
+        "",
+        f"| experiment | claim | ours ({scale}) | thesis | verdict ({scale}) | p | paper scale: ours | "
+        "paper scale: verdict | paper command |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for e, s in sections:
         for row in s.summary_rows:
-            agrees = row.get("agrees")
-            mark = "yes" if agrees is True else "no" if agrees is False else "n/a"
-            lines.append(f"| {row.get('experiment', e.name)} | {row.get('quantity', '')} | {_fmt(row.get('ours'))} "
-                         f"| {_fmt(row.get('thesis'))} | {mark} |")
+            name = row.get("experiment", e.name)
+            quantity = row.get("quantity", "")
+            v = row if "verdict" in row else from_flag(row.get("agrees"), row.get("n"))
+            paper = paper_figure(name, row.get("key", quantity))
+            if paper is None:
+                paper_cells = ["not recorded", "not recorded", f"`ignota reproduce {name} --scale paper`"]
+            else:
+                pv = paper["verdict"] + _runs_p(paper.get("n"), paper.get("p"))
+                paper_cells = [_fmt(paper.get("ours")), pv, f"`{paper['command']}`"]
+            lines.append(f"| {name} | {quantity} | {_fmt(row.get('ours'))} | {_fmt(row.get('thesis'))} | "
+                         f"{v['verdict']} | {_fmt_p(v.get('p'))} | " + " | ".join(paper_cells) + " |")
     for chapter in ("ch2", "ch5", "ch6", "ch7"):
         chosen = [(e, s) for e, s in sections if e.chapter == chapter]
         if not chosen:
@@ -292,6 +305,15 @@ def render_report(sections: Iterable[tuple[Experiment, Section]], scale: str, ou
                 rel = os.path.relpath(fig, out)
                 lines += [f"![{Path(fig).stem}]({rel})", ""]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _fmt_p(p) -> str:
+    return "—" if p is None else f"{p:.2g}"
+
+
+def _runs_p(n, p) -> str:
+    parts = ([f"n = {n}"] if n else []) + ([f"p = {p:.2g}"] if p is not None else [])
+    return f" ({', '.join(parts)})" if parts else ""
 
 
 def _fmt(value) -> str:

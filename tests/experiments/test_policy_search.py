@@ -8,13 +8,15 @@ from ignota.experiments import policy_search as ps
 from ignota.experiments.registry import experiments
 
 
+#: tiny runs (the quick scale of ``reproduce`` is the thesis' protocol with fewer runs: minutes)
+TINY = ps.PolicySearchConfig.quick()
+UNITS = {"table-5.3": ps._units_5_3, "table-5.4": ps._units_5_4, "table-5.5": ps._units_5_5}
+SUMMARIES = {"table-5.3": ps._summarise_5_3, "table-5.4": ps._summarise_5_4, "table-5.5": ps._summarise_5_5}
+
+
 @pytest.fixture(scope="module")
 def quick_results():
-    out = {}
-    for name in ("table-5.3", "table-5.4", "table-5.5"):
-        exp = experiments()[name]
-        out[name] = {u.key: u.fn(**u.kwargs) for u in exp.units("quick")}
-    return out
+    return {name: {u.key: u.fn(**u.kwargs) for u in units("quick", TINY)} for name, units in UNITS.items()}
 
 
 def test_registered_and_keys_unique():
@@ -35,7 +37,7 @@ def test_registered_and_keys_unique():
 def test_quick_tables(quick_results, tmp_path):
     for name, results in quick_results.items():
         json.dumps(results)
-        section = experiments()[name].summarise("quick", results, tmp_path)
+        section = SUMMARIES[name]("quick", results, tmp_path, TINY)
         json.dumps(section.data)
         assert section.figures and all(p.exists() for p in section.figures)
         assert "Welch" in section.markdown
@@ -43,10 +45,30 @@ def test_quick_tables(quick_results, tmp_path):
             if "best_exact_value" in r:
                 assert r["best_exact_value"] <= 1.0  # goal tasks: at most +1 in a step
                 assert len(r["estimated_returns"]) == 4
-    md = experiments()["table-5.3"].summarise("quick", quick_results["table-5.3"], tmp_path).markdown
+    md = ps._summarise_5_3("quick", quick_results["table-5.3"], tmp_path, TINY).markdown
     assert "-57.41" in md and "-681.3" in md and "-917.8" in md  # thesis figures beside ours
     bounds = quick_results["table-5.3"]["bounds-tunnels"]
     assert bounds["oracle"] == pytest.approx(-33.0, abs=1.5)
     assert bounds["random_mean"] < -500
-    md5 = experiments()["table-5.5"].summarise("quick", quick_results["table-5.5"], tmp_path).markdown
+    md5 = ps._summarise_5_5("quick", quick_results["table-5.5"], tmp_path, TINY).markdown
     assert "GAPS and perturbation > GAPS" in md5
+
+
+def test_quick_scale_is_the_thesis_protocol_with_fewer_runs():
+    units = [u for u in experiments()["table-5.3"].units("quick") if u.fn is ps.annealing_run]
+    assert {u.kwargs["world"] for u in units} == set(ps.QUICK_WORLDS)
+    assert {u.kwargs["population"] for u in units} == {10}
+    cfg = units[0].kwargs["config"]
+    assert (cfg["proposals"], cfg["episodes"], cfg["cooling"]) == (1000, 10, 0.9)
+    assert 2 <= len([u for u in units if u.kwargs["world"] == "m-maze"]) < 39
+
+
+def test_every_row_has_a_verdict(quick_results, tmp_path):
+    """Rows not run at this scale say so; claims are tested by Welch between the two arms."""
+    for name, summarise in SUMMARIES.items():
+        rows = summarise("quick", quick_results[name], tmp_path, TINY).summary_rows
+        assert rows and all(r["verdict"] in ("agrees", "disagrees") or r["verdict"].startswith("not enough runs (")
+                            for r in rows)
+    rows = ps._summarise_5_3("quick", quick_results["table-5.3"], tmp_path, TINY).summary_rows
+    tunnels = next(r for r in rows if r["quantity"] == "tunnels pop 10: mean best estimated return")
+    assert tunnels["verdict"] == "not enough runs (0)" and tunnels["ours"] is None
