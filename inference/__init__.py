@@ -26,6 +26,12 @@ _EXPORTS = {
     "REWARD_TREATMENTS": "baum_welch",
     "prepare_rewards": "baum_welch",
     "with_known": "baum_welch",
+    # conjugate
+    "NonConjugateError": "conjugate",
+    "DirichletSite": "conjugate",
+    "TableRows": "conjugate",
+    "ConjugateStructure": "conjugate",
+    "read_structure": "conjugate",
     # estep
     "learned_reward": "estep",
     # forward_backward
@@ -92,6 +98,9 @@ _EXPORTS = {
     "lower_bound": "vbem",
     "VariationalPosterior": "vbem",
     "model_and_guide": "vbem",
+    "DirichletGuide": "vbem",
+    "ModelVBEMResult": "vbem",
+    "vbem_model": "vbem",
 }
 
 __all__ = list(_EXPORTS)

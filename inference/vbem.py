@@ -43,7 +43,8 @@ from ignota.models.bayes_pomdp import (
 
 from .estep import ConvergenceMonitor, e_step, prepare_rewards, with_known
 
-__all__ = ["VBEMResult", "vbem", "vb_e_step", "vb_m_step", "lower_bound", "VariationalPosterior", "model_and_guide"]
+__all__ = ["VBEMResult", "vbem", "vb_e_step", "vb_m_step", "lower_bound", "VariationalPosterior", "model_and_guide",
+           "DirichletGuide", "ModelVBEMResult", "vbem_model"]
 
 
 @dataclass
@@ -314,10 +315,185 @@ def model_and_guide(result: VBEMResult, batch: EpisodeBatch, hidden_states: bool
     guide = result.guide(hidden_states)
 
     def model(b=batch):
-        bayes_pomdp_model(b, result.prior, result.known, result.fixed)
+        bayes_pomdp_model(b, result.prior, result.known, result.fixed, hidden="enumerate" if hidden_states else "collapsed")
 
     def guide_fn(b=batch):
         guide(b)
 
     return model, guide_fn
 
+
+
+# --------------------------------------------------------------------------- VBEM on the user's model
+class DirichletGuide:
+    """A custom Pyro guide: Dirichlet(alpha_q) for every latent Dirichlet site of a model, in
+    the site's own shape (the state that :func:`vbem_model` updates by coordinate ascent).
+
+    ``concentrations`` maps site name to alpha_q (the site's shape). With ``learnable=True``
+    they are ``pyro.param`` s named ``q_<site>`` (positive), started at these values, so the same
+    guide trains under ``pyro.infer.SVI``. Call it with the model's arguments (ignored)."""
+
+    def __init__(self, concentrations: dict[str, Tensor], learnable: bool = False):
+        self.concentrations = dict(concentrations)
+        self.learnable = learnable
+
+    @classmethod
+    def from_model(cls, model, *args, learnable: bool = False, **kwargs) -> "DirichletGuide":
+        """A guide at the model's prior concentrations (its Dirichlet sites read from a trace)."""
+        from .conjugate import read_structure
+
+        structure = read_structure(model, *args, **kwargs)
+        return cls({s.name: s.prior.reshape(s.shape).clone() for s in structure.sites}, learnable)
+
+    def current(self) -> dict[str, Tensor]:
+        """alpha_q by site (the pyro.param values when learnable)."""
+        import pyro
+        from torch.distributions import constraints
+
+        if not self.learnable:
+            return self.concentrations
+        return {k: pyro.param(f"q_{k}", v.detach().clone(), constraint=constraints.positive)
+                for k, v in self.concentrations.items()}
+
+    def __call__(self, *args, **kwargs) -> None:
+        import pyro
+        import pyro.distributions as dist
+
+        for k, a in self.current().items():
+            pyro.sample(k, dist.Dirichlet(a).to_event(a.dim() - 1))
+
+
+@dataclass
+class ModelVBEMResult:
+    """What :func:`vbem_model` returns.
+
+    Attributes
+    ----------
+    guide : DirichletGuide holding q(theta) after the last VBM step
+    structure : the model's conjugate structure (:class:`~ignota.inference.conjugate.ConjugateStructure`)
+    trace : list of float, F at each iteration (for the q(theta) entering it)
+    iterations, converged, final_bound, counts (ExpectedCounts of the last VBE step)
+    restarts : the final F of each start; seconds
+    """
+
+    guide: DirichletGuide
+    structure: object
+    trace: list[float]
+    iterations: int
+    converged: bool
+    final_bound: float
+    counts: ExpectedCounts
+    restarts: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def _rows(self) -> dict[str, Tensor]:
+        return {k: v.reshape(-1, v.shape[-1]) for k, v in self.guide.concentrations.items()}
+
+    def posterior_mean(self) -> POMDPParameters:
+        """E_q[theta] in the model's tables (tied rows share, fixed rows in place)."""
+        return self.structure.parameters({k: a / a.sum(-1, keepdim=True) for k, a in self._rows().items()})
+
+    def posterior_sd(self) -> POMDPParameters:
+        """The marginal posterior sd of every table entry under q (0 for fixed rows)."""
+        def sd(a):
+            a0 = a.sum(-1, keepdim=True)
+            m = a / a0
+            return (m * (1 - m) / (a0 + 1)).sqrt()
+
+        out = self.structure.parameters({k: sd(a) for k, a in self._rows().items()})
+        return out.map(lambda k, v, t: torch.where(self.structure.tables[k].site.reshape(t.shape[:-1]).unsqueeze(-1) >= 0,
+                                                   v, torch.zeros_like(v)),
+                       POMDPParameters(**{k: t.constant.reshape(t.shape) for k, t in self.structure.tables.items()}))
+
+
+def _kl_rows(a: Tensor, b: Tensor) -> Tensor:
+    """sum over rows of KL(Dir(a) || Dir(b)), rows ``(R, K)``."""
+    from ignota.models.bayes_pomdp import _dirichlet_log_norm
+
+    return (_dirichlet_log_norm(b) - _dirichlet_log_norm(a)
+            + ((a - b) * (torch.digamma(a) - torch.digamma(a.sum(-1, keepdim=True)))).sum(-1)).sum()
+
+
+def vbem_model(
+    model,
+    *args,
+    guide: DirichletGuide | None = None,
+    generator: torch.Generator | None = None,
+    restarts: int = 1,
+    iterations: int = 100,
+    tolerance: float = 1e-6,
+    monitor_round_off: float = 1e-9,
+    progress=None,
+    **kwargs,
+) -> ModelVBEMResult:
+    """Variational Bayesian EM (thesis 6.3.3) on the user's Pyro model, as coordinate ascent on
+    the concentrations of a :class:`DirichletGuide`.
+
+    The model's structure is read from its trace (:func:`~ignota.inference.conjugate.read_structure`):
+    its Dirichlet sites, their prior concentrations and shapes, and which table rows each feeds
+    (tied rows share a site row; fixed rows are constants). Each iteration:
+
+    - VBE: the tables from exp E_q[ln theta] = exp(psi(alpha_q) - psi(sum alpha_q)) per site row
+      (constants in place), and the forward-backward of :mod:`.forward_backward` on them
+      (eq. 6.44-6.51); its log-normaliser is ln Z(o).
+    - bound: F = ln Z(o) - sum over site rows KL(q || prior), for the q entering the step.
+    - VBM: alpha_q = prior + the expected counts of every table row the site row feeds (eq. 6.41-6.43).
+
+    ``model(*args, **kwargs)`` is called as Pyro would. The start is ``guide``'s
+    concentrations, or (default) prior + (data steps / S) * rows drawn uniformly on the simplex
+    with ``generator``, ``restarts`` times, the highest final F kept.
+
+    Raises
+    ------
+    NonConjugateError (from the structure reader) for a model outside the conjugate family, naming the site.
+    BoundDecreasedError if F decreases by more than round-off.
+    """
+    from ignota.models.bayes_pomdp import _dirichlet
+
+    from .conjugate import read_structure
+    from .forward_backward import expected_counts
+
+    if iterations < 1:
+        raise ValueError(f"iterations must be at least 1, got {iterations}")
+    if restarts < 1:
+        raise ValueError(f"restarts must be at least 1, got {restarts}")
+    start = time.perf_counter()
+    structure = read_structure(model, *args, **kwargs)
+    batch, symbols = structure.batch, structure.reward_symbols
+    prior = {s.name: s.prior for s in structure.sites}
+    S = structure.tables["transition"].shape[-1]
+    scale = batch.num_steps / S
+    best, finals = None, []
+    for r in range(restarts if guide is None else 1):
+        if guide is not None:
+            q = {k: v.detach().reshape(-1, v.shape[-1]).to(prior[k]) for k, v in guide.current().items()}
+        else:
+            if generator is None:
+                raise ValueError("random initialisation needs a generator (torch.Generator) for reproducibility")
+            q = {k: a + scale * _dirichlet(torch.ones_like(a), generator) for k, a in prior.items()}
+        monitor = ConvergenceMonitor(tolerance, monitor_round_off, what="lower bound F")
+        for it in range(iterations):
+            elog = {k: (torch.digamma(a) - torch.digamma(a.sum(-1, keepdim=True))).exp() for k, a in q.items()}
+            counts = expected_counts(structure.parameters(elog), batch, symbols)
+            kl = sum((_kl_rows(q[k], prior[k]) for k in q), torch.zeros(()))
+            monitor.report(float(counts.log_likelihood - kl))
+            if progress is not None:
+                progress(it, monitor.history[-1])
+            sc = structure.site_counts(counts)
+            q = {k: prior[k] + sc[k] for k in q}
+            if monitor.converged:
+                break
+        elog = {k: (torch.digamma(a) - torch.digamma(a.sum(-1, keepdim=True))).exp() for k, a in q.items()}
+        final = expected_counts(structure.parameters(elog), batch, symbols)
+        F = float(final.log_likelihood - sum((_kl_rows(q[k], prior[k]) for k in q), torch.zeros(())))
+        finals.append(F)
+        if best is None or F > best.final_bound:
+            shaped = {s.name: q[s.name].reshape(s.shape) for s in structure.sites}
+            best = ModelVBEMResult(DirichletGuide(shaped), structure, list(monitor.history), len(monitor.history),
+                                   monitor.converged, F, final)
+    if guide is not None:
+        guide.concentrations = dict(best.guide.concentrations)
+        best.guide = guide
+    best.restarts = finals
+    best.seconds = time.perf_counter() - start
+    return best

@@ -238,9 +238,181 @@ def test_guide_trains_with_svi():
     prior = DirichletPrior.uniform(3, 2, 3, count=1.0)
     start = prior.map(lambda k, a: a + 1.0)
     guide = VariationalPosterior(start, prior, learnable=True)
+    # the collapsed model sums the states in its likelihood: nothing is left to enumerate
     svi = SVI(lambda: bayes_pomdp_model(batch, prior), lambda: guide(batch), Adam({"lr": 0.05}),
-              TraceEnum_ELBO(max_plate_nesting=1))
+              TraceEnum_ELBO(max_plate_nesting=1, strict_enumeration_warning=False))
     losses = [svi.step() for _ in range(8)]
     assert all(math.isfinite(x) for x in losses)
     assert not torch.allclose(pyro.param("q_transition").detach(), start.transition)
     pyro.clear_param_store()
+
+
+# ------------------------------------------------------------------ VBEM on the user's Pyro model
+def _tiger_batch(seed=11, episodes=20, steps=10):
+    from ignota.models.worlds import tiger
+
+    world = tiger(discount=0.75, accuracy=0.85, episodic=False)
+    g = torch.Generator().manual_seed(seed)
+    eps = sample_episodes(world, RandomAgent(3), episodes, g, max_steps=steps)
+    return world, EpisodeBatch.from_episodes(eps, num_observations=2, num_actions=3)
+
+
+@pytest.mark.parametrize("fixed_rows", [False, True])
+def test_model_vbem_matches_the_table_vbem(generator, fixed_rows):
+    """On the default model, VBEM read from the trace is the closed-form VBEM of vbem() (a
+    second implementation), with and without fixed rows: F at every iteration and q to 1e-8."""
+    from ignota.inference.vbem import DirichletGuide, vbem_model
+    from ignota.models.bayes_pomdp import bayes_pomdp_model
+
+    world, batch = _tiger_batch()
+    known = POMDPParameters.from_pomdp(world)
+    prior = DirichletPrior.uniform(2, 3, 2, count=1.5, tied=False)
+    q0 = prior.map(lambda k, a: a + 3.0 * torch.rand(a.shape, generator=generator))
+    fixed = None
+    if fixed_rows:
+        obs = torch.ones(3, 2, dtype=torch.bool)
+        obs[0] = False
+        fixed = FixedParts(transition=True, observation=obs)
+    ref = vbem(batch, prior, init=q0, iterations=15, tolerance=-1.0, fixed=fixed, known=known)
+    start = {}
+    for k, a in q0.tables().items():
+        m = fixed.mask(k, a) if fixed is not None else torch.zeros(a.shape[:-1], dtype=torch.bool)
+        if not bool(m.all()):
+            start[k] = a if not bool(m.any()) else a.reshape(-1, a.shape[-1])[~m.reshape(-1)]
+    res = vbem_model(bayes_pomdp_model, batch, prior, known, fixed, guide=DirichletGuide(start), iterations=15,
+                     tolerance=-1.0)
+    np.testing.assert_allclose(res.trace, ref.trace, rtol=0, atol=1e-8)
+    assert res.final_bound == pytest.approx(ref.final_bound, abs=1e-8)
+    mean, want = res.posterior_mean(), ref.posterior_mean()
+    for k, v in want.tables().items():
+        torch.testing.assert_close(getattr(mean, k), v, atol=1e-8, rtol=0)
+
+
+def _edited_model(batch, prior, known_listen_obs):
+    """A notebook user's edit of the Tiger model: the transition rows of all three actions tied
+    to one Dirichlet per state, the observation rows of the two open actions fixed to known
+    values, the listen observation learned, a per-action observation model."""
+    import pyro
+    import pyro.distributions as dist
+
+    from ignota.models.action_hmm import episode_likelihood
+
+    I = pyro.sample("initial", dist.Dirichlet(prior["initial"]))
+    T1 = pyro.sample("shared_transition", dist.Dirichlet(prior["transition"]).to_event(1))  # (S, S)
+    T = T1.expand(T1.shape[:-2] + (3, 2, 2))
+    Z_listen = pyro.sample("listen", dist.Dirichlet(prior["listen"]).to_event(1))  # (S, O)
+    fixed = known_listen_obs.expand(Z_listen.shape[:-2] + (2, 2, 2))
+    Z = torch.cat([Z_listen.unsqueeze(-3), fixed], -3)
+    Z0 = pyro.sample("initial_observation", dist.Dirichlet(prior["initial_observation"]).to_event(1))
+    with pyro.plate("episodes", batch.num_episodes, dim=-1):
+        pyro.sample("observations", episode_likelihood(I, T, Z, batch.actions, batch.lengths, tied=False,
+                                                       initial_observation=Z0), obs=batch.observations)
+
+
+def _hand_vbem(batch, prior, known_open, q, iterations):
+    """VBEM derived by hand for _edited_model's structure: tied transition rows pool the counts
+    of all actions; the fixed rows have no q and no KL."""
+    from ignota.inference.forward_backward import expected_counts
+    from ignota.models.bayes_pomdp import _dirichlet_log_norm
+
+    def elog(a):
+        return (torch.digamma(a) - torch.digamma(a.sum(-1, keepdim=True))).exp()
+
+    def kl(a, b):
+        return (_dirichlet_log_norm(b) - _dirichlet_log_norm(a)
+                + ((a - b) * (torch.digamma(a) - torch.digamma(a.sum(-1, keepdim=True)))).sum(-1)).sum()
+
+    trace = []
+    for _ in range(iterations):
+        params = POMDPParameters(elog(q["initial"]), elog(q["shared_transition"]).expand(3, 2, 2).clone(),
+                                 torch.cat([elog(q["listen"]).unsqueeze(0), known_open]),
+                                 elog(q["initial_observation"]))
+        c = expected_counts(params, batch)
+        trace.append(float(c.log_likelihood - sum(kl(q[k], prior[k]) for k in q)))
+        q = {"initial": prior["initial"] + c.initial,
+             "shared_transition": prior["shared_transition"] + c.transition.sum(0),
+             "listen": prior["listen"] + c.observation[0],
+             "initial_observation": prior["initial_observation"] + c.initial_observation}
+    return trace, q
+
+
+def test_model_vbem_follows_a_structural_edit_to_1e8(generator):
+    from ignota.inference.vbem import DirichletGuide, vbem_model
+
+    world, batch = _tiger_batch()
+    known_open = world.observation[1:]
+    prior = {"initial": torch.tensor([1.0, 1.0]), "transition": torch.tensor([[3.0, 1.0], [1.0, 3.0]]),
+             "listen": torch.tensor([[5.0, 3.0], [3.0, 5.0]]), "initial_observation": torch.ones(2, 2)}
+    site_prior = {"initial": prior["initial"], "shared_transition": prior["transition"], "listen": prior["listen"],
+                  "initial_observation": prior["initial_observation"]}
+    q0 = {k: v + 2.0 * torch.rand(v.shape, generator=generator) for k, v in site_prior.items()}
+    guide = DirichletGuide(q0)
+    res = vbem_model(_edited_model, batch, prior, known_open, guide=guide, iterations=25, tolerance=-1.0)
+    want_trace, want_q = _hand_vbem(batch, site_prior, known_open, q0, 25)
+    np.testing.assert_allclose(res.trace, want_trace, rtol=0, atol=1e-8)
+    for k, v in want_q.items():
+        torch.testing.assert_close(guide.concentrations[k], v, atol=1e-8, rtol=0)
+    # the structure as read: 6 transition rows from 2 site rows, 4 fixed observation rows
+    t = res.structure.tables["transition"]
+    assert t.row.tolist() == [0, 1] * 3 and len(set(t.site.tolist())) == 1
+    assert (res.structure.tables["observation"].site < 0).sum().item() == 4
+    assert all(b >= a - 1e-9 * abs(a) for a, b in zip(res.trace, res.trace[1:]))
+    # the edited model's mean carries the fixed rows exactly and ties the transitions
+    mean = res.posterior_mean()
+    torch.testing.assert_close(mean.observation[1:], known_open, atol=0, rtol=0)
+    torch.testing.assert_close(mean.transition[0], mean.transition[2], atol=0, rtol=0)
+
+
+def test_model_vbem_refuses_non_conjugate_models_by_name():
+    import pyro
+    import pyro.distributions as dist
+    from pyro.infer import SVI, Trace_ELBO
+    from pyro.infer.autoguide import AutoNormal
+    from pyro.optim import Adam
+
+    from ignota.inference.conjugate import NonConjugateError
+    from ignota.inference.vbem import vbem_model
+    from ignota.models.action_hmm import episode_likelihood
+
+    _, batch = _tiger_batch(episodes=4, steps=5)
+
+    def logits_model(batch):
+        I = pyro.sample("initial", dist.Dirichlet(torch.ones(2)))
+        logits = pyro.sample("transition_logits", dist.Normal(torch.zeros(3, 2, 2), 1.0).to_event(3))
+        Z = pyro.sample("observation", dist.Dirichlet(torch.ones(2, 2)).to_event(1))
+        with pyro.plate("episodes", batch.num_episodes, dim=-1):
+            pyro.sample("observations", episode_likelihood(I, logits.softmax(-1), Z, batch.actions, batch.lengths,
+                                                           tied=True), obs=batch.observations)
+
+    with pytest.raises(NonConjugateError, match="'transition_logits' is Normal, not a Dirichlet"):
+        vbem_model(logits_model, batch, generator=torch.Generator().manual_seed(0))
+
+    def mixture_model(batch):
+        I = pyro.sample("initial", dist.Dirichlet(torch.ones(2)))
+        T1 = pyro.sample("t1", dist.Dirichlet(torch.ones(2, 2)).to_event(1))
+        T2 = pyro.sample("t2", dist.Dirichlet(torch.ones(2, 2)).to_event(1))
+        T = torch.stack([T1, T2, 0.5 * (T1 + T2)], -3)
+        Z = pyro.sample("observation", dist.Dirichlet(torch.ones(2, 2)).to_event(1))
+        with pyro.plate("episodes", batch.num_episodes, dim=-1):
+            pyro.sample("observations", episode_likelihood(I, T, Z, batch.actions, batch.lengths, tied=True),
+                        obs=batch.observations)
+
+    with pytest.raises(NonConjugateError, match=r"row transition\[2, 0\] .* sites 't1', 't2'"):
+        vbem_model(mixture_model, batch, generator=torch.Generator().manual_seed(0))
+    # the same models still run under SVI
+    pyro.clear_param_store()
+    pyro.set_rng_seed(0)
+    for m in (logits_model, mixture_model):
+        svi = SVI(m, AutoNormal(m), Adam({"lr": 0.05}), Trace_ELBO())
+        assert math.isfinite(svi.step(batch))
+    pyro.clear_param_store()
+
+
+def test_model_vbem_restarts_keep_the_best(generator):
+    from ignota.inference.vbem import vbem_model
+    from ignota.models.bayes_pomdp import bayes_pomdp_model
+
+    _, batch = _tiger_batch(episodes=10)
+    prior = DirichletPrior.uniform(2, 3, 2, count=1.0, tied=False)
+    res = vbem_model(bayes_pomdp_model, batch, prior, generator=generator, restarts=3, iterations=30)
+    assert len(res.restarts) == 3 and res.final_bound == max(res.restarts)
