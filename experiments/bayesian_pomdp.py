@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from ignota.experiments import verdicts
 from ignota.experiments.registry import Experiment, Section, Unit, check_scale, register
 from ignota.inference.bapomdp import BAPOMDPAgent, BayesAdaptivePOMDP
 from ignota.models import TabularPOMDP, sample_episode
@@ -122,7 +123,14 @@ class TigerConfig:
 
     @classmethod
     def quick(cls) -> "TigerConfig":
+        """Tiny runs for tests and notebooks."""
         return cls(runs=2, episodes=25)
+
+    @classmethod
+    def fewer_runs(cls) -> "TigerConfig":
+        """The thesis' per-run protocol (100 episodes) with 50 of its 1000 runs: the quick scale of
+        ``ignota reproduce``."""
+        return cls(runs=50)
 
     @classmethod
     def paper(cls) -> "TigerConfig":
@@ -130,7 +138,7 @@ class TigerConfig:
 
     @classmethod
     def for_scale(cls, scale: str) -> "TigerConfig":
-        return cls.quick() if check_scale(scale) == "quick" else cls.paper()
+        return cls.fewer_runs() if check_scale(scale) == "quick" else cls.paper()
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -421,9 +429,12 @@ def _tiger_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
         lines += ["", f"Mean return per episode over all episodes: VBEM {mv:.3f}, BAPOMDP {mb:.3f}; difference "
                   f"{diff:+.3f} ± {se:.3f} (s.e.), which {verdict}."]
         data["mean_return"] = {"vbem": mv, "bapomdp": mb, "difference": diff, "se": se}
+        n_runs = min(len(per_run["vbem"]), len(per_run["bapomdp"]))
+        p_all = _welch_p(per_run["vbem"], per_run["bapomdp"]) if n_runs > 1 else None
         rows.append({"experiment": "fig-6.1", "quantity": "mean return VBEM - BAPOMDP (Tiger)",
                      "ours": round(diff, 3), "thesis": "> 0 (plot only)",
-                     "agrees": True if diff > 2 * se else False if diff < -2 * se else None})
+                     "agrees": True if diff > 2 * se else False if diff < -2 * se else None,
+                     **verdicts.claim(diff, p_all, n_runs, 1000)})
         seeds = [[r["seed"] for r in by_method[m]] for m in ("vbem", "bapomdp")]
         if both and seeds[0] == seeds[1]:
             from scipy.stats import ttest_rel
@@ -446,9 +457,10 @@ def _tiger_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
                 text += f" Episodes {hi + 1}-{n_ep}: {d_late:+.3f} (Welch p = {_welch_p(*late):.2g})."
             lines += ["", text]
             data["first_block"] = {"episodes": [lo + 1, hi], "difference": d_first, "welch_p": p_first}
-            rows.append({"experiment": "fig-6.1", "quantity": f"mean return VBEM - BAPOMDP, episodes {lo + 1}-{hi} (Tiger)",
+            rows.append({"experiment": "fig-6.1", "quantity": f"mean return VBEM - BAPOMDP, first {hi - lo} episodes (Tiger)",
                          "ours": round(d_first, 3), "thesis": "> 0 (plot only)",
-                         "agrees": (d_first > 0) if p_first < 0.05 else None})
+                         "agrees": (d_first > 0) if p_first < 0.05 else None,
+                         **verdicts.claim(d_first, p_first, n_runs, 1000)})
     return Section("\n".join(lines) + "\n", data, figures, rows)
 
 
@@ -659,9 +671,14 @@ def _grid_summarise(scale: str, results: dict[str, dict], out_dir: Path, config:
         lines.append(f"| {p} | {prior_l1:.2f} | {start:.2f} | {ts} | {end:.2f} | {te} | {mr:.3f} |")
         data["l1"][str(p)] = {"mean": l1[p][0], "se": l1[p][1], "prior": prior_l1}
         data["returns"][str(p)] = {"mean": ret[p][0], "se": ret[p][1]}
-        # END is after the thesis' 50 episodes only at paper scale; quick runs stop earlier
+        # END is after the thesis' 50 episodes only with its protocol (50 episodes, depth 7); the quick
+        # runs stop earlier, so they are no runs of that protocol; the statistic: within 10% (the
+        # thesis prints one number, no spread)
+        protocol = cfg.episodes == 50 and cfg.depth == 7
+        within = abs(end - te) <= 0.1 * te
         rows.append({"experiment": "table-6.1", "quantity": f"L1 END, p = {p}", "ours": round(end, 2), "thesis": te,
-                     "agrees": abs(end - te) <= 0.1 * te if scale == "paper" else None})
+                     "agrees": within if protocol else None,
+                     **(verdicts.from_flag(within, len(rs)) if protocol else verdicts.from_flag(None, 0))})
     if by_p:
         base = _grid_nonterminal_base()
         lines += ["",
@@ -899,9 +916,13 @@ def _mmaze_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
                 ours_frac, thesis_frac = d["optimal"] / d["runs"], t / 40
                 # agreement: within two binomial standard errors of the thesis' fraction (at least 0.1)
                 tol = max(0.1, 2 * math.sqrt(max(thesis_frac * (1 - thesis_frac), 0.05) / d["runs"]))
+                # the verdict: Fisher's exact test of our k of n against the thesis' k of 40, counting
+                # only runs with the thesis' 100 data episodes
+                n = d["runs"] if cfg.episodes == 100 else 0
                 rows.append({"experiment": "table-6.3", "quantity": f"optimal runs, {prior} prior, {policy} data",
                              "ours": f"{d['optimal']}/{d['runs']}", "thesis": f"{t}/40",
-                             "agrees": abs(ours_frac - thesis_frac) <= tol})
+                             "agrees": abs(ours_frac - thesis_frac) <= tol,
+                             **verdicts.counts(d["optimal"] if n else 0, n, t, 40)})
         lines.append(f"| {prior} | " + " | ".join(row) + " |")
     figures = []
     if cells:

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import torch
 
+from ignota.experiments import verdicts
 from ignota.experiments.registry import Experiment, Section, Unit, check_scale, register
 
 __all__ = [
@@ -357,8 +358,10 @@ def _exact_section(r: dict | None, rows: list) -> list[str]:
                    + "; the paper scale runs to convergence")
         agrees = None if within else False
     lines += [f"Ours {verdict}.", ""]
+    # the verdict: the reference within our bound (converged or stopped by the time limit)
     rows.append({"experiment": "planning", "quantity": "exact VI V(b0), tiger.95", "ours": round(r["value"], 6),
-                 "thesis": f"{TIGER_EXACT} (pomdp-solve)", "agrees": agrees})
+                 "thesis": f"{TIGER_EXACT} (pomdp-solve)", "agrees": agrees,
+                 **verdicts.exact(within and (not r["converged"] or r["vectors"] == TIGER_EXACT_VECTORS))})
     return lines
 
 
@@ -378,9 +381,9 @@ def _horizon_section(r: dict | None, rows: list) -> list[str]:
               "agree with the reference table to its printed digits" + ("." if all_ok else " EXCEPT where marked 'no'."), ""]
     last = max(r["rows"], key=lambda x: x["d"])
     if last["d"] in TIGER_HORIZON_REFERENCE:
+        ok = abs(last["exact"] - TIGER_HORIZON_REFERENCE[last["d"]]) < 1e-4
         rows.append({"experiment": "planning", "quantity": f"Tiger {last['d']}-step value", "ours": round(last["exact"], 6),
-                     "thesis": f"{TIGER_HORIZON_REFERENCE[last['d']]} (reference)",
-                     "agrees": abs(last["exact"] - TIGER_HORIZON_REFERENCE[last["d"]]) < 1e-4})
+                     "thesis": f"{TIGER_HORIZON_REFERENCE[last['d']]} (reference)", "agrees": ok, **verdicts.exact(ok)})
     return lines
 
 
@@ -420,16 +423,10 @@ def _hsvi_section(results: dict[str, dict], rows: list) -> list[str]:
                      f"{_interval(zm[1], zm[2])} in {zm[0]:g} s | {'yes' if consistent else 'NO'} | "
                      f"{'yes' if goal else 'no'} |")
         rows.append({"experiment": "planning", "quantity": f"HSVI bounds on V(b0), {p} (overlap SARSOP and ZMDP)",
-                     "ours": _interval(lo, hi), "thesis": f"SARSOP {_interval(sar[1], sar[2])}", "agrees": consistent})
-        if small:
-            rows.append({"experiment": "planning", "quantity": f"HSVI speed goal, {p}",
-                         "ours": f"gap {hi - lo:.3g} in {r['seconds']:.2f} s", "thesis": "gap 0.01 within 1 s (issue 3)",
-                         "agrees": goal})
-        else:
-            rows.append({"experiment": "planning", "quantity": f"HSVI 60-s goal, {p}",
-                         "ours": f"lower {lo:.4g}, gap {hi - lo:.3g}",
-                         "thesis": f"lower >= {0.95 * sar[1]:.4g} (95% of SARSOP's), gap <= {sar[2] - sar[1]:.3g}",
-                         "agrees": goal})
+                     "ours": _interval(lo, hi), "thesis": f"SARSOP {_interval(sar[1], sar[2])}", "agrees": consistent,
+                     **verdicts.exact(consistent)})
+        # the time goals (issue 3) stay in this table only: seconds on a shared machine, against
+        # SARSOP's measured elsewhere, are no verdict on the thesis
         if not small:
             at = {t: _bounds_at(r["trace"], t) for t in (10, 30)}
             refs = {t: ([x for x in ref["sarsop"] if x[0] == t] + [None])[0] for t in (10, 30)}
@@ -473,7 +470,8 @@ def _mouse_section(r: dict | None, rows: list) -> list[str]:
         "",
     ]
     rows.append({"experiment": "planning", "quantity": "mouse maze V(46), value iteration", "ours": round(r["value"], 6),
-                 "thesis": f"{r['closed_form']:.6f} (closed form)", "agrees": cf_ok and pv_ok and mc_ok})
+                 "thesis": f"{r['closed_form']:.6f} (closed form)", "agrees": cf_ok and pv_ok and mc_ok,
+                 **verdicts.exact(cf_ok and pv_ok and mc_ok)})
     return lines
 
 

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ignota.experiments import verdicts
 from ignota.experiments.registry import Experiment, Section, Unit, check_scale, register
 from ignota.inference.map_summary import MapSummary, fit_map
 from ignota.models.sensors import ObstacleSensor, OdometrySensor, ProductSensor
@@ -269,12 +270,17 @@ def _summarise_maps(scale: str, results: dict, out_dir: Path, *, key: str, title
                       f"({itm['mean_adjusted_rand_index']:.3f} vs {ptm['mean_adjusted_rand_index']:.3f})."]
         rows.append({"experiment": key, "quantity": "ITM mean ARI > PTM mean ARI",
                      "ours": f"{itm['mean_adjusted_rand_index']:.3f} vs {ptm['mean_adjusted_rand_index']:.3f}",
-                     "thesis": "ITM closer to truth", "agrees": bool(better)})
+                     "thesis": "ITM closer to truth", "agrees": bool(better), **verdicts.from_flag(bool(better), 1)})
     for k, model in (("itm-exact", "itm"), ("ptm", "ptm")):
         if r.get(k):
-            rows.append({"experiment": key, "quantity": f"{model.upper()} distinct samples",
-                         "ours": r[k]["distinct_samples"], "thesis": th[model]["distinct_samples"],
-                         "agrees": None})
+            # distinct maps per sweep, so that chains of different lengths compare (the thesis: 5000 sweeps)
+            ours_rate = r[k]["distinct_samples"] / max(r[k]["iterations"], 1)
+            thesis_rate = th[model]["distinct_samples"] / th["iterations"]
+            close = 0.5 <= ours_rate / thesis_rate <= 2.0
+            rows.append({"experiment": key, "quantity": f"{model.upper()} distinct samples per sweep (within a factor 2)",
+                         "ours": f"{r[k]['distinct_samples']} of {r[k]['iterations']}",
+                         "thesis": f"{th[model]['distinct_samples']} of {th['iterations']}",
+                         "agrees": close, **verdicts.exact(close)})
     data_out = {k: {kk: vv for kk, vv in v.items() if kk not in ("log_likelihood", "log_joint", "adjusted_rand_index",
                                                                  "variation_of_information", "data")}
                 for k, v in r.items() if v}

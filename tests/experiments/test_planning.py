@@ -108,9 +108,10 @@ def test_summary_has_the_reference_numbers_and_figures(tmp_path, pomdp_dir):
     exact_row = next(r for r in section.summary_rows if r["quantity"].startswith("exact VI"))
     assert exact_row["agrees"] is (True if results["exact-tiger.95"]["converged"] else None)
     assert all(r["agrees"] for r in section.summary_rows if r["quantity"].startswith(("HSVI bounds", "mouse", "Tiger")))
-    # the speed goals are reported as measured, agreeing or not
-    goals = [r for r in section.summary_rows if r["quantity"].startswith("HSVI speed goal")]
-    assert len(goals) == 2 and all(isinstance(r["agrees"], bool) for r in goals)
+    # the speed goals are reported as measured in the section, never as a summary verdict
+    assert not [r for r in section.summary_rows if "goal" in r["quantity"]]
+    assert "goal met" in md
+    assert all(r["verdict"] in ("agrees", "disagrees") for r in section.summary_rows)
 
 
 @pytest.mark.slow
