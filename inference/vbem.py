@@ -78,6 +78,7 @@ class VBEMResult:
     fixed: FixedParts | None = None
     seconds: float = 0.0
     final_bound: float = float("nan")
+    restarts: list[float] = field(default_factory=list)
 
     def posterior_mean(self) -> POMDPParameters:
         """E_q[theta] with the known rows in place (the thesis' 'expectation' model, 6.4.2)."""
@@ -140,6 +141,7 @@ def vbem(
     baum_welch_iterations: int = 20,
     monitor_round_off: float = 1e-9,
     progress=None,
+    restarts: int = 1,
 ) -> VBEMResult:
     """Variational Bayesian EM (thesis 6.3.3).
 
@@ -154,7 +156,10 @@ def vbem(
     iterations, tolerance : at most this many iterations; stop when F increases by less than
         ``tolerance``
     fixed, known : rows held at known values
-    rewards : None, "observation" or "occupancy" (:mod:`.baum_welch`)
+    rewards : None, "observation" or "occupancy" (:mod:`.estep`)
+    restarts : with a random start (no ``init``), this many starts drawn in turn from
+        ``generator``, the highest final F kept (its ``restarts`` lists each start's final F);
+        ``progress`` is then called as ``(iteration, value, restart=r)``
 
     Raises
     ------
@@ -162,6 +167,25 @@ def vbem(
     """
     if iterations < 1:
         raise ValueError(f"iterations must be at least 1, got {iterations}")
+    if restarts < 1:
+        raise ValueError(f"restarts must be at least 1, got {restarts}")
+    if restarts > 1:
+        if init is not None:
+            raise ValueError("restarts > 1 draws its own random starts: give no init")
+        start = time.perf_counter()
+        best = None
+        finals = []
+        for r in range(restarts):
+            res = vbem(batch, prior, generator=generator, iterations=iterations, tolerance=tolerance, fixed=fixed,
+                       known=known, rewards=rewards, init_baum_welch=init_baum_welch,
+                       baum_welch_iterations=baum_welch_iterations, monitor_round_off=monitor_round_off,
+                       progress=None if progress is None else (lambda it, v, r=r: progress(it, v, restart=r)))
+            finals.append(res.final_bound)
+            if best is None or res.final_bound > best.final_bound:
+                best = res
+        best.restarts = finals
+        best.seconds = time.perf_counter() - start
+        return best
     _check_prior(prior, batch)
     prior = prior.to(device=batch.device)
     values, symbols = prepare_rewards(batch, rewards)
@@ -208,6 +232,7 @@ def vbem(
     result = VBEMResult(q, prior, list(monitor.history), len(monitor.history), monitor.converged, final,
                         reward_values=values, known=known, fixed=fixed,
                         final_bound=float(lower_bound(q, prior, final, fixed)))
+    result.restarts = [result.final_bound]
     if rewards == "observation":
         result.reward_function = result.posterior_mean().expected_reward(values)
     elif occupancy:

@@ -416,3 +416,15 @@ def test_model_vbem_restarts_keep_the_best(generator):
     prior = DirichletPrior.uniform(2, 3, 2, count=1.0, tied=False)
     res = vbem_model(bayes_pomdp_model, batch, prior, generator=generator, restarts=3, iterations=30)
     assert len(res.restarts) == 3 and res.final_bound == max(res.restarts)
+
+
+def test_vbem_restarts_in_the_library():
+    _, batch = _tiger_batch(episodes=10)
+    prior = DirichletPrior.uniform(2, 3, 2, count=1.0, tied=False)
+    res = vbem(batch, prior, generator=torch.Generator().manual_seed(4), restarts=3, iterations=30)
+    g = torch.Generator().manual_seed(4)
+    singles = [vbem(batch, prior, generator=g, iterations=30).final_bound for _ in range(3)]
+    assert res.restarts == pytest.approx(singles, abs=1e-12)
+    assert res.final_bound == max(singles)
+    with pytest.raises(ValueError, match="restarts must be at least 1"):
+        vbem(batch, prior, generator=g, restarts=0)
