@@ -477,7 +477,7 @@ register(Experiment(
     title="Tiger: VBEM against the Bayes-adaptive POMDP (thesis 6.4.1, fig. 6.1)",
     units=_tiger_units,
     summarise=lambda scale, results, out_dir: _tiger_summarise(scale, results, out_dir),
-    estimated_seconds=lambda scale: 20.0 if scale == "quick" else 14.0 * 1000,
+    estimated_seconds=lambda scale: 50 * 4.0 if scale == "quick" else 14.0 * 1000,
 ))
 
 
@@ -744,7 +744,14 @@ class MMazeConfig:
 
     @classmethod
     def quick(cls) -> "MMazeConfig":
+        """Tiny runs for tests and notebooks."""
         return cls(repetitions=1, episodes=20, hsvi_time_limit=2.0)
+
+    @classmethod
+    def fewer_runs(cls) -> "MMazeConfig":
+        """The thesis' data protocol (100 episodes) with 4 of its 40 repetitions and at most 5 s of
+        HSVI per model: the quick scale of ``ignota reproduce``."""
+        return cls(repetitions=4, hsvi_time_limit=5.0)
 
     @classmethod
     def paper(cls) -> "MMazeConfig":
@@ -752,7 +759,7 @@ class MMazeConfig:
 
     @classmethod
     def for_scale(cls, scale: str) -> "MMazeConfig":
-        return cls.quick() if check_scale(scale) == "quick" else cls.paper()
+        return cls.fewer_runs() if check_scale(scale) == "quick" else cls.paper()
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -958,7 +965,7 @@ register(Experiment(
     title="M-Maze with priors: VBEM then HSVI (thesis 6.4.3, Tables 6.2 and 6.3)",
     units=_mmaze_units,
     summarise=lambda scale, results, out_dir: _mmaze_summarise(scale, results, out_dir),
-    estimated_seconds=lambda scale: 30.0 if scale == "quick" else 240 * 65.0,
+    estimated_seconds=lambda scale: 24 * 3.0 if scale == "quick" else 240 * 65.0,
 ))
 
 

@@ -476,14 +476,12 @@ def _summarise_5_5(scale, results, out_dir, config=None) -> Section:
                           "t55", scale, results, cfg, claims, "table-5.5", out_dir)
 
 
-#: rough seconds per population-10 run at paper scale on one core (measured; see benchmarks/README.md)
-_PAPER_SECONDS = {"load-unload": 15, "m-maze": 90, "small-maze": 400, "small-maze-stochastic": 600, "tunnels": 1800}
+#: rough CPU seconds per population-10 run of the thesis protocol on one core (benchmarks/README.md)
+_PAPER_SECONDS = {"load-unload": 11, "m-maze": 35, "small-maze": 400, "small-maze-stochastic": 600, "tunnels": 1800}
 
 
 def _estimate(units_fn):
     def estimate(scale: str) -> float:
-        if scale == "quick":
-            return 2.0 * len(units_fn(scale))
         total = 0.0
         for u in units_fn(scale):
             if u.fn is annealing_run:

@@ -75,6 +75,14 @@ _EXPORTS = {
     "rollout_torch": "rollout",
     "seed_streams": "rollout",
     "policy_arrays": "rollout",
+    # sarsop_policy
+    "SarsopPolicy": "sarsop_policy",
+    "read_sarsop_policy": "sarsop_policy",
+    "read_policy": "sarsop_policy",
+    "write_policy": "sarsop_policy",
+    "format_policy": "sarsop_policy",
+    "simulated_value": "sarsop_policy",
+    "MAX_POLICY_BYTES": "sarsop_policy",
     # value_iteration
     "ValueIterationResult": "value_iteration",
     "NotConvergedError": "value_iteration",
