@@ -1,6 +1,7 @@
 # Two commands on a fresh machine from a clean clone:
 #   make reproduce  runs the main job: every thesis table and figure at quick scale
 #   make test   runs the test suite
+#   make notebooks  re-executes the notebooks in place (installs the [notebooks] extra)
 # Each creates the virtual environment .venv and installs what it needs.
 
 PYTHON ?= python3
@@ -8,7 +9,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: reproduce reproduce-paper demo test test-slow venv clean
+.PHONY: reproduce reproduce-paper demo test test-slow notebooks venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +32,13 @@ demo: $(STAMP)
 	$(VENV)/bin/ignota info tiger
 	$(VENV)/bin/ignota simulate tiger --episodes 3 --max-steps 10 --seed 1 --out demo-episodes.jsonl
 	@head -n 3 demo-episodes.jsonl
+
+# re-execute every notebook in place at its default (quick) scale, so the committed outputs are current
+notebooks: $(STAMP)
+	$(PY) -m pip install --quiet -e ".[notebooks]"
+	cd notebooks && for nb in *.ipynb; do \
+		echo "$$nb"; MPLBACKEND=Agg ../$(PY) -m jupyter nbconvert --to notebook --execute --inplace \
+			--ExecutePreprocessor.timeout=3600 "$$nb" || exit 1; done
 
 test: $(STAMP)
 	$(PY) -m pytest -q
