@@ -37,9 +37,18 @@ def register(sub) -> None:
                    help="stop when the log-likelihood (Baum-Welch) or bound F (VBEM) rises by less than X (default 1e-6)")
     p.add_argument("--prior-count", type=float, default=None, metavar="C",
                    help="symmetric Dirichlet concentration for VBEM (default 1); add-C smoothing for Baum-Welch (default 0)")
-    p.add_argument("--observations", choices=("shared", "per-action"), default="shared",
-                   help="observation model: the thesis' action-free Z[s, o] (shared, default) or O[a, s', o] "
-                        "with its own first-observation row (per-action)")
+    p.add_argument("--observations", choices=("auto", "shared", "per-action"), default="auto",
+                   help="observation model: the thesis' action-free Z[s, o] (shared), O[a, s', o] with its own "
+                        "first-observation row (per-action), or auto (default): with more than one action, fit "
+                        "both and keep the one with the higher BIC (Baum-Welch: log-likelihood - (free "
+                        "parameters / 2) ln(observations)) or the higher lower bound F (VBEM, an approximation "
+                        "of the log evidence); with one action, shared. JSON key observation_model")
+    p.add_argument("--rewards", choices=("observation", "occupancy", "none"), default=None,
+                   help="how rewards in the data are used (thesis 6.3.3): as further observations emitted by "
+                        "(s, a) with their own table (observation), distributed over states by occupancy "
+                        "(occupancy, the default when the data have rewards), or ignored (none)")
+    p.add_argument("--decode", action="store_true",
+                   help="add the Viterbi path of each episode under the learned point model (JSON key decoded)")
     p.add_argument("--restarts", type=int, default=1, metavar="R", help="random initialisations, best kept (default 1)")
     p.add_argument("--point", choices=("mean", "map"), default="mean",
                    help="VBEM: write the posterior mean (default) or the posterior mode")
@@ -84,39 +93,58 @@ def run(args) -> int:
             raise CLIError(f"{flag} must be at least 1, got {value}")
     batch = EpisodeBatch.from_jsonl(args.episodes, num_observations=args.num_observations,
                                     num_actions=args.num_actions)
-    tied = args.observations == "shared"
-    rewards = "occupancy" if batch.rewards is not None else None
+    tied = args.observations != "per-action"
+    if args.rewards in ("observation", "occupancy") and batch.rewards is None:
+        raise CLIError(f"--rewards {args.rewards} needs episodes with rewards; {args.episodes} has none")
+    if args.rewards is None:
+        rewards = "occupancy" if batch.rewards is not None else None
+    else:
+        rewards = None if args.rewards == "none" else args.rewards
     generator = torch.Generator().manual_seed(args.seed)
     S, A, O = args.states, batch.num_actions, batch.num_observations
-    check_learning_memory(S, A, O, batch, tied=tied, rewards=rewards is not None)
+    check_learning_memory(S, A, O, batch, tied=args.observations == "shared", rewards=rewards is not None)
     def log(iteration: int, value: float, restart: int = 0) -> None:
         # progress lines on stderr (stdout stays one JSON object with --json), every 10 iterations
         if (iteration + 1) % 10 == 0:
             print(f"ignota learn: start {restart + 1}, iteration {iteration + 1}: {value:.9g}", file=sys.stderr, flush=True)
 
-    start = time.perf_counter()
-    if args.method == "baum-welch":
-        res = baum_welch(batch, S, restarts=args.restarts, generator=generator, iterations=args.iterations,
-                         tolerance=args.tolerance, prior_count=0.0 if count is None else count, tied=tied,
-                         rewards=rewards, progress=lambda r, it, v: log(it, v, r))
-        params, trace, iterations, converged = res.params, res.trace, res.iterations, res.converged
-        point, extra = "maximum-likelihood" if not count else "map", {"restarts": res.restarts}
-        reward = res.reward_function
-    else:
-        prior = DirichletPrior.uniform(S, A, O, count=1.0 if count is None else count, tied=tied)
-        best = None
-        for restart in range(args.restarts):
-            r = vbem(batch, prior, generator=generator, iterations=args.iterations, tolerance=args.tolerance,
-                     rewards=rewards, progress=lambda it, v, restart=restart: log(it, v, restart))
-            if best is None or r.final_bound > best.final_bound:
-                best = r
-        res = best
+    def fit(tied: bool, gen):
+        """One observation model: (params, trace, iterations, converged, point, extra, reward, score, values)."""
+        if args.method == "baum-welch":
+            res = baum_welch(batch, S, restarts=args.restarts, generator=gen, iterations=args.iterations,
+                             tolerance=args.tolerance, prior_count=0.0 if count is None else count, tied=tied,
+                             rewards=rewards, progress=lambda r, it, v: log(it, v, r))
+            point = "maximum-likelihood" if not count else "map"
+            score = res.log_likelihood - 0.5 * _free_parameters(res.params) * math.log(batch.num_steps)
+            return (res.params, res.trace, res.iterations, res.converged, point, {"restarts": res.restarts},
+                    res.reward_function, score, res.reward_values)
+        K = 0 if rewards != "observation" else int(batch.reward_values().numel())
+        prior = DirichletPrior.uniform(S, A, O, count=1.0 if count is None else count, tied=tied, num_rewards=K)
+        res = vbem(batch, prior, generator=gen, iterations=args.iterations, tolerance=args.tolerance,
+                   rewards=rewards, restarts=args.restarts,
+                   progress=lambda it, v, restart=0: log(it, v, restart))
         params = res.posterior_mean() if args.point == "mean" else res.map_model()
-        trace, iterations, converged = res.trace, res.iterations, res.converged
-        point, extra = "posterior-mean" if args.point == "mean" else "posterior-mode", {"lower_bound": res.final_bound}
-        reward = res.reward_function
+        point = "posterior-mean" if args.point == "mean" else "posterior-mode"
+        return (params, res.trace, res.iterations, res.converged, point,
+                {"lower_bound": res.final_bound, "restarts": res.restarts},
+                res.reward_function, res.final_bound, res.reward_values)
+
+    start = time.perf_counter()
+    choice = None
+    if args.observations == "auto" and A > 1:
+        # both observation models from the same seed; the criterion is said in --help and in the JSON
+        fits = {name: fit(name == "shared", torch.Generator().manual_seed(args.seed)) for name in ("shared", "per-action")}
+        observation_model = max(fits, key=lambda name: fits[name][7])
+        choice = {"criterion": "bic" if args.method == "baum-welch" else "lower_bound",
+                  **{name: f[7] for name, f in fits.items()}}
+        fitted = fits[observation_model]
+    else:
+        observation_model = "per-action" if args.observations == "per-action" else "shared"
+        fitted = fit(observation_model == "shared", generator)
+    params, trace, iterations, converged, point, extra, reward, _, values = fitted
     seconds = time.perf_counter() - start
-    log_likelihood = float(expected_counts(params, batch).log_likelihood)
+    symbols = batch.reward_symbols(values) if params.reward is not None else None
+    log_likelihood = float(expected_counts(params, batch, symbols).log_likelihood)
     if out is not None:
         from ignota.models.pomdp_file import write_pomdp
 
@@ -142,8 +170,16 @@ def run(args) -> int:
         "point_model": point,
         "reward_function": None if reward is None else reward.tolist(),
         "out": None if out is None else str(out),
+        "observation_model": observation_model,
+        "observation_model_choice": choice,
+        "rewards": rewards or "none",
         **extra,
     }
+    if args.decode:
+        from ignota.inference.viterbi import decode
+
+        paths, _ = decode(params, batch, symbols)
+        summary["decoded"] = [paths[b, :n].tolist() for b, n in enumerate(batch.lengths.tolist())]
     if args.json:
         print_json(summary)
     else:
@@ -151,9 +187,17 @@ def run(args) -> int:
         print(f"{args.method}: {iterations} iterations in {seconds:.2f} s ({'converged' if converged else 'not converged'}), "
               f"{what} {trace[-1]:.6g}; log-likelihood of the {point} model {log_likelihood:.6g}",
               file=sys.stderr if out == STDOUT else sys.stdout)  # with --out -, stdout holds the model
+        if choice is not None:
+            print(f"observation model: {observation_model} (higher {choice['criterion']}: shared {choice['shared']:.6g}, "
+                  f"per-action {choice['per-action']:.6g})", file=sys.stderr if out == STDOUT else sys.stdout)
         if out is not None and out != STDOUT:
             print(f"wrote {out}")
     return 0
+
+
+def _free_parameters(params) -> int:
+    """The number of free parameters of a point model (each row of K probabilities has K - 1)."""
+    return sum(int(v[..., :-1].numel()) for v in params.tables().values())
 
 
 def _output(path: str | None, as_json: bool):

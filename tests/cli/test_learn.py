@@ -64,3 +64,41 @@ def test_learn_user_errors(episodes, tmp_path, capsys):
     assert_user_error(in_process(capsys, "learn", bad, "--states", 2, "--method", "baum-welch"), "bad.jsonl", "episode 1")
     assert_user_error(in_process(capsys, "learn", episodes, "--states", 2, "--method", "vbem", "--out", tmp_path),
                       "directory")
+
+
+def test_learn_auto_observation_model_decode_and_rewards(episodes, tmp_path, capsys):
+    """The default --observations auto fits both models on Tiger and keeps per-action (the
+    shared model cannot tell listening from opening); --decode gives each episode's Viterbi
+    path; --rewards observation learns the reward as a further observation; --restarts for VBEM
+    runs in the library (each start's F reported)."""
+    result = ignota("learn", episodes, "--states", 2, "--method", "vbem", "--iterations", 40, "--seed", 4,
+                    "--decode", "--rewards", "observation", "--restarts", 2, "--json")
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    assert info["observation_model"] == "per-action"
+    choice = info["observation_model_choice"]
+    assert choice["criterion"] == "lower_bound" and choice["per-action"] > choice["shared"]
+    assert info["lower_bound"] == choice["per-action"] == max(info["restarts"]) and len(info["restarts"]) == 2
+    assert info["rewards"] == "observation" and len(info["reward_function"]) == 3
+    lengths = [len(json.loads(line)["observations"]) for line in episodes.read_text().splitlines() if line.strip()]
+    assert [len(p) for p in info["decoded"]] == lengths
+    assert {s for p in info["decoded"] for s in p} <= {0, 1}
+    # an explicit choice keeps its meaning; Baum-Welch's criterion is BIC
+    shared = in_process(capsys, "learn", episodes, "--states", 2, "--method", "baum-welch", "--iterations", 5,
+                    "--observations", "shared", "--rewards", "none", "--json")
+    info = json.loads(shared.stdout)
+    assert info["observation_model"] == "shared" and info["observation_model_choice"] is None
+    assert info["reward_function"] is None and info["rewards"] == "none" and "decoded" not in info
+    bw = json.loads(in_process(capsys, "learn", episodes, "--states", 2, "--method", "baum-welch", "--iterations", 5,
+                               "--json").stdout)
+    assert bw["observation_model_choice"]["criterion"] == "bic"
+    assert bw["observation_model"] == max(("shared", "per-action"), key=lambda k: bw["observation_model_choice"][k])
+
+
+def test_learn_new_options_user_errors(tmp_path, capsys):
+    path = tmp_path / "hmm.jsonl"
+    path.write_text("".join(json.dumps({"observations": [i % 3, 1, 0, 2]}) + "\n" for i in range(4)))
+    assert_user_error(in_process(capsys, "learn", path, "--states", 2, "--method", "vbem", "--rewards", "observation"),
+                      "--rewards observation", "no")
+    ok = in_process(capsys, "learn", path, "--states", 2, "--method", "vbem", "--iterations", 3, "--json")
+    assert ok.returncode == 0 and json.loads(ok.stdout)["observation_model"] == "shared"  # one action: shared
