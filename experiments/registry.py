@@ -60,6 +60,9 @@ class Experiment:
     summarise : ``(scale, results, out_dir) -> Section`` with ``results`` mapping unit key to
         that unit's dict; figures are written under ``out_dir``.
     estimated_seconds : ``scale -> float``, a rough cost for the time-left estimate
+    revision : int, bumped by a change that alters this experiment's results, so that results
+        stored by an earlier revision are recomputed rather than reused (the runner's store keys
+        on the arguments, the ignota version and this)
     """
 
     name: str
@@ -68,6 +71,7 @@ class Experiment:
     units: Callable[[str], list[Unit]]
     summarise: Callable[[str, dict[str, dict], Path], Section]
     estimated_seconds: Callable[[str], float] = lambda scale: 1.0
+    revision: int = 0
 
 
 _REGISTRY: dict[str, Experiment] = {}

@@ -7,9 +7,16 @@ Layout of an output folder ``DIR``::
     DIR/<experiment>/section.md, data.json, *.png  each experiment's tables, data and figures
     DIR/report.md                             every section plus a summary table, thesis beside ours
 
-A unit's file holds its keyword arguments, its result and its wall time. On a restart with the same
-arguments, units whose file exists with the same keyword arguments are skipped, so an interrupted
-run loses no finished work.
+A unit's file holds its keyword arguments, the ignota version and the experiment's ``revision``
+that wrote it, its result and its wall time. On a restart, units whose file exists with the same
+keyword arguments, version and revision (and a result that is a JSON object) are skipped, so an
+interrupted run loses no finished work, and a change that alters results (a new version, or a
+bumped :attr:`Experiment.revision`) recomputes them.
+
+Interrupts: SIGINT (Ctrl-C) and SIGTERM cancel the units that have not started, store every unit
+that finished, stop the worker processes and re-raise (:class:`Interrupted`, a
+``KeyboardInterrupt``). Workers ignore SIGINT (the parent decides) and die with their parent, even
+when it is killed with SIGKILL (``PR_SET_PDEATHSIG`` on Linux, and a watchdog thread).
 """
 
 from __future__ import annotations
@@ -17,10 +24,13 @@ from __future__ import annotations
 import json
 import os
 import platform
+import signal
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
@@ -29,7 +39,15 @@ from ignota.models.atomic import write_text_atomic
 
 from .registry import Experiment, Section, Unit, check_scale, select
 
-__all__ = ["ResultStore", "run_units", "reproduce", "write_json_atomic", "write_text_atomic"]
+__all__ = ["Interrupted", "ResultStore", "run_units", "reproduce", "write_json_atomic", "write_text_atomic"]
+
+
+class Interrupted(KeyboardInterrupt):
+    """The run was stopped by a signal (``signum``: SIGINT or SIGTERM) after storing what finished."""
+
+    def __init__(self, signum: int = signal.SIGINT):
+        super().__init__(f"interrupted by {signal.Signals(signum).name}")
+        self.signum = int(signum)
 
 
 def write_json_atomic(path: Path, obj) -> None:
@@ -68,28 +86,37 @@ def _safe_key(key: str) -> str:
 class ResultStore:
     """Finished units of one scale, one JSON file each."""
 
-    def __init__(self, root: Path, scale: str):
+    def __init__(self, root: Path, scale: str, revisions: dict[str, int] | None = None):
         self.root = Path(root) / "results" / scale
+        self.revisions = dict(revisions or {})
+        self.version = _version()
 
     def path(self, experiment: str, key: str) -> Path:
         return self.root / experiment / f"{_safe_key(key)}.json"
 
     def load(self, experiment: str, unit: Unit) -> dict | None:
+        """The stored record of ``unit``, or None when it must be (re)computed: no file, a damaged
+        one, or one written for other arguments, another ignota version or another revision."""
         p = self.path(experiment, unit.key)
         if not p.exists():
             return None
         try:
-            stored = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError):
+            stored = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, ValueError, RecursionError):
             return None  # a damaged file is recomputed
+        if not isinstance(stored, dict) or not isinstance(stored.get("result"), dict):
+            return None
         if stored.get("kwargs") != json.loads(json.dumps(unit.kwargs, default=_json_default)):
             return None  # arguments changed: recompute
+        if stored.get("ignota") != self.version or stored.get("revision", 0) != self.revisions.get(experiment, 0):
+            return None  # written by another version or revision of the code: recompute
         return stored
 
     def save(self, experiment: str, unit: Unit, result: dict, seconds: float) -> None:
         write_json_atomic(
             self.path(experiment, unit.key),
-            {"experiment": experiment, "key": unit.key, "kwargs": unit.kwargs, "seconds": seconds, "result": result},
+            {"experiment": experiment, "key": unit.key, "kwargs": unit.kwargs, "ignota": self.version,
+             "revision": self.revisions.get(experiment, 0), "seconds": seconds, "result": result},
         )
 
 
@@ -99,13 +126,120 @@ def _call(fn, kwargs):
     return result, time.perf_counter() - start
 
 
-def _init_worker() -> None:
+def _init_worker(parent: int | None = None) -> None:
+    """In each worker: one torch thread; SIGINT ignored (the parent stops the pool); die with the
+    parent (``parent``: its pid)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent is not None:
+        _die_with_parent(parent)
     try:
         import torch
 
         torch.set_num_threads(1)
     except ImportError:  # pragma: no cover
         pass
+
+
+def _die_with_parent(parent: int) -> None:
+    """Exit when process ``parent`` ends: the kernel's parent-death signal on Linux, and a daemon
+    thread that polls the parent id (for other systems)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover
+            pass
+    if os.getppid() != parent:  # the parent died before we were ready
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="ignota-parent-watchdog", daemon=True).start()
+
+
+@contextmanager
+def _signals_interrupt():
+    """Within the block, SIGTERM (like SIGINT) raises :class:`Interrupted` in the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop the workers now (terminate, then kill what is left) and drop the queued units."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for p in processes:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.monotonic() + 2.0
+    for p in processes:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _run_pool(todo: list["_Job"], n: int, finish) -> None:
+    """Run ``todo`` on ``n`` spawned workers, calling ``finish`` as each unit finishes. On an
+    interrupt (or an error) the units not started are cancelled, those finished are stored, the
+    workers are stopped, and the exception propagates."""
+    import multiprocessing as mp
+
+    pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                               initargs=(os.getpid(),))
+    pending: dict = {}
+    clean = False
+    try:
+        pending = {pool.submit(_call, j.unit.fn, j.unit.kwargs): j for j in todo}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                finish(pending.pop(future), *future.result())
+        clean = True
+    finally:
+        if not clean:
+            with _signals_blocked():
+                # (no future.cancel() here: the pool's own thread would then fail to mark them broken;
+                # stopping the workers is what keeps the queued units from starting)
+                for future, job in list(pending.items()):  # finished while we were stopping: keep them
+                    if future.done() and not future.cancelled() and future.exception() is None:
+                        finish(job, *future.result())
+                _stop_pool(pool)
+        else:
+            pool.shutdown(wait=True)
+
+
+@contextmanager
+def _signals_blocked():
+    """Defer SIGINT and SIGTERM while finished units are stored and the workers stopped."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: received.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 @dataclass
@@ -150,23 +284,16 @@ def run_units(
         bar.update(1)
 
     try:
-        if not todo:
-            pass
-        elif ray_address is not None:
-            _run_ray(todo, ray_address, finish)
-        elif (workers or os.cpu_count() or 1) <= 1 or len(todo) == 1:
-            for job in todo:
-                finish(job, *_call(job.unit.fn, job.unit.kwargs))
-        else:
-            import multiprocessing as mp
-
-            n = min(workers or os.cpu_count() or 1, len(todo))
-            with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
-                pending = {pool.submit(_call, j.unit.fn, j.unit.kwargs): j for j in todo}
-                while pending:
-                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for future in done:
-                        finish(pending.pop(future), *future.result())
+        with _signals_interrupt():
+            if not todo:
+                pass
+            elif ray_address is not None:
+                _run_ray(todo, ray_address, finish)
+            elif (workers or os.cpu_count() or 1) <= 1 or len(todo) == 1:
+                for job in todo:
+                    finish(job, *_call(job.unit.fn, job.unit.kwargs))
+            else:
+                _run_pool(todo, min(workers or os.cpu_count() or 1, len(todo)), finish)
     finally:
         bar.close()
     return results
@@ -239,7 +366,7 @@ def reproduce(
         "target": target, "scale": scale, "experiments": [e.name for e in chosen],
         "ignota": _version(), "python": platform.python_version(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
     })
-    store = ResultStore(out, scale)
+    store = ResultStore(out, scale, {e.name: getattr(e, "revision", 0) for e in chosen})
     jobs = [(e.name, u) for e in chosen for u in e.units(scale)]
     estimate = sum(e.estimated_seconds(scale) for e in chosen)
     results = run_units(jobs, store, workers=workers, ray_address=ray_address, progress=progress,

@@ -92,9 +92,10 @@ def main(argv: list[str] | None = None) -> int:
         set_max_memory(args.max_memory)
     try:
         result = args.func(args)
-    except KeyboardInterrupt:
-        print("ignota: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as error:
+        signum = getattr(error, "signum", 2)  # SIGINT, or the runner's Interrupted(SIGTERM)
+        print("ignota: interrupted" + (" (SIGTERM)" if signum == 15 else ""), file=sys.stderr)
+        return 128 + signum
     except INPUT_ERRORS as error:
         print(f"ignota {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2

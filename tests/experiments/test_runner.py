@@ -101,3 +101,32 @@ def test_reproduce_command_errors_before_work(tmp_path, args, message):
     assert r.returncode == 2, r.stderr
     assert message in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_store_keys_on_version_and_revision(tmp_path, toy_experiment, monkeypatch):
+    """Results are reused on equal arguments only when the same ignota version and experiment
+    revision wrote them, and the stored result is a JSON object (issue 11, item 8)."""
+    from ignota.experiments import runner
+
+    jobs = [("toy", u) for u in toy_experiment.units("quick")][:1]
+    store = ResultStore(tmp_path, "quick", {"toy": 3})
+    run_units(jobs, store, workers=1, progress=False)
+    p = store.path("toy", "seed=0")
+    stored = json.loads(p.read_text())
+    assert stored["revision"] == 3 and stored["ignota"] == runner._version()
+
+    def reused(store, edit=None):
+        record = dict(stored)
+        if edit:
+            edit(record)
+        record["result"] = dict(record["result"], mean=-1.0) if isinstance(record["result"], dict) else record["result"]
+        p.write_text(json.dumps(record))
+        return run_units(jobs, store, workers=1, progress=False)["toy"]["seed=0"]["mean"] == -1.0
+
+    assert reused(ResultStore(tmp_path, "quick", {"toy": 3}))
+    assert not reused(ResultStore(tmp_path, "quick", {"toy": 4}))  # a bumped revision recomputes
+    assert not reused(ResultStore(tmp_path, "quick", {"toy": 3}), lambda r: r.pop("ignota"))  # from before versions
+    assert not reused(ResultStore(tmp_path, "quick", {"toy": 3}), lambda r: r.update(ignota="0.0.1"))
+    assert not reused(ResultStore(tmp_path, "quick", {"toy": 3}), lambda r: r.update(result=[1, 2]))
+    p.write_text("[" * 100000 + "]" * 100000)  # damaged beyond the parser's depth: recomputed, not a traceback
+    assert run_units(jobs, ResultStore(tmp_path, "quick", {"toy": 3}), workers=1, progress=False)["toy"]["seed=0"] == toy_unit(0, 10)
