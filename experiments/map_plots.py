@@ -1,7 +1,8 @@
 """Figures of topological maps in the style of thesis figs. 7.8-7.17: odometry readings as
 crosses, places as circles one standard deviation wide (the posterior predictive of the place's
-odometry), lines between places whose intensity is the connection probability; the distribution
-over the number of places (fig. 7.11); log-likelihood traces; agreement with the truth."""
+odometry), lines between places whose intensity is the connection probability, and a legend that
+says so; the distribution over the number of places (fig. 7.11); log-likelihood traces; agreement
+with the truth."""
 
 from __future__ import annotations
 
@@ -10,11 +11,12 @@ from typing import Sequence
 
 import numpy as np
 from matplotlib import colormaps
+from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
 from .plotting import new_figure, save_figure
 
-__all__ = ["draw_map", "save_map", "save_places_histogram", "save_traces"]
+__all__ = ["draw_map", "map_legend_handles", "save_map", "save_places_histogram", "save_traces"]
 
 
 def _place_geometry(odometry: np.ndarray, places: Sequence[int], sensor=None):
@@ -34,9 +36,11 @@ def _place_geometry(odometry: np.ndarray, places: Sequence[int], sensor=None):
     return canon, np.array(centres), np.array(radii)
 
 
-def draw_map(ax, odometry, places, edges=None, sensor=None, title: str = "", truth_positions=None):
+def draw_map(ax, odometry, places, edges=None, sensor=None, title: str = "", truth_positions=None,
+             legend: str | None = "inside"):
     """Draw one map on ``ax``. ``odometry`` (T, 2); ``places`` (T,) labels; ``edges`` (P, P)
-    connection intensities over the places in order of first appearance."""
+    connection intensities over the places in order of first appearance. ``legend``: ``"inside"``
+    (the axes' emptiest corner), ``"outside"`` (right of the axes) or None."""
     odometry = np.asarray(odometry, dtype=float)[:, :2]
     canon, centres, radii = _place_geometry(odometry, places, sensor)
     colours = colormaps["tab20"](np.linspace(0, 1, max(len(canon), 2)))
@@ -54,15 +58,35 @@ def draw_map(ax, odometry, places, edges=None, sensor=None, title: str = "", tru
     if truth_positions is not None:
         tp = np.asarray(truth_positions)
         ax.scatter(tp[:, 0], tp[:, 1], marker="o", s=12, color="grey", zorder=0)
+    handles = map_legend_handles(edges is not None, truth_positions is not None)
+    if legend == "outside":
+        ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
+                  frameon=False)
+    elif legend == "inside":
+        ax.legend(handles=handles, fontsize=6, loc="best", framealpha=0.8)
+    elif legend is not None:
+        raise ValueError(f"legend must be 'inside', 'outside' or None, got {legend!r}")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_title(title, fontsize=9)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
 
 
+def map_legend_handles(edges: bool = True, truth: bool = False) -> list:
+    """Legend entries for :func:`draw_map`: what the crosses, circles, lines and dots mean."""
+    handles = [Line2D([], [], marker="x", ls="", color="C0", label="odometry reading\n(colour: its place)"),
+               Line2D([], [], marker="o", ls="", markersize=11, markerfacecolor="none", color="C0",
+                      label="place (circle: 1 sd of\nits predicted odometry)")]
+    if edges:
+        handles.append(Line2D([], [], color="k", lw=1.5, label="connection\n(darker: more probable)"))
+    if truth:
+        handles.append(Line2D([], [], marker="o", ls="", markersize=4, color="grey", label="true position"))
+    return handles
+
+
 def save_map(path, odometry, places, edges=None, sensor=None, title: str = "", truth_positions=None) -> Path:
-    fig, ax = new_figure(figsize=(6, 4))
-    draw_map(ax, odometry, places, edges, sensor, title, truth_positions)
+    fig, ax = new_figure(figsize=(7.5, 4))
+    draw_map(ax, odometry, places, edges, sensor, title, truth_positions, legend="outside")
     return save_figure(fig, path)
 
 
