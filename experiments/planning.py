@@ -219,7 +219,8 @@ def hsvi_run(problem: str, gap: float, time_limit: float) -> dict:
         return _skipped(path)
     pomdp = read_pomdp(path).to(dtype=torch.float64)
     start = time.perf_counter()
-    result = hsvi(pomdp, gap=gap, time_limit=time_limit)
+    # bounds about 300 times a run (each trial at most), so that the figure shows them tighten
+    result = hsvi(pomdp, gap=gap, time_limit=time_limit, log_every=min(1.0, time_limit / 300))
     seconds = time.perf_counter() - start  # includes building the initial bounds
     setup = seconds - result.seconds
     lower, upper = float(result.lower), float(result.upper)
@@ -499,11 +500,19 @@ def _figures(results: dict[str, dict], out_dir: Path) -> list[Path]:
             if REFERENCE[p]["exact"] is not None:
                 ax.axhline(REFERENCE[p]["exact"], color="C2", ls=":", label="exact")
             ax.set_xscale("log")
-            lo_all = min(x[1] for x in r["trace"][len(r["trace"]) // 3:]) if len(r["trace"]) > 3 else r["lower"]
-            hi_all = max(x[2] for x in r["trace"][len(r["trace"]) // 3:]) if len(r["trace"]) > 3 else r["upper"]
+            # zoom on the bounds once their gap is within 30 times the final gap or SARSOP's (the
+            # first bounds, from the blind policy and the fast informed bound, are far apart)
+            final = max(r["upper"] - r["lower"], *(hi - lo for _, lo, hi in REFERENCE[p]["sarsop"][-1:]), 1e-3)
+            shown = [x for x in r["trace"] if x[2] - x[1] <= 30 * final] or r["trace"][-1:]
+            lo_all, hi_all = min(x[1] for x in shown), max(x[2] for x in shown)
             pad = max(0.05 * (hi_all - lo_all), 1e-3)
             ax.set_ylim(lo_all - pad, hi_all + pad)
-            ax.set(title=p, xlabel="seconds", ylabel="bound on V(b0)")
+            first = r["trace"][0]
+            if first[2] - first[1] > 30 * final:
+                ax.text(0.02, 0.02, f"first bounds [{first[1]:.4g}, {first[2]:.4g}] at {first[0]:.2g} s",
+                        transform=ax.transAxes, fontsize=6, va="bottom")
+            ax.set(title=f"{p}: {len(r['trace'])} bounds in {r['seconds']:.2g} s", xlabel="seconds (log)",
+                   ylabel="bound on V(b0)")
             ax.legend(fontsize=7)
         fig.tight_layout()
         figures.append(_save_figure(fig, out_dir / "hsvi-bounds.png"))

@@ -610,7 +610,7 @@ class HSVI:
 
 
 def hsvi(pomdp: TabularPOMDP, gap: float = 0.01, time_limit: float | None = None,
-         max_trials: int | None = None, progress: bool = False, **options) -> HSVIResult:
+         max_trials: int | None = None, progress: bool = False, log_every: float = 1.0, **options) -> HSVIResult:
     """Solve ``pomdp`` by HSVI to ``gap`` at ``b0`` or the time limit (see :class:`HSVI`).
 
     ``time_limit`` counts the setup (the belief-MDP tensors, the blind and fast informed
@@ -618,7 +618,8 @@ def hsvi(pomdp: TabularPOMDP, gap: float = 0.01, time_limit: float | None = None
     limit (near discount 1 they converge slowly; every iterate is an upper bound), and the
     trials get what is left (at least one trial's root backup is always done).
     ``seconds`` in the result is the whole time. Returns :class:`HSVIResult` (``lower``,
-    ``upper``, ``alpha``, ``converged``, ``trace``, ``policy()``)."""
+    ``upper``, ``alpha``, ``converged``, ``trace``, ``policy()``); ``trace`` holds the bounds every
+    ``log_every`` seconds."""
     start = time.perf_counter()
     # the fast informed bound gets at most a third of the limit (trials tighten the upper bound too)
     deadline = None if time_limit is None else start + time_limit / 3
@@ -626,4 +627,4 @@ def hsvi(pomdp: TabularPOMDP, gap: float = 0.01, time_limit: float | None = None
     setup = time.perf_counter() - start
     solver.seconds = setup
     left = None if time_limit is None else max(time_limit - setup, 1e-9)
-    return solver.run(gap=gap, time_limit=left, max_trials=max_trials, progress=progress)
+    return solver.run(gap=gap, time_limit=left, max_trials=max_trials, progress=progress, log_every=log_every)
