@@ -47,7 +47,9 @@ __all__ = [
     "CorrelativeTable",
     "MatchResult",
     "compose",
+    "correlative_batch",
     "correlative_match",
+    "decimate",
     "idc",
     "idc_batch",
     "match_error",
@@ -239,6 +241,7 @@ def idc_batch(
     outlier: float = 2.0,
     min_outlier: float = 0.3,
     gap: float = 1.0,
+    dual: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Iterative Dual Correspondence on a batch of scan pairs (Lu and Milios 1997; thesis 7.3.1).
 
@@ -258,6 +261,9 @@ def idc_batch(
         dropped.
     gap : float
         Consecutive reference points farther apart than this are not joined by a segment.
+    dual : bool
+        ``False`` drops the matching-range-point rule and takes the rotation from the
+        closest-point pairs too: plain point-to-polyline ICP (for comparison).
 
     Returns
     -------
@@ -295,7 +301,7 @@ def idc_batch(
         # Rotation from the matching-range rule, translation from the closest-point rule (Lu
         # and Milios 1997): the translation is the closest-point pairs' least-squares
         # translation given that rotation (it aligns their centroids).
-        has_mrp = w_mrp.sum(-1) > 2
+        has_mrp = (w_mrp.sum(-1) > 2) & dual
         dth = torch.where(has_mrp, a_mrp, a_cp)
         wsum = w_cp.sum(-1).clamp_min(1e-12)[:, None]
         cq = (w_cp[..., None] * q).sum(1) / wsum
@@ -613,3 +619,258 @@ def _polish(ref: np.ndarray, new: np.ndarray, T: np.ndarray, device) -> tuple[np
     out, it, _ = idc_batch(R, Rm, S, Sm, T0, max_iterations=20, tol=1e-3, window=0.05, min_window=0.01,
                            outlier=0.5, min_outlier=0.2)
     return out[0].cpu().numpy(), int(it[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# batched correlative matching: many pairs and candidate transforms in one tensor program
+
+
+def decimate(points, spacing: float = 0.1) -> np.ndarray:
+    """Thin a scan for correlative scoring: walk the points in bearing order and keep one only
+    when it lies at least ``spacing`` (m) from the last one kept (Olson 2009 decimates scans the
+    same way; near walls at 1 degree a scan's points are a few cm apart). ``(n, 2) -> (n', 2)``."""
+    p = np.asarray(points, dtype=np.float64)
+    if spacing <= 0 or len(p) == 0:
+        return p.copy()
+    keep = [0]
+    last = p[0]
+    s2 = spacing * spacing
+    for i in range(1, len(p)):
+        d = p[i] - last
+        if d[0] * d[0] + d[1] * d[1] >= s2:
+            keep.append(i)
+            last = p[i]
+    return p[keep]
+
+
+class _TableStack:
+    """Fine correlative tables of several reference scans in one flat tensor, with a shared
+    shape, and their coarse bounds (``block x block`` maxima over translations, as in
+    :class:`CorrelativeTable`). Reference ``r``'s cell ``(cx, cy)`` is ``r * H * W + cx * W + cy``;
+    each table covers its points, their blur and a zero border of ``b`` cells (the largest
+    shift), and a zero block after the last table is where points outside a table look up."""
+
+    def __init__(self, references: list[np.ndarray], resolution: float, sigma: float, max_shift: float,
+                 block: int, device, max_range: float):
+        self.resolution, self.block = float(resolution), int(block)
+        self.device = torch.device(device)
+        self.border = b = int(math.ceil(max_shift / resolution)) + self.block + 2
+        r = int(math.ceil(3 * sigma / resolution))
+        refs = [p[(p**2).sum(-1) <= max_range * max_range] if max_range else p for p in references]
+        refs = [p if len(p) else q[:1] for p, q in zip(refs, references)]
+        pad = (r + 2 * b + 1) * resolution  # interior [b, H - b) reaches b cells past the blur
+        lo = np.array([p.min(0) - pad for p in refs])
+        hi = np.array([p.max(0) + pad for p in refs])
+        shape = (np.ceil((hi - lo) / resolution).astype(int) + 1).max(0)
+        self.H, self.W = int(shape[0]), max(int(shape[1]), 2 * b + 3)
+        self.origin = torch.as_tensor(lo, dtype=torch.float64, device=self.device)  # (R, 2)
+        R = len(refs)
+        fine = torch.zeros(R + 1, self.H, self.W, dtype=torch.float32, device=self.device)
+        off = torch.arange(-r, r + 1, device=self.device)
+        ox, oy = torch.meshgrid(off, off, indexing="ij")
+        for k, p in enumerate(refs):
+            P = torch.as_tensor(p, dtype=torch.float64, device=self.device)
+            cell = torch.floor((P - self.origin[k]) / resolution).long()
+            cx, cy = cell[:, 0, None, None] + ox, cell[:, 1, None, None] + oy
+            px = self.origin[k, 0] + (cx + 0.5) * resolution
+            py = self.origin[k, 1] + (cy + 0.5) * resolution
+            d2 = (px - P[:, 0, None, None]) ** 2 + (py - P[:, 1, None, None]) ** 2
+            val = torch.exp(-d2 / (2 * sigma * sigma)).to(torch.float32)
+            fine[k].view(-1).scatter_reduce_(0, (cx * self.W + cy).reshape(-1), val.reshape(-1), reduce="amax")
+        K = self.block
+        padded = torch.nn.functional.pad(fine[:, None], (0, K - 1, 0, K - 1))
+        rows = torch.nn.functional.max_pool2d(padded, kernel_size=(K, 1), stride=1)
+        coarse = torch.nn.functional.max_pool2d(rows, kernel_size=(1, K), stride=1)[:, 0]
+        self.fine, self.coarse = fine.reshape(-1), coarse.reshape(-1)
+        self.parking = R * self.H * self.W + min(b + 1, self.H // 2) * self.W + self.W // 2
+
+    def cells(self, points: torch.Tensor, ref: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Flat cells of points ``(P, ..., n, 2)`` in the tables of references ``ref (P,)``;
+        points outside a table's interior (where every shift stays in the table), and masked
+        ones, go to the zero block."""
+        shape = (-1,) + (1,) * (points.dim() - 2)
+        o = self.origin[ref].view(*shape, 2)
+        c = torch.floor((points - o) / self.resolution).long()
+        b = self.border
+        cx, cy = c[..., 0], c[..., 1]
+        inside = (cx >= b) & (cx < self.H - b) & (cy >= b) & (cy < self.W - b) & mask
+        flat = ref.view(shape) * (self.H * self.W) + cx * self.W + cy
+        return torch.where(inside, flat, torch.full_like(flat, self.parking))
+
+
+def correlative_batch(
+    references: list,
+    scans: list,
+    pairs,
+    initial=None,
+    *,
+    translation_window: float = 2.0,
+    rotation_window: float = math.pi,
+    rotation_step: float = math.radians(1.0),
+    coarse_rotation_step: float | None = None,
+    resolution: float = 0.05,
+    sigma: float = 0.1,
+    block: int = 8,
+    candidates: int = 16,
+    max_rounds: int | None = None,
+    spacing: float = 0.0,
+    max_range: float = 0.0,
+    budget: int = 20_000_000,
+    device: str | torch.device = "cpu",
+    progress=None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Correlative scan matching (Olson 2009) of many pairs at once, every candidate transform of
+    a chunk of pairs scored in one gather; the same grid and optimum as :func:`correlative_match`.
+
+    For every pair ``(i, j)`` (scan ``j`` matched against reference ``i``) the score of
+    ``(dtheta, dx, dy)`` on the grid (rotations ``initial[2] + rotation_step * k`` within
+    ``rotation_window``, translations ``initial[:2] + resolution * (a, b)`` within
+    ``translation_window``) is ``sum_p L_i[cell(R p + t)]``. A two-level branch and bound runs
+    for all pairs together: every (rotation, ``block x block`` translation block) gets its bound
+    from the coarse table, the blocks are sorted by bound, and rounds expand the next
+    ``candidates`` blocks of every pair that still has a block whose bound beats its best fine
+    score. With ``max_rounds=None`` it runs until no pair has one, which makes the result the
+    exact grid optimum; a finite ``max_rounds`` may stop earlier (``exact`` says where it did).
+
+    ``coarse_rotation_step`` (a multiple ``r`` of ``rotation_step``) makes the search cheaper
+    and no longer exact: the blocks are scored at every ``r``-th rotation only, and a block
+    expands to the fine rotations within ``r / 2`` steps of its own; the coarse scores then
+    bound nothing, ``max_rounds=None`` means one round and ``exact`` is False.
+
+    Parameters
+    ----------
+    references, scans : lists of arrays ``(n, 2)``
+        Point sets indexed by ``pairs`` (they may be the same list).
+    pairs : array_like of int, shape ``(P, 2)``
+        ``(reference index, scan index)``.
+    initial : array_like, shape ``(P, 3)``, optional
+        Search-window centres (default the identity).
+    spacing : float
+        Decimate the matched scans to points this far apart (:func:`decimate`; 0 keeps all).
+    max_range : float
+        Reference points farther than this from the laser are left out of the tables (0: none).
+    budget : int
+        Largest number of gathered table entries per tensor operation (sets the chunk of pairs).
+    device : torch device; ``progress`` : a callable given the number of pairs done.
+
+    Returns
+    -------
+    transforms : numpy.ndarray, shape ``(P, 3)``
+    scores : numpy.ndarray, shape ``(P,)``
+    exact : numpy.ndarray of bool, shape ``(P,)``
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    P = len(pairs)
+    init = np.zeros((P, 3)) if initial is None else np.asarray(initial, dtype=np.float64).reshape(P, 3)
+    if translation_window < 0 or rotation_window < 0 or rotation_step <= 0 or resolution <= 0 or block < 2:
+        raise ValueError(f"correlative_batch: bad grid (translation_window={translation_window}, rotation_window="
+                         f"{rotation_window}, rotation_step={rotation_step}, resolution={resolution}, block={block})")
+    dev = torch.device(device)
+    out_T, out_s, out_x = np.zeros((P, 3)), np.zeros(P), np.ones(P, dtype=bool)
+    if P == 0:
+        return out_T, out_s, out_x
+    used_refs = sorted(set(pairs[:, 0].tolist()))
+    ref_index = {r: k for k, r in enumerate(used_refs)}
+    stack = _TableStack([_check_points(references[r], "reference") for r in used_refs], resolution, sigma,
+                        translation_window, block, dev, max_range)
+    thin = {j: decimate(_check_points(scans[j], "scan"), spacing) for j in sorted(set(pairs[:, 1].tolist()))}
+    n_t = int(math.floor(translation_window / resolution + 1e-9))
+    if rotation_window >= math.pi - 1e-12:
+        n_rot = int(math.ceil(math.pi / rotation_step))
+        steps = torch.arange(-n_rot, n_rot, device=dev, dtype=torch.float64)
+    else:
+        n_rot = int(math.floor(rotation_window / rotation_step + 1e-9))
+        steps = torch.arange(-n_rot, n_rot + 1, device=dev, dtype=torch.float64)
+    A = steps.numel()
+    ratio = 1 if coarse_rotation_step is None else max(1, int(round(coarse_rotation_step / rotation_step)))
+    coarse_a = torch.arange(0, A, ratio, device=dev)  # (Ac,) fine indices of the coarse rotations
+    Ac = coarse_a.numel()
+    half = ratio // 2
+    offs = torch.arange(-half, half + 1, device=dev) if ratio > 1 else torch.zeros(1, dtype=torch.long, device=dev)
+    full_circle = rotation_window >= math.pi - 1e-12
+    if ratio > 1 and max_rounds is None:
+        max_rounds = 1
+    K = stack.block
+    C = (2 * n_t + 1 + K - 1) // K
+    corner = torch.arange(C, device=dev) * K - n_t
+    cx, cy = torch.meshgrid(corner, corner, indexing="ij")
+    cx, cy = cx.reshape(-1), cy.reshape(-1)  # (C*C,) fine offset of each block's corner
+    sub = torch.arange(K, device=dev)
+    sx, sy = torch.meshgrid(sub, sub, indexing="ij")
+    sx, sy = sx.reshape(-1), sy.reshape(-1)  # (K*K,) fine offsets within a block
+    W = stack.W
+    n_max = max(len(p) for p in thin.values())
+    per_pair = Ac * n_max * C * C
+    chunk = max(1, budget // max(1, per_pair))
+    rounds_cap = math.inf if max_rounds is None else int(max_rounds)
+    for s0 in range(0, P, chunk):
+        idx = np.arange(s0, min(P, s0 + chunk))
+        B = len(idx)
+        pts = [thin[int(j)] for j in pairs[idx, 1]]
+        n = max(len(p) for p in pts)
+        S = torch.zeros(B, n, 2, dtype=torch.float64, device=dev)
+        mask = torch.zeros(B, n, dtype=torch.bool, device=dev)
+        for b, p in enumerate(pts):
+            S[b, : len(p)] = torch.as_tensor(p, dtype=torch.float64, device=dev)
+            mask[b, : len(p)] = True
+        it = torch.as_tensor(init[idx], dtype=torch.float64, device=dev)
+        angles = it[:, 2:3] + rotation_step * steps[None]  # (B, A)
+        c, s = torch.cos(angles)[..., None], torch.sin(angles)[..., None]
+        x, y = S[:, None, :, 0], S[:, None, :, 1]
+        rot = torch.stack([c * x - s * y + it[:, 0, None, None], s * x + c * y + it[:, 1, None, None]], -1)
+        ref = torch.as_tensor([ref_index[int(r)] for r in pairs[idx, 0]], device=dev)
+        cells = stack.cells(rot, ref, mask[:, None, :].expand(-1, A, -1))  # (B, A, n)
+        # bounds of every (rotation, block): (B, A * C * C)
+        shifts = cx * W + cy
+        bounds = torch.empty(B, Ac, C * C, dtype=torch.float32, device=dev)
+        step_a = max(1, budget // max(1, B * n * C * C))
+        for a0 in range(0, Ac, step_a):
+            cl = cells[:, coarse_a[a0 : a0 + step_a]]
+            bounds[:, a0 : a0 + step_a] = stack.coarse[cl[..., None] + shifts].sum(-2)
+        bounds = bounds.reshape(B, -1)
+        order = torch.argsort(bounds, dim=1, descending=True)
+        sorted_b = torch.gather(bounds, 1, order)
+        best = torch.full((B,), -math.inf, dtype=torch.float32, device=dev)
+        arg = torch.zeros(B, 3, dtype=torch.long, device=dev)  # rotation, fine x, fine y
+        total = order.shape[1]
+        r = 0
+        while r < rounds_cap and r * candidates < total:
+            lo = r * candidates
+            rows = (sorted_b[:, lo] > best).nonzero().squeeze(-1)
+            if len(rows) == 0:
+                break
+            hi = min(total, lo + candidates)
+            o = order[rows, lo:hi]  # (L, k) flat (rotation, block)
+            ob = sorted_b[rows, lo:hi]
+            a_i, blk = o // (C * C), o % (C * C)
+            fx = cx[blk][..., None] + sx  # (L, k, K*K)
+            fy = cy[blk][..., None] + sy
+            a_f = coarse_a[a_i][..., None] + offs  # (L, k, R) fine rotations
+            a_f = a_f % A if full_circle else a_f.clamp(0, A - 1)
+            cl = cells[rows[:, None, None], a_f]  # (L, k, R, n)
+            sc = stack.fine[cl[..., None] + (fx * W + fy)[:, :, None, None, :]].sum(-2)  # (L, k, R, K*K)
+            bad = (fx > n_t) | (fy > n_t) | (ob[..., None] <= best[rows, None, None])
+            sc = sc.masked_fill(bad[:, :, None, :], -math.inf)
+            m, j = sc.reshape(len(rows), -1).max(1)
+            better = m > best[rows]
+            upd, jj = rows[better], j[better]
+            R_ = offs.numel()
+            kk, rr, tt = jj // (R_ * K * K), (jj // (K * K)) % R_, jj % (K * K)
+            best[upd] = m[better]
+            arg[upd, 0] = a_f[better, kk, rr]
+            arg[upd, 1] = fx[better, kk, tt]
+            arg[upd, 2] = fy[better, kk, tt]
+            r += 1
+        nxt = r * candidates
+        exact = (torch.ones(B, dtype=torch.bool, device=dev) if nxt >= total else sorted_b[:, nxt] <= best)
+        if ratio > 1:
+            exact = torch.zeros_like(exact)
+        a_best = torch.gather(angles, 1, arg[:, 0:1]).squeeze(1)
+        T = torch.stack([it[:, 0] + arg[:, 1].to(torch.float64) * resolution,
+                         it[:, 1] + arg[:, 2].to(torch.float64) * resolution, _wrap(a_best)], -1)
+        out_T[idx] = T.cpu().numpy()
+        out_s[idx] = best.double().cpu().numpy()
+        out_x[idx] = exact.cpu().numpy()
+        if progress is not None:
+            progress(B)
+    return out_T, out_s, out_x

@@ -14,7 +14,9 @@ from ignota.models.carmen import default_bearings, read_carmen
 from ignota.models.scan_matching import (
     CorrelativeTable,
     compose,
+    correlative_batch,
     correlative_match,
+    decimate,
     idc,
     match_error,
     relative_pose,
@@ -170,3 +172,69 @@ def test_bound_tables_are_block_maxima():
     for k, level in zip(table.blocks, table.tables):
         direct = torch.nn.functional.max_pool2d(torch.nn.functional.pad(f, (0, k - 1, 0, k - 1)), k, stride=1)[0, 0]
         assert torch.equal(direct, level)
+
+
+def test_dual_correspondence_recovers_a_rotation_that_plain_icp_does_not():
+    """Lu and Milios' reason for the second rule: closest-point pairs pull a rotated scan round
+    only slowly (each point's pair lies beside it, not where it came from). Two ray-cast scans of
+    the room from poses 29 degrees apart: in 10 iterations IDC is within a fraction of a degree,
+    plain point-to-polyline ICP (the same code with the matching-range-point rule off) is still
+    more than 5 degrees short. Replacing IDC's rotation by the closest-point one fails the first
+    assertion."""
+    ref_pose, new_pose = (8.0, 2.5, 0.0), (8.5, 2.0, 0.5)
+    ref, new = _raycast(ref_pose), _raycast(new_pose)
+    T = relative_pose(ref_pose, new_pose)
+    r = idc(ref, new, max_iterations=10, tol=1e-9)
+    assert abs(r.transform[2] - T[2]) < math.radians(1.0) and np.linalg.norm(r.transform[:2] - T[:2]) < 0.15
+    icp = idc(ref, new, max_iterations=10, tol=1e-9, dual=False)
+    assert abs(icp.transform[2] - T[2]) > math.radians(5.0)
+
+
+def test_batched_correlative_equals_branch_and_bound_on_real_scans(aces_scan):
+    """correlative_batch with its bounds run to the end returns, for every pair at once, the
+    grid optimum correlative_match's three-level branch and bound finds (same grid, tables)."""
+    from tests.conftest import ROBOT_DIR
+
+    log = read_carmen(ROBOT_DIR / "aces-corrected.log.gz")
+    pts = [log.scans[k].points() for k in (100, 104, 110, 300)]
+    pairs = [(0, 1), (1, 0), (0, 2), (3, 0), (2, 3)]
+    grid = dict(translation_window=0.8, rotation_window=math.radians(30), rotation_step=math.radians(2.0),
+                resolution=0.1, sigma=0.15)
+    T, score, exact = correlative_batch(pts, pts, pairs, block=4, candidates=8, **grid)
+    assert exact.all()
+    for (i, j), t, sc in zip(pairs, T, score):
+        r = correlative_match(pts[i], pts[j], refine=False, coarse_factor=4, levels=3, **grid)
+        assert sc == pytest.approx(r.score, rel=1e-5)
+    # stopped after one round the bound may not be met, and the flag says so
+    _, s1, x1 = correlative_batch(pts, pts, pairs, block=4, candidates=1, max_rounds=1, **grid)
+    assert np.all(s1 <= score + 1e-4) and np.all(~x1 | (np.abs(s1 - score) <= 1e-4 * score))
+    assert not x1.all()
+
+
+@pytest.mark.parametrize("T", [(0.3, -0.2, 0.1), (1.5, -1.0, 2.0), (-1.2, 0.7, -2.9)])
+def test_batched_correlative_recovers_transforms_of_a_real_scan(aces_scan, T):
+    """The pairwise front end's settings (coarse rotations every 4 degrees, decimated scans,
+    0.1 m / 1 degree grid): within a grid cell and a step of every transform, any heading."""
+    from ignota.models.laser import BATCH_DEFAULTS
+
+    new = _moved_copy(aces_scan, T, np.random.default_rng(1))
+    out, _, exact = correlative_batch([aces_scan], [new], [(0, 0)], **BATCH_DEFAULTS)
+    assert not exact.any()  # a coarse rotation step proves nothing
+    assert np.abs(out[0, :2] - T[:2]).max() <= 0.1 + 1e-9
+    assert abs((out[0, 2] - T[2] + math.pi) % (2 * math.pi) - math.pi) <= math.radians(1.0) + 1e-9
+
+
+def test_decimate_keeps_points_apart():
+    p = np.stack([np.linspace(0, 1, 101), np.zeros(101)], 1)
+    q = decimate(p, 0.095)  # points 0.01 apart: every tenth is kept
+    assert len(q) == 11 and np.all(np.diff(q[:, 0]) >= 0.095)
+    assert len(decimate(p, 0.0)) == 101
+
+
+@pytest.mark.gpu
+def test_batched_correlative_on_cuda_equals_cpu(aces_scan):
+    new = _moved_copy(aces_scan, (0.5, 0.2, 1.0), np.random.default_rng(4))
+    a = correlative_batch([aces_scan], [new], [(0, 0)], device="cpu", block=4, resolution=0.1, sigma=0.15)
+    b = correlative_batch([aces_scan], [new], [(0, 0)], device="cuda", block=4, resolution=0.1, sigma=0.15)
+    np.testing.assert_allclose(a[0], b[0], atol=1e-9)
+    np.testing.assert_allclose(a[1], b[1], rtol=1e-5)
