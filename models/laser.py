@@ -42,6 +42,7 @@ from .atomic import atomic_path
 from .scan_matching import (
     CorrelativeTable,
     _pad,
+    correlative_batch,
     correlative_match,
     idc_batch,
     match_error,
@@ -52,6 +53,28 @@ __all__ = ["LaserSensor", "MatchErrors", "default_cache_dir", "pairwise_match_er
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 METHODS = ("idc", "correlative")
+
+#: settings of the batched correlative matcher (:func:`~ignota.models.scan_matching.correlative_batch`)
+#: used by :func:`pairwise_match_errors` unless overridden: a 0.1 m / 1 degree grid over
+#: +-2 m and the whole circle, blocks scored every 4 degrees, scans decimated to 0.1 m, tables
+#: of the reference points within 15 m; ``refine=True`` polishes each grid optimum by IDC on the
+#: full scans, batched (on the Austin set it doubled the time and moved the mean within- and
+#: between-place errors by 0.001; docs/deviations.md, Chapter 7: the batched front end)
+BATCH_DEFAULTS = {
+    "translation_window": 2.0,
+    "rotation_step": math.radians(1.0),
+    "coarse_rotation_step": math.radians(4.0),
+    "resolution": 0.1,
+    "sigma": 0.15,
+    "block": 4,
+    "candidates": 32,
+    "spacing": 0.1,
+    "max_range": 15.0,
+    "refine": False,
+}
+
+#: the IDC polish of a grid optimum (as :func:`~ignota.models.scan_matching.correlative_match`'s)
+_POLISH = dict(max_iterations=20, tol=1e-3, window=0.05, min_window=0.01, outlier=0.5, min_outlier=0.2)
 
 
 @dataclass(frozen=True)
@@ -80,6 +103,32 @@ class MatchErrors:
     def symmetric(self) -> np.ndarray:
         """``(errors + errors.T) / 2``, shape ``(T, T)``."""
         return 0.5 * (self.errors + self.errors.T)
+
+
+def _load_cached_matches(path: Path, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The cached ``(errors, transforms, matched_fraction)`` of ``T`` scans, or None (and the
+    entry is recomputed) when the file is damaged, truncated or holds the wrong shapes or
+    non-finite values. Never unpickles (``allow_pickle=False``)."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = (np.asarray(z["errors"], dtype=np.float64), np.asarray(z["transforms"], dtype=np.float64),
+                      np.asarray(z["matched_fraction"], dtype=np.float64))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+        import logging
+
+        logging.getLogger(__name__).warning("scan-match cache %s is unreadable (%s); recomputing", path, error)
+        return None
+    errors, transforms, frac = arrays
+    ok = (errors.shape == (T, T) and transforms.shape == (T, T, 3) and frac.shape == (T, T)
+          and all(np.isfinite(a).all() for a in arrays) and bool(((frac >= 0) & (frac <= 1)).all()))
+    if not ok:
+        import logging
+
+        logging.getLogger(__name__).warning("scan-match cache %s holds wrong shapes or values; recomputing", path)
+        return None
+    return errors, transforms, frac
 
 
 def default_cache_dir() -> Path:
@@ -111,6 +160,8 @@ def pairwise_match_errors(
     progress: bool = False,
     device: str | torch.device = "cpu",
     batch: int = 128,
+    batched: bool = True,
+    symmetric_search: bool = True,
     **options,
 ) -> MatchErrors:
     """Match every ordered pair of scans (thesis 7.3.1: the author also computed the full,
@@ -133,8 +184,18 @@ def pairwise_match_errors(
     device : torch device
     batch : int
         Pairs per IDC batch.
+    batched : bool
+        Correlative only: match all pairs together with
+        :func:`~ignota.models.scan_matching.correlative_batch` (settings :data:`BATCH_DEFAULTS`,
+        overridden by ``options``); ``False`` runs :func:`correlative_match` pair by pair (the
+        earlier front end, kept as the benchmarks' baseline).
+    symmetric_search : bool
+        Batched correlative only: search each unordered pair once, scan ``j`` against reference
+        ``i < j``, and take the reverse transform as its inverse; the directed errors of both
+        orders are still computed, each against its own reference.
     **options
-        Passed to :func:`~ignota.models.scan_matching.idc_batch` or
+        Passed to :func:`~ignota.models.scan_matching.idc_batch`,
+        :func:`~ignota.models.scan_matching.correlative_batch` or
         :func:`~ignota.models.scan_matching.correlative_match`.
     """
     if method not in METHODS:
@@ -150,13 +211,18 @@ def pairwise_match_errors(
         initial = np.asarray(initial, dtype=np.float64)
         if initial.shape != (T, T, 3):
             raise ValueError(f"initial must have shape ({T}, {T}, 3), got {initial.shape}")
+    if method == "correlative" and batched:
+        options = {**BATCH_DEFAULTS, **options}
     settings = dict(options, max_distance=max_distance)
+    if method == "correlative":
+        settings.update(batched=bool(batched), symmetric_search=bool(symmetric_search and batched))
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"match-{method}-{_key(sets, method, settings, initial)}.npz"
         if path.exists():
-            with np.load(path) as z:
-                return MatchErrors(z["errors"], z["transforms"], z["matched_fraction"], method, settings)
+            cached = _load_cached_matches(path, T)
+            if cached is not None:
+                return MatchErrors(*cached, method, settings)
     errors = np.zeros((T, T))
     transforms = np.zeros((T, T, 3))
     frac = np.ones((T, T))
@@ -166,7 +232,30 @@ def pairwise_match_errors(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(pairs), desc=f"{method} matches", leave=False)
-    if method == "idc":
+    if method == "correlative" and batched:
+        search = pairs if not symmetric_search else [(i, j) for i, j in pairs if i < j]
+        init = None if initial is None else np.array([initial[i, j] for i, j in search]).reshape(len(search), 3)
+        if bar is not None and symmetric_search:
+            bar.total = len(search)
+            bar.refresh()
+        search_opts = {k: v for k, v in options.items() if k != "refine"}
+        out, _, _ = correlative_batch(sets, sets, search, init, device=device,
+                                      progress=None if bar is None else bar.update, **search_opts)
+        if options.get("refine", False):
+            for s in range(0, len(search), batch):
+                chunk = search[s : s + batch]
+                R, Rm = _pad([sets[i] for i, _ in chunk], device, torch.float64)
+                S, Sm = _pad([sets[j] for _, j in chunk], device, torch.float64)
+                T0 = torch.as_tensor(out[s : s + batch], dtype=torch.float64, device=device)
+                out[s : s + batch] = idc_batch(R, Rm, S, Sm, T0, **_POLISH)[0].cpu().numpy()
+        for (i, j), tr in zip(search, out):
+            transforms[i, j] = tr
+            errors[i, j], frac[i, j] = match_error(sets[i], sets[j], tr, max_distance)
+            if symmetric_search:
+                inv = _inverse(tr)
+                transforms[j, i] = inv
+                errors[j, i], frac[j, i] = match_error(sets[j], sets[i], inv, max_distance)
+    elif method == "idc":
         for s in range(0, len(pairs), batch):
             chunk = pairs[s : s + batch]
             R, Rm = _pad([sets[i] for i, _ in chunk], device, torch.float64)
@@ -205,6 +294,12 @@ def pairwise_match_errors(
         with atomic_path(path, suffix=".npz", make_parents=True) as tmp:
             np.savez(tmp, errors=errors, transforms=transforms, matched_fraction=frac)
     return result
+
+
+def _inverse(T) -> np.ndarray:
+    """The inverse rigid transform of ``(dx, dy, dtheta)``."""
+    c, s = math.cos(T[2]), math.sin(T[2])
+    return np.array([-(c * T[0] + s * T[1]), s * T[0] - c * T[1], -T[2]])
 
 
 class LaserSensor(Sensor):

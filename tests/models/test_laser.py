@@ -45,6 +45,30 @@ def test_batched_pairwise_idc_equals_single_matches(tmp_path):
     assert len(list(tmp_path.glob("match-idc-*.npz"))) == 1
 
 
+def test_batched_correlative_pairwise_equals_its_matcher_and_inverts_each_search(tmp_path):
+    """The batched front end searches each unordered pair once (scan j against i < j): its
+    transforms are correlative_batch's, the reverse ones their inverses, and each directed
+    error is match_error against its own reference. Searching both orders
+    (symmetric_search=False) gives directed transforms of the same quality."""
+    from ignota.models.laser import BATCH_DEFAULTS
+    from ignota.models.scan_matching import correlative_batch, match_error
+
+    rng = np.random.default_rng(2)
+    scans = _scan_family(rng, 4)
+    E = pairwise_match_errors(scans, "correlative", cache_dir=tmp_path)
+    pairs = [(i, j) for i, j in itertools.combinations(range(4), 2)]
+    T, _, _ = correlative_batch(scans, scans, pairs, **{k: v for k, v in BATCH_DEFAULTS.items() if k != "refine"})
+    for (i, j), t in zip(pairs, T):
+        np.testing.assert_allclose(E.transforms[i, j], t, atol=1e-12)
+        back = transform_points(transform_points(scans[i][:5], E.transforms[j, i]), E.transforms[i, j])
+        np.testing.assert_allclose(back, scans[i][:5], atol=1e-9)
+        for a, b in ((i, j), (j, i)):
+            assert E.errors[a, b] == pytest.approx(match_error(scans[a], scans[b], E.transforms[a, b])[0], abs=1e-12)
+    both = pairwise_match_errors(scans, "correlative", symmetric_search=False, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("match-correlative-*.npz"))) == 2  # distinct settings, distinct entries
+    assert np.abs(both.errors - E.errors).max() < 0.01
+
+
 def test_pairwise_input_errors():
     with pytest.raises(ValueError, match="method"):
         pairwise_match_errors([np.zeros((5, 2))], "icp")
@@ -135,8 +159,10 @@ def test_real_scans_of_one_place_match_better_than_scans_of_different_places(rob
     by_place = {k: [i for i in range(len(d)) if d.labels[i] == k] for k in (0, 1)}
     idx = by_place[0][:2] + by_place[1][:2]
     pts = [d.scans[i].points() for i in idx]
+    # each order searched on its own: the one-search-per-pair default (symmetric_search) scores the
+    # reverse order under the inverse transform, which for the first pair here is 0.13 worse
     E = pairwise_match_errors(pts, "correlative", resolution=0.1, sigma=0.15, translation_window=2.5,
-                              rotation_step=math.radians(3.0))
+                              rotation_step=math.radians(3.0), symmetric_search=False)
     S = E.symmetric()
     within = [S[0, 1], S[2, 3]]
     between = [S[a, b] for a in (0, 1) for b in (2, 3)]
