@@ -1,3 +1,6 @@
+"""``python -m ignota``: the command line (:func:`ignota.cli.main`)."""
+
 from ignota.cli import main
 
-raise SystemExit(main())
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -59,6 +59,8 @@ class POMDPEnv(gymnasium.Env):
     max_steps : int, episodes are truncated after this many actions (default 1000)
     render_mode : None or ``"ansi"`` (a one-line text description of the last step)
 
+    Notes
+    -----
     Spaces: ``observation_space = Discrete(O)``, ``action_space = Discrete(A)``.
     """
 

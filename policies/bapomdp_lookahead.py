@@ -31,6 +31,8 @@ class BAPOMDPLookahead:
     depth : int >= 1, the number of actions looked ahead (3 for Tiger in the thesis)
     discount : float, optional (default ``model.pomdp.discount``)
 
+    Notes
+    -----
     Calling the object on a one-node belief returns the greedy action (ties: lowest index).
     """
 

@@ -229,6 +229,8 @@ class FSCPopulation:
     tau : float, the Boltzmann temperature shared by the population
     initial_states : LongTensor, shape ``(P,)``, optional (default zeros)
 
+    Notes
+    -----
     Entries beyond a member's size are ignored: their probabilities are zero (masked out of
     the softmax) and :meth:`member` drops them.
     """

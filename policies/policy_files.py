@@ -172,7 +172,10 @@ def load_policy(spec: str, pomdp, *, belief_model=None, generator: torch.Generat
         ``pomdp``; it must have the same actions and observations)
     generator : torch.Generator, optional, for a controller's draws outside ``sample_episode``
 
-    Raises ``ValueError`` with one line naming the spec (or file and line) on bad input.
+    Raises
+    ------
+    ValueError
+        With one line naming the spec (or file and line) on bad input.
     """
     from ignota.models import BeliefAgent, RandomAgent
 
