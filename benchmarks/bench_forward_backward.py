@@ -9,7 +9,12 @@ hmmlearn's 200-state runs are slow (about 16 s per iteration with ``implementati
 about 100 s with the default ``"log"``): by default we time ``--hmmlearn-iterations`` (1 at 200
 states) and skip the log implementation at 200 states (``--log-at-200`` to run it).
 
-Run: ``.venv/bin/python benchmarks/bench_forward_backward.py [--states 11 50 200] [--device cuda]``.
+``--long`` adds the one-long-sequence case (1 sequence x 10^5 steps, 11 states, one
+Baum-Welch iteration) for each forward-backward implementation (``numba``, ``loop``, ``scan``
+and what ``auto`` picks), against hmmlearn's scaling implementation measured in the same run.
+The table says which implementation ``auto`` ran for each row.
+
+Run: ``.venv/bin/python benchmarks/bench_forward_backward.py [--states 11 50 200] [--long] [--device cuda]``.
 """
 
 from __future__ import annotations
@@ -32,10 +37,14 @@ def make_data(num_states: int, seed: int = 0, sequences: int = 100, length: int 
     return X, lengths, pi, T, Z
 
 
-def time_ours(method: str, X, lengths, pi, T, Z, iterations: int, device: str) -> list[float]:
-    from ignota.inference.baum_welch import e_step, m_step
-    from ignota.inference.vbem import lower_bound, vb_e_step, vb_m_step
+def time_ours(method: str, X, lengths, pi, T, Z, iterations: int, device: str, fb: str = "auto") -> list[float]:
+    from ignota.inference.baum_welch import m_step
+    from ignota.inference.forward_backward import expected_counts
+    from ignota.inference.vbem import _vb_parameters, lower_bound, vb_m_step
     from ignota.models.bayes_pomdp import DirichletPrior, EpisodeBatch, POMDPParameters
+
+    e_step = lambda p, b: expected_counts(p, b, method=fb)  # noqa: E731
+    vb_e_step = lambda q, b: expected_counts(_vb_parameters(q, None, None), b, method=fb)  # noqa: E731
 
     S, O = T.shape[0], Z.shape[1]
     obs = torch.as_tensor(X[:, 0].reshape(len(lengths), -1), device=device)
@@ -93,6 +102,28 @@ def time_hmmlearn(method: str, X, lengths, pi, T, Z, iterations: int, implementa
     return (time.perf_counter() - start) / iterations
 
 
+def long_sequence(args) -> None:
+    """1 x 10^5 steps, 11 states: one Baum-Welch iteration per implementation against hmmlearn."""
+    from ignota.inference.forward_backward import choose_method
+
+    rng = np.random.default_rng(1)
+    S, O, n = 11, 10, 100_000
+    X = rng.integers(O, size=(n, 1))
+    lengths = np.array([n])
+    pi, T, Z = rng.dirichlet(np.ones(S)), rng.dirichlet(np.ones(S), size=S), rng.dirichlet(np.ones(O), size=S)
+    ref = min(time_hmmlearn("baum-welch", X, lengths, pi, T, Z, 1, "scaling") for _ in range(3))
+    print(f"\n1 sequence x {n} steps, {S} states, {O} symbols, one Baum-Welch iteration; hmmlearn scaling "
+          f"{ref:.4f} s (best of 3); auto picks {choose_method(1, n, S, args.device)!r}")
+    print("| implementation | ignota s/iter | hmmlearn / ignota |")
+    print("|---|---|---|")
+    for fb in ("numba", "scan", "loop", "auto"):
+        if fb == "numba" and args.device != "cpu":
+            continue
+        reps = 2 if fb in ("scan", "loop") else 4
+        ours = min(time_ours("baum-welch", X, lengths, pi, T, Z, reps, args.device, fb)[1:])
+        print(f"| {fb} | {ours:.4f} | x{ref / ours:.2f} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, nargs="+", default=[11, 50, 200])
@@ -102,13 +133,20 @@ def main() -> None:
     ap.add_argument("--log-at-200", action="store_true", help="also time hmmlearn's log implementation at 200 states")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--long", action="store_true", help="also the 1 x 10^5-step sequence per implementation")
+    ap.add_argument("--long-only", action="store_true", help="only the long sequence")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     defaults = {11: 3, 50: 2, 200: 1}
     hl_iters = args.hmmlearn_iterations or [defaults.get(s, 1) for s in args.states]
+    if args.long_only:
+        long_sequence(args)
+        return
+    from ignota.inference.forward_backward import choose_method
+
     print(f"100 sequences x 1000 symbols, 10 symbols, float64, {args.threads} thread(s), ignota on {args.device}")
-    print("| states | method | ignota s/iter | hmmlearn scaling s/iter | ratio | hmmlearn log s/iter | ratio |")
-    print("|---|---|---|---|---|---|---|")
+    print("| states | method | auto picks | ignota s/iter | hmmlearn scaling s/iter | ratio | hmmlearn log s/iter | ratio |")
+    print("|---|---|---|---|---|---|---|---|")
     for S, k in zip(args.states, hl_iters):
         data = make_data(S)
         for method in ("baum-welch", "vbem"):
@@ -119,8 +157,10 @@ def main() -> None:
             else:
                 ref_log = time_hmmlearn(method, *data, k, "log")
                 log_cell, log_ratio = f"{ref_log:.3f}", f"x{ref_log / ours:.1f}"
-            print(f"| {S} | {method} | {ours:.4f} | {ref:.3f} ({k} it) | x{ref / ours:.1f} | {log_cell} | {log_ratio} |",
-                  flush=True)
+            print(f"| {S} | {method} | {choose_method(100, 1000, S, args.device)} | {ours:.4f} | {ref:.3f} ({k} it) | "
+                  f"x{ref / ours:.1f} | {log_cell} | {log_ratio} |", flush=True)
+    if args.long:
+        long_sequence(args)
 
 
 if __name__ == "__main__":

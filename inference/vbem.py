@@ -247,8 +247,9 @@ class VariationalPosterior:
     :func:`~ignota.models.bayes_pomdp.bayes_pomdp_model` (same call signature).
 
     - The Dirichlet sites ``initial``, ``transition``, ``observation`` (and ``initial_observation``,
-      ``reward``) get Dirichlet(alpha_q); fixed rows get the prior's concentrations, so they add
-      no KL. With ``learnable=True`` the concentrations are ``pyro.param`` s (positive
+      ``reward``) get Dirichlet(alpha_q), over the learned rows only, as the model's sites
+      (:func:`~ignota.models.bayes_pomdp.sample_tables`: a fixed table is no site). With
+      ``hidden_states=True`` the model must have the state sites (``hidden="enumerate"``). With ``learnable=True`` the concentrations are ``pyro.param`` s (positive
       constraint, started at alpha_q, names ``q_<site>``), so the guide can be trained with
       ``pyro.infer.SVI``.
     - With ``hidden_states=False`` the hidden states are left to the model, where
@@ -287,7 +288,13 @@ class VariationalPosterior:
 
         q = self.concentrations()
         for k, a in q.tables().items():
-            pyro.sample(k, dist.Dirichlet(a).to_event(a.dim() - 1))
+            # the model's sites (sample_tables): none for a fixed table, the learned rows of a partly fixed one
+            mask = self.fixed.mask(k, a) if self.fixed is not None else None
+            if mask is None or not bool(mask.any()):
+                pyro.sample(k, dist.Dirichlet(a).to_event(a.dim() - 1))
+            elif not bool(mask.all()):
+                rows = a.reshape(-1, a.shape[-1])[~mask.reshape(-1)]
+                pyro.sample(k, dist.Dirichlet(rows).to_event(1))
         if not self.hidden_states:
             return
         with torch.no_grad():

@@ -121,7 +121,9 @@ def _distribution_class():
         arg_constraints: dict = {}
         support = constraints.independent(constraints.nonnegative_integer, 1)
 
-        def __init__(self, tables, actions, lengths, tied, reward_symbols, batch_shape=None, validate_args=None):
+        def __init__(self, tables, actions, lengths, tied, reward_symbols, batch_shape=None, validate_args=None,
+                     method="auto"):
+            self.method = method
             self.tables, self.actions, self.lengths = tables, actions, lengths
             self.tied, self.reward_symbols = tied, reward_symbols
             events = {"initial": 1, "transition": 3, "observation": 2 if tied else 3, "initial_observation": 2,
@@ -133,7 +135,7 @@ def _distribution_class():
 
         def expand(self, batch_shape, _instance=None):
             return _EpisodeLikelihood(self.tables, self.actions, self.lengths, self.tied, self.reward_symbols,
-                                      torch.Size(batch_shape))
+                                      torch.Size(batch_shape), method=self.method)
 
         def sample(self, sample_shape=torch.Size()):
             raise NotImplementedError("EpisodeLikelihood is for observed sites (pass obs=); "
@@ -141,7 +143,7 @@ def _distribution_class():
 
         def log_prob(self, value):
             return _log_prob(self.tables, value, self.actions, self.lengths, self.tied,
-                             self.reward_symbols).expand(self.batch_shape)
+                             self.reward_symbols, self.method).expand(self.batch_shape)
 
     _CLASS.append(_EpisodeLikelihood)
     return _EpisodeLikelihood
@@ -149,7 +151,7 @@ def _distribution_class():
 
 def episode_likelihood(initial: Tensor, transition: Tensor, observation: Tensor, actions: Tensor, lengths: Tensor,
                        *, tied: bool, initial_observation: Tensor | None = None, reward: Tensor | None = None,
-                       reward_symbols: Tensor | None = None):
+                       reward_symbols: Tensor | None = None, method: str = "auto"):
     """The episodes' observations as one Pyro distribution, the hidden chain summed out.
 
     Parameters (probabilities, any batch shape on the left that broadcasts with ``(B,)``)
@@ -160,6 +162,9 @@ def episode_likelihood(initial: Tensor, transition: Tensor, observation: Tensor,
     reward : ``batch + (A, S, K)``, optional, with ``reward_symbols`` ``(B, T - 1)``: rewards
         as further observations emitted by (s_t, a_t)
     actions : ``(B, T - 1)``; lengths : ``(B,)``
+    method : "compiled" (the numba forward-backward with Fisher-identity gradients; CPU, one
+        transition table per batch member), "scan" (the log-space parallel scan, autograd, any
+        device) or "auto" (compiled where :func:`compiled_applies`, else scan)
 
     Returns a ``TorchDistribution`` with batch shape ``broadcast(batch, (B,))`` and event shape
     ``(T,)``, whose ``log_prob(observations)`` is ln P(o, r | a, theta) per episode by the scan
@@ -174,10 +179,12 @@ def episode_likelihood(initial: Tensor, transition: Tensor, observation: Tensor,
         if reward_symbols is None:
             raise ValueError("a reward table needs the reward symbols")
         tables["reward"] = reward
-    return _distribution_class()(tables, actions, lengths, tied, reward_symbols)
+    if method not in ("auto", "compiled", "scan"):
+        raise ValueError(f"method must be 'auto', 'compiled' or 'scan', got {method!r}")
+    return _distribution_class()(tables, actions, lengths, tied, reward_symbols, method=method)
 
 
-def _log_prob(tables, obs, actions, lengths, tied, reward_symbols):
+def _log_prob(tables, obs, actions, lengths, tied, reward_symbols, method="auto"):
     """ln P(o, r | a, theta) per episode (see :func:`episode_likelihood`)."""
     log = {k: v.log() for k, v in tables.items()}
     lt = log["transition"]
@@ -208,7 +215,10 @@ def _log_prob(tables, obs, actions, lengths, tied, reward_symbols):
         valid = torch.arange(T - 1, device=obs.device) < (lengths - 1).unsqueeze(-1)
         lR = torch.where(valid.unsqueeze(-1), lR, torch.zeros_like(lR))
         lL = torch.cat([lL[..., :-1, :] + lR, lL[..., -1:, :]], -2)
-    if compiled_applies(lt, lL):
+    if method == "compiled" and not compiled_applies(lt, lL):
+        raise ValueError("the compiled likelihood needs CPU tensors and one transition table per batch member "
+                         "(not per episode); use method='scan'")
+    if method == "compiled" or (method == "auto" and compiled_applies(lt, lL)):
         return compiled_log_likelihood(log["initial"].exp(), tables["transition"], lL.exp(), actions, lengths)
     return scan_log_likelihood(log["initial"], lt, lL, actions, lengths)
 

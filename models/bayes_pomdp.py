@@ -725,6 +725,7 @@ def bayes_pomdp_model(
     fixed: FixedParts | None = None,
     reward_symbols: Tensor | None = None,
     hidden: str = "collapsed",
+    likelihood: str = "auto",
 ) -> None:
     """The Bayesian POMDP as a Pyro generative model (thesis 6.2, eq. 6.1-6.3 and 6.26).
 
@@ -736,7 +737,8 @@ def bayes_pomdp_model(
       (:func:`~ignota.models.action_hmm.episode_likelihood`) sums the hidden chain out in one
       vectorised pass, a parallel scan over time with each step's transition indexed by its
       action; the rewards (with a reward table) are scored there too. Cost: a few batched
-      matrix products, not one Pyro site per step.
+      matrix products, not one Pyro site per step. ``likelihood`` picks its implementation
+      ("auto", "compiled" or "scan"; see ``episode_likelihood``).
     - ``hidden="enumerate"``: the hidden states as sites ``s_t`` (marked for parallel
       enumeration, inside ``pyro.markov``) with observed ``o_t`` (and ``r_t``), for
       ``infer_discrete`` and guides that sample the states. Padded steps past an episode's end
@@ -767,7 +769,7 @@ def bayes_pomdp_model(
             pyro.sample("observations", episode_likelihood(
                 theta["initial"], theta["transition"], theta["observation"], acts, lengths, tied=tied,
                 initial_observation=theta.get("initial_observation"), reward=theta.get("reward"),
-                reward_symbols=reward_symbols if prior.reward is not None else None), obs=obs)
+                reward_symbols=reward_symbols if prior.reward is not None else None, method=likelihood), obs=obs)
         return
     I, T = theta["initial"], theta["transition"]
     A, S = T.shape[-3], T.shape[-1]
