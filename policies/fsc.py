@@ -218,8 +218,12 @@ def write_pg(fsc: FSC, path: str | Path, tolerance: float = 1e-9) -> Path:
     return write_text_atomic(path, "\n".join(lines) + "\n")
 
 
-class FSCPopulation:
-    """A padded, masked batch of ``P`` controllers of sizes ``1..N_max`` (thesis 5.3.1).
+class FSCPopulation(nn.Module):
+    """A padded, masked batch of ``P`` controllers of sizes ``1..N_max`` (thesis 5.3.1), as a
+    torch module: ``action_weights`` and ``transition_weights`` are parameters (an optimiser
+    steps them; annealing with ``in_place=True`` writes into them), ``sizes`` and
+    ``initial_states`` buffers, ``tau`` extra state, so ``state_dict``/``load_state_dict``
+    round-trip the whole population.
 
     Parameters
     ----------
@@ -257,11 +261,12 @@ class FSCPopulation:
         initial_states = torch.as_tensor(initial_states, dtype=torch.long, device=aw.device)
         if initial_states.shape != (p,) or (p and ((initial_states < 0) | (initial_states >= sizes)).any()):
             raise ValueError(f"initial_states must have shape (P={p},) with entries below each size, got {initial_states.tolist()}")
-        self.action_weights = aw
-        self.transition_weights = tw
-        self.sizes = sizes
+        super().__init__()
+        self.action_weights = nn.Parameter(aw.detach())
+        self.transition_weights = nn.Parameter(tw.detach())
+        self.register_buffer("sizes", sizes)
+        self.register_buffer("initial_states", initial_states)
         self.tau = _check_tau(tau)
-        self.initial_states = initial_states
 
     # --------------------------------------------------------------- building
     @classmethod
@@ -342,30 +347,44 @@ class FSCPopulation:
         if not -self.population <= index < self.population:
             raise IndexError(f"population has {self.population} members, got index {index}")
         n = int(self.sizes[index])
-        return FSC(self.action_weights[index, :n].clone(), self.transition_weights[index, :n, :, :n].clone(),
-                   self.tau, int(self.initial_states[index]))
+        return FSC(self.action_weights[index, :n].detach().clone(),
+                   self.transition_weights[index, :n, :, :n].detach().clone(), self.tau, int(self.initial_states[index]))
 
     def members(self) -> list[FSC]:
         return [self.member(i) for i in range(self.population)]
 
     def clone(self) -> "FSCPopulation":
-        return FSCPopulation(self.action_weights.clone(), self.transition_weights.clone(), self.sizes.clone(),
-                             self.tau, self.initial_states.clone())
+        return FSCPopulation(self.action_weights.detach().clone(), self.transition_weights.detach().clone(),
+                             self.sizes.clone(), self.tau, self.initial_states.clone())
 
-    def to(self, device=None, dtype=None) -> "FSCPopulation":
-        return FSCPopulation(self.action_weights.to(device=device, dtype=dtype),
-                             self.transition_weights.to(device=device, dtype=dtype),
-                             self.sizes.to(device), self.tau, self.initial_states.to(device))
+    def get_extra_state(self) -> dict:
+        return {"tau": self.tau}
 
-    def state_dict(self) -> dict:
-        return {"action_weights": self.action_weights, "transition_weights": self.transition_weights,
-                "sizes": self.sizes, "tau": self.tau, "initial_states": self.initial_states}
+    def set_extra_state(self, state: dict) -> None:
+        self.tau = _check_tau(state["tau"])
+
+    def assign_(self, other: "FSCPopulation") -> "FSCPopulation":
+        """Copy ``other``'s weights, sizes and initial states into this module in place (same
+        ``P`` and ``N_max``; values cast to this module's dtype and device). Returns ``self``."""
+        if (other.population, other.max_states) != (self.population, self.max_states) or \
+                (other.num_actions, other.num_observations) != (self.num_actions, self.num_observations):
+            raise ValueError(f"cannot assign a population of shape {tuple(other.transition_weights.shape)} "
+                             f"to one of shape {tuple(self.transition_weights.shape)}")
+        with torch.no_grad():
+            self.action_weights.copy_(other.action_weights)
+            self.transition_weights.copy_(other.transition_weights)
+            self.sizes.copy_(other.sizes)
+            self.initial_states.copy_(other.initial_states)
+        self.tau = other.tau
+        return self
 
     @classmethod
     def from_state_dict(cls, state: dict) -> "FSCPopulation":
-        return cls(state["action_weights"], state["transition_weights"], state["sizes"], state["tau"],
+        """A new population from ``state_dict()`` (or the plain dict with a ``tau`` key that
+        releases before the module form wrote)."""
+        tau = state["tau"] if "tau" in state else state["_extra_state"]["tau"]
+        return cls(state["action_weights"], state["transition_weights"], state["sizes"], tau,
                    state["initial_states"])
 
-    def __repr__(self) -> str:
-        return (f"FSCPopulation(population={self.population}, max_states={self.max_states}, "
-                f"sizes={self.sizes.tolist()}, tau={self.tau})")
+    def extra_repr(self) -> str:
+        return f"population={self.population}, max_states={self.max_states}, sizes={self.sizes.tolist()}, tau={self.tau}"

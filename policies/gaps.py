@@ -17,6 +17,12 @@ check the averaged estimate against the autograd gradient of the exact value
 
 The counts are accumulated inside the rollout kernel (:func:`ignota.policies.rollout.rollout`
 with ``gradient=True``) by a backward pass over each episode's choices.
+
+**With torch optimisers.** :func:`gaps_backward` writes ``-Delta w`` (the gradient of the loss
+``-E[return]``) into each parameter's ``.grad``, in the parameter's own dtype and device and
+accumulating as ``backward()`` does, so ``torch.optim.SGD(fsc.parameters(), lr=alpha)`` takes
+exactly the step of eq. 4.16-4.17 in place and ``Adam`` or any other optimiser can replace it.
+:func:`gaps_surrogate` is the same as a scalar loss whose ``backward()`` gives that gradient.
 """
 
 from __future__ import annotations
@@ -27,9 +33,9 @@ import torch
 from torch import Tensor
 
 from .fsc import FSC, FSCPopulation
-from .rollout import _as_population, _as_tables, rollout
+from .rollout import _as_population, _as_world, rollout
 
-__all__ = ["GAPSEstimate", "gaps_gradient", "gaps_step", "gaps"]
+__all__ = ["GAPSEstimate", "gaps_gradient", "gaps_step", "gaps_backward", "gaps_surrogate", "gaps"]
 
 
 @dataclass
@@ -68,19 +74,70 @@ def gaps_step(policy, estimate: GAPSEstimate, step_size: float):
                          pop.sizes.clone(), pop.tau, pop.initial_states.clone())
 
 
+def _ascent(policy, estimate: GAPSEstimate) -> list[tuple[Tensor, Tensor]]:
+    """(parameter, Delta w in the parameter's dtype and device, zero on padding) pairs."""
+    if isinstance(policy, FSC):
+        n = policy.num_states
+        ga = estimate.action_gradient[0, :n]
+        gc = estimate.transition_gradient[0, :n, :, :n]
+    elif isinstance(policy, FSCPopulation):
+        mask = policy.state_mask().to("cpu")
+        ga = estimate.action_gradient * mask[:, :, None]
+        gc = estimate.transition_gradient * (mask[:, :, None, None] & mask[:, None, None, :])
+    else:
+        raise TypeError(f"expected an FSC or FSCPopulation, got {type(policy).__name__}")
+    pairs = []
+    for param, g in ((policy.action_weights, ga), (policy.transition_weights, gc)):
+        if tuple(g.shape) != tuple(param.shape):
+            raise ValueError(f"estimate of shape {tuple(g.shape)} does not fit parameter {tuple(param.shape)}")
+        pairs.append((param, g.to(dtype=param.dtype, device=param.device)))
+    return pairs
+
+
+def gaps_surrogate(policy, estimate: GAPSEstimate) -> Tensor:
+    """A scalar loss whose gradient in the policy's weights is ``-Delta w`` (the GAPS estimate,
+    negated for minimisation): ``-(sum w * Delta w)`` with ``Delta w`` held constant. Its value
+    means nothing; ``surrogate.backward()`` followed by an optimiser step is a GAPS step."""
+    return -sum((param * g).sum() for param, g in _ascent(policy, estimate))
+
+
+def gaps_backward(world, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000) -> GAPSEstimate:
+    """Estimate the GAPS gradient from ``episodes`` episodes and add ``-Delta w`` into the
+    ``.grad`` of ``policy``'s weights (each in its own dtype and device; ``.grad`` is created
+    when None, accumulated otherwise, as ``backward()`` does). Returns the estimate.
+
+    ``policy`` is an FSC or an FSCPopulation (padded entries get zero gradient)."""
+    estimate = gaps_gradient(world, policy, episodes, generator, max_steps)
+    for param, g in _ascent(policy, estimate):
+        if param.grad is None:
+            param.grad = -g
+        else:
+            param.grad.sub_(g)
+    return estimate
+
+
 def gaps(world, policy, iterations: int, episodes: int, step_size: float, generator: torch.Generator,
-         max_steps: int = 1000, callback=None):
-    """Plain GAPS: ``iterations`` batches of ``episodes`` episodes, one step of ``step_size`` after
-    each. Returns ``(policy, history)`` with ``history`` the mean return of each batch (one row
-    per member)."""
+         max_steps: int = 1000, callback=None, optimizer: torch.optim.Optimizer | None = None):
+    """Plain GAPS: ``iterations`` batches of ``episodes`` episodes, one step after each.
+
+    Without ``optimizer`` the step is eq. 4.16-4.17 with ``step_size`` and a new policy is
+    returned each time; with ``optimizer`` (over ``policy.parameters()``; ``step_size`` is then
+    unused) the policy is stepped in place by :func:`gaps_backward` and ``optimizer.step()``.
+    Returns ``(policy, history)`` with ``history`` the mean return of each batch (one row per
+    member)."""
     if iterations < 0 or episodes < 1:
         raise ValueError(f"need iterations >= 0 and episodes >= 1, got {iterations}, {episodes}")
-    tables = _as_tables(world)
+    tables = _as_world(world)
     history = []
     for it in range(iterations):
-        est = gaps_gradient(tables, policy, episodes, generator, max_steps)
+        if optimizer is None:
+            est = gaps_gradient(tables, policy, episodes, generator, max_steps)
+            policy = gaps_step(policy, est, step_size)
+        else:
+            optimizer.zero_grad(set_to_none=True)
+            est = gaps_backward(tables, policy, episodes, generator, max_steps)
+            optimizer.step()
         history.append(est.mean_return.tolist())
-        policy = gaps_step(policy, est, step_size)
         if callback is not None:
             callback(it, est)
     return policy, history

@@ -14,6 +14,14 @@ a handful of entries. Each pair (or each controller, when gradients are accumula
 splitmix64 stream seeded from the caller's ``torch.Generator``, so the numbers do not depend on
 the number of threads.
 
+:func:`rollout` also runs on any gymnasium environment with ``Discrete`` observation and
+action spaces, single or vector (:func:`rollout_env`, the general path: the controller is
+sampled in numpy and the environment is stepped as it is). When the environment exposes its
+tabular model (ignota's :class:`~ignota.models.gym_env.POMDPEnv`, worlds and ``.POMDP`` files, also
+inside wrappers and sync vector environments) the compiled engine above is used instead (the
+fast path); ``engine="general"`` forces the general path, and the tests hold the two to the
+same distribution of returns.
+
 :func:`rollout_python` (a plain loop over the same tables) and :func:`rollout_torch`
 (vectorised torch over a batch of episodes, any device) are independent implementations used
 as references in the tests and as baselines in ``benchmarks/bench_rollout.py``.
@@ -23,6 +31,7 @@ from __future__ import annotations
 
 import math
 import os
+import weakref
 from dataclasses import dataclass
 
 import numba
@@ -42,6 +51,8 @@ __all__ = [
     "rollout",
     "rollout_python",
     "rollout_torch",
+    "rollout_env",
+    "tabular_model",
     "seed_streams",
     "policy_arrays",
 ]
@@ -160,7 +171,105 @@ def _as_tables(world) -> WorldTables:
         return world
     if isinstance(world, TabularPOMDP):
         return world_tables(world)
-    raise TypeError(f"expected a TabularPOMDP or WorldTables, got {type(world).__name__}")
+    pomdp = tabular_model(world)
+    if pomdp is not None:
+        return _cached_tables(pomdp)
+    raise TypeError(f"expected a TabularPOMDP, WorldTables or an environment exposing its tabular model, "
+                    f"got {type(world).__name__}")
+
+
+_TABLES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _cached_tables(pomdp: TabularPOMDP) -> WorldTables:
+    tables = _TABLES.get(pomdp)
+    if tables is None:
+        tables = _TABLES[pomdp] = world_tables(pomdp)
+    return tables
+
+
+def tabular_model(env) -> TabularPOMDP | None:
+    """The tabular model behind a gymnasium environment, or None.
+
+    Found on the unwrapped environment's ``pomdp`` attribute (ignota's ``POMDPEnv``); for a
+    sync vector environment, when every sub-environment exposes the same model (equal tensors)."""
+    if isinstance(env, TabularPOMDP):
+        return env
+    unwrapped = getattr(env, "unwrapped", env)
+    pomdp = getattr(unwrapped, "pomdp", None)
+    if isinstance(pomdp, TabularPOMDP):
+        return pomdp
+    subs = getattr(unwrapped, "envs", None)
+    if getattr(env, "num_envs", None) is not None and subs:
+        models = [tabular_model(e) for e in subs]
+        first = models[0]
+        if first is not None and all(m is first or (m is not None and _same_model(m, first)) for m in models[1:]):
+            return first
+    return None
+
+
+def _same_model(a: TabularPOMDP, b: TabularPOMDP) -> bool:
+    return (a.discount == b.discount and all(torch.equal(x, y) for x, y in (
+        (a.transition, b.transition), (a.observation, b.observation), (a.full_reward, b.full_reward),
+        (a.initial_belief, b.initial_belief), (a.terminal, b.terminal))))
+
+
+def _env_step_limit(env) -> int | None:
+    """The environment's own step limit (POMDPEnv.max_steps or a TimeLimit), if known."""
+    limits = []
+    for e in (getattr(getattr(env, "unwrapped", env), "envs", None) or [env]):
+        cap = getattr(getattr(e, "unwrapped", e), "max_steps", None)
+        if isinstance(cap, int):
+            limits.append(cap)
+        spec = getattr(e, "spec", None)
+        if spec is not None and spec.max_episode_steps is not None:
+            limits.append(int(spec.max_episode_steps))
+    return min(limits) if limits else None
+
+
+def _is_env(world) -> bool:
+    return hasattr(world, "step") and hasattr(world, "reset") and hasattr(world, "action_space")
+
+
+def _as_world(world, engine: str = "auto"):
+    """WorldTables (fast path) or the environment itself (general path)."""
+    if engine not in ("auto", "fast", "general"):
+        raise ValueError(f"engine must be 'auto', 'fast' or 'general', got {engine!r}")
+    if isinstance(world, (WorldTables, TabularPOMDP)):
+        if engine == "general":
+            raise ValueError("engine='general' needs a gymnasium environment (make_env(pomdp) gives one)")
+        return _as_tables(world)
+    if not _is_env(world):
+        raise TypeError(f"expected a TabularPOMDP, WorldTables or a gymnasium environment, got {type(world).__name__}")
+    if engine != "general" and tabular_model(world) is not None:
+        return _as_tables(world)
+    if engine == "fast":
+        raise ValueError(f"engine='fast' needs a tabular model; {type(world).__name__} exposes none")
+    _check_discrete(world)
+    return world
+
+
+def _check_discrete(env) -> tuple[int, int]:
+    from gymnasium import spaces
+
+    obs_space = getattr(env, "single_observation_space", env.observation_space)
+    act_space = getattr(env, "single_action_space", env.action_space)
+    for name, space in (("observation", obs_space), ("action", act_space)):
+        if not isinstance(space, spaces.Discrete):
+            raise ValueError(f"finite state controllers need Discrete observation and action spaces; "
+                             f"the {name} space is {space}")
+        if int(space.start) != 0:
+            raise ValueError(f"the {name} space must start at 0, got Discrete({space.n}, start={space.start})")
+    return int(act_space.n), int(obs_space.n)
+
+
+def world_sizes(world) -> tuple[int, int]:
+    """``(A, O)`` of a TabularPOMDP, WorldTables or gymnasium environment."""
+    if isinstance(world, WorldTables):
+        return world.num_actions, world.num_observations
+    if isinstance(world, TabularPOMDP):
+        return world.num_actions, world.num_observations
+    return _check_discrete(world)
 
 
 # --------------------------------------------------------------------------- random streams
@@ -452,19 +561,30 @@ def _as_population(policy) -> FSCPopulation:
 
 
 def rollout(world, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000,
-            gradient: bool = False) -> RolloutResult:
+            gradient: bool = False, engine: str = "auto", discount: float | None = None) -> RolloutResult:
     """Simulate ``episodes`` episodes of every member of ``policy`` (an FSC or FSCPopulation).
 
     Parameters
     ----------
-    world : TabularPOMDP or WorldTables (pass tables to reuse them across calls)
+    world : TabularPOMDP, WorldTables (pass tables to reuse them across calls) or a gymnasium
+        environment (single or vector) with ``Discrete`` spaces
     policy : FSC or FSCPopulation with ``P`` members
     episodes : episodes per member; pairs are ordered member-major, ``B = P * episodes``
     generator : torch.Generator (same seed, same numbers, whatever the thread count)
-    max_steps : step limit per episode (thesis: 1000)
+    max_steps : step limit per episode (thesis: 1000); an environment's own smaller limit
+        (``POMDPEnv.max_steps``, a ``TimeLimit``) applies too
     gradient : also accumulate the GAPS gradient estimate (thesis eq. 4.12, 4.14-4.15)
+    engine : ``"auto"`` (the compiled engine when the world has a tabular model, else the general
+        path), ``"fast"`` or ``"general"`` (:func:`rollout_env`, environments only)
+    discount : the general path's ``gamma`` (default: the exposed model's, else 1); the fast
+        path uses the model's
     """
-    tables = _as_tables(world)
+    tables = _as_world(world, engine)
+    if not isinstance(tables, WorldTables):
+        return rollout_env(tables, policy, episodes, generator, max_steps, gradient, discount)
+    if _is_env(world):
+        cap = _env_step_limit(world)
+        max_steps = max_steps if cap is None else min(max_steps, cap)
     pop = _as_population(policy)
     if pop.num_actions != tables.num_actions or pop.num_observations != tables.num_observations:
         raise ValueError(f"controllers have (A, O) = ({pop.num_actions}, {pop.num_observations}), the world "
@@ -498,6 +618,213 @@ def rollout(world, policy, episodes: int, generator: torch.Generator, max_steps:
         _rollout_pairs(*w, cum_a, cum_c, m0, policy_index, max_steps, rng, returns, lengths, done)
     return RolloutResult(torch.from_numpy(returns), torch.from_numpy(lengths), torch.from_numpy(done),
                          torch.from_numpy(policy_index), g_a, g_c)
+
+
+# --------------------------------------------------------------------------- general path
+class _SingleAsVector:
+    """One gymnasium environment seen as a vector of one, without autoreset."""
+
+    num_envs = 1
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self, seed=None, options=None):
+        obs, _info = self.env.reset(seed=seed)
+        return np.array([obs]), {}
+
+    def step(self, actions):
+        obs, r, term, trunc, _info = self.env.step(int(actions[0]))
+        return np.array([obs]), np.array([r], dtype=np.float64), np.array([term]), np.array([trunc]), {}
+
+
+def rollout_env(env, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000,
+                gradient: bool = False, discount: float | None = None) -> RolloutResult:
+    """The general path of :func:`rollout`: controllers acting in a gymnasium environment.
+
+    ``env`` is a gymnasium ``Env`` or ``VectorEnv`` (any autoreset mode) with ``Discrete``
+    observation and action spaces. Pairs (member, episode) are dealt to the sub-environments
+    in member-major order. Dynamics are those of the fast path: the controller starts in
+    ``m_0`` (the reset observation is not used), draws ``a ~ mu_a(m)``, and after a step that
+    does not end the episode moves ``m ~ mu_c(m, o)``; the return is ``sum_t gamma^t r_t``.
+    An episode ends when the environment terminates or truncates it, or after ``max_steps``
+    actions (a vector sub-environment cut by ``max_steps`` is then stepped with arbitrary
+    actions until it ends the episode itself, those steps not counted). Randomness: the
+    controller's draws come from a numpy generator seeded from ``generator``, the environment
+    is reset once with a seed from it.
+    """
+    from gymnasium.vector import AutoresetMode
+
+    n_a, n_o = _check_discrete(env)
+    pop = _as_population(policy)
+    if (pop.num_actions, pop.num_observations) != (n_a, n_o):
+        raise ValueError(f"controllers have (A, O) = ({pop.num_actions}, {pop.num_observations}), the environment "
+                         f"({n_a}, {n_o})")
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if max_steps < 0:
+        raise ValueError(f"max_steps must be non-negative, got {max_steps}")
+    if discount is None:
+        model = tabular_model(env)
+        discount = float(model.discount) if model is not None else 1.0
+    gamma = float(discount)
+    with torch.no_grad():
+        prob_a = pop.action_probs().detach().to("cpu", torch.float64).numpy()
+        prob_c = pop.transition_probs().detach().to("cpu", torch.float64).numpy()
+    cum_a, cum_c = _cumulative(prob_a), _cumulative(prob_c)
+    m0 = pop.initial_states.to("cpu").numpy()
+    sizes = pop.sizes.to("cpu").numpy()
+    n_pol = pop.population
+    b = n_pol * episodes
+    vector = getattr(env, "num_envs", None) is not None and hasattr(env, "single_action_space")
+    venv = env if vector else _SingleAsVector(env)
+    mode = AutoresetMode.DISABLED
+    if vector:
+        mode = AutoresetMode(env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP))
+    k = int(venv.num_envs)
+    rng = np.random.default_rng(int(torch.randint(0, 2**63 - 1, (), generator=generator)))
+    env_seed = int(torch.randint(0, 2**31 - 1, (), generator=generator))
+    returns = np.zeros(b)
+    lengths = np.zeros(b, dtype=np.int64)
+    done = np.zeros(b, dtype=np.bool_)
+    policy_index = np.repeat(np.arange(n_pol, dtype=np.int64), episodes)
+    g_a = np.zeros(prob_a.shape) if gradient else None
+    g_c = np.zeros(prob_c.shape) if gradient else None
+    traces: list[list | None] = [None] * k
+
+    pair = np.full(k, -1, dtype=np.int64)      # the pair each slot runs (-1: idle or draining)
+    node = np.zeros(k, dtype=np.int64)
+    disc = np.ones(k)
+    steps = np.zeros(k, dtype=np.int64)
+    draining = np.zeros(k, dtype=np.bool_)     # cut by max_steps, waiting for the env to end it
+    skip = np.zeros(k, dtype=np.bool_)         # NEXT_STEP mode: this slot's next step is a reset
+    next_pair = 0
+
+    def finish(slot: int, terminated: bool) -> None:
+        i = pair[slot]
+        done[i] = terminated
+        lengths[i] = steps[slot]
+        if gradient:
+            _gaps_trace(traces[slot], policy_index[i], prob_a, prob_c, sizes, pop.tau, g_a, g_c)
+        pair[slot] = -1
+
+    def start(slot: int) -> None:
+        nonlocal next_pair
+        if next_pair < b:
+            pair[slot] = next_pair
+            node[slot] = m0[policy_index[next_pair]]
+            disc[slot], steps[slot] = 1.0, 0
+            traces[slot] = [] if gradient else None
+            next_pair += 1
+
+    result = lambda ga, gc: RolloutResult(torch.from_numpy(returns), torch.from_numpy(lengths),  # noqa: E731
+                                          torch.from_numpy(done), torch.from_numpy(policy_index), ga, gc)
+    if max_steps == 0:
+        zeros = (torch.zeros(prob_a.shape, dtype=torch.float64), torch.zeros(prob_c.shape, dtype=torch.float64))
+        return result(*(zeros if gradient else (None, None)))
+    venv.reset(seed=env_seed)
+    reset_now: list[int] = []
+    for slot in range(k):
+        start(slot)
+    drain_limit = 100 * max_steps + 1000
+    drained = np.zeros(k, dtype=np.int64)
+    while (pair >= 0).any() or next_pair < b:
+        if reset_now:  # autoreset disabled (or a single env): reset the slots that ended
+            if vector:
+                mask = np.zeros(k, dtype=np.bool_)
+                mask[reset_now] = True
+                venv.reset(options={"reset_mask": mask})
+            else:
+                venv.reset()
+            for slot in reset_now:
+                start(slot)
+            reset_now = []
+            if not (pair >= 0).any():
+                break
+        active = pair >= 0
+        rows = policy_index[np.where(active, pair, 0)]
+        u = rng.random(k)
+        actions = (cum_a[rows, node] <= u[:, None]).sum(1).clip(max=n_a - 1)
+        actions[~active] = 0
+        obs, rew, term, trunc, _info = venv.step(actions)
+        obs = np.asarray(obs, dtype=np.int64)
+        rew = np.asarray(rew, dtype=np.float64)
+        ended = np.asarray(term, dtype=np.bool_) | np.asarray(trunc, dtype=np.bool_)
+        u_c = rng.random(k)
+        for slot in range(k):
+            if skip[slot]:  # the vector env reset this slot instead of stepping it
+                skip[slot] = False
+                if pair[slot] < 0 and not draining[slot]:
+                    start(slot)
+                continue
+            if draining[slot]:
+                drained[slot] += 1
+                if drained[slot] > drain_limit:
+                    raise RuntimeError(f"sub-environment {slot} ran {drain_limit} steps past max_steps={max_steps} "
+                                       "without ending its episode; give the vector env a time limit")
+                if ended[slot]:
+                    draining[slot] = False
+                    if mode == AutoresetMode.NEXT_STEP:
+                        skip[slot] = True
+                    else:
+                        start(slot)
+                continue
+            i = pair[slot]
+            if i < 0:  # idle (no pairs left): keep a disabled-autoreset env steppable
+                if ended[slot] and mode == AutoresetMode.DISABLED:
+                    reset_now.append(slot)
+                continue
+            a = int(actions[slot])
+            r = disc[slot] * rew[slot]
+            returns[i] += r
+            steps[slot] += 1
+            if gradient:
+                traces[slot].append((int(node[slot]), a, int(obs[slot]), r))
+            disc[slot] *= gamma
+            if ended[slot]:
+                finish(slot, bool(term[slot]))
+                if mode == AutoresetMode.NEXT_STEP:
+                    skip[slot] = True
+                elif mode == AutoresetMode.SAME_STEP:
+                    start(slot)
+                else:
+                    reset_now.append(slot)
+                continue
+            o = int(obs[slot])
+            if not 0 <= o < n_o:
+                raise ValueError(f"environment returned observation {o} outside 0..{n_o - 1}")
+            p = policy_index[i]
+            node[slot] = min(int((cum_c[p, node[slot], o] <= u_c[slot]).sum()), sizes[p] - 1)
+            if steps[slot] >= max_steps:
+                finish(slot, False)
+                if mode == AutoresetMode.DISABLED:
+                    reset_now.append(slot)
+                else:
+                    draining[slot] = True
+                    drained[slot] = 0
+    if gradient:
+        return result(torch.from_numpy(g_a / episodes), torch.from_numpy(g_c / episodes))
+    return result(None, None)
+
+
+def _gaps_trace(trace, p, prob_a, prob_c, sizes, tau, g_a, g_c) -> None:
+    """Add one episode's GAPS term (the compiled ``_episode_grad``'s backward pass) into g_a[p], g_c[p].
+
+    ``trace`` holds ``(m_t, a_t, o_{t+1}, gamma^t r_t)`` per step; the memory move after step t
+    (to ``m_{t+1}``, the next entry's node) is weighted by the rewards after step t."""
+    n = int(sizes[p])
+    to_go = 0.0
+    for t in range(len(trace) - 1, -1, -1):
+        m, a, o, r = trace[t]
+        if t < len(trace) - 1:
+            mn = trace[t + 1][0]
+            w = to_go / tau
+            g_c[p, m, o, :n] -= w * prob_c[p, m, o, :n]
+            g_c[p, m, o, mn] += w
+        to_go += r
+        w = to_go / tau
+        g_a[p, m] -= w * prob_a[p, m]
+        g_a[p, m, a] += w
 
 
 # --------------------------------------------------------------------------- references

@@ -19,9 +19,10 @@ def test_population_masks_padding(generator):
     small = FSC.random(2, 3, 2, generator)
     big = FSC.random(4, 3, 2, generator)
     pop = FSCPopulation.from_fscs([small, big], max_states=5)
-    pop.transition_weights[0, :, :, 2:] = 50.0  # padding must not leak into the softmax
-    pop.action_weights[0, 2:] = -7.0
-    mu_a, mu_c = pop.action_probs(), pop.transition_probs()
+    with torch.no_grad():  # parameters of a module: written under no_grad
+        pop.transition_weights[0, :, :, 2:] = 50.0  # padding must not leak into the softmax
+        pop.action_weights[0, 2:] = -7.0
+    mu_a, mu_c = pop.action_probs().detach(), pop.transition_probs().detach()
     torch.testing.assert_close(mu_a[0, :2], small.action_probs().detach())
     torch.testing.assert_close(mu_c[0, :2, :, :2], small.transition_probs().detach())
     assert float(mu_c[0, :, :, 2:].abs().sum()) == 0.0 and float(mu_a[0, 2:].abs().sum()) == 0.0
