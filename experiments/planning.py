@@ -547,7 +547,11 @@ def _figures(results: dict[str, dict], out_dir: Path) -> list[Path]:
                     continue
                 dx, dy = arrows[int(pi[r_, c])]
                 ax.arrow(c - dx / 2, r_ - dy / 2, dx, dy, head_width=0.15, color="w", length_includes_head=True)
-        ax.set(title="mouse maze: V and greedy policy", xticks=[], yticks=[])
+        from ignota.experiments.plotting import draw_walls
+        from ignota.models.worlds.mouse_maze import mouse_maze_walls
+
+        draw_walls(ax, mouse_maze_walls(), 7, color="w")
+        ax.set(title="mouse maze: V, greedy policy and walls", xticks=[], yticks=[])
         fig.colorbar(im, ax=ax, fraction=0.046)
         fig.tight_layout()
         figures.append(_save_figure(fig, out_dir / "mouse-maze-values.png"))
