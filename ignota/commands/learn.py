@@ -55,6 +55,10 @@ def register(sub) -> None:
     p.add_argument("--discount", type=float, default=0.95, metavar="G", help="discount of the written model (default 0.95)")
     p.add_argument("--out", metavar="MODEL.POMDP",
                    help="write the learned point model as a .POMDP file ('-' for standard output)")
+    p.add_argument("--save-result", metavar="RESULT.npz", default=None,
+                   help="also write the whole result losslessly (VBEM: the full Dirichlet posterior with the "
+                        "first-observation row and reward model; Baum-Welch: the point model, trace and counts) "
+                        "as .npz, read back by ignota.inference.io.load_vbem / load_em")
     p.add_argument("--num-actions", type=int, default=None, metavar="A",
                    help="the number of actions: data outside 0..A-1 is an error (default: one more than the "
                         "largest action in the data)")
@@ -88,6 +92,7 @@ def run(args) -> int:
     if count is not None and (not math.isfinite(count) or count < 0 or (args.method == "vbem" and count == 0)):
         raise CLIError(f"--prior-count must be {'positive' if args.method == 'vbem' else 'non-negative'} and finite, got {count}")
     out = _output(args.out, args.json)
+    saved = check_writable(args.save_result) if args.save_result else None
     for flag, value in (("--num-actions", args.num_actions), ("--num-observations", args.num_observations)):
         if value is not None and value < 1:
             raise CLIError(f"{flag} must be at least 1, got {value}")
@@ -117,7 +122,7 @@ def run(args) -> int:
             point = "maximum-likelihood" if not count else "map"
             score = res.log_likelihood - 0.5 * _free_parameters(res.params) * math.log(batch.num_steps)
             return (res.params, res.trace, res.iterations, res.converged, point, {"restarts": res.restarts},
-                    res.reward_function, score, res.reward_values)
+                    res.reward_function, score, res.reward_values, res)
         K = 0 if rewards != "observation" else int(batch.reward_values().numel())
         prior = DirichletPrior.uniform(S, A, O, count=1.0 if count is None else count, tied=tied, num_rewards=K)
         res = vbem(batch, prior, generator=gen, iterations=args.iterations, tolerance=args.tolerance,
@@ -127,7 +132,7 @@ def run(args) -> int:
         point = "posterior-mean" if args.point == "mean" else "posterior-mode"
         return (params, res.trace, res.iterations, res.converged, point,
                 {"lower_bound": res.final_bound, "restarts": res.restarts},
-                res.reward_function, res.final_bound, res.reward_values)
+                res.reward_function, res.final_bound, res.reward_values, res)
 
     start = time.perf_counter()
     choice = None
@@ -141,7 +146,7 @@ def run(args) -> int:
     else:
         observation_model = "per-action" if args.observations == "per-action" else "shared"
         fitted = fit(observation_model == "shared", generator)
-    params, trace, iterations, converged, point, extra, reward, _, values = fitted
+    params, trace, iterations, converged, point, extra, reward, _, values, result = fitted
     seconds = time.perf_counter() - start
     symbols = batch.reward_symbols(values) if params.reward is not None else None
     log_likelihood = float(expected_counts(params, batch, symbols).log_likelihood)
@@ -175,6 +180,11 @@ def run(args) -> int:
         "rewards": rewards or "none",
         **extra,
     }
+    if saved is not None:
+        from ignota.inference.io import save_em, save_vbem
+
+        (save_em if args.method == "baum-welch" else save_vbem)(result, saved)
+        summary["saved_result"] = str(saved)
     if args.decode:
         from ignota.inference.viterbi import decode
 
