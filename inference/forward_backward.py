@@ -106,9 +106,10 @@ def transition_counts(before: Tensor, after: Tensor, actions: Tensor, num_action
 METHODS = ("auto", "numba", "scan", "loop")
 
 #: The compiled kernel's cost grows as B * S^2 per time step, the loop's batched products pay
-#: a fixed per-step cost first: below this many B * S^2 per step the compiled kernel wins on
-#: the CPU (measured with benchmarks/bench_forward_backward.py, see benchmarks/README.md).
-NUMBA_MAX_WORK_PER_STEP = 40_000
+#: a fixed per-step cost first and use BLAS: below this many B * S^2 per step the compiled
+#: kernel wins on the CPU (measured one thread: at B = 100 it is 2.3x faster at S = 11 and 1.4x
+#: at S = 50; the loop's matrix products take over near S = 100; benchmarks/README.md).
+NUMBA_MAX_WORK_PER_STEP = 500_000
 
 #: The scan holds about four ``(B, T, S, S)`` tensors; above this many elements the loop is used.
 SCAN_MAX_ELEMENTS = 2 ** 27

@@ -29,7 +29,8 @@ def _compile():
         return _KERNELS
     import numba
 
-    @numba.njit(cache=True, nogil=True)
+    # reassociation lets the inner sums vectorise; no nnan/ninf, so the zero-probability checks stay
+    @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
     def fb(initial, transition, likelihood, actions, lengths, weights, gamma, log_lik, xi, init_counts, status):
         B, T, S = likelihood.shape
         alpha_scale = np.empty(T)
