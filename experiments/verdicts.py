@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["ALPHA", "MIN_RUNS", "RULES", "matches_row", "claim", "counts", "exact", "from_flag", "paper_figure"]
+__all__ = ["ALPHA", "MIN_RUNS", "RULES", "matches_row", "claim", "counts", "exact", "from_flag", "paper_figure", "paper_results"]
 
 ALPHA = 0.05
 MIN_RUNS = 3
@@ -81,6 +81,14 @@ def from_flag(agrees: bool | None, n: int | None = None) -> dict:
     return {"verdict": "agrees" if agrees else "disagrees", "p": None, "n": n}
 
 
+def paper_results() -> dict:
+    """The whole of ``experiments/paper_results.json`` (read from disk at each call)."""
+    import json
+    from pathlib import Path
+
+    return json.loads(Path(__file__).with_name("paper_results.json").read_text())
+
+
 _PAPER: dict | None = None
 
 
@@ -89,8 +97,5 @@ def paper_figure(experiment: str, key: str) -> dict | None:
     "verdict", "p", "n", "source", "command"}``, or None where none is recorded."""
     global _PAPER
     if _PAPER is None:
-        import json
-        from pathlib import Path
-
-        _PAPER = json.loads((Path(__file__).with_name("paper_results.json")).read_text())["results"]
+        _PAPER = paper_results()["results"]
     return _PAPER.get(experiment, {}).get(key)
