@@ -330,63 +330,128 @@ def json_problem(path) -> MapProblem:
 
     path = Path(path)
     try:
-        obj = json.loads(path.read_text())
+        obj = json.loads(path.read_text(encoding="utf-8-sig"))
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON (line {e.lineno}: {e.msg})") from None
+        raise ValueError(f"{path}:{e.lineno}:{e.colno}: not valid JSON ({e.msg})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply") from None
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     if not isinstance(obj, dict) or not ({"obstacle", "odometry"} & set(obj)):
         raise ValueError(f"{path}: expected an object with 'obstacle' and/or 'odometry' lists")
     prior = obj.get("prior", {})
+    if not isinstance(prior, dict):
+        raise ValueError(f"{path}: 'prior' must be an object, got {_shown(prior)}")
+    unknown = sorted(set(prior) - {"obstacle", "odometry_mean", "odometry_prior_variance", "odometry_variance"})
+    if unknown:
+        raise ValueError(f"{path}: unknown 'prior' field {unknown[0]!r}; expected obstacle, odometry_mean, "
+                         f"odometry_prior_variance or odometry_variance")
     sensors, observations = [], []
     T = None
     if "obstacle" in obj:
-        try:
-            x = np.asarray(obj["obstacle"], dtype=float)
-        except (ValueError, TypeError):
-            x = np.zeros(0)
-        if x.ndim != 2:
-            raise ValueError(f"{path}: 'obstacle' must be a list of equal-length lists of 0/1")
-        a, b = prior.get("obstacle", (1.0, 1.0))
+        x = _number_table(obj["obstacle"], path, "obstacle", "a list of equal-length lists of 0/1")
+        bad = np.argwhere((x != 0) & (x != 1))
+        if len(bad):
+            raise ValueError(f"{path}: 'obstacle'[{bad[0][0]}][{bad[0][1]}] is {x[tuple(bad[0])]:g}, expected 0 or 1")
+        a, b = _positive(prior.get("obstacle", (1.0, 1.0)), path, "prior.obstacle", 2, "[a, b]")
         sensors.append(ObstacleSensor(a, b, dims=int(x.shape[1])))
         observations.append(x)
         T = len(x)
     odo = None
     if "odometry" in obj:
-        try:
-            odo = np.asarray(obj["odometry"], dtype=float)
-        except (ValueError, TypeError):
-            odo = np.zeros(0)
-        if odo.ndim != 2 or odo.shape[1] != 2:
-            raise ValueError(f"{path}: 'odometry' must be a list of [x, y] pairs")
+        odo = _number_table(obj["odometry"], path, "odometry", "a list of [x, y] pairs")
+        if odo.shape[1] != 2:
+            raise ValueError(f"{path}: 'odometry' must be a list of [x, y] pairs, got rows of {odo.shape[1]}")
         if T is not None and len(odo) != T:
             raise ValueError(f"{path}: 'obstacle' has {T} readings but 'odometry' has {len(odo)}")
-        sensors.append(OdometrySensor(prior.get("odometry_mean", odo.mean(0).tolist()),
-                                      prior.get("odometry_prior_variance", 10.0), prior.get("odometry_variance", 3.0)))
+        mean = prior.get("odometry_mean", odo.mean(0).tolist())
+        if not (isinstance(mean, list) and len(mean) == 2 and all(_is_number(v) and math.isfinite(v) for v in mean)):
+            raise ValueError(f"{path}: 'prior.odometry_mean' must be [x, y] (two finite numbers), got {_shown(mean)}")
+        variances = []
+        for key, default in (("odometry_prior_variance", 10.0), ("odometry_variance", 3.0)):
+            v = prior.get(key, default)
+            variances.append(_positive(v, path, f"prior.{key}", 2 if isinstance(v, list) else 1, "a number or [x, y]"))
+        sensors.append(OdometrySensor(mean, *variances))
         observations.append(odo)
         T = len(odo)
     truth = obj.get("places")
-    if truth is not None and len(truth) != T:
-        raise ValueError(f"{path}: 'places' has {len(truth)} labels for {T} observations")
+    if truth is not None:
+        if not isinstance(truth, list) or not all(isinstance(v, (int, str)) and not isinstance(v, bool) for v in truth):
+            raise ValueError(f"{path}: 'places' must be a list of labels (integers or strings), got {_shown(truth)}")
+        if len(truth) != T:
+            raise ValueError(f"{path}: 'places' has {len(truth)} labels for {T} observations")
     if odo is None:
         odo = np.stack([np.arange(T, dtype=float), np.zeros(T)], 1)
     sensor = ProductSensor(*sensors)
     return MapProblem(path.stem, sensor, tuple(observations), odo, truth)
 
 
-def robot_problem(dataset, matcher: str = "idc", combine: str = "mean", cache_dir=None) -> MapProblem:
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _shown(value) -> str:
+    import json
+
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _number_table(value, path, name: str, expected: str) -> np.ndarray:
+    """A JSON list of equal-length lists of finite numbers, as a float array of shape (T, D), T, D >= 1."""
+    if (not isinstance(value, list) or not value or not all(isinstance(row, list) and row for row in value)
+            or len({len(row) for row in value}) != 1):
+        raise ValueError(f"{path}: '{name}' must be {expected}, got {_shown(value)}")
+    for t, row in enumerate(value):
+        for d, v in enumerate(row):
+            if not _is_number(v) or not math.isfinite(v):
+                raise ValueError(f"{path}: '{name}'[{t}][{d}] is {_shown(v)}, expected a finite number")
+    return np.asarray(value, dtype=float)
+
+
+def _positive(value, path, name: str, count: int, expected: str):
+    """``count`` positive finite numbers (a list of them, or one number when ``count`` is 1)."""
+    values = value if isinstance(value, (list, tuple)) else [value]
+    if (count == 1 and isinstance(value, (list, tuple))) or len(values) != count or not all(
+            _is_number(v) and math.isfinite(v) and v > 0 for v in values):
+        raise ValueError(f"{path}: '{name}' must be {expected} ({count} positive number{'s' if count > 1 else ''}), "
+                         f"got {_shown(list(value) if isinstance(value, tuple) else value)}")
+    return values[0] if count == 1 else tuple(values)
+
+
+#: the command line's laser scale (LaserSensor(scale=...)), chosen by agreement with the true places
+#: on the shared logs (docs/deviations.md, Chapter 7: the default laser scale)
+DEFAULT_LASER_SCALE = "std"
+#: the command line's matcher (the batched correlative front end; the thesis used IDC)
+DEFAULT_MATCHER = "correlative"
+
+
+def robot_problem(dataset, matcher: str = "idc", combine: str = "mean", cache_dir=None, *,
+                  laser_scale: str | float = "std", device: str = "cpu", progress: bool = False) -> MapProblem:
     """A :class:`ignota.models.robot_data.RobotDataset` with the laser sensor on pairwise
-    ``matcher`` errors and the odometry sensor (prior mean the odometry's mean, thesis 7.5.2)."""
+    ``matcher`` errors and the odometry sensor (prior mean the odometry's mean, thesis 7.5.2).
+    ``laser_scale`` is :class:`~ignota.models.laser.LaserSensor`'s ``scale``; ``device`` and
+    ``progress`` go to the matcher (a progress bar on stderr)."""
     from ignota.models.laser import LaserSensor
 
-    errors = dataset.match_errors(matcher, cache_dir=cache_dir)
+    errors = dataset.match_errors(matcher, cache_dir=cache_dir, device=device, progress=progress)
     odo = np.asarray(dataset.odometry)[:, :2]
-    sensor = ProductSensor(LaserSensor(combine=combine), OdometrySensor(odo.mean(0).tolist(), 10.0, 3.0))
+    sensor = ProductSensor(LaserSensor(combine=combine, scale=laser_scale), OdometrySensor(odo.mean(0).tolist(), 10.0, 3.0))
     return MapProblem(dataset.name, sensor, (errors, odo), odo, np.asarray(dataset.labels).tolist(),
                       np.asarray(dataset.place_positions), dict(dataset.metadata))
 
 
-def load_problem(dataset: str, seed: int = 0, cache_dir=None) -> MapProblem:
+def load_problem(dataset: str, seed: int = 0, cache_dir=None, *, matcher: str = "idc", laser_scale: str | float = "std",
+                 places: int | None = None, place_radius: float = 1.5, place_separation: float = 8.0,
+                 walk: str = "simulated", device: str = "cpu", progress: bool = False) -> MapProblem:
     """``two-squares``, ``austin``, ``csail``, a CARMEN log (``.log``, ``.log.gz``, ``.clf``,
-    ``.gfs``) or a JSON data set."""
+    ``.gfs``) or a JSON data set. For the robot logs: the matcher and laser scale of the laser
+    sensor, and the place selection of :func:`ignota.models.robot_data.carmen_dataset`
+    (``places``: how many, default all that qualify, nine for Austin; ``place_radius``,
+    ``place_separation`` in m; ``walk``: ``"simulated"`` or ``"log"``)."""
+    robot = dict(matcher=matcher, laser_scale=laser_scale, device=device, progress=progress,
+                 cache_dir=cache_dir or default_cache_dir())
+    select = dict(radius=place_radius, min_separation=place_separation, walk=walk, seed=seed)
     if dataset == "two-squares":
         config = TwoSquaresConfig(data_seed=seed)
         data = two_squares_data(config)
@@ -395,8 +460,11 @@ def load_problem(dataset: str, seed: int = 0, cache_dir=None) -> MapProblem:
     if dataset in ("austin", "csail"):
         from ignota.models import robot_data
 
-        ds = robot_data.austin_dataset(seed=seed) if dataset == "austin" else robot_data.csail_dataset(seed=seed)
-        return robot_problem(ds, cache_dir=cache_dir or default_cache_dir())
+        if dataset == "austin":
+            ds = robot_data.austin_dataset(n_places=9 if places is None else places, **select)
+        else:
+            ds = robot_data.csail_dataset(n_places=places, **select)
+        return robot_problem(ds, **robot)
     path = Path(dataset)
     if not path.exists():
         raise ValueError(f"unknown data set {dataset!r}: expected two-squares, austin, csail, a CARMEN log or a JSON file")
@@ -404,17 +472,19 @@ def load_problem(dataset: str, seed: int = 0, cache_dir=None) -> MapProblem:
         return json_problem(path)
     from ignota.models import robot_data
 
-    return robot_problem(robot_data.carmen_dataset(path, seed=seed), cache_dir=cache_dir or default_cache_dir())
+    return robot_problem(robot_data.carmen_dataset(path, n_places=places, **select), **robot)
 
 
 # ----------------------------------------------------------------------------------------------
 # Austin (thesis 7.5.2): the ACES log, nine places chosen automatically, the laser model
 
 def default_cache_dir() -> Path:
-    """Where pairwise scan-match errors are cached: ``$IGNOTA_CACHE`` or ``~/.cache/ignota``."""
-    import os
+    """Where pairwise scan-match errors are cached: the one cache of
+    :func:`ignota.models.laser.default_cache_dir` (the API, the experiments and ``ignota map``
+    share it, so a matrix computed by one is reused by the others)."""
+    from ignota.models.laser import default_cache_dir as laser_cache_dir
 
-    return Path(os.environ.get("IGNOTA_CACHE", Path.home() / ".cache" / "ignota")) / "scan-matches"
+    return laser_cache_dir()
 
 
 @dataclass

@@ -161,6 +161,19 @@ def _open_text(path: Path):
     return open(path, encoding="utf-8", errors="replace")
 
 
+def _numbered(f, path: Path):
+    """``enumerate(f, 1)``, with a truncated or corrupt ``.gz`` a ``ValueError`` naming the file and line."""
+    import zlib
+
+    lineno = 0
+    try:
+        for lineno, raw in enumerate(f, start=1):
+            yield lineno, raw
+    except (EOFError, zlib.error, gzip.BadGzipFile) as error:
+        what = "ends early (a truncated .gz)" if isinstance(error, EOFError) else f"is corrupt ({error})"
+        raise CarmenFormatError(f"{path}:{lineno + 1}: the compressed log {what}") from None
+
+
 def _floats(tokens: list[str], where: str) -> np.ndarray:
     try:
         return np.array([float(t) for t in tokens], dtype=np.float64)
@@ -266,7 +279,7 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
     skipped: dict[str, int] = {}
     pending_flaser: list[tuple[list[str], str, int]] = []
     with _open_text(path) as f:
-        for lineno, raw in enumerate(f, start=1):
+        for lineno, raw in _numbered(f, path):
             tokens = raw.split()
             if not tokens or tokens[0].startswith("#"):
                 continue
@@ -321,7 +334,7 @@ def read_austin_points(path: str | Path) -> list[LaserScan]:
         raise FileNotFoundError(f"Austin scan file not found: {path}")
     scans: list[LaserScan] = []
     with _open_text(path) as f:
-        for lineno, raw in enumerate(f, start=1):
+        for lineno, raw in _numbered(f, path):
             tokens = raw.split()
             if not tokens or tokens[0].startswith("#"):
                 continue

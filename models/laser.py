@@ -112,10 +112,10 @@ def _load_cached_matches(path: Path, T: int) -> tuple[np.ndarray, np.ndarray, np
     import zipfile
 
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:  # our handle: closed even when np.load fails
             arrays = (np.asarray(z["errors"], dtype=np.float64), np.asarray(z["transforms"], dtype=np.float64),
                       np.asarray(z["matched_fraction"], dtype=np.float64))
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+    except (OSError, ValueError, KeyError, EOFError, TypeError, AttributeError, zipfile.BadZipFile) as error:
         import logging
 
         logging.getLogger(__name__).warning("scan-match cache %s is unreadable (%s); recomputing", path, error)
