@@ -29,8 +29,8 @@ with tolerance ``delta`` drops only vectors that beat the kept ones by at most `
 epoch computes ``H V_{t-1} - e <= V_t <= H V_{t-1}`` with ``e = 2 |O| delta`` (``|O|`` prunes of
 the ``Gamma^{a,o}``, ``|O| - 1`` of the partial cross sums, one of the union). Then
 ``||V* - V_t|| <= (gamma r + e) / (1 - gamma)`` (from ``V* - V_t = (H V* - H V_t) + (H V_t -
-H V_{t-1}) + (H V_{t-1} - V_t)``). With a horizon ``H``, ``V*_H - e sum_{k<H} gamma^k <= V_H <=
-V*_H``.
+H V_{t-1}) + (H V_{t-1} - V_t)``). With a horizon ``H`` (``H`` is monotone), ``V_H <= V*_H <=
+V_H + e sum_{k<H} gamma^k``.
 """
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ class ExactResult:
             if self.epochs < self.horizon:  # stopped early: V_t says little about V*_H
                 return -math.inf, math.inf
             loss = e * sum(gamma**k for k in range(self.epochs))
-            return value - loss, value
+            return value, value + loss  # pruning only drops vectors: V_H <= V*_H
         if not (gamma < 1.0 and math.isfinite(self.residual)):
             return -math.inf, math.inf
         slack = (gamma * self.residual + e) / (1.0 - gamma)
@@ -215,7 +215,8 @@ def exact_value_iteration(
     ----------
     pomdp : TabularPOMDP
     horizon : int, optional; run exactly this many epochs (the ``horizon``-step value function)
-    epsilon : float, stop when the weak Bellman residual is below it (ignored with ``horizon``)
+    epsilon : float, stop when the weak Bellman residual is below ``max(epsilon, e)``, ``e``
+        the pruning error below (ignored with ``horizon``)
     method : ``"incremental"`` (incremental pruning) or ``"enumeration"`` (Monahan)
     initial : AlphaVectors ``(K, S)``, optional starting value function
     time_limit : seconds, optional; checked inside an epoch (before each linear program), which
@@ -243,6 +244,7 @@ def exact_value_iteration(
     elif initial.num_states != pomdp.num_states:
         raise ValueError(f"initial alpha vectors have {initial.num_states} states, the POMDP {pomdp.num_states}")
     alpha = initial
+    error = 2 * model.num_observations * tolerance  # what one epoch's pruning may lose
     sizes: list[int] = []
     residual = float("inf")
     epochs = 0
@@ -274,12 +276,12 @@ def exact_value_iteration(
         if horizon is not None:
             converged = epochs == horizon
             stopped_by = "horizon"
-        elif residual < epsilon:
+        elif residual < max(epsilon, error):  # pruning jitters V_t by up to e: no lower residual is owed
             converged, stopped_by = True, "converged"
             break
         if deadline is not None and time.perf_counter() > deadline:
             stopped_by = "time limit"
             break
     return ExactResult(alpha, epochs, residual, converged, time.perf_counter() - start, sizes,
-                       interrupted=interrupted, backup_error=2 * model.num_observations * tolerance,
+                       interrupted=interrupted, backup_error=error,
                        discount=float(pomdp.discount), horizon=horizon, stopped_by=stopped_by)

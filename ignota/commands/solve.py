@@ -8,7 +8,7 @@ What ``lower`` and ``upper`` mean (both bound the optimal V*(b0), or the optimal
 - ``exact``: exact value iteration, ``V_t(b0) -/+ (gamma r + e) / (1 - gamma)`` with ``r`` the
   last epoch's Bellman residual and ``e = 2 |O| tolerance`` what pruning with ``--tolerance``
   may lose per epoch, converged or not (``--epsilon`` only decides when to stop); with
-  ``--horizon`` and all its epochs run, ``[V_H(b0) - e sum_k gamma^k, V_H(b0)]``. The
+  ``--horizon`` and all its epochs run, ``[V_H(b0), V_H(b0) + e sum_k gamma^k]``. The
   ``--time-limit`` is checked inside an epoch (an unfinished epoch is dropped). Both ends are
   then clipped to the ``value-iteration`` bracket below, which is also what a run stopped in
   its first epoch reports.

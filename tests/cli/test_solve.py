@@ -37,8 +37,8 @@ def test_hsvi_json_and_alpha_out(tmp_path, pomdp_dir):
 
 def test_exact_finite_horizon_and_value_iteration_bounds():
     exact = _json(ignota("solve", "tiger", "--method", "exact", "--horizon", "5", "--json"))
-    # [V_5 - pruning loss, V_5]: the loss of --tolerance 1e-9 is a few 1e-8
-    assert exact["lower"] <= exact["upper"] == pytest.approx(2.763096, abs=1e-6)
+    # [V_5, V_5 + pruning loss]: the loss of --tolerance 1e-9 is a few 1e-8
+    assert exact["upper"] >= exact["lower"] == pytest.approx(2.763096, abs=1e-6)
     assert exact["upper"] - exact["lower"] < 1e-7
     assert exact["converged"] is True
     vi = _json(ignota("solve", "tiger", "--method", "value-iteration", "--json"))
@@ -71,3 +71,40 @@ def test_bad_source_and_unwritable_out(tmp_path, capsys):
     assert_user_error(in_process(capsys, "solve", tmp_path / "missing.POMDP"), "neither a built-in world")
     (tmp_path / "dir.alpha").mkdir()
     assert_user_error(in_process(capsys, "solve", "tiger", "--out", tmp_path / "dir.alpha"), "is a directory")
+
+
+def test_exact_brackets_are_true_converged_loosely_and_interrupted(capsys):
+    """--epsilon 1e-2 used to print lower == upper == V_t(b0), below V*; the bracket now
+    holds the slack of the actual residual, converged or stopped by the time limit."""
+    loose = _json(in_process(capsys, "solve", "tiger", "--method", "exact", "--epsilon", "1e-2", "--json"))
+    assert loose["converged"] is True and loose["value"] < TIGER_95 - 1e-3
+    assert loose["lower"] <= TIGER_95 <= loose["upper"]
+    cut = _json(in_process(capsys, "solve", "tiger", "--method", "exact", "--time-limit", "0.05", "--json"))
+    assert cut["converged"] is False and cut["stopped_by"] == "time limit"
+    assert cut["lower"] <= TIGER_95 <= cut["upper"]
+    coarse = _json(in_process(capsys, "solve", "tiger", "--method", "exact", "--tolerance", "0.01", "--json"))
+    assert coarse["tolerance"] == 0.01 and coarse["lower"] <= TIGER_95 <= coarse["upper"]
+    assert_user_error(in_process(capsys, "solve", "tiger", "--method", "exact", "--tolerance", "-1"),
+                      "--tolerance must be")
+
+
+def test_discount_near_one_is_solved_not_a_traceback(tmp_path, pomdp_dir):
+    """discount 0.99999: the MDP bound comes from policy iteration (value iteration's cap of
+    100,000 iterations raised NotConvergedError, exit 1)."""
+    text = (pomdp_dir / "tiger.95.POMDP").read_text().replace("discount: 0.95", "discount: 0.99999")
+    path = tmp_path / "tiger.99999.POMDP"
+    path.write_text(text)
+    vi = _json(ignota("solve", path, "--method", "value-iteration", "--json"))
+    assert vi["lower"] <= vi["upper"] and vi["mdp_solver"] == "policy iteration"
+    assert vi["upper"] == pytest.approx(10 / (1 - 0.99999), rel=1e-6)
+    hs = _json(ignota("solve", path, "--method", "hsvi", "--time-limit", "2", "--json", "--quiet"))
+    assert vi["lower"] - 1e-6 <= hs["lower"] <= hs["upper"] <= vi["upper"] + 1e-6
+
+
+def test_non_finite_bounds_print_as_null(capsys):
+    from ignota.commands.solve import _finite_or_null
+
+    out = _finite_or_null({"lower": float("-inf"), "upper": float("nan"), "trace": [{"upper": float("inf")}], "seconds": 1.0})
+    assert out == {"lower": None, "upper": None, "trace": [{"upper": None}], "seconds": 1.0}
+    assert json.loads(json.dumps(out, allow_nan=False)) == out
+    assert "printed as null" in capsys.readouterr().err

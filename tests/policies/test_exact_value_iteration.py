@@ -118,3 +118,83 @@ def test_tiger95_converges_to_pomdp_solve_value(pomdp_dir):
     assert r.converged
     assert r.value(p.initial_belief) == pytest.approx(TIGER_95, abs=1e-4)
     assert len(r.alpha) == 9
+
+
+# --------------------------------------------------------------------------- true brackets
+def _contains(result, belief, value, slack=1e-9):
+    lo, up = result.bounds(belief)
+    assert lo - slack <= value <= up + slack, (lo, value, up, result.stopped_by)
+    return lo, up
+
+
+def test_bounds_bracket_tiger95_converged_and_interrupted():
+    """A loose epsilon stops early, but the bracket from the actual residual still holds V*
+    (the old CLI reported lower == upper == V_t, a false bracket)."""
+    p = tiger()
+    b0 = p.initial_belief
+    loose = exact_value_iteration(p, epsilon=1e-2)
+    assert loose.converged and loose.stopped_by == "converged"
+    lo, up = _contains(loose, b0, TIGER_95)
+    assert loose.value(b0) < TIGER_95 - 1e-3  # V_t alone is below V*: the slack matters
+    assert up - lo < 1.0
+    for epochs in (1, 3, 30):  # stopped at the epoch cap, far from converged
+        _contains(exact_value_iteration(p, max_epochs=epochs), b0, TIGER_95)
+    # a large pruning tolerance loses value each epoch; the bracket accounts for it
+    coarse = exact_value_iteration(p, epsilon=1e-3, tolerance=0.05)
+    _contains(coarse, b0, TIGER_95)
+    # stopped inside its first epoch: no bracket from it (the CLI falls back to blind / MDP)
+    cut = exact_value_iteration(p, time_limit=1e-9)
+    assert cut.interrupted and cut.epochs == 0 and cut.bounds(b0) == (-float("inf"), float("inf"))
+
+
+def test_bounds_bracket_exact_value_on_random_pomdps_at_many_beliefs():
+    g = torch.Generator().manual_seed(3)
+    e = -torch.log(torch.rand(50, 3, generator=g))
+    pts = e / e.sum(1, keepdim=True)
+    for seed in range(3):
+        p = random_pomdp(seed, discount=0.8)
+        exact = exact_value_iteration(p, epsilon=1e-10)
+        for epochs in (2, 6):
+            partial = exact_value_iteration(p, max_epochs=epochs)
+            for b in pts:
+                _contains(partial, b, exact.value(b), slack=1e-7)
+
+
+def test_horizon_bounds_hold_the_finite_values():
+    p = tiger()
+    for d, value in TIGER_FINITE.items():
+        result = exact_value_iteration(p, horizon=d)
+        lo, up = result.bounds(p.initial_belief)
+        assert lo - 1e-6 <= value <= up + 1e-6 and up - lo < 1e-7
+    stopped = exact_value_iteration(p, horizon=10, time_limit=1e-9)
+    assert stopped.bounds(p.initial_belief) == (-float("inf"), float("inf"))
+
+
+def test_time_limit_interrupts_an_epoch(pomdp_dir):
+    """hallway's second epoch alone takes minutes: the limit is checked inside it."""
+    import time
+
+    from ignota.models.pomdp_file import read_pomdp
+
+    p = read_pomdp(pomdp_dir / "hallway.pomdp")
+    start = time.perf_counter()
+    result = exact_value_iteration(p, time_limit=1.0)
+    assert time.perf_counter() - start < 1.0 * 1.1 + 2.0
+    assert result.interrupted and result.stopped_by == "time limit" and not result.converged
+
+
+def test_pruning_tolerance_loss_is_inside_the_bracket():
+    """A coarse pruning tolerance loses value at every epoch; the bracket's pruning term ``e``
+    covers it (finite horizon: the loss is all there is)."""
+    g = torch.Generator().manual_seed(3)
+    e = -torch.log(torch.rand(100, 3, generator=g))
+    pts = torch.cat([torch.eye(3), e / e.sum(1, keepdim=True)])
+    lost = 0.0
+    for seed in range(4):
+        p = random_pomdp(seed, discount=0.8)
+        exact = exact_value_iteration(p, horizon=6, tolerance=0.0)
+        coarse = exact_value_iteration(p, horizon=6, tolerance=0.05)
+        for b in pts:
+            _contains(coarse, b, exact.value(b), slack=1e-9)
+            lost = max(lost, exact.value(b) - coarse.value(b))
+    assert lost > 1e-3  # pruning did lose something, so the term was needed

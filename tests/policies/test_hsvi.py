@@ -52,7 +52,7 @@ def test_tiger_bounds_bracket_exact_value_every_trial():
 def test_bounds_bracket_exact_vi_at_many_beliefs(seed):
     """Against exact value iteration (converged) on a small random POMDP, at b0 and elsewhere."""
     p = random_pomdp(seed)
-    exact = exact_value_iteration(p, epsilon=1e-9).alpha
+    exact = exact_value_iteration(p, epsilon=1e-9, tolerance=0.0).alpha  # e = 0: the old stopping rule
     solver = HSVI(p)
     pts = _beliefs(3, 200, seed)
     slack = 1e-9 * p.discount / (1 - p.discount) + 1e-9
@@ -207,3 +207,77 @@ def test_sawtooth_dense_and_support_filtered_paths_match_brute_force():
     assert np.allclose(small, want, atol=1e-12) and np.allclose(large, want, atol=1e-12)
     assert torch.allclose(ub(torch.from_numpy(queries)), torch.from_numpy(want), atol=1e-12)
     assert (ub.evaluate(pts[:5]) <= vals[:5] + 1e-12).all()  # never above a stored point
+
+
+def _root_choice(solver, weighted):
+    """The observation a trial from ``b0`` should follow (eq. 2.38: ``P(o | b, a)`` times the
+    excess of eq. 2.39), or its unweighted variant, from the solver's public bounds."""
+    p = solver.pomdp
+    lo, up = solver.bounds()
+    threshold = max(0.01, solver.zeta * (up - lo)) / p.discount
+    tau = solver.model.successors(solver.b0)  # (A, O, S), unnormalised
+    q = solver.model.immediate_reward(solver.b0) + p.discount * solver.upper_bound(tau).sum(-1)
+    a = int(q.argmax())
+    prob = tau[a].sum(-1)
+    width = solver.upper_bound(tau[a]) - solver.lower_bound(tau[a])  # P(o) (U - L)(SE(b, a, o))
+    score = width - prob * threshold if weighted else width / prob - threshold
+    o = int(score.argmax())
+    return a, o, float(score[o]), tau[a, o] / prob[o]
+
+
+def test_trial_follows_the_observation_weighting_of_eq_2_38():
+    """On POMDPs where weighting by ``P(o | b, a)`` and the unweighted excess pick different
+    observations at the root, the trial's second belief is the weighted choice's successor."""
+    checked = 0
+    for seed in range(40):
+        p = random_pomdp(seed, s=4, a=2, o=3, discount=0.9)
+        solver = HSVI(p)
+        a, o, score, successor = _root_choice(solver, weighted=True)
+        _, o_plain, _, _ = _root_choice(solver, weighted=False)
+        if o == o_plain or not score > 0:
+            continue
+        solver.trial(max(0.01, solver.zeta * (solver.bounds()[1] - solver.bounds()[0])))
+        visited = torch.from_numpy(solver._visited[: solver._n_visited])
+        assert visited.shape[0] >= 2
+        assert torch.allclose(visited[1], successor, atol=1e-12), (seed, a, o, o_plain)
+        checked += 1
+    assert checked >= 3  # the test is only discriminating where the two rules disagree
+
+
+def test_sawtooth_with_subnormal_point_entries_stays_finite():
+    """``1 / b_i(s)`` overflowed for subnormal entries, and ``0 * inf`` put NaN in the bound
+    (issue 11, item 5); the capped inverse keeps it finite and still an upper bound."""
+    corners = torch.tensor([10.0, 10.0, 10.0])
+    saw = SawtoothUpperBound(corners)
+    saw.add(torch.tensor([1.0 - 1e-310, 1e-310, 0.0]), 5.0)
+    queries = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.5, 0.5, 0.0], [0.2, 0.3, 0.5]])
+    values = saw(queries)
+    assert bool(torch.isfinite(values).all())
+    assert bool((values <= 10.0 + 1e-12).all())  # never above the corner interpolation
+    assert float(values[1]) <= 10.0  # b = e_0 is outside the point's support: corners only
+    saw.prune()
+    assert bool(torch.isfinite(saw(queries)).all())
+
+
+def test_time_limit_holds_inside_trials_and_setup(pomdp_dir):
+    """A run returns within 10% + 2 s of its limit, setup included (issue 11, item 4)."""
+    import time
+
+    from ignota.models.pomdp_file import read_pomdp
+
+    p = read_pomdp(pomdp_dir / "hallway2.pomdp")
+    start = time.perf_counter()
+    result = hsvi(p, time_limit=1.0)
+    assert time.perf_counter() - start < 1.0 * 1.1 + 2.0
+    assert result.seconds < 1.0 * 1.1 + 2.0 and not result.converged
+    assert result.lower <= result.upper
+
+
+def test_discount_near_one_runs_and_brackets():
+    """Discount 0.99999: the MDP bound by policy iteration (value iteration raised
+    NotConvergedError after 100,000 iterations), bounds finite and ordered."""
+    p = tiger(discount=0.99999)
+    result = hsvi(p, time_limit=1.0)
+    assert math.isfinite(result.lower) and math.isfinite(result.upper)
+    assert result.lower <= result.upper
+    assert result.lower >= -1.0 / (1 - 0.99999) - 1e-6  # at least "listen forever"

@@ -16,6 +16,8 @@ from ignota.policies.value_iteration import (
     StatePolicyAgent,
     evaluate_policy,
     expected_return,
+    mdp_upper_margin,
+    policy_iteration,
     one_value_iteration,
     qmdp_action,
     simulate_state_policy,
@@ -208,3 +210,31 @@ def test_runs_unchanged_on_cuda():
     assert torch.allclose(gpu.values.cpu(), cpu.values) and torch.equal(gpu.policy.cpu(), cpu.policy)
     runs = simulate_state_policy(world.to("cuda"), gpu, 1000, torch.Generator("cuda").manual_seed(0))
     assert abs(runs.mean_return() - expected_return(cpu, world.initial_belief)) < 4.5 * runs.standard_error()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_policy_iteration_matches_value_iteration(seed):
+    mdp = random_mdp(seed)
+    pi = policy_iteration(mdp)
+    vi = value_iteration(mdp, epsilon=1e-13)
+    assert pi.converged and pi.residual < 1e-10
+    torch.testing.assert_close(pi.values, vi.values, atol=1e-9, rtol=0)
+    assert torch.equal(pi.policy, vi.policy)
+
+
+def test_policy_iteration_near_discount_one_and_the_margin_bounds_v_star():
+    """At discount 0.99999 value iteration would need millions of backups (NotConvergedError at
+    the default cap); policy iteration solves it, and any unconverged iterate plus its margin
+    is still an upper bound."""
+    mdp = random_mdp(4, discount=0.99999)
+    with pytest.raises(NotConvergedError):
+        value_iteration(mdp, max_iterations=100)
+    exact = policy_iteration(mdp)
+    assert exact.converged
+    torch.testing.assert_close(exact.values, evaluate_policy(mdp, exact.policy), atol=1e-6, rtol=1e-12)
+    for iterations in (1, 10, 100):
+        partial = value_iteration(mdp, max_iterations=iterations, raise_on_failure=False)
+        assert bool((partial.values + mdp_upper_margin(partial) >= exact.values - 1e-6).all())
+        assert bool((partial.values - mdp_upper_margin(partial) <= exact.values + 1e-6).all())
+    with pytest.raises(ValueError, match="discount below 1"):
+        policy_iteration(mdp, discount=1.0)
