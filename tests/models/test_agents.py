@@ -139,3 +139,17 @@ def test_run_episode_records_the_environment_and_stops_where_it_says():
     assert ep.terminated or ep.truncated
     ep = run_episode(make_env("tiger"), RandomAgent(3), torch.Generator().manual_seed(0), seed=3, max_steps=2)
     assert len(ep.actions) <= 2
+
+
+def test_the_fsc_agent_is_an_agent_of_the_same_protocol():
+    """A controller with its own memory implements the protocol itself: ``as_agent`` keeps it, and
+    both drivers run it (a one-node controller that always listens earns -1 a step on Tiger)."""
+    from ignota.policies.fsc import FSC, FSCAgent
+
+    fsc = FSC(torch.tensor([[50.0, 0.0, 0.0]]), torch.ones(1, 2, 1))  # listen, with probability ~1
+    agent = FSCAgent(fsc)
+    assert isinstance(agent, Agent) and as_agent(agent) is agent
+    ep = sample_episode(tiger(), agent, torch.Generator().manual_seed(0), max_steps=5)
+    assert ep.actions == [0] * 5 and ep.rewards == [-1.0] * 5
+    ep = run_episode(make_env("tiger", max_steps=5), agent, torch.Generator().manual_seed(0), seed=0)
+    assert ep.actions == [0] * 5 and ep.truncated
