@@ -48,6 +48,8 @@ _EXPORTS = {
     "GAPSEstimate": "gaps",
     "gaps_gradient": "gaps",
     "gaps_step": "gaps",
+    "gaps_backward": "gaps",
+    "gaps_surrogate": "gaps",
     # io
     "save_population": "io",
     "load_population": "io",
@@ -73,6 +75,8 @@ _EXPORTS = {
     "RolloutResult": "rollout",
     "rollout_python": "rollout",
     "rollout_torch": "rollout",
+    "rollout_env": "rollout",
+    "tabular_model": "rollout",
     "seed_streams": "rollout",
     "policy_arrays": "rollout",
     # sarsop_policy

@@ -18,7 +18,8 @@ replaces ``s`` when ``d = quality(proposal) - quality(s) >= 0``, and otherwise w
 probability the text of 5.3.3 describes: proportional to the temperature and inversely
 proportional to the loss, ``min(1, temp / |d|)`` (``acceptance="text"``, the default; the
 printed ``min(1, exp(d) / temp)`` grows as the temperature falls, contradicting the text; see
-``docs/deviations.md``). ``acceptance="metropolis"`` gives ``exp(d / temp)``. When no chain
+``docs/deviations.md``). ``acceptance="printed"`` is the formula as printed, for measurement;
+``acceptance="metropolis"`` gives ``exp(d / temp)``. When no chain
 accepts anything the search stops (Algorithm 5.1: ``p = p'``); otherwise the temperature is
 multiplied by ``cooling`` until it reaches ``final_temperature``.
 
@@ -49,15 +50,20 @@ from ignota.models.atomic import atomic_path
 
 from .fsc import FSCPopulation
 from .rollout import (
-    _as_tables,
+    WorldTables,
+    _as_world,
+    _env_step_limit,
     _episode,
     _episode_grad,
     _pick,
     _policy_tables,
+    _is_env,
     _uniform,
     policy_arrays,
     rollout,
+    rollout_env,
     seed_streams,
+    world_sizes,
 )
 
 __all__ = ["AnnealingConfig", "AnnealingResult", "population_annealing", "cloning_weights", "OPERATORS"]
@@ -65,7 +71,8 @@ __all__ = ["AnnealingConfig", "AnnealingResult", "population_annealing", "clonin
 log = logging.getLogger(__name__)
 
 OPERATORS = ("cloning", "jumping", "gaps", "perturbation")
-ACCEPTANCE = ("text", "metropolis")
+ACCEPTANCE = ("text", "metropolis", "printed")
+GAPS_UPDATES = ("batch", "episode")
 CLONING_SOURCES = ("iteration-start", "current")
 
 
@@ -104,7 +111,13 @@ class AnnealingConfig:
     jump_high: float = 2.0
     """Weights of a jumped-to controller are U[jump_low, jump_high] (5.3.2)."""
     acceptance: str = "text"
-    """``"text"``: min(1, temp / |d|) as 5.3.3 describes; ``"metropolis"``: exp(d / temp)."""
+    """``"text"``: min(1, temp / |d|) as 5.3.3 describes; ``"metropolis"``: exp(d / temp);
+    ``"printed"``: min(1, exp(d) / temp), the formula as printed in 5.3.3."""
+    gaps_update: str = "batch"
+    """``"batch"``: one GAPS step of ``gaps_step_size`` times the estimate averaged over the
+    ``episodes`` episodes; ``"episode"``: a step after every episode, each from that episode's
+    estimate at the weights it ran with (eq. 4.16-4.17 applied per episode; ``episodes`` times
+    the batch step's length on average)."""
     cloning_source: str = "iteration-start"
     """Whom cloning copies. ``"iteration-start"``: the population as it was when the iteration
     began (Algorithm 5.1 builds ``p'`` from an unchanged ``p``; the chains are independent and run
@@ -140,6 +153,7 @@ class AnnealingConfig:
         need(self.tau > 0, f"tau must be positive, got {self.tau}")
         need(self.jump_low <= self.jump_high, f"need jump_low <= jump_high, got {self.jump_low}, {self.jump_high}")
         need(self.acceptance in ACCEPTANCE, f"acceptance must be one of {ACCEPTANCE}, got {self.acceptance!r}")
+        need(self.gaps_update in GAPS_UPDATES, f"gaps_update must be one of {GAPS_UPDATES}, got {self.gaps_update!r}")
         need(self.cloning_source in CLONING_SOURCES,
              f"cloning_source must be one of {CLONING_SOURCES}, got {self.cloning_source!r}")
         need(self.max_iterations is None or self.max_iterations >= 0, f"max_iterations must be >= 0, got {self.max_iterations}")
@@ -226,7 +240,8 @@ def _estimate(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s
 def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
                pop_aw, pop_tw, pop_sizes, pop_q, clone_cdf, temp, proposals, episodes, max_steps,
                p_clone, p_jump, p_gaps, min_states, max_states, tau, step_size, jump_low, jump_high,
-               metropolis, reestimate, first, last, rng, out_aw, out_tw, out_sizes, out_q, accepted, env_steps, op_tries, op_accepts):
+               rule, per_episode, reestimate, first, last, rng, out_aw, out_tw, out_sizes, out_q, accepted, env_steps,
+               op_tries, op_accepts):
     n_pop = pop_sizes.shape[0]
     n_a = pop_aw.shape[2]
     n_o = pop_tw.shape[2]
@@ -286,6 +301,8 @@ def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_
                             prop_tw[m, o, n] = jump_low + (jump_high - jump_low) * _uniform(rng, i)
             elif u < p_clone + p_jump + p_gaps:
                 op = 2
+                prop_aw[:, :] = cur_aw
+                prop_tw[:, :, :] = cur_tw
                 _policy_tables(cur_aw, cur_tw, cur_size, tau, prob_a, cum_a, prob_c, cum_c)
                 g_a[:, :] = 0.0
                 g_c[:, :, :] = 0.0
@@ -294,9 +311,17 @@ def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_
                                               prob_a, cum_a, prob_c, cum_c, cur_size, 0, tau, max_steps,
                                               rng, i, g_a, g_c, buf_m, buf_a, buf_o, buf_r)
                     steps += k
-                scale = step_size / episodes
-                prop_aw[:, :] = cur_aw
-                prop_tw[:, :, :] = cur_tw
+                    if per_episode:  # eq. 4.16-4.17 after this episode, then the next runs the new weights
+                        for m in range(cur_size):
+                            for a in range(n_a):
+                                prop_aw[m, a] += step_size * g_a[m, a]
+                            for o in range(n_o):
+                                for n in range(cur_size):
+                                    prop_tw[m, o, n] += step_size * g_c[m, o, n]
+                        g_a[:, :] = 0.0
+                        g_c[:, :, :] = 0.0
+                        _policy_tables(prop_aw, prop_tw, cur_size, tau, prob_a, cum_a, prob_c, cum_c)
+                scale = 0.0 if per_episode else step_size / episodes
                 for m in range(cur_size):
                     for a in range(n_a):
                         prop_aw[m, a] += scale * g_a[m, a]
@@ -338,9 +363,11 @@ def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_
             d = q - cur_q
             accept = d >= 0.0
             if not accept:
-                if metropolis:
+                if rule == 1:  # metropolis
                     prob = math.exp(d / temp)
-                else:
+                elif rule == 2:  # as printed
+                    prob = math.exp(d) / temp
+                else:  # as the text describes
                     prob = temp / (-d)
                 accept = _uniform(rng, i) < prob
             if accept:
@@ -357,6 +384,103 @@ def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_
         out_tw[i] = cur_tw
         out_sizes[i] = cur_size
         out_q[i] = cur_q
+        accepted[i] = n_acc
+        env_steps[i] = steps
+
+
+# --------------------------------------------------------------------------- the general path
+def _iteration_general(env, discount, pop_aw, pop_tw, pop_sizes, pop_q, clone_cdf, temp, config: AnnealingConfig, tau,
+                       first, last, rng, out_aw, out_tw, out_sizes, out_q, accepted, env_steps, op_tries, op_accepts):
+    """:func:`_iteration` for an environment without a tabular model: the same chains and
+    operators, in Python, with every estimate and GAPS gradient from :func:`rollout_env`. Each
+    chain's operator draws come from a numpy generator and its rollouts from a torch generator,
+    both seeded from chain ``i``'s stream state ``rng[i]``."""
+    n_pop = pop_sizes.shape[0]
+    n_a, n_o = pop_aw.shape[2], pop_tw.shape[2]
+    n_max = pop_aw.shape[1]
+    p_clone, p_jump, p_gaps = config.cloning, config.jumping, config.gaps
+    rule = ACCEPTANCE.index(config.acceptance)
+
+    def member(aw, tw, size):
+        return FSCPopulation(torch.from_numpy(aw[None].copy()), torch.from_numpy(tw[None].copy()), [size], tau)
+
+    for i in range(first, last):
+        draws = np.random.default_rng(int(rng[i]))
+        gen = torch.Generator().manual_seed(int(draws.integers(0, 2**62)))
+
+        def estimate(aw, tw, size):
+            res = rollout_env(env, member(aw, tw, size), config.episodes, gen, config.max_steps, discount=discount)
+            return float(res.returns.mean()), res.env_steps
+
+        cur_aw, cur_tw = pop_aw[i].copy(), pop_tw[i].copy()
+        cur_size, cur_q = int(pop_sizes[i]), float(pop_q[i])
+        steps = n_acc = 0
+        for _j in range(config.proposals):
+            u = draws.random()
+            prop_size = cur_size
+            if u < p_clone:
+                op = 0
+                k = min(int(np.searchsorted(clone_cdf, draws.random(), side="right")), n_pop - 1)
+                prop_size = int(pop_sizes[k])
+                prop_aw, prop_tw = pop_aw[k].copy(), pop_tw[k].copy()
+            elif u < p_clone + p_jump:
+                op = 1
+                lo, hi = config.min_states, config.max_states
+                if lo == hi:
+                    prop_size = cur_size
+                elif cur_size <= lo:
+                    prop_size = cur_size + 1
+                elif cur_size >= hi:
+                    prop_size = cur_size - 1
+                else:
+                    prop_size = cur_size + (1 if draws.random() < 0.5 else -1)
+                prop_aw, prop_tw = np.zeros((n_max, n_a)), np.zeros((n_max, n_o, n_max))
+                span = config.jump_high - config.jump_low
+                prop_aw[:prop_size] = config.jump_low + span * draws.random((prop_size, n_a))
+                prop_tw[:prop_size, :, :prop_size] = config.jump_low + span * draws.random((prop_size, n_o, prop_size))
+            elif u < p_clone + p_jump + p_gaps:
+                op = 2
+                prop_aw, prop_tw = cur_aw.copy(), cur_tw.copy()
+                rounds = config.episodes if config.gaps_update == "episode" else 1
+                per_round = 1 if config.gaps_update == "episode" else config.episodes
+                for _r in range(rounds):
+                    res = rollout_env(env, member(prop_aw, prop_tw, cur_size), per_round, gen, config.max_steps,
+                                      gradient=True, discount=discount)
+                    steps += res.env_steps
+                    prop_aw[:cur_size] += config.gaps_step_size * res.action_gradient[0, :cur_size].numpy()
+                    prop_tw[:cur_size, :, :cur_size] += (config.gaps_step_size
+                                                         * res.transition_gradient[0, :cur_size, :, :cur_size].numpy())
+            else:
+                op = 3
+                prop_aw, prop_tw = cur_aw.copy(), cur_tw.copy()
+                if draws.random() < 0.5:
+                    idx = min(int(draws.random() * cur_size * n_a), cur_size * n_a - 1)
+                    m, a = divmod(idx, n_a)
+                    v = prop_aw[m, a]
+                    prop_aw[m, a] = 0.5 * v + v * draws.random()
+                else:
+                    total = cur_size * n_o * cur_size
+                    idx = min(int(draws.random() * total), total - 1)
+                    m, rest = divmod(idx, n_o * cur_size)
+                    o, n = divmod(rest, cur_size)
+                    v = prop_tw[m, o, n]
+                    prop_tw[m, o, n] = 0.5 * v + v * draws.random()
+            q, k_steps = estimate(prop_aw, prop_tw, prop_size)
+            steps += k_steps
+            op_tries[i, op] += 1
+            if config.reestimate:
+                cur_q, k_steps = estimate(cur_aw, cur_tw, cur_size)
+                steps += k_steps
+            d = q - cur_q
+            accept = d >= 0.0
+            if not accept:
+                prob = (math.exp(d / temp) if rule == 1 else math.exp(d) / temp if rule == 2 else temp / (-d))
+                accept = draws.random() < prob
+            if accept:
+                n_acc += 1
+                op_accepts[i, op] += 1
+                cur_q, cur_size, cur_aw, cur_tw = q, prop_size, prop_aw, prop_tw
+        out_aw[i], out_tw[i], out_sizes[i], out_q[i] = cur_aw, cur_tw, cur_size, cur_q
         accepted[i] = n_acc
         env_steps[i] = steps
 
@@ -411,12 +535,16 @@ def _load_checkpoint(path: Path) -> dict:
 
 def population_annealing(world, config: AnnealingConfig | None = None, generator: torch.Generator | None = None,
                          *, checkpoint: str | os.PathLike | None = None, resume: bool = True,
-                         progress: bool | None = None, initial_population: FSCPopulation | None = None) -> AnnealingResult:
+                         progress: bool | None = None, initial_population: FSCPopulation | None = None,
+                         in_place: bool = False, engine: str = "auto", discount: float | None = None) -> AnnealingResult:
     """Run population simulated annealing (Algorithm 5.1) on ``world``.
 
     Parameters
     ----------
-    world : TabularPOMDP or WorldTables (a goal task: terminal states end episodes)
+    world : TabularPOMDP, WorldTables, or a gymnasium environment with ``Discrete`` spaces
+        (single or vector; searched through the general rollout path unless it exposes its
+        tabular model, see :func:`ignota.policies.rollout.rollout`). Episodes end at terminal
+        states or after ``config.max_steps`` steps.
     config : AnnealingConfig (the thesis' defaults)
     generator : torch.Generator (required: same seed, same run)
     checkpoint : path of a checkpoint written after every iteration; with ``resume`` a run
@@ -425,12 +553,28 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
         estimated return) at INFO level on the ``ignota.policies.annealing`` logger, and show a
         tqdm bar when stderr is a terminal; default: when stderr is a terminal
     initial_population : start from these controllers instead of the thesis' initial one
+    in_place : with ``initial_population``, write the population into that module's parameters
+        and buffers after every iteration (same tensors, dtype and device; an optimiser or a
+        caller holding them sees the search) and return it as ``result.population``
+    engine : ``"auto"``, ``"fast"`` (the compiled kernel) or ``"general"`` (Python chains over
+        :func:`ignota.policies.rollout.rollout_env`; environments only)
+    discount : the general path's ``gamma`` (default: the environment's model's, else 1)
     """
     config = (config or AnnealingConfig()).validate()
     if generator is None:
         raise TypeError("population_annealing needs an explicit torch.Generator (pass generator=...)")
-    tables = _as_tables(world)
-    n_a, n_o = tables.num_actions, tables.num_observations
+    if in_place and initial_population is None:
+        raise ValueError("in_place=True needs the initial_population module to update")
+    tables = _as_world(world, engine)
+    general = not isinstance(tables, WorldTables)
+    if general:
+        n_a, n_o = world_sizes(tables)
+    else:
+        n_a, n_o = tables.num_actions, tables.num_observations
+        if _is_env(world):
+            cap = _env_step_limit(world)
+            if cap is not None and cap < config.max_steps:
+                config = dataclasses.replace(config, max_steps=cap)
     ckpt = Path(checkpoint) if checkpoint is not None else None
     history: list[dict] = []
     env_steps_total = 0
@@ -460,7 +604,7 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
         if pop.population != config.population or pop.max_states != config.max_states:
             raise ValueError(f"initial_population has {pop.population} members of capacity {pop.max_states}, "
                              f"config expects {config.population} and {config.max_states}")
-        res = rollout(tables, pop, config.episodes, generator, max_steps=config.max_steps)
+        res = rollout(tables, pop, config.episodes, generator, max_steps=config.max_steps, discount=discount)
         q = res.mean_returns(pop.population).numpy().astype(np.float64)
         env_steps_total += res.env_steps
     aw, tw, sizes, _m0 = policy_arrays(pop)
@@ -473,8 +617,9 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
         bar = tqdm(total=config.schedule_length() if config.max_iterations is None else config.max_iterations,
                    initial=iteration, desc="annealing", unit="it", leave=False)
     t_start = time.perf_counter()
-    w = (tables.start, tables.next_state, tables.obs, tables.cum, tables.reward, tables.alias_prob, tables.alias_index, tables.terminal,
-         tables.b0_cum, tables.num_states, tables.discount)
+    if not general:
+        w = (tables.start, tables.next_state, tables.obs, tables.cum, tables.reward, tables.alias_prob,
+             tables.alias_index, tables.terminal, tables.b0_cum, tables.num_states, tables.discount)
     while stopped is None:
         if temperature <= config.final_temperature:
             stopped = "schedule"
@@ -495,10 +640,16 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
         op_tries = np.zeros((n_pop, 4), dtype=np.int64)
         op_accepts = np.zeros((n_pop, 4), dtype=np.int64)
         def run(pop_aw, pop_tw, pop_sizes, pop_q, cdf, first, last):
+            if general:
+                _iteration_general(tables, discount, pop_aw, pop_tw, pop_sizes, pop_q, cdf, temperature, config, tau,
+                                   first, last, rng, out_aw, out_tw, out_sizes, out_q, accepted, steps, op_tries,
+                                   op_accepts)
+                return
             _iteration(*w, pop_aw, pop_tw, pop_sizes, pop_q, cdf, temperature, config.proposals, config.episodes,
                        config.max_steps, config.cloning, config.jumping, config.gaps, config.min_states,
                        config.max_states, tau, config.gaps_step_size, config.jump_low, config.jump_high,
-                       config.acceptance == "metropolis", config.reestimate, first, last, rng, out_aw, out_tw,
+                       ACCEPTANCE.index(config.acceptance), config.gaps_update == "episode", config.reestimate,
+                       first, last, rng, out_aw, out_tw,
                        out_sizes, out_q, accepted, steps, op_tries, op_accepts)
 
         if config.cloning_source == "current":
@@ -540,6 +691,8 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
             stopped = "nothing accepted"
         else:
             temperature *= config.cooling
+        if in_place:
+            initial_population.assign_(FSCPopulation(torch.from_numpy(aw), torch.from_numpy(tw), torch.from_numpy(sizes), tau))
         if ckpt is not None:
             population = FSCPopulation(torch.from_numpy(aw), torch.from_numpy(tw), torch.from_numpy(sizes), tau)
             _save_checkpoint(ckpt, {
@@ -550,6 +703,9 @@ def population_annealing(world, config: AnnealingConfig | None = None, generator
             })
     if bar is not None:
         bar.close()
-    population = FSCPopulation(torch.from_numpy(aw.copy()), torch.from_numpy(tw.copy()), torch.from_numpy(sizes.copy()), tau)
+    population = FSCPopulation(torch.from_numpy(aw.copy()), torch.from_numpy(tw.copy()), torch.from_numpy(sizes.copy()), tau,
+                               requires_grad=False)
+    if in_place:
+        population = initial_population.assign_(population)
     return AnnealingResult(population, torch.from_numpy(q.copy()), history, env_steps_total,
                            seconds_before + time.perf_counter() - t_start, iteration, stopped, config)

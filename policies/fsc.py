@@ -232,6 +232,8 @@ class FSCPopulation(nn.Module):
     sizes : LongTensor, shape ``(P,)``, each in ``1..N_max``
     tau : float, the Boltzmann temperature shared by the population
     initial_states : LongTensor, shape ``(P,)``, optional (default zeros)
+    requires_grad : whether the weight parameters take gradients (default True; annealing
+        returns populations with False: call ``requires_grad_()`` to train one)
 
     Notes
     -----
@@ -240,7 +242,7 @@ class FSCPopulation(nn.Module):
     """
 
     def __init__(self, action_weights: Tensor, transition_weights: Tensor, sizes, tau: float = 1.0,
-                 initial_states=None):
+                 initial_states=None, requires_grad: bool = True):
         aw = torch.as_tensor(action_weights)
         if not aw.is_floating_point():
             aw = aw.to(torch.get_default_dtype())
@@ -262,8 +264,8 @@ class FSCPopulation(nn.Module):
         if initial_states.shape != (p,) or (p and ((initial_states < 0) | (initial_states >= sizes)).any()):
             raise ValueError(f"initial_states must have shape (P={p},) with entries below each size, got {initial_states.tolist()}")
         super().__init__()
-        self.action_weights = nn.Parameter(aw.detach())
-        self.transition_weights = nn.Parameter(tw.detach())
+        self.action_weights = nn.Parameter(aw.detach(), requires_grad=requires_grad)
+        self.transition_weights = nn.Parameter(tw.detach(), requires_grad=requires_grad)
         self.register_buffer("sizes", sizes)
         self.register_buffer("initial_states", initial_states)
         self.tau = _check_tau(tau)

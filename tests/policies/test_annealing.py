@@ -246,3 +246,70 @@ def test_cloning_copies_members_by_their_returns(generator):
     good = int((res.population.action_weights[:, 0, 0] > 0).sum())
     assert good >= 32, good
     assert res.history[0]["operator_accepts"]["cloning"] == 40
+
+
+def test_general_path_runs_the_same_search_on_an_environment(generator):
+    # The Python chains over a gymnasium env (engine="general") against the compiled kernel on
+    # the same world: both hill-climb Load/Unload-like outcome_world from the thesis' initial
+    # controller; their final estimates agree in distribution to within a loose bound (each is
+    # a mean of 10-episode estimates of 6 members; measured difference of means 0.1-0.3).
+    from ignota.models.gym_env import make_env
+
+    world = outcome_world()
+    cfg = AnnealingConfig(population=6, proposals=15, episodes=10, cloning=0.2, jumping=0.1, gaps=0.3,
+                          initial_temperature=0.05, max_iterations=2, max_steps=30, max_states=2)
+    general = population_annealing(make_env(world, max_steps=30), cfg, torch.Generator().manual_seed(1), engine="general")
+    fast = population_annealing(make_env(world, max_steps=30), cfg, torch.Generator().manual_seed(1))
+    assert general.history[0]["operator_tries"]["gaps"] > 0 and general.iterations == 2
+    values = {name: population_values(world, r.population, horizon=30) for name, r in
+              (("general", general), ("fast", fast))}
+    start = population_values(world, population_annealing(world, AnnealingConfig(**{**cfg.__dict__, "max_iterations": 0}),
+                                                          generator).population, horizon=30)
+    assert float(values["general"].mean()) > float(start.mean()) and float(values["fast"].mean()) > float(start.mean())
+    assert abs(float(values["general"].mean() - values["fast"].mean())) < 0.6
+    again = population_annealing(make_env(world, max_steps=30), cfg, torch.Generator().manual_seed(1), engine="general")
+    assert torch.equal(again.estimated_returns, general.estimated_returns)
+
+
+@pytest.mark.parametrize("acceptance", ["text", "printed", "metropolis"])
+def test_acceptance_rules(acceptance, generator):
+    # coin_world: every proposal is as good as any; a worse estimate (d = -0.5 .. -2 here) is
+    # accepted with min(1, temp/|d|), min(1, exp(d)/temp) or exp(d/temp). At temperature 4 the
+    # text rule accepts everything, the printed rule accepts a worse one with exp(d)/4 < 0.25
+    cfg = AnnealingConfig(population=8, proposals=200, episodes=4, initial_temperature=4.0, max_iterations=1,
+                          acceptance=acceptance)
+    rate = population_annealing(coin_world(), cfg, generator).history[0]["acceptance_rate"]
+    if acceptance == "text":
+        assert rate == 1.0
+    elif acceptance == "printed":
+        assert rate < 0.75
+    else:
+        assert 0.75 < rate < 1.0
+
+
+def test_gaps_per_episode_steps_further_than_the_batch_average(generator):
+    # the per-episode update (eq. 4.16-4.17 after each of E episodes) moves about E times as far
+    # as one step along the batch average
+    from ignota.policies.fsc import FSC, FSCPopulation
+
+    fsc = FSC.random(2, 2, 2, torch.Generator().manual_seed(1))
+    start = FSCPopulation.from_fscs([fsc] * 8)
+    lengths = {}
+    for update in ("batch", "episode"):
+        cfg = AnnealingConfig(population=8, proposals=1, episodes=20, cloning=0.0, jumping=0.0, gaps=1.0,
+                              initial_temperature=1e12, max_iterations=1, max_steps=10, initial_states=2,
+                              max_states=2, gaps_step_size=0.01, gaps_update=update)
+        res = population_annealing(outcome_world(), cfg, generator, initial_population=start)
+        lengths[update] = float((res.population.action_weights - start.action_weights).detach().norm())
+    assert 8 < lengths["episode"] / lengths["batch"] < 40, lengths
+
+
+def test_in_place_updates_the_module(generator):
+    from ignota.policies.fsc import FSCPopulation
+
+    pop = FSCPopulation.uniform(4, 1, 3, 2, 2)
+    weights = pop.transition_weights
+    cfg = AnnealingConfig(population=4, proposals=20, episodes=3, max_states=3, jumping=0.5, max_iterations=2)
+    res = population_annealing(outcome_world(), cfg, generator, initial_population=pop, in_place=True)
+    assert res.population is pop and pop.transition_weights is weights
+    assert not bool((pop.transition_weights == 0).all()) and pop.sizes.tolist() == res.history[-1]["sizes"]
