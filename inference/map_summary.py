@@ -27,6 +27,7 @@ __all__ = [
     "variation_of_information",
     "edge_probabilities",
     "summarise_samples",
+    "chain_diagnostics",
     "fit_map",
 ]
 
@@ -186,25 +187,62 @@ def summarise_samples(samples: torch.Tensor, log_likelihood: Sequence[float], lo
     return out
 
 
+def chain_diagnostics(traces: dict[str, Sequence[Sequence[float]]]) -> tuple[dict, dict]:
+    """Split R-hat and effective sample size (Pyro's ``split_gelman_rubin`` and
+    ``effective_sample_size``, Gelman et al. BDA3 11.4-11.5) of each named trace, given as one
+    list per chain (equal lengths). Returns ``(r_hat, effective_samples)`` dicts of floats; a
+    constant trace has R-hat 1 and as many effective samples as draws."""
+    from pyro.ops.stats import effective_sample_size, split_gelman_rubin
+
+    r_hat, ess = {}, {}
+    for name, chains in traces.items():
+        x = torch.as_tensor(np.asarray(chains, dtype=np.float64))
+        if x.dim() != 2 or x.shape[1] < 4:
+            r_hat[name], ess[name] = None, None
+            continue
+        if float(x.max() - x.min()) == 0.0:
+            r_hat[name], ess[name] = 1.0, float(x.numel())
+            continue
+        r_hat[name] = float(split_gelman_rubin(x, chain_dim=0, sample_dim=1))
+        ess[name] = float(effective_sample_size(x, chain_dim=0, sample_dim=1))
+    return r_hat, ess
+
+
 def fit_map(sensor, observations, model: str = "itm", iterations: int = 5000, seed: int = 0, truth=None,
             g: float = 0.5, alpha: float = 5.0, edge_model: str = "exact", capacity: int | None = None,
-            warmup: int = 0, progress: bool = False, prepared: bool = False):
+            warmup: int = 0, progress: bool = False, prepared: bool = False, chains: int = 1):
     """Run the ITM (``model="itm"``) or PTM (``"ptm"``) Gibbs kernel under ``pyro.infer.MCMC``
-    for ``iterations`` recorded sweeps and summarise. Returns ``(summary, samples, kernel)``."""
+    for ``iterations`` recorded sweeps and summarise. Returns ``(summary, samples, kernel)``.
+
+    With ``chains > 1``, chain ``c`` runs with seed ``seed + c`` from its own random start; the
+    summary pools every chain's samples (``samples`` is ``(chains * iterations, T)``, chain by
+    chain; ``kernel`` is the last chain's), and ``summary.extra`` holds ``chains`` and the split
+    R-hat and effective sample size of the log joint and the number of places
+    (:func:`chain_diagnostics`; with one chain, its two halves)."""
     if model not in ("itm", "ptm"):
         raise ValueError(f"fit_map: model must be 'itm' or 'ptm', got {model!r}")
     if iterations < 1:
         raise ValueError(f"fit_map: iterations must be positive, got {iterations}")
-    kernel: MapGibbsKernel
-    if model == "itm":
-        kernel = ITMGibbs(sensor, observations, g=g, capacity=capacity, edge_model=edge_model, seed=seed,
-                          prepared=prepared)
-    else:
-        kernel = PTMGibbs(sensor, observations, alpha=alpha, seed=seed, prepared=prepared)
+    if chains < 1:
+        raise ValueError(f"fit_map: chains must be positive, got {chains}")
+    data = observations if prepared else sensor.prepare(observations)
+    all_samples, ll, lj, places = [], [], [], []
     start = time.perf_counter()
-    samples = run_mcmc(kernel, iterations, warmup_steps=warmup, progress=progress)
+    kernel: MapGibbsKernel
+    for c in range(int(chains)):
+        if model == "itm":
+            kernel = ITMGibbs(sensor, data, g=g, capacity=capacity, edge_model=edge_model, seed=seed + c,
+                              prepared=True)
+        else:
+            kernel = PTMGibbs(sensor, data, alpha=alpha, seed=seed + c, prepared=True)
+        all_samples.append(run_mcmc(kernel, iterations, warmup_steps=warmup, progress=progress))
+        ll.append(list(kernel.history["log_likelihood"]))
+        lj.append(list(kernel.history["log_joint"]))
+        places.append(list(kernel.history["num_places"]))
     seconds = time.perf_counter() - start
+    samples = torch.cat(all_samples, 0)
     name = f"itm-{edge_model}" if model == "itm" else "ptm"
-    summary = summarise_samples(samples, kernel.history["log_likelihood"], kernel.history["log_joint"],
-                                kernel.data.prior, truth, name, seconds)
+    summary = summarise_samples(samples, sum(ll, []), sum(lj, []), kernel.data.prior, truth, name, seconds)
+    r_hat, ess = chain_diagnostics({"log_joint": lj, "num_places": places})
+    summary.extra.update(chains=int(chains), r_hat=r_hat, effective_samples=ess)
     return summary, samples, kernel

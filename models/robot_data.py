@@ -462,22 +462,22 @@ def carmen_dataset(
 
 
 def austin_dataset(robot_dir=None, *, seed: int = 0, walk: str = "simulated", n_observations: int = 31,
-                   radius: float = 1.5) -> RobotDataset:
+                   radius: float = 1.5, n_places: int | None = 9, min_separation: float = 8.0) -> RobotDataset:
     """The Austin (ACES) data set of thesis 7.5.2: nine places chosen by :func:`select_places`
     from ``aces-corrected.log.gz`` (its corridor crossings and corners, 8 m apart), a simulated
     walk of 31 observations (the size of the author's subset) drawing real scans near each
     place, odometry by Algorithm 7.1. ``walk="log"`` uses the log's own 15 visits instead."""
     root = Path(robot_dir) if robot_dir is not None else _shared_robot_dir()
-    return carmen_dataset(root / "aces-corrected.log.gz", name="austin", n_places=9, radius=radius,
-                          min_separation=8.0, walk=walk, n_observations=n_observations, seed=seed)
+    return carmen_dataset(root / "aces-corrected.log.gz", name="austin", n_places=n_places, radius=radius,
+                          min_separation=min_separation, walk=walk, n_observations=n_observations, seed=seed)
 
 
 def csail_dataset(robot_dir=None, *, seed: int = 0, walk: str = "simulated", n_observations: int | None = None,
-                  n_places: int | None = None, radius: float = 1.5) -> RobotDataset:
+                  n_places: int | None = None, radius: float = 1.5, min_separation: float = 8.0) -> RobotDataset:
     """The MIT CSAIL log through the same procedure (every qualifying place, 8 m apart)."""
     root = Path(robot_dir) if robot_dir is not None else _shared_robot_dir()
     return carmen_dataset(root / "csail-corrected.log.gz", name="csail", n_places=n_places, radius=radius,
-                          min_separation=8.0, walk=walk, n_observations=n_observations, seed=seed)
+                          min_separation=min_separation, walk=walk, n_observations=n_observations, seed=seed)
 
 
 def _rigid_fit_2d(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, float]:

@@ -30,7 +30,29 @@ def register(sub) -> None:
     p.add_argument("--g", type=float, default=0.5, help="ITM geometric ratio (default 0.5)")
     p.add_argument("--alpha", type=float, default=5.0, help="PTM concentration (default 5)")
     p.add_argument("--out", metavar="DIR", help="write figures, samples.json and summary.json here")
-    p.add_argument("--progress", action="store_true", help="show Pyro's progress bar on stderr")
+    p.add_argument("--progress", action="store_true",
+                   help="progress bars on stderr: scan matching (robot logs, cold cache) and every chain's sweeps")
+    robot = p.add_argument_group("robot logs (austin, csail, a CARMEN log)")
+    robot.add_argument("--matcher", choices=("idc", "correlative"), default=None,
+                       help="scan matcher for the laser sensor: correlative (batched Olson 2009, the default) or idc "
+                            "(the thesis' Iterative Dual Correspondence, slow)")
+    robot.add_argument("--laser-scale", default=None, metavar="S",
+                       help="laser model scale s: std (default, chosen by agreement with the true places on the shared "
+                            "logs), rms, mean (the author's code) or a positive number in m^2")
+    robot.add_argument("--places", type=int, default=None, metavar="N",
+                       help="number of places to select (default: every qualifying one; nine for austin)")
+    robot.add_argument("--place-radius", type=float, default=1.5, metavar="M",
+                       help="radius (m) of a place's disc of scans (default 1.5)")
+    robot.add_argument("--place-separation", type=float, default=8.0, metavar="M",
+                       help="least distance (m) between place centres, at least twice the radius (default 8)")
+    robot.add_argument("--walk", choices=("simulated", "log"), default="simulated",
+                       help="observations: a simulated walk on the place graph drawing real scans (default) or the "
+                            "log's own visits in order")
+    robot.add_argument("--device", default="cpu", metavar="DEV",
+                       help="torch device for scan matching, e.g. cuda (default cpu; sampling runs on the CPU)")
+    p.add_argument("--chains", type=int, default=1, metavar="C",
+                   help="independent chains (seeds S, S+1, ...); the summary pools them and reports split R-hat and "
+                        "effective sample size of the log joint and the number of places (default 1)")
     add_common(p)
     p.set_defaults(func=run)
 
@@ -47,18 +69,41 @@ def run(args) -> int:
         raise CLIError(f"--g must lie in (0, 1), got {args.g}")
     if not args.alpha > 0.0:
         raise CLIError(f"--alpha must be positive, got {args.alpha}")
+    if args.chains < 1:
+        raise CLIError(f"--chains must be positive, got {args.chains}")
+    if args.places is not None and args.places < 1:
+        raise CLIError(f"--places must be positive, got {args.places}")
+    if not args.place_radius > 0.0:
+        raise CLIError(f"--place-radius must be positive, got {args.place_radius}")
+    if not args.place_separation >= 2 * args.place_radius:
+        raise CLIError(f"--place-separation must be at least twice --place-radius ({2 * args.place_radius:g}), got "
+                       f"{args.place_separation:g}")
+    scale = _laser_scale(args.laser_scale)
+    if args.device != "cpu":
+        import torch
+
+        try:
+            torch.empty(1, device=args.device)
+        except (RuntimeError, AssertionError) as e:
+            raise CLIError(f"--device {args.device}: not available here ({str(e).splitlines()[0][:100]})") from None
     out = check_writable(args.out, directory=True) if args.out else None
     import torch
 
-    from ignota.experiments.topological_maps import load_problem
+    from ignota.experiments.topological_maps import DEFAULT_MATCHER, load_problem
     from ignota.inference.map_summary import fit_map
 
     torch.set_default_dtype(torch.float64)
-    problem = load_problem(args.dataset, seed=args.seed)
+    problem = load_problem(args.dataset, seed=args.seed, matcher=args.matcher or DEFAULT_MATCHER, laser_scale=scale,
+                           places=args.places, place_radius=args.place_radius, place_separation=args.place_separation,
+                           walk=args.walk, device=args.device, progress=args.progress)
     summary, samples, kernel = fit_map(problem.sensor, problem.observations, model=args.model,
                                        iterations=args.iterations, seed=args.seed, truth=problem.truth, g=args.g,
-                                       alpha=args.alpha, edge_model=args.edge_model, progress=args.progress)
+                                       alpha=args.alpha, edge_model=args.edge_model, progress=args.progress,
+                                       chains=args.chains)
     result = summary.to_json(traces=False)
+    result.pop("extra", None)
+    for key in ("chains", "r_hat", "effective_samples"):
+        result[key] = summary.extra[key]
     result["dataset"] = problem.name
     result["observations"] = int(samples.shape[1])
     result["true_places"] = len(set(problem.truth)) if problem.truth is not None else None
@@ -95,6 +140,22 @@ def run(args) -> int:
         print(f"  places histogram {dict(summary.places_histogram)}")
         print(f"  best map: {summary.best_num_places} places" + (f", ARI {ari:.3f}" if ari is not None else ""))
     return 0
+
+
+def _laser_scale(text):
+    from ignota.experiments.topological_maps import DEFAULT_LASER_SCALE
+
+    if text is None:
+        return DEFAULT_LASER_SCALE
+    if text in ("std", "rms", "mean"):
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0.0 or value == float("inf"):
+        raise CLIError(f"--laser-scale must be std, rms, mean or a positive number, got {text!r}")
+    return value
 
 
 def _write_json(path, obj) -> None:

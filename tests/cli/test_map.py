@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-from ._run import assert_user_error, ignota
+from ._run import assert_user_error, ignota, in_process
 
 KEYS = ("distinct_samples", "log_likelihood_variance", "places_histogram", "best_places",
         "best_adjusted_rand_index", "seconds")
@@ -43,3 +43,63 @@ def test_user_errors(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"odometry": [[0, 0], [1]]}')
     assert_user_error(ignota("map", bad, "--model", "itm"), "bad.json")
+
+
+KNOBS = ("--laser-scale", "--matcher", "--places", "--place-radius", "--place-separation", "--walk", "--chains",
+         "--device", "--progress")
+
+
+def test_help_lists_every_knob():
+    r = ignota("map", "--help")
+    assert r.returncode == 0
+    for knob in KNOBS:
+        assert knob in r.stdout, knob
+
+
+def test_chains_report_r_hat_and_effective_samples():
+    r = ignota("map", "two-squares", "--model", "ptm", "--iterations", "20", "--chains", "3", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    for key in KEYS:
+        assert key in out
+    assert out["chains"] == 3 and sum(out["places_histogram"].values()) == 60
+    for key in ("r_hat", "effective_samples"):
+        assert set(out[key]) == {"log_joint", "num_places"}
+    assert out["effective_samples"]["log_joint"] > 0 and out["r_hat"]["log_joint"] > 0.5
+
+
+def test_robot_log_knobs_and_one_cache(tmp_path, monkeypatch):
+    """Every robot knob reaches the data set and the matcher: three places of the ACES log, its
+    own visits, the batched correlative matcher with a progress bar on a cold cache; the second
+    run reads the matrix from the cache (no bar), the same one the API's match_errors uses."""
+    from tests.conftest import ROBOT_DIR, require_shared
+
+    require_shared(ROBOT_DIR)
+    monkeypatch.setenv("IGNOTA_CACHE", str(tmp_path))
+    args = ("map", "austin", "--model", "itm", "--iterations", "20", "--places", "3", "--walk", "log",
+            "--place-radius", "1.4", "--place-separation", "7", "--matcher", "correlative", "--laser-scale", "0.2",
+            "--device", "cpu", "--json")
+    r = ignota(*args, "--progress")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["true_places"] == 3 and out["observations"] == len(out["best_places"]) >= 3
+    assert "correlative matches" in r.stderr
+    cached = list((tmp_path / "scan_matching").glob("match-correlative-*.npz"))
+    assert len(cached) == 1
+    again = ignota(*args)
+    assert again.returncode == 0 and "matches" not in again.stderr
+    assert json.loads(again.stdout)["best_places"] == out["best_places"]
+    assert list((tmp_path / "scan_matching").glob("*.npz")) == cached
+
+
+def test_knob_errors(capsys):
+    """One subprocess (the real entry point), the rest in this process (same code path, no new
+    interpreter each)."""
+    base = ("map", "two-squares", "--model", "itm")
+    assert_user_error(ignota(*base, "--place-separation", "2"), "--place-separation", "twice")
+    assert_user_error(in_process(capsys, *base, "--chains", "0"), "--chains")
+    assert_user_error(in_process(capsys, *base, "--places", "0"), "--places")
+    assert_user_error(in_process(capsys, *base, "--place-radius", "-1"), "--place-radius")
+    assert_user_error(in_process(capsys, *base, "--laser-scale", "wide"), "--laser-scale")
+    assert_user_error(in_process(capsys, *base, "--laser-scale", "-0.5"), "--laser-scale")
+    assert_user_error(in_process(capsys, *base, "--device", "nonsense"), "--device")
