@@ -23,7 +23,7 @@ from ignota.models import TabularPOMDP
 
 from .fsc import FSC, FSCPopulation
 
-__all__ = ["chain_matrices", "fsc_state_values", "fsc_value", "population_values"]
+__all__ = ["chain_matrices", "never_ending", "fsc_state_values", "fsc_value", "population_values"]
 
 
 def chain_matrices(pomdp: TabularPOMDP, mu_a: Tensor, mu_c: Tensor) -> tuple[Tensor, Tensor]:
@@ -56,23 +56,59 @@ def chain_matrices(pomdp: TabularPOMDP, mu_a: Tensor, mu_c: Tensor) -> tuple[Ten
     return p.reshape(s * n, s * n), r.reshape(s * n)
 
 
+def never_ending(pomdp: TabularPOMDP, mu_a: Tensor, p: Tensor) -> Tensor:
+    """``bad[x]``, shape ``(S * N,)``: true where, from pair ``x``, the chain reaches with positive
+    probability a closed set of pairs it never leaves (no terminal state, no discount), so that
+    an undiscounted episode does not end with probability one and the infinite-horizon value is
+    undefined. Decided on the graph of ``P > 0`` (exact: a probability of 1e-13 is an edge), not
+    on a condition number, so slow but certain termination is not mistaken for none."""
+    n = p.shape[0]
+    if pomdp.discount < 1.0:
+        return torch.zeros(n, dtype=torch.bool, device=p.device)
+    edges = (p.detach() > 0).cpu()
+    # a pair can end in one step when an action of positive probability can enter a terminal state
+    T = pomdp.transition.detach().to("cpu", torch.float64)
+    into_terminal = (T * pomdp.terminal.to("cpu", torch.float64)[None, None, :]).sum(-1) > 0  # (A, S)
+    can_end = ((mu_a.detach().cpu()[:, :, None] > 0) & into_terminal[None]).any(1).T.reshape(n)  # (S * N,)
+    can_end |= pomdp.terminal.cpu().repeat_interleave(mu_a.shape[0])  # terminal pairs: value 0, already ended
+    # pairs that can reach a leaking row (backward closure)
+    reach = can_end.clone()
+    while True:
+        grown = reach | (edges & reach[None, :]).any(1)
+        if bool((grown == reach).all()):
+            break
+        reach = grown
+    # pairs that can reach a pair that cannot end
+    bad = ~reach
+    while True:
+        grown = bad | (edges & bad[None, :]).any(1)
+        if bool((grown == bad).all()):
+            break
+        bad = grown
+    return bad.to(p.device)
+
+
 def fsc_state_values(pomdp: TabularPOMDP, mu_a: Tensor, mu_c: Tensor, horizon: int | None = None) -> Tensor:
     """``V[s, m]``, shape ``(S, N)``: expected (discounted) return from world state ``s`` with
     internal state ``m`` before the first action, by the linear solve (``horizon=None``) or by
-    ``horizon`` Bellman backups (episodes cut after ``horizon`` actions)."""
+    ``horizon`` Bellman backups (episodes cut after ``horizon`` actions).
+
+    With ``horizon=None`` and no discount, pairs from which the episode does not end with
+    probability one (:func:`never_ending`) get ``nan``; the others are solved exactly, however
+    slowly they end (one step of iterative refinement keeps ill-conditioned systems accurate)."""
     p, r = chain_matrices(pomdp, mu_a, mu_c)
     gamma = pomdp.discount
     if horizon is None:
-        eye = torch.eye(p.shape[0], dtype=p.dtype, device=p.device)
-        system = eye - gamma * p
-        message = ("the controller does not reach a terminal state with probability one "
-                   "(I - gamma P is singular); pass horizon=<step limit> for the truncated value")
-        try:
-            v = torch.linalg.solve(system, r)
-        except RuntimeError:  # torch.linalg.LinAlgError
-            raise ValueError(message) from None
-        if not torch.isfinite(v).all() or float(torch.linalg.cond(system.detach())) > 1e13:
-            raise ValueError(message)
+        bad = never_ending(pomdp, mu_a, p)
+        good = torch.nonzero(~bad).squeeze(-1)
+        v = torch.full_like(r, float("nan"))
+        if good.numel():
+            sub = p[good][:, good]
+            system = torch.eye(good.numel(), dtype=p.dtype, device=p.device) - gamma * sub
+            rhs = r[good]
+            x = torch.linalg.solve(system, rhs)
+            x = x + torch.linalg.solve(system, rhs - system @ x)  # one refinement step
+            v = v.index_put((good,), x)
     else:
         if horizon < 0:
             raise ValueError(f"horizon must be non-negative, got {horizon}")
@@ -91,7 +127,14 @@ def fsc_value(pomdp: TabularPOMDP, fsc: FSC, horizon: int | None = None) -> Tens
     mu_a, mu_c = fsc()
     v = fsc_state_values(pomdp, mu_a, mu_c, horizon)
     b0 = pomdp.initial_belief.to(dtype=v.dtype, device=v.device)
-    return (b0 * v[:, fsc.initial_state]).sum()
+    start = v[:, fsc.initial_state]
+    live = b0 > 0
+    if horizon is None and bool(torch.isnan(start[live]).any()):
+        s = int(torch.nonzero(live & torch.isnan(start))[0, 0])
+        raise ValueError(f"the controller does not reach a terminal state with probability one (from world state "
+                         f"{s} with internal state {fsc.initial_state} it can enter a set of states it never leaves, "
+                         f"and the task is undiscounted); pass horizon=<step limit> for the truncated value")
+    return (b0[live] * start[live]).sum()
 
 
 def population_values(pomdp: TabularPOMDP, population: FSCPopulation, horizon: int | None = None) -> Tensor:

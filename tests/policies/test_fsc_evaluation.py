@@ -106,3 +106,19 @@ def test_exact_value_and_torch_rollouts_on_cuda(generator):
     assert fsc_value(pomdp.to("cuda"), gpu_fsc, horizon=40).item() == pytest.approx(cpu, abs=1e-10)
     returns, _ = rollout_torch(pomdp, fsc, 20000, generator, max_steps=40, device="cuda")
     assert abs(returns.mean().item() - cpu) < 4.5 * returns.std().item() / 20000**0.5
+
+
+@pytest.mark.parametrize("weight, tolerance", [(10.0, 1e-10), (20.0, 1e-6), (30.0, 1e-2)])
+def test_slow_but_certain_termination_has_its_value(weight, tolerance):
+    # Undiscounted Tiger, one state listening with probability 1 - 2 exp(-weight) / (1 + ...):
+    # the episode ends with probability one (after about 5e12 steps at weight 30), so the value
+    # exists: sum_s b0(s) r(s) / p_open, r the expected reward of a step. (The former condition
+    # number test called this "does not reach a terminal state".) Float64 loses digits as p_open
+    # approaches 1e-16: relative error measured 4e-13, 4e-8 and 1e-3.
+    pomdp = tiger(episodic=True, discount=1.0)
+    fsc = FSC(torch.tensor([[weight, 0.0, 0.0]]), torch.zeros(1, 2, 1))
+    with torch.no_grad():
+        mu = fsc.action_probs()[0]
+        closed = float((pomdp.initial_belief * (mu[:, None] * pomdp.expected_reward).sum(0)).sum() / (mu[1] + mu[2]))
+        value = float(fsc_value(pomdp, fsc))
+    assert abs(value - closed) <= tolerance * abs(closed)
