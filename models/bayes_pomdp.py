@@ -245,32 +245,32 @@ class EpisodeBatch:
         path = Path(path)
         obs, acts, rews, sts, lines = [], [], [], [], []
         try:
-            f = open(path, encoding="utf-8-sig", errors="strict")
+            f = open(path, "rb")  # bytes, decoded line by line, so that a bad byte's line is known
         except IsADirectoryError:
             raise ValueError(f"{path} is a directory, expected a JSONL file") from None
         with f:
-            line_no = 0
-            try:
-                for line_no, line in enumerate(f, 1):
-                    if not line.strip():
-                        continue
-                    where = f"{path}:{line_no}"
-                    rec = _json_record(line, where)
-                    where = f"{where}: episode {len(obs) + 1}"
-                    n = _check_symbols(rec.get("observations"), "observations", where, num_observations, None)
-                    obs.append(rec["observations"])
-                    acts.append(rec.get("actions"))
-                    rews.append(rec.get("rewards"))
-                    sts.append(rec.get("states"))
-                    lines.append(line_no)
-                    if acts[-1] is not None:
-                        _check_symbols(acts[-1], "actions", where, num_actions, n - 1)
-                    if rews[-1] is not None:
-                        _check_rewards(rews[-1], where, n - 1)
-                    if sts[-1] is not None and with_states:
-                        _check_symbols(sts[-1], "states", where, None, n)
-            except UnicodeDecodeError as error:
-                raise ValueError(f"{path}:{line_no + 1}: not UTF-8 text ({error.reason})") from None
+            for line_no, raw in enumerate(f, 1):
+                try:
+                    line = raw.decode("utf-8-sig" if line_no == 1 else "utf-8")
+                except UnicodeDecodeError as error:
+                    raise ValueError(f"{path}:{line_no}: not UTF-8 text ({error.reason} at byte {error.start})") from None
+                if not line.strip():
+                    continue
+                where = f"{path}:{line_no}"
+                rec = _json_record(line, where)
+                where = f"{where}: episode {len(obs) + 1}"
+                n = _check_symbols(rec.get("observations"), "observations", where, num_observations, None)
+                obs.append(rec["observations"])
+                acts.append(rec.get("actions"))
+                rews.append(rec.get("rewards"))
+                sts.append(rec.get("states"))
+                lines.append(line_no)
+                if acts[-1] is not None:
+                    _check_symbols(acts[-1], "actions", where, num_actions, n - 1)
+                if rews[-1] is not None:
+                    _check_rewards(rews[-1], where, n - 1)
+                if sts[-1] is not None and with_states:
+                    _check_symbols(sts[-1], "states", where, None, n)
         if not obs:
             raise ValueError(f"{path}: no episodes")
 
@@ -293,7 +293,7 @@ def _json_record(line: str, where: str) -> dict:
     try:
         rec = json.loads(line)
     except json.JSONDecodeError as error:
-        raise ValueError(f"{where}:{error.colno}: not valid JSON ({error.msg})") from None
+        raise ValueError(f"{where}: not valid JSON ({error.msg} at column {error.colno})") from None
     except RecursionError:
         raise ValueError(f"{where}: JSON nested too deeply") from None
     if not isinstance(rec, dict):

@@ -194,7 +194,7 @@ def test_episode_batch_from_jsonl(tmp_path):
     assert h.num_actions == 1 and h.rewards is None and h.actions.shape == (2, 2)
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"observations": [0, 1], "actions": [0, 1]}\n')
-    with pytest.raises(ValueError, match=r"bad.jsonl: episode 1: 2 observations need 1 actions, got 2"):
+    with pytest.raises(ValueError, match=r"bad.jsonl:1: episode 1: 2 observations need 1 actions, got 2"):
         EpisodeBatch.from_jsonl(bad)
     bad.write_text('{"observations": [0]}\nnot json\n')
     with pytest.raises(ValueError, match=r"bad.jsonl:2: not valid JSON"):
