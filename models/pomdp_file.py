@@ -212,7 +212,25 @@ class _Parser:
 
     def bad_keyword(self) -> str:
         return ("expected a preamble field (discount:, values:, states:, actions:, observations:), "
-                f"start:, or a T:, O: or R: entry, found {self.found()}")
+                f"start:, or a T:, O: or R: entry, found {self.found()}{self.suggestion()}")
+
+    def suggestion(self) -> str:
+        """A hint for an unknown word where a keyword was expected: the nearest form, or that
+        the file looks like XML (a POMDPX file)."""
+        import difflib
+
+        tok = self.peek()
+        if tok is None:
+            return ""
+        if tok.startswith("<"):
+            return "; this looks like XML: a SARSOP POMDPX file is read when its name ends in .pomdpx"
+        forms = {"discount": "discount:", "values": "values:", "states": "states:", "actions": "actions:",
+                 "observations": "observations:", "start": "start:", "include": "start include:",
+                 "exclude": "start exclude:", "T": "T:", "O": "O:", "R": "R:"}
+        close = difflib.get_close_matches(tok.rstrip(":").lower(), [k.lower() for k in forms], n=1, cutoff=0.6)
+        if close:
+            return f"; did you mean {next(v for k, v in forms.items() if k.lower() == close[0])}?"
+        return ""
 
     def preamble_field(self, name: str):
         if name == "discount":
@@ -277,7 +295,15 @@ class _Parser:
             self.pos += 1
             return "uniform", None, here
         if tok is not None and not self.at_keyword() and tok[0] not in "0123456789+-.":
-            return "state", self.index(self.state_index, "state", "start:", wildcard=False), here
+            first = self.index(self.state_index, "state", "start:", wildcard=False)
+            # "start: s1 s2 ..." (a list of state names) means uniform over them, as
+            # "start include: s1 s2" does (docs/deviations.md)
+            chosen = [first]
+            while self.pos < self.n and not self.at_keyword() and self.tokens[self.pos] in self.state_index:
+                chosen.append(self.index(self.state_index, "state", "start:", wildcard=False))
+            if len(chosen) > 1:
+                return "include", chosen, here
+            return "state", first, here
         run = self.pos
         while run < self.n and self.tokens[run][0] in "0123456789+-." and self.tokens[run] != ":":
             run += 1

@@ -6,9 +6,9 @@ from ignota.commands import add_common
 
 
 def register(sub) -> None:
-    p = sub.add_parser("info", help="summarise a world or .POMDP file",
-                       description="Print a summary of SOURCE (a built-in world's name or a .POMDP file).")
-    p.add_argument("source", metavar="SOURCE", help="built-in world name or path to a .POMDP file")
+    p = sub.add_parser("info", help="summarise a world, .POMDP or .pomdpx file",
+                       description="Print a summary of SOURCE (a built-in world's name, a .POMDP file or a SARSOP .pomdpx file).")
+    p.add_argument("source", metavar="SOURCE", help="built-in world name or path to a .POMDP or .pomdpx file")
     add_common(p, seed=False)
     p.set_defaults(func=run)
 

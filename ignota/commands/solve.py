@@ -38,7 +38,7 @@ def register(sub) -> None:
                        description="Solve SOURCE with MDP value iteration, exact POMDP value iteration "
                                    "(incremental pruning) or HSVI, and report bounds on the value of the "
                                    "initial belief. HSVI prints its bounds against time on stderr.")
-    p.add_argument("source", metavar="SOURCE", help="built-in world name or path to a .POMDP file")
+    p.add_argument("source", metavar="SOURCE", help="built-in world name or path to a .POMDP or .pomdpx file")
     p.add_argument("--method", choices=METHODS, default="hsvi", help="planner (default hsvi)")
     p.add_argument("--gap", type=float, default=0.01, metavar="G",
                    help="hsvi: stop when upper - lower <= G at b0 (default 0.01)")

@@ -40,3 +40,15 @@ def test_info_on_a_shared_file(pomdp_dir, capsys):
 def test_info_on_a_bad_source(tmp_path, capsys):
     assert_user_error(in_process(capsys, "info", "no-such-world"), "ignota info: error:", "'no-such-world'", "tiger")
     assert_user_error(in_process(capsys, "info", tmp_path), "is a directory")
+
+
+def test_info_and_solve_read_pomdpx(pomdp_dir, capsys):
+    """SARSOP's POMDPX files (issue 14, part 4); one too large for a dense model is one line."""
+    summary = json.loads(in_process(capsys, "info", pomdp_dir / "Tiger.pomdpx", "--json").stdout)
+    assert (summary["states"], summary["actions"], summary["observations"]) == (2, 3, 2)
+    assert summary["name"] == "Tiger" and summary["discount"] == 0.95
+    solved = json.loads(in_process(capsys, "solve", pomdp_dir / "Tiger.pomdpx", "--method", "exact",
+                                   "--epsilon", "1e-4", "--json").stdout)
+    assert solved["lower"] <= 19.371368 <= solved["upper"]
+    assert_user_error(ignota("info", pomdp_dir / "RockSample_7_8.pomdpx"),
+                      "ignota info: error:", "states=12800, actions=13", "over the memory limit")

@@ -1,0 +1,374 @@
+"""Reader for SARSOP's POMDPX format (XML, factored), into the same :class:`TabularPOMDP`.
+
+A POMDPX file declares state variables (each a pair ``vnamePrev``/``vnameCurr`` with a list of
+values), observation variables, one action variable and reward variables, then conditional
+probability tables: ``InitialStateBelief`` (``P(x_0)``), ``StateTransitionFunction``
+(``P(x_1 | action, x_0)``), ``ObsFunction`` (``P(o | action, x_1)``) and ``RewardFunction``
+(``R(action, x_0[, x_1, o])``, summed over the functions given). Each table is a list of
+``<Entry>``: an ``<Instance>`` with one token per parent and then the child (rewards have no
+child), each a value's name, ``*`` (every value, the numbers repeated) or ``-`` (every value,
+one number each, in row-major order over the ``-`` positions), and a ``<ProbTable>`` (or
+``<ValueTable>``) of numbers, ``identity`` or ``uniform``. Later entries override earlier ones,
+as in SARSOP.
+
+The flat state is the product of the state variables in the order declared (the first varies
+slowest), named by their values joined with ``_`` (one variable: its value names); the flat
+observation likewise. The flat model is dense (``A x S x S`` transitions): its size is checked
+against the memory limit (:mod:`ignota.models.limits`) before anything is allocated, so
+RockSample[7,8] (12,800 product states, 17 GB dense) is refused with one line until a sparse
+model type exists.
+
+Hostile input: the XML is parsed with :mod:`xml.etree.ElementTree` only after the text has
+been checked to hold no ``<!DOCTYPE`` or ``<!ENTITY`` declaration (so no entity expansion, no
+external entities), the file's size is capped, and every count and product of counts is checked
+before it is allocated. Errors are :class:`POMDPXError` (a ``ValueError``) naming the file and
+the table.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .limits import check_memory
+from .pomdp import TabularPOMDP
+
+__all__ = ["POMDPXError", "read_pomdpx", "parse_pomdpx"]
+
+#: Largest file read (bytes): RockSample[7,8] is 130 kB; a POMDPX file of a model that fits in
+#: memory densely is far below this.
+MAX_FILE_BYTES = 256 * 2**20
+
+_DECLARATION = re.compile(rb"<!\s*(DOCTYPE|ENTITY)", re.IGNORECASE)
+
+
+class POMDPXError(ValueError):
+    """A POMDPX file is malformed or describes an inconsistent model."""
+
+
+@dataclass
+class _Var:
+    name: str
+    values: list[str]
+
+    @property
+    def size(self) -> int:
+        return len(self.values)
+
+
+def read_pomdpx(path: str | os.PathLike, dtype: torch.dtype = torch.float64) -> TabularPOMDP:
+    """Read a POMDPX file into a :class:`TabularPOMDP` (see the module docstring)."""
+    path = Path(path)
+    size = path.stat().st_size
+    if size > MAX_FILE_BYTES:
+        raise POMDPXError(f"{path}: {size} bytes, over the {MAX_FILE_BYTES} bytes a POMDPX file may have")
+    with open(path, "rb") as f:
+        data = f.read(MAX_FILE_BYTES + 1)
+    return parse_pomdpx(data, name=path.stem, source=str(path), dtype=dtype)
+
+
+def parse_pomdpx(data: bytes | str, name: str = "pomdpx", source: str = "<string>",
+                 dtype: torch.dtype = torch.float64) -> TabularPOMDP:
+    """Parse POMDPX text (bytes or str); ``source`` names it in error messages."""
+    raw = data.encode("utf-8") if isinstance(data, str) else data
+    if _DECLARATION.search(raw):
+        raise POMDPXError(f"{source}: DOCTYPE and ENTITY declarations are refused (no entity expansion)")
+    try:
+        root = ET.fromstring(raw)
+    except ET.ParseError as error:
+        raise POMDPXError(f"{source}: not well-formed XML: {error}") from None
+    return _Reader(root, source, name, dtype).model()
+
+
+class _Reader:
+    def __init__(self, root: ET.Element, source: str, name: str, dtype: torch.dtype):
+        self.source, self.name, self.dtype = source, name, dtype
+        if root.tag != "pomdpx":
+            raise self.error(f"the root element is <{root.tag}>, expected <pomdpx>")
+        self.root = root
+        variables = self.one(root, "Variable")
+        self.states: list[tuple[_Var, _Var]] = []  # (previous, current)
+        self.observations: list[_Var] = []
+        self.action: _Var | None = None
+        self.rewards: list[str] = []
+        self.domain: dict[str, _Var] = {}
+        for element in variables:
+            if element.tag == "StateVar":
+                prev, curr = element.get("vnamePrev"), element.get("vnameCurr")
+                if not prev or not curr:
+                    raise self.error("a <StateVar> needs vnamePrev and vnameCurr")
+                values = self.values(element, prev)
+                pair = (self.declare(prev, values), self.declare(curr, values))
+                self.states.append(pair)
+            elif element.tag == "ObsVar":
+                self.observations.append(self.declare(self.vname(element), self.values(element, self.vname(element))))
+            elif element.tag == "ActionVar":
+                if self.action is not None:
+                    raise self.error("more than one <ActionVar> (only one action variable is supported)")
+                self.action = self.declare(self.vname(element), self.values(element, self.vname(element)))
+            elif element.tag == "RewardVar":
+                self.rewards.append(self.vname(element))
+            else:
+                raise self.error(f"unknown element <{element.tag}> in <Variable>")
+        if not self.states:
+            raise self.error("no <StateVar> declared")
+        if self.action is None:
+            raise self.error("no <ActionVar> declared")
+        if not self.observations:
+            raise self.error("no <ObsVar> declared")
+        self.prev_names = [p.name for p, _ in self.states]
+        self.curr_names = [c.name for _, c in self.states]
+        self.dims = [p.size for p, _ in self.states]
+        self.obs_dims = [o.size for o in self.observations]
+        self.n_s = math.prod(self.dims)
+        self.n_a = self.action.size
+        self.n_o = math.prod(self.obs_dims)
+        item = torch.finfo(dtype).bits // 8
+        # the dense flat model: T (A, S, S) and O (A, S, O), and at most one (A, S, S) reward
+        # and the (A, S...) product temporaries, all before any allocation
+        estimate = item * (3 * self.n_a * self.n_s * self.n_s + 2 * self.n_a * self.n_s * self.n_o)
+        check_memory(estimate, f"{source}: states={self.n_s}, actions={self.n_a}, observations={self.n_o} "
+                               f"(a dense model in float{8 * item})")
+
+    # ------------------------------------------------------------------ helpers
+    def error(self, message: str) -> POMDPXError:
+        return POMDPXError(f"{self.source}: {message}")
+
+    def one(self, parent: ET.Element, tag: str) -> ET.Element:
+        found = parent.findall(tag)
+        if len(found) != 1:
+            raise self.error(f"expected one <{tag}> in <{parent.tag}>, found {len(found)}")
+        return found[0]
+
+    def vname(self, element: ET.Element) -> str:
+        name = element.get("vname")
+        if not name:
+            raise self.error(f"a <{element.tag}> needs a vname")
+        return name
+
+    def values(self, element: ET.Element, name: str) -> list[str]:
+        enum = element.find("ValueEnum")
+        if enum is not None:
+            values = (enum.text or "").split()
+        else:
+            count = element.find("NumValues")
+            if count is None:
+                raise self.error(f"variable {name!r} has neither <ValueEnum> nor <NumValues>")
+            try:
+                n = int((count.text or "").strip())
+            except ValueError:
+                raise self.error(f"variable {name!r}: <NumValues> must be an integer, got {count.text!r}") from None
+            if not 0 < n <= 10**7:
+                raise self.error(f"variable {name!r}: <NumValues> must lie in 1..10^7, got {n}")
+            values = [f"s{i}" for i in range(n)]
+        if not values:
+            raise self.error(f"variable {name!r} has no values")
+        if len(set(values)) != len(values):
+            raise self.error(f"variable {name!r} repeats a value name")
+        return values
+
+    def declare(self, name: str, values: list[str]) -> _Var:
+        if name in self.domain:
+            raise self.error(f"variable {name!r} declared twice")
+        var = _Var(name, values)
+        self.domain[name] = var
+        return var
+
+    @staticmethod
+    def numbers(text: str) -> list[str]:
+        return (text or "").split()
+
+    # ------------------------------------------------------------------ tables
+    def table(self, element: ET.Element, where: str, *, child: bool) -> tuple[list[str], np.ndarray]:
+        """A ``<CondProb>`` (``child``) or ``<Func>`` as ``(variables, array)``: the array's axes
+        are the parents and then the child (for a CondProb), in the file's order."""
+        var = self.one(element, "Var").text
+        var = (var or "").strip()
+        parents_text = (self.one(element, "Parent").text or "").split()
+        parents = [] if parents_text == ["null"] else parents_text
+        axes = parents + ([var] if child else [])
+        for v in axes:
+            if v not in self.domain:
+                raise self.error(f"{where}: unknown variable {v!r} (declared: {', '.join(self.domain)})")
+        if not child and var not in self.rewards:
+            raise self.error(f"{where}: {var!r} is not a declared <RewardVar>")
+        shape = tuple(self.domain[v].size for v in axes)
+        check_memory(8 * math.prod(shape), f"{where}: a table over {', '.join(axes)}")
+        table = np.zeros(shape)
+        parameter = self.one(element, "Parameter")
+        kind = parameter.get("type", "TBL").strip()
+        if kind != "TBL":
+            raise self.error(f"{where}: only Parameter type TBL is supported, got {kind!r}")
+        entries = parameter.findall("Entry")
+        if not entries:
+            raise self.error(f"{where}: no <Entry>")
+        for k, entry in enumerate(entries, 1):
+            self.entry(entry, axes, table, f"{where}, entry {k}", child)
+        return axes, table
+
+    def entry(self, entry: ET.Element, axes: list[str], table: np.ndarray, where: str, child: bool) -> None:
+        instance = (self.one(entry, "Instance").text or "").split()
+        if len(instance) != len(axes) and not (len(axes) == 0 and instance == ["-"]):
+            raise self.error(f"{where}: <Instance> has {len(instance)} tokens, expected {len(axes)} "
+                             f"({' '.join(axes) or 'none'})")
+        if not axes:
+            instance = []
+        index: list = []
+        dash: list[int] = []
+        star: list[int] = []
+        for position, (token, axis) in enumerate(zip(instance, axes)):
+            var = self.domain[axis]
+            if token == "-":
+                index.append(slice(None))
+                dash.append(position)
+            elif token == "*":
+                index.append(slice(None))
+                star.append(position)
+            else:
+                try:
+                    index.append(var.values.index(token))
+                except ValueError:
+                    raise self.error(f"{where}: {token!r} is not a value of {axis!r} "
+                                     f"({' '.join(var.values[:10])}{' ...' if var.size > 10 else ''})") from None
+        tag = "ProbTable" if child else "ValueTable"
+        values_el = entry.find(tag)
+        if values_el is None:
+            raise self.error(f"{where}: missing <{tag}>")
+        text = (values_el.text or "").strip()
+        target_shape = [table.shape[p] for p in dash + star] if axes else []
+        sliced = sorted(dash + star)
+        if text == "identity":
+            if len(dash) != 2 or table.shape[dash[0]] != table.shape[dash[1]]:
+                raise self.error(f"{where}: identity needs exactly two '-' positions of equal size")
+            block = np.eye(table.shape[dash[0]])
+            shape = [table.shape[p] if p in dash else 1 for p in sliced]
+            table[tuple(index)] = block.reshape(shape)
+            return
+        if text == "uniform":
+            if not child:
+                raise self.error(f"{where}: uniform is for probability tables")
+            table[tuple(index)] = 1.0 / table.shape[-1]
+            return
+        try:
+            numbers = np.array([float(x) for x in text.split()])
+        except ValueError:
+            raise self.error(f"{where}: <{tag}> must hold numbers, identity or uniform, got {text[:40]!r}") from None
+        if not np.all(np.isfinite(numbers)):
+            raise self.error(f"{where}: <{tag}> holds a non-finite number")
+        expected = math.prod(table.shape[p] for p in dash)
+        if numbers.size == 1 and expected != 1:
+            table[tuple(index)] = numbers[0]
+            return
+        if numbers.size != expected:
+            raise self.error(f"{where}: <{tag}> has {numbers.size} numbers, expected {expected} "
+                             f"(one per combination of the '-' positions) or 1")
+        shape = [table.shape[p] if p in dash else 1 for p in sliced]
+        del target_shape
+        table[tuple(index)] = numbers.reshape(shape) if sliced else numbers.reshape(())
+
+    def tables(self, section: str, *, child: bool, required: bool = True) -> list[tuple[list[str], np.ndarray]]:
+        found = self.root.findall(section)
+        if len(found) > 1:
+            raise self.error(f"<{section}> given {len(found)} times")
+        if not found:
+            if required:
+                raise self.error(f"missing <{section}>")
+            return []
+        tag = "CondProb" if child else "Func"
+        out = []
+        for k, element in enumerate(found[0].findall(tag), 1):
+            var = (element.findtext("Var") or "").strip()
+            out.append(self.table(element, f"<{section}> {tag} {k} ({var})", child=child))
+        return out
+
+    # ------------------------------------------------------------------ flat model
+    def expand(self, axes: list[str], table: np.ndarray, frame: list[str]) -> np.ndarray:
+        """``table`` (axes named ``axes``) as an array broadcastable over ``frame``."""
+        for v in axes:
+            if v not in frame:
+                raise self.error(f"variable {v!r} cannot appear here (allowed: {', '.join(frame)})")
+        order = sorted(range(len(axes)), key=lambda i: frame.index(axes[i]))
+        moved = np.transpose(table, order) if axes else table
+        shape = [self.domain[v].size if v in axes else 1 for v in frame]
+        return moved.reshape(shape)
+
+    def product(self, section: str, children: list[str], parents_frame: list[str]) -> np.ndarray:
+        """The product of a section's CondProbs over the frame ``parents_frame + children``; every
+        child must have exactly one table."""
+        frame = parents_frame + children
+        tables = self.tables(section, child=True)
+        seen = [axes[-1] for axes, _ in tables]
+        for c in children:
+            if seen.count(c) != 1:
+                raise self.error(f"<{section}> must give one CondProb for {c!r}, found {seen.count(c)}")
+        extra = [c for c in seen if c not in children]
+        if extra:
+            raise self.error(f"<{section}> has a CondProb for {extra[0]!r}, expected only {', '.join(children)}")
+        out = np.ones([self.domain[v].size for v in frame])
+        for axes, table in tables:
+            out = out * self.expand(axes, table, frame)
+        return out
+
+    def model(self) -> TabularPOMDP:
+        a_name = self.action.name
+        discount_text = self.root.findtext("Discount")
+        if discount_text is None:
+            raise self.error("missing <Discount>")
+        try:
+            discount = float(discount_text.strip())
+        except ValueError:
+            raise self.error(f"<Discount> must be a number, got {discount_text.strip()[:40]!r}") from None
+        if not 0.0 <= discount <= 1.0:
+            raise self.error(f"<Discount> must lie in [0, 1], got {discount}")
+        n_a, n_s, n_o = self.n_a, self.n_s, self.n_o
+        b0 = self.product("InitialStateBelief", self.prev_names, []).reshape(n_s)
+        t = self.product("StateTransitionFunction", self.curr_names, [a_name] + self.prev_names)
+        t = t.reshape(n_a, n_s, n_s)
+        obs_names = [o.name for o in self.observations]
+        z = self.product("ObsFunction", obs_names, [a_name] + self.curr_names).reshape(n_a, n_s, n_o)
+        funcs = self.tables("RewardFunction", child=False, required=False)
+        frame = [a_name] + self.prev_names + self.curr_names + obs_names
+        uses_next = any(v in self.curr_names for axes, _ in funcs for v in axes)
+        uses_obs = any(v in obs_names for axes, _ in funcs for v in axes)
+        shape = (n_a, n_s, n_s if uses_next or uses_obs else 1, n_o if uses_obs else 1)
+        check_memory(8 * math.prod(shape), f"{self.source}: the reward table {shape}")
+        reward = np.zeros(shape)
+        n_x = len(self.prev_names)
+        groups = [(0, 1), (1, 1 + n_x), (1 + n_x, 1 + 2 * n_x), (1 + 2 * n_x, len(frame))]
+        for axes, table in funcs:
+            full = self.expand(axes, table, frame)  # broadcastable over the frame
+            target, flat = [], []
+            for lo, hi in groups:  # a group of variables is used (expand it all) or not (all 1)
+                used = any(full.shape[k] != 1 for k in range(lo, hi))
+                sizes = [self.domain[frame[k]].size if used else 1 for k in range(lo, hi)]
+                target += sizes
+                flat.append(math.prod(sizes))
+            reward = reward + np.broadcast_to(full, target).reshape(flat)
+        names = self.state_names()
+        obs = self.flat_names(self.observations)
+        try:
+            return TabularPOMDP(torch.as_tensor(t, dtype=self.dtype), torch.as_tensor(z, dtype=self.dtype),
+                                torch.as_tensor(reward, dtype=self.dtype), torch.as_tensor(b0, dtype=self.dtype),
+                                discount, state_names=names, action_names=list(self.action.values),
+                                observation_names=obs, name=self.name)
+        except ValueError as error:
+            raise self.error(str(error)) from None
+
+    def state_names(self) -> list[str]:
+        return self.flat_names([p for p, _ in self.states])
+
+    @staticmethod
+    def flat_names(variables: list[_Var]) -> list[str]:
+        if len(variables) == 1:
+            return list(variables[0].values)
+        names = [""]
+        for var in variables:
+            names = [f"{n}_{v}" if n else v for n in names for v in var.values]
+        return names
