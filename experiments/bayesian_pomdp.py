@@ -737,21 +737,26 @@ class MMazeConfig:
     vbem_tolerance: float = 1e-6
     planner: str = "hsvi"
     """``hsvi`` (the thesis) or ``qmdp`` (a fast stand-in for experiments on the pipeline)."""
-    hsvi_time_limit: float = 60.0
-    """Seconds of HSVI per learned model (the thesis: at most 10 minutes)."""
+    hsvi_trials: int | None = 2000
+    """HSVI's budget per learned model in trials (``max_trials``): a budget in work, not seconds,
+    so that the same seed gives the same numbers on any machine (the thesis: at most 10 minutes).
+    On the learned models of the quick scale HSVI reaches the gap within 80 trials."""
+    hsvi_time_limit: float | None = None
+    """Optional wall-clock cap in seconds as well (None: none; a run that hits it is no longer
+    reproducible from its seed, and says so in ``hsvi_stopped``)."""
     hsvi_gap: float = 0.01
     seed: int = 0
 
     @classmethod
     def quick(cls) -> "MMazeConfig":
         """Tiny runs for tests and notebooks."""
-        return cls(repetitions=1, episodes=20, hsvi_time_limit=2.0)
+        return cls(repetitions=1, episodes=20, hsvi_trials=100)
 
     @classmethod
     def fewer_runs(cls) -> "MMazeConfig":
-        """The thesis' data protocol (100 episodes) with 4 of its 40 repetitions and at most 5 s of
-        HSVI per model: the quick scale of ``ignota reproduce``."""
-        return cls(repetitions=4, hsvi_time_limit=5.0)
+        """The thesis' data protocol (100 episodes) with 4 of its 40 repetitions and at most 500
+        HSVI trials per model: the quick scale of ``ignota reproduce``."""
+        return cls(repetitions=4, hsvi_trials=500)
 
     @classmethod
     def paper(cls) -> "MMazeConfig":
@@ -888,7 +893,9 @@ def _mmaze_summarise(scale: str, results: dict[str, dict], out_dir: Path, config
     lines = [
         f"M-Maze with priors (thesis 6.4.3, Tables 6.2 and 6.3): deterministic 11-state M-Maze, I, T and Z "
         f"unknown, {cfg.episodes} data episodes per repetition, VBEM at most {cfg.vbem_iterations} iterations, "
-        f"planner {cfg.planner}" + (f" ({cfg.hsvi_time_limit:g} s per model; the thesis allowed 10 min)" if cfg.planner == "hsvi" else "")
+        f"planner {cfg.planner}" + (f" (at most {cfg.hsvi_trials} trials per model"
+                                    + (f" and {cfg.hsvi_time_limit:g} s" if cfg.hsvi_time_limit is not None else "")
+                                    + "; the thesis allowed 10 min)" if cfg.planner == "hsvi" else "")
         + f", returns at discount {cfg.discount} over at most {cfg.max_steps} steps, evaluated exactly from both "
         "starts (the mean of the two). Repetitions per cell: "
         + ", ".join(f"{p}/{q} {len(v)}" for (p, q), v in sorted(cells.items())) + " (thesis: 40).",
@@ -966,6 +973,7 @@ register(Experiment(
     units=_mmaze_units,
     summarise=lambda scale, results, out_dir: _mmaze_summarise(scale, results, out_dir),
     estimated_seconds=lambda scale: 24 * 3.0 if scale == "quick" else 240 * 65.0,
+    revision=1,  # 1: HSVI's budget in trials, not seconds (issue 11, item 9)
 ))
 
 
@@ -973,5 +981,8 @@ def _hsvi_policy(model: TabularPOMDP, cfg: MMazeConfig):
     """HSVI (Smith and Simmons 2004) on the learned model; its lower-bound policy acts."""
     from ignota.policies.hsvi import hsvi
 
-    result = hsvi(model, gap=cfg.hsvi_gap, time_limit=cfg.hsvi_time_limit)
-    return result.policy(), {"hsvi_lower": float(result.lower), "hsvi_upper": float(result.upper)}
+    result = hsvi(model, gap=cfg.hsvi_gap, time_limit=cfg.hsvi_time_limit, max_trials=cfg.hsvi_trials)
+    stopped = ("gap" if result.converged else "trials" if cfg.hsvi_trials is not None and result.trials >= cfg.hsvi_trials
+               else "time")
+    return result.policy(), {"hsvi_lower": float(result.lower), "hsvi_upper": float(result.upper),
+                             "hsvi_trials": int(result.trials), "hsvi_stopped": stopped}
