@@ -56,7 +56,10 @@ def svi_steps(args) -> None:
         pyro.clear_param_store()
         model = lambda kw=kw: bayes_pomdp_model(batch, prior, **kw)  # noqa: E731
         elbo = TraceEnum_ELBO(max_plate_nesting=1, strict_enumeration_warning=False)
-        svi = SVI(model, AutoDelta(model), Adam({"lr": 0.01}), elbo)
+        from pyro import poutine
+
+        guide = AutoDelta(poutine.block(model, expose=list(prior.tables())))  # the state sites are enumerated
+        svi = SVI(model, guide, Adam({"lr": 0.01}), elbo)
         svi.step()
         reps = 1 if "enumerate" in kw.get("hidden", "") else 5
         times = []
