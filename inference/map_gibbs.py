@@ -452,11 +452,13 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
     half_log_2pi = 0.5 * math.log(2.0 * math.pi)
     incremental = is_itm and exact
     L = pb.shape[0]
-    trans = np.zeros((K, K), np.int64)
+    # the network state exists only for the exact ITM: the PTM (capacity T) allocates no K x K
+    Kn = K if incremental else 0
+    trans = np.zeros((Kn, Kn), np.int64)
     m = np.zeros(K, np.int64)
     nd = np.zeros(K, np.int64)
     sumlogq = np.zeros(K)
-    cache = np.zeros((K, L))
+    cache = np.zeros((Kn, L))
     valid = np.zeros(K, np.bool_)
     scratch = np.empty(L)
     moments = np.empty(L)
@@ -692,39 +694,90 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
         _sweep_conjugate(z, u, K, *data.conjugate, is_itm, exact, alpha, data.q, data.log_q, data.log_start, data.pb)
         if is_itm:
             _label_swaps(z, data, generator)
+        else:
+            z = _first_appearance(z)
         return _state(z, data, state.sweeps + 1)
-    stats = sensor.empty_stats(d, K)
-    for t in range(T):
-        sensor.add(stats, d, int(z[t]), t)
+    # PTM: the sensor's statistics cover the labels up to the highest in use plus one (a new
+    # place takes the lowest free label), doubled when a sweep needs more, so that a sweep costs
+    # O(T x places), not O(T x capacity) with capacity T
+    Kw = K if is_itm else min(K, int(z.max()) + 2)
+
+    def fresh_stats(width):
+        st = sensor.empty_stats(d, width)
+        for s_ in range(T):
+            if z[s_] >= 0:
+                sensor.add(st, d, int(z[s_]), s_)
+        return st
+
+    stats = fresh_stats(Kw)
     u = torch.rand(T, generator=generator, dtype=torch.float64).numpy()
     exact = is_itm and data.prior.edge_model == "exact"
-    out = np.empty(K)
+    out = np.empty(Kw)
     log_alpha = math.log(data.prior.alpha) if not is_itm else 0.0
-    sizes = np.bincount(z, minlength=K).astype(np.float64) if not is_itm else None
+    sizes = np.bincount(z, minlength=Kw).astype(np.float64) if not is_itm else None
+    if exact:
+        # the exact network's incremental state, as in the compiled sweep: O(capacity) per
+        # observation instead of rebuilding every place's departures (O(T))
+        L = data.pb.shape[0]
+        net = (np.zeros((K, K), np.int64), np.zeros(K, np.int64), np.zeros(K, np.int64), np.zeros(K),
+               np.zeros((K, L)), np.zeros(K, np.bool_))
+        scratch, moments = np.empty(L), np.empty(L)
+        for s_ in range(T - 1):
+            _net_change(z[s_], z[s_ + 1], 1, *net[:4], net[5], data.log_q)
     for t in range(T):
         old = int(z[t])
         sensor.remove(stats, d, old, t)
+        if exact:
+            if t > 0:
+                _net_change(z[t - 1], old, -1, *net[:4], net[5], data.log_q)
+            if t < T - 1:
+                _net_change(old, z[t + 1], -1, *net[:4], net[5], data.log_q)
         z[t] = -1
-        if is_itm:
+        if exact:
+            _net_conditional_exact(z, t, *net, data.q, data.log_q, data.log_start, data.pb, out, scratch, moments)
+        elif is_itm:
             _itm_conditional(z, t, data.q, data.log_q, data.log_start, data.pb, exact, out)
         else:
             sizes[old] -= 1.0
+            free = np.flatnonzero(sizes == 0.0)
+            if len(free) == 0:  # every working label in use (then Kw < K, as K >= T)
+                grown = min(K, 2 * Kw)
+                sizes = np.concatenate([sizes, np.zeros(grown - Kw)])
+                free = np.array([Kw])
+                Kw = grown
+                stats, out = fresh_stats(Kw), np.empty(Kw)
             with np.errstate(divide="ignore"):
                 np.log(sizes, out=out)
-            free = np.flatnonzero(sizes == 0.0)
             out[free[0]] = log_alpha
         logw = out + sensor.log_predictive(stats, d, t)
         w = np.exp(logw - logw.max())
         cdf = np.cumsum(w)
         k = int(np.searchsorted(cdf, u[t] * cdf[-1], side="right"))
-        k = min(k, K - 1)
+        k = min(k, Kw - 1)
         z[t] = k
         sensor.add(stats, d, k, t)
+        if exact:
+            if t > 0:
+                _net_change(z[t - 1], k, 1, *net[:4], net[5], data.log_q)
+            if t < T - 1:
+                _net_change(k, z[t + 1], 1, *net[:4], net[5], data.log_q)
         if not is_itm:
             sizes[k] += 1.0
     if is_itm:
         _label_swaps(z, data, generator)
+    else:
+        z = _first_appearance(z)
     return _state(z, data, state.sweeps + 1)
+
+
+def _first_appearance(z: np.ndarray) -> np.ndarray:
+    """PTM labels renumbered in order of first appearance (the CRP joint is a function of the
+    partition, so this changes nothing the sampler targets; it keeps the labels in use at
+    ``0..places-1``, which bounds the next sweep's work by the number of places)."""
+    _, first, inverse = np.unique(z, return_index=True, return_inverse=True)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    return rank[inverse].astype(np.int64)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -19,3 +19,49 @@ def test_samples_match_exact_posterior():
     emp, bound = sampled_within_bound(kernel, exact, n)
     wrong = exact_partition_posterior(make_data(sensor, OBS, ITMPrior(0.5, 3, "exact")), 3)
     assert tv(emp, wrong) > bound
+
+
+def test_generic_sweep_costs_observations_times_places():
+    """A user-written sensor (no conjugate_form: the generic sweep) is asked for predictives over
+    the labels in use plus room to grow, not over the PTM's capacity T: 400 observations of 3
+    well-separated places, started from a single place (so the working labels must grow), and
+    every predictive of a sweep has a width of at most twice the places in use plus one. The
+    draws are those of the compiled sweep."""
+    import numpy as np
+    import torch
+
+    from ignota.inference.map_gibbs import step
+    from ignota.models.sensors import OdometrySensor
+
+    class Counting(OdometrySensor):
+        def __init__(self):
+            super().__init__((0.0, 0.0), 100.0, 1.0)
+            self.widths = []
+
+        def conjugate_form(self, data):
+            return None
+
+        def log_predictive(self, stats, data, t):
+            out = super().log_predictive(stats, data, t)
+            self.widths.append(len(out))
+            return out
+
+    gen = torch.Generator().manual_seed(0)
+    centres = torch.tensor([[-20.0, 0.0], [0.0, 20.0], [20.0, 0.0]])
+    x = centres[torch.arange(400) % 3] + torch.randn(400, 2, generator=gen)
+    sensor = Counting()
+    kernel = PTMGibbs(sensor, x, alpha=1.0, init="one")
+    kernel.setup(0)
+    state = step(kernel.state, kernel.data, torch.Generator().manual_seed(1))
+    most = 0
+    for i in range(3):
+        most = max(most, int(state.active.sum()))
+        sensor.widths.clear()
+        state = step(state, kernel.data, torch.Generator().manual_seed(2 + i))
+        assert max(sensor.widths) <= 2 * (most + 1), (most, max(sensor.widths))
+    assert most < 400 // 4
+    fast = PTMGibbs(OdometrySensor((0.0, 0.0), 100.0, 1.0), x, alpha=1.0, init="one")
+    fast.setup(0)
+    a = step(fast.state, fast.data, torch.Generator().manual_seed(1))
+    b = step(kernel.state, kernel.data, torch.Generator().manual_seed(1))
+    assert np.array_equal(a.assignment.numpy(), b.assignment.numpy())
