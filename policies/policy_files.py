@@ -3,6 +3,8 @@
 :func:`load_policy` reads what ``ignota simulate --policy`` (and any script) is given:
 
 - ``random``: uniformly random actions;
+- ``pomcp``: online Monte-Carlo tree search in the simulated model
+  (:class:`~ignota.policies.pomcp.POMCP`, ``simulations`` per step);
 - ``FILE.fsc.json`` (any name whose content is an ignota FSC file, see below): a finite state
   controller, stochastic weights kept (:class:`~ignota.policies.fsc.FSCAgent`);
 - ``FILE.pg``: a pomdp-solve policy graph (a deterministic controller);
@@ -51,7 +53,7 @@ FSC_VERSION = 1
 #: weight difference between a policy graph's chosen entry and the others (exp(-1000) == 0.0)
 PG_WEIGHT_GAP = 1000.0
 #: what :func:`load_policy` accepts, for error messages and ``--help``
-POLICY_FORMS = "'random', an FSC file (.json, from ignota anneal --out), a policy graph (.pg) or alpha vectors (.alpha)"
+POLICY_FORMS = "'random', 'pomcp', an FSC file (.json, from ignota anneal --out), a policy graph (.pg) or alpha vectors (.alpha)"
 
 
 # --------------------------------------------------------------------------- FSC files
@@ -161,7 +163,8 @@ def read_pg(path: str | os.PathLike, num_actions: int, num_observations: int) ->
 
 
 # --------------------------------------------------------------------------- specifications
-def load_policy(spec: str, pomdp, *, belief_model=None, generator: torch.Generator | None = None):
+def load_policy(spec: str, pomdp, *, belief_model=None, generator: torch.Generator | None = None,
+                simulations: int | None = None):
     """The agent a policy specification names (see the module docstring for the forms).
 
     Parameters
@@ -171,6 +174,7 @@ def load_policy(spec: str, pomdp, *, belief_model=None, generator: torch.Generat
     belief_model : TabularPOMDP, optional, where an ``.alpha`` policy tracks its belief (default
         ``pomdp``; it must have the same actions and observations)
     generator : torch.Generator, optional, for a controller's draws outside ``sample_episode``
+    simulations : int, optional, for ``"pomcp"``: simulations per step (default 1000)
 
     Raises
     ------
@@ -181,6 +185,10 @@ def load_policy(spec: str, pomdp, *, belief_model=None, generator: torch.Generat
 
     if spec == "random":
         return RandomAgent(pomdp.num_actions)
+    if spec == "pomcp":  # online planning in the simulated model (policies/pomcp.py)
+        from .pomcp import POMCP
+
+        return POMCP(pomdp, simulations=1000 if simulations is None else simulations)
     path = Path(spec)
     if not path.exists():
         raise ValueError(f"--policy {spec!r}: expected {POLICY_FORMS}; no such file")

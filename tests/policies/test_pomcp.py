@@ -1,0 +1,132 @@
+"""POMCP: the tabular generative model samples the model's distributions, a user's own
+simulator plugs in, the agent runs in sample_episode and gymnasium loops with seeded draws, and
+on Tiger its mean discounted return reaches the exact optimum (slow tier)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.models import TabularPOMDP, sample_episode
+from ignota.models.gym_env import make_env, run_episode
+from ignota.models.worlds import tiger
+from ignota.policies.pomcp import POMCP, GenerativeModel, TabularGenerative
+
+TIGER_95 = 19.371368  # pomdp-solve (../shared/reference/values.md)
+
+
+def random_pomdp(seed, s=3, a=2, o=3):
+    g = torch.Generator().manual_seed(seed)
+    t = torch.rand(a, s, s, generator=g) ** 2
+    z = torch.rand(a, s, o, generator=g) ** 2
+    r = torch.randn(a, s, s, o, generator=g)
+    return TabularPOMDP.from_arrays(t / t.sum(-1, keepdim=True), z / z.sum(-1, keepdim=True), r, discount=0.9)
+
+
+def test_tabular_generative_model_samples_t_o_and_the_full_reward():
+    p = random_pomdp(0)
+    model = TabularGenerative(p)
+    assert isinstance(model, GenerativeModel)
+    rng = np.random.default_rng(0)
+    n = 8000
+    counts = np.zeros((3, 3))
+    reward = 0.0
+    for _ in range(n):
+        s2, o, r, terminal = model.step(1, 0, rng)
+        counts[s2, o] += 1
+        reward += r
+        assert not terminal
+    joint = (p.transition[0, 1][:, None] * p.observation[0]).numpy()  # P(s', o | s=1, a=0)
+    assert np.abs(counts / n - joint).max() < 4 * math.sqrt(0.25 / n)
+    assert reward / n == pytest.approx(float(p.expected_reward[0, 1]), abs=0.08)
+    b0 = np.bincount([model.initial_state(rng) for _ in range(4000)], minlength=3) / 4000
+    assert np.abs(b0 - p.initial_belief.numpy()).max() < 0.04
+
+
+class HandTiger:
+    """Tiger written as a plain simulator (states are strings): a user's own generative model."""
+
+    discount = 0.95
+    num_actions = 3  # listen, open-left, open-right
+
+    def initial_state(self, rng, observation=None):
+        return "left" if rng.random() < 0.5 else "right"
+
+    def step(self, state, action, rng):
+        if action == 0:
+            correct = rng.random() < 0.85
+            heard = state if correct else ("right" if state == "left" else "left")
+            return state, 0 if heard == "left" else 1, -1.0, False
+        opened = "left" if action == 1 else "right"
+        return self.initial_state(rng), int(rng.random() < 0.5), -100.0 if opened == state else 10.0, False
+
+
+def test_a_users_simulator_plugs_in_and_listens_first():
+    agent = POMCP(HandTiger(), simulations=2000, max_depth=10, exploration=110.0)
+    agent.reset(None, torch.Generator().manual_seed(0))
+    assert agent.act() == 0  # at the uniform belief only listening is sensible
+    agent.observe(0, 0, -1.0)
+    assert len(agent.root.particles) >= agent.min_particles
+    assert all(s in ("left", "right") for s in agent.root.particles)
+    # after hearing the tiger on the left twice more, the right door is opened or it listens on
+    assert agent.stats.simulations == 2000
+
+
+def test_same_seed_same_episode_in_sample_episode_and_gymnasium():
+    p = tiger()
+    runs = []
+    for _ in range(2):
+        agent = POMCP(p, simulations=200, max_depth=8)
+        runs.append(sample_episode(p, agent, torch.Generator().manual_seed(3), max_steps=15).actions)
+    assert runs[0] == runs[1]
+    env = make_env("tiger", max_steps=10)
+    episode = run_episode(env, POMCP(p, simulations=100, max_depth=6), torch.Generator().manual_seed(1), seed=5)
+    assert len(episode.actions) == 10 and episode.truncated
+    assert all(0 <= a < 3 for a in episode.actions)
+
+
+def test_reinvigoration_by_rejection_when_the_child_was_never_simulated():
+    p = tiger()
+    agent = POMCP(p, simulations=1, max_depth=2, min_particles=50)
+    agent.reset(0, torch.Generator().manual_seed(0))
+    agent.search()
+    agent.observe(0, 1, -1.0)  # at most one child exists after one simulation
+    assert len(agent.root.particles) >= 50 and agent.stats.reinvigorated >= 49
+
+
+def test_errors():
+    with pytest.raises(TypeError, match="generative model"):
+        POMCP(object())
+    with pytest.raises(ValueError, match="simulations"):
+        POMCP(tiger(), simulations=0)
+
+
+@pytest.mark.slow
+def test_tiger_mean_discounted_return_reaches_the_exact_optimum():
+    """Mean discounted return over 100-step episodes (gamma^100 = 0.006: the truncation costs
+    at most about 0.12) within three standard errors of V*(b0) = 19.371."""
+    p = tiger(discount=0.95)
+    agent = POMCP(p, simulations=1000, max_depth=15)
+    g = torch.Generator().manual_seed(11)
+    returns = np.array([sample_episode(p, agent, g, max_steps=100).discounted_return(0.95) for _ in range(60)])
+    se = returns.std(ddof=1) / math.sqrt(returns.size)
+    assert abs(returns.mean() - TIGER_95) <= 3 * se + 0.12, (returns.mean(), se)
+
+
+def test_cli_simulate_with_pomcp(capsys):
+    import json
+
+    from tests.cli._run import assert_user_error, in_process
+
+    result = in_process(capsys, "simulate", "tiger", "--policy", "pomcp", "--simulations", "100",
+                        "--episodes", "2", "--max-steps", "5", "--out", "-")
+    assert result.returncode == 0, result.stderr
+    episodes = [json.loads(line) for line in result.stdout.splitlines()]
+    assert len(episodes) == 2 and all(len(e["actions"]) == 5 for e in episodes)
+    assert_user_error(in_process(capsys, "simulate", "tiger", "--simulations", "5", "--episodes", "1", "--out", "-"),
+                      "--simulations applies to --policy pomcp")
+    assert_user_error(in_process(capsys, "simulate", "tiger", "--policy", "pomcp", "--simulations", "0",
+                                 "--episodes", "1", "--out", "-"), "--simulations must be at least 1")
