@@ -220,7 +220,9 @@ def itm_model(sensor, num_observations: int, prior: ITMPrior, num_maps: int = 1,
     urn model has no ``C``/``E`` and draws transitions from its counts instead), ``theta`` per
     place (through ``sensor.pyro_parameters``), ``z_t`` of shape ``(num_maps,)`` and ``x_t``.
     Returns ``(places, alive)``: ``(num_maps, T)`` long labels and a bool mask that is False
-    from the first step a walk could not take (a place without edges).
+    from the first step a walk could not take (a place without edges). From there on the walk's
+    ``z_t`` and ``x_t`` sites are masked (``pyro.poutine.mask``): they add nothing to the log
+    density, so a trace of a dead walk scores only what the walk produced.
     """
     import pyro
     import pyro.distributions as dist
@@ -241,7 +243,8 @@ def itm_model(sensor, num_observations: int, prior: ITMPrior, num_maps: int = 1,
         places, alives = [z], [alive]
         for t in range(num_observations):
             obs_t = None if observations is None else _index_obs(observations, t)
-            sensor.pyro_observation(f"x_{t}", _index_theta(theta, rows, z), obs_t)
+            with pyro.poutine.mask(mask=alive):  # a dead walk observes nothing
+                sensor.pyro_observation(f"x_{t}", _index_theta(theta, rows, z), obs_t)
             if t + 1 == num_observations:
                 break
             if prior.edge_model == "exact":
@@ -252,7 +255,8 @@ def itm_model(sensor, num_observations: int, prior: ITMPrior, num_maps: int = 1,
             deg = row.sum(-1, keepdim=True)
             alive = alive & (deg[:, 0] > 0)
             probs = torch.where(deg > 0, row / deg.clamp_min(1e-300), torch.full_like(row, 1.0 / K))
-            z_next = pyro.sample(f"z_{t + 1}", dist.Categorical(probs))
+            with pyro.poutine.mask(mask=alive):  # nor moves: the step could not be taken
+                z_next = pyro.sample(f"z_{t + 1}", dist.Categorical(probs))
             counts[rows, z, z_next] += 1.0
             z = z_next
             places.append(z)

@@ -97,3 +97,29 @@ def test_bad_prior_is_rejected():
         ITMPrior(g=1.5)
     with pytest.raises(ValueError, match="edge_model"):
         ITMPrior(edge_model="bogus")
+
+
+def test_a_dead_walk_contributes_nothing_after_it_dies():
+    """With no edges at all every walk dies after its first observation: the trace's log density
+    is that of C, E, theta, z_0 and x_0 only, whatever the later observations are (the mask the
+    docstring promises); a live walk's later sites do count."""
+    prior = ITMPrior(g=0.5, capacity=3)
+    sensor = OdometrySensor((0.0, 0.0), 10.0, 3.0)
+    T, maps = 4, 2
+    x = torch.randn(T, maps, 2, generator=torch.Generator().manual_seed(0))
+
+    def logp(edges, obs):
+        model = pyro.poutine.condition(itm_model, data={"E": edges})
+        tr = pyro.poutine.trace(model).get_trace(sensor, T, prior, maps, obs)
+        tr.compute_log_prob()
+        later = sum(float(tr.nodes[f"x_{t}"]["log_prob"].sum()) + float(tr.nodes[f"z_{t}"]["log_prob"].sum())
+                    for t in range(1, T))
+        return tr, later
+
+    pyro.set_rng_seed(0)
+    tr, later = logp(torch.zeros(maps, 3, 3), x)
+    places, alive = tr.nodes["_RETURN"]["value"]
+    assert not alive[:, 1:].any() and later == 0.0
+    pyro.set_rng_seed(0)
+    _, later_live = logp(torch.ones(maps, 3, 3), x)
+    assert later_live != 0.0
