@@ -86,6 +86,7 @@ _EXPORTS = {
     "write_policy": "sarsop_policy",
     "format_policy": "sarsop_policy",
     "simulated_value": "sarsop_policy",
+    "policy_value": "sarsop_policy",
     "MAX_POLICY_BYTES": "sarsop_policy",
     # value_iteration
     "ValueIterationResult": "value_iteration",

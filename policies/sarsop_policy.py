@@ -28,8 +28,9 @@ entity reads) is refused before parsing, and every count the file declares (``ve
 
 :func:`write_policy` writes alpha vectors in the same format (with 17 significant digits,
 where SARSOP writes 6), so ignota's policies (HSVI's lower bound, exact value iteration) can be
-given to ``pomdpsim --policy-file`` and ``pomdpeval --policy-file``. :func:`simulated_value`
-evaluates a policy in ignota by simulating its greedy controller.
+given to ``pomdpsim --policy-file`` and ``pomdpeval --policy-file``. :func:`policy_value`
+evaluates a policy in ignota exactly over a horizon (the belief tree of the greedy controller,
+reachable beliefs merged); :func:`simulated_value` estimates it by simulation.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import sys
 import xml.etree.ElementTree as ET
 from xml.parsers import expat
 from dataclasses import dataclass
@@ -51,7 +53,7 @@ from ignota.models.pomdp import TabularPOMDP, sample_episode
 from .alpha_vectors import AlphaVectors
 
 __all__ = ["SarsopPolicy", "read_sarsop_policy", "read_policy", "write_policy", "format_policy", "simulated_value",
-           "MAX_POLICY_BYTES"]
+           "policy_value", "MAX_POLICY_BYTES"]
 
 #: The largest ``.policy`` file read (bytes); pass ``max_bytes`` to read a larger one.
 MAX_POLICY_BYTES = 1 << 30
@@ -259,3 +261,60 @@ def simulated_value(pomdp: TabularPOMDP, alpha: AlphaVectors, episodes: int, gen
     returns = torch.tensor([sample_episode(pomdp, agent, generator, max_steps=max_steps).discounted_return(
         pomdp.discount) for _ in range(episodes)], dtype=torch.float64)
     return float(returns.mean()), float(returns.std() / math.sqrt(episodes))
+
+
+def policy_value(pomdp: TabularPOMDP, alpha: AlphaVectors, horizon: int, belief: Tensor | None = None, *,
+                 max_beliefs: int = 100_000, decimals: int = 12) -> float:
+    """The expected discounted return of ``horizon`` steps of the greedy controller of ``alpha``
+    (act ``alpha.action(b)``, update ``b`` by Bayes' rule) from ``belief`` (default: the initial
+    belief, conditioned on the first observation drawn from ``initial_observation``, as
+    :func:`~ignota.models.pomdp.sample_episode` does), computed exactly over the tree of observations; beliefs equal to ``decimals``
+    decimals are merged, so a policy that reaches few beliefs (Tiger's) costs little. Entering a
+    terminal state ends the episode (the step's reward counts, nothing after it). Raises
+    ``ValueError`` when more than ``max_beliefs`` distinct (belief, steps left) pairs are reached.
+
+    The infinite-horizon value differs from it by at most ``discount**horizon * max |V|``."""
+    if horizon < 0:
+        raise ValueError(f"horizon must be non-negative, got {horizon}")
+    cpu = pomdp.to("cpu", torch.float64)
+    T, Z, R = cpu.transition, cpu.observation, cpu.expected_reward
+    live = (~cpu.terminal).to(torch.float64)
+    gamma = float(cpu.discount)
+    vectors, actions = alpha.vectors.detach().to("cpu", torch.float64), alpha.actions.cpu()
+    memo: dict[tuple, float] = {}
+
+    def value(b: Tensor, steps: int) -> float:
+        if steps == 0:
+            return 0.0
+        key = (steps, tuple(torch.round(b, decimals=decimals).tolist()))
+        hit = memo.get(key)
+        if hit is not None:
+            return hit
+        if len(memo) >= max_beliefs:
+            raise ValueError(f"policy_value: more than max_beliefs={max_beliefs} distinct beliefs reached; "
+                             f"lower the horizon or use simulated_value")
+        a = int(actions[int(torch.argmax(vectors @ b))])
+        total = float(b @ R[a])
+        after = (b @ T[a]) * live  # next-state mass that goes on
+        joint = after[:, None] * Z[a]  # (S', O)
+        for o in range(joint.shape[1]):
+            p = float(joint[:, o].sum())
+            if p > 0:
+                total += gamma * p * value(joint[:, o] / p, steps - 1)
+        memo[key] = total
+        return total
+
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(max(limit, 4 * horizon + 100))
+    try:
+        if belief is not None:
+            return value(torch.as_tensor(belief, dtype=torch.float64), horizon)
+        first = cpu.initial_belief[:, None] * cpu.initial_observation  # (S, O): P(s_1, o_1)
+        total = 0.0
+        for o in range(first.shape[1]):
+            p = float(first[:, o].sum())
+            if p > 0:
+                total += p * value(first[:, o] / p, horizon)
+        return total
+    finally:
+        sys.setrecursionlimit(limit)

@@ -8,10 +8,12 @@ from __future__ import annotations
 import pytest
 import torch
 
+from ignota.models.pomdp import TabularPOMDP
 from ignota.models.worlds import make_world
 from ignota.policies.alpha_vectors import AlphaVectors
 from ignota.policies.hsvi import hsvi
-from ignota.policies.sarsop_policy import format_policy, read_policy, read_sarsop_policy, simulated_value, write_policy
+from ignota.policies.sarsop_policy import (format_policy, policy_value, read_policy, read_sarsop_policy, simulated_value,
+                                           write_policy)
 
 # As pomdpsol 0.96 writes Tiger's policy (numbers with 6 significant digits, a space after each,
 # one vector per line), plus one sparse vector as AlphaPlane::writeSparse writes it.
@@ -146,3 +148,78 @@ def test_format_matches_what_sarsop_reads():
     assert lines[2] == '<AlphaVector vectorLength="2" numObsValue="1" numVectors="1">'
     assert lines[3] == '<Vector action="1" obsValue="0">1.0 -2.5 </Vector>'
     assert lines[4] == "</AlphaVector> </Policy>"
+
+
+# What pomdpsol (SARSOP 0.96, built from AdaCompNUS/sarsop) wrote for ignota's Tiger written as
+# POMDPX (models/pomdpx_write.py), `pomdpsol tiger.pomdpx --precision 0.01`; it reported the
+# bounds [19.3687, 19.3782] on V*(b0).
+POMDPSOL_TIGER = """<?xml version="1.0" encoding="ISO-8859-1"?>
+<Policy version="0.1" type="value" model="tiger.pomdpx" xmlns:xsi="http://www.w3.org/2001/XMLSchema-instance" xsi:noNamespaceSchemaLocation="policyx.xsd">
+<AlphaVector vectorLength="2" numObsValue="1" numVectors="5">
+<Vector action="1" obsValue="0">-81.6003 28.3997 </Vector>
+<Vector action="0" obsValue="0">3.01174 24.6927 </Vector>
+<Vector action="2" obsValue="0">28.3999 -81.6001 </Vector>
+<Vector action="0" obsValue="0">24.6929 3.01211 </Vector>
+<Vector action="0" obsValue="0">19.3687 19.3686 </Vector>
+</AlphaVector> </Policy>
+"""
+POMDPSOL_TIGER_BOUNDS = (19.3687, 19.3782)
+
+
+def test_a_pomdpsol_policy_is_evaluated_within_its_reported_bounds(tmp_path):
+    tiger = make_world("tiger").to(dtype=torch.float64)
+    (tmp_path / "out.policy").write_text(POMDPSOL_TIGER)
+    alpha = read_policy(tmp_path / "out.policy", tiger)
+    low, high = POMDPSOL_TIGER_BOUNDS
+    assert float(alpha.values(tiger.initial_belief)) == pytest.approx(low, abs=1e-4)  # its lower bound, 6 digits
+    horizon = 300
+    tail = tiger.discount ** horizon * 100 / (1 - tiger.discount)  # |V| <= max |R| / (1 - discount)
+    value = policy_value(tiger, alpha, horizon)
+    assert low - 1e-4 - tail <= value <= high + tail, value
+
+
+def _brute_force(pomdp, alpha, horizon):
+    """The same expectation without merging beliefs: every observation sequence."""
+    T, Z, R = pomdp.transition, pomdp.observation, pomdp.expected_reward
+    live = (~pomdp.terminal).to(torch.float64)
+
+    def v(b, k):
+        if k == 0:
+            return 0.0
+        a = alpha.action(b)
+        out = float(b @ R[a])
+        joint = ((b @ T[a]) * live)[:, None] * Z[a]
+        for o in range(joint.shape[1]):
+            p = float(joint[:, o].sum())
+            if p > 0:
+                out += pomdp.discount * p * v(joint[:, o] / p, k - 1)
+        return out
+
+    first = pomdp.initial_belief[:, None] * pomdp.initial_observation
+    return sum(float(first[:, o].sum()) * v(first[:, o] / first[:, o].sum(), horizon)
+               for o in range(first.shape[1]) if first[:, o].sum() > 0)
+
+
+def _random_terminal_world() -> TabularPOMDP:
+    """Rewards and moves out of its terminal state, which ending the episode must ignore."""
+    g = torch.Generator().manual_seed(8)
+    T = torch.rand(2, 3, 3, generator=g, dtype=torch.float64)
+    Z = torch.rand(2, 3, 2, generator=g, dtype=torch.float64)
+    return TabularPOMDP(T / T.sum(-1, keepdim=True), Z / Z.sum(-1, keepdim=True),
+                        torch.randn(2, 3, 1, 1, generator=g, dtype=torch.float64) + 1.0,
+                        torch.tensor([0.5, 0.3, 0.2], dtype=torch.float64), 0.9,
+                        terminal=torch.tensor([False, True, False]))
+
+
+@pytest.mark.parametrize("world, horizon", [("tiger", 6), ("grid-4x3", 4), ("random-terminal", 5)])
+def test_policy_value_is_the_expectation_over_the_observation_tree(world, horizon):
+    """Against enumeration; grid-4x3 has terminal states and an informative first observation."""
+    pomdp = _random_terminal_world() if world == "random-terminal" else make_world(world).to(dtype=torch.float64)
+    g = torch.Generator().manual_seed(3)
+    alpha = AlphaVectors(torch.randn(6, pomdp.num_states, generator=g, dtype=torch.float64),
+                         torch.arange(6) % pomdp.num_actions)
+    assert policy_value(pomdp, alpha, horizon) == pytest.approx(_brute_force(pomdp, alpha, horizon), abs=1e-10)
+    assert policy_value(pomdp, alpha, 0) == 0.0
+    if world == "grid-4x3":  # many distinct beliefs
+        with pytest.raises(ValueError, match="max_beliefs=3"):
+            policy_value(pomdp, alpha, horizon, max_beliefs=3)
