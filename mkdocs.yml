@@ -46,6 +46,7 @@ nav:
   - Results at the thesis' scale:
       - "Chapter 5 tables": chapter5_paper_tables.md
       - "Chapter 6 results": chapter6_paper_results.md
+      - "Chapter 6: how honest is each posterior": posteriors.md
       - "Chapter 7 maps": chapter7_maps/README.md
   - Command line: cli.md
   - File formats: formats.md
