@@ -45,22 +45,32 @@ def test_learn_writes_through_a_link(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("command", ["simulate", "learn"])
-@pytest.mark.parametrize("kind", ["device", "fifo"])
-def test_devices_and_fifos_are_refused_before_any_work(tmp_path, capsys, command, kind):
-    if kind == "fifo":
-        out = tmp_path / "fifo"
-        os.mkfifo(out)
-    else:
-        out = tmp_path / "stdout-link"
-        out.symlink_to("/dev/null")
+@pytest.mark.parametrize("kind", ["fifo", "link-to-fifo"])
+def test_fifos_are_refused_before_any_work(tmp_path, capsys, command, kind):
+    # (a FIFO of our own, not a real device: a regression must not replace /dev/null when run as root)
+    out = tmp_path / "fifo"
+    os.mkfifo(out)
+    if kind == "link-to-fifo":
+        (tmp_path / "link").symlink_to(out)
+        out = tmp_path / "link"
     if command == "simulate":
         args = ("simulate", "tiger", "--episodes", 1, "--out", out)
     else:
         data = tmp_path / "ep.jsonl"
         data.write_text('{"observations": [0, 1]}\n')
         args = ("learn", data, "--states", 2, "--method", "vbem", "--out", out)
-    assert_user_error(in_process(capsys, *args), "not a regular file")
-    assert os.path.exists("/dev/null") and not os.path.isfile("/dev/null")
+    assert_user_error(in_process(capsys, *args), "it is a FIFO, not a regular file")
+    assert (tmp_path / "fifo").is_fifo()
+
+
+def test_a_device_is_refused_before_any_work(capsys, monkeypatch):
+    """Checked on /dev/null with ``os.replace`` disabled, so that a regression cannot replace it."""
+    def refuse(*args):
+        raise AssertionError(f"os.replace{args} reached")
+
+    monkeypatch.setattr(os, "replace", refuse)
+    assert_user_error(in_process(capsys, "simulate", "tiger", "--episodes", 1, "--out", "/dev/null"),
+                      "it is a device, not a regular file")
 
 
 def test_dash_writes_standard_output(tmp_path):

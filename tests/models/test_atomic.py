@@ -70,21 +70,23 @@ def test_a_dangling_link_creates_its_target(tmp_path):
     assert link.is_symlink() and (tmp_path / "made.txt").read_text() == "x"
 
 
-@pytest.mark.parametrize("kind", ["device", "fifo", "link-to-device"])
-def test_devices_and_fifos_are_refused(tmp_path, kind):
-    if kind == "fifo":
-        path = tmp_path / "f"
-        os.mkfifo(path)
-    elif kind == "device":
-        path = "/dev/null"
-    else:
-        path = tmp_path / "out"
-        path.symlink_to("/dev/null")
-    with pytest.raises(ValueError, match="not a regular file"):
-        resolve_target(path)
-    with pytest.raises(ValueError, match="not a regular file"):
+def test_devices_are_refused_without_writing_to_them():
+    # read-only checks: a regression must not be able to replace a real device (tests may run as root)
+    for path in ("/dev/null", "/dev/zero"):
+        with pytest.raises(ValueError, match="it is a device, not a regular file"):
+            resolve_target(path)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "link-to-fifo"])
+def test_fifos_are_refused(tmp_path, kind):
+    fifo = tmp_path / "f"
+    os.mkfifo(fifo)
+    path = fifo if kind == "fifo" else tmp_path / "out"
+    if kind == "link-to-fifo":
+        path.symlink_to(fifo)
+    with pytest.raises(ValueError, match="it is a FIFO, not a regular file"):
         write_text_atomic(path, "x")
-    assert os.path.exists("/dev/null") and not os.path.isfile("/dev/null")
+    assert fifo.is_fifo() and (kind == "fifo" or path.is_symlink())
 
 
 def test_dash_is_standard_output(capsys, tmp_path):
