@@ -29,6 +29,8 @@ __all__ = [
     "summarise_samples",
     "chain_diagnostics",
     "fit_map",
+    "map_graph",
+    "write_graphml",
 ]
 
 
@@ -134,6 +136,10 @@ class MapSummary:
     mean_adjusted_rand_index: float | None = None
     seconds: float = 0.0
     extra: dict = field(default_factory=dict)
+    distinct_assignments: int | None = None
+    """distinct labelled assignments (the ITM's labels carry weight ``g^j``, so two samples with
+    one partition and different labels are different states; the thesis' "distinct samples"
+    are comparable with this count, ``distinct_samples`` counts partitions)"""
 
     def to_json(self, traces: bool = True) -> dict:
         d = asdict(self)
@@ -170,6 +176,7 @@ def summarise_samples(samples: torch.Tensor, log_likelihood: Sequence[float], lo
         best_log_joint=float(log_joint[best]),
         best_edge_probabilities=edge_probabilities(z[best], prior).round(6).tolist(),
         seconds=float(seconds),
+        distinct_assignments=len({tuple(int(v) for v in row) for row in z}),
     )
     if truth is not None:
         truth = list(truth)
@@ -185,6 +192,45 @@ def summarise_samples(samples: torch.Tensor, log_likelihood: Sequence[float], lo
         out.best_adjusted_rand_index = ari[best]
         out.mean_adjusted_rand_index = float(np.mean(ari))
     return out
+
+
+def map_graph(places: Sequence[int], edge_probabilities, odometry=None, min_probability: float = 0.0):
+    """The map as a ``networkx.Graph`` (needs the optional ``graph`` extra): one node per place
+    of ``places`` (canonical labels ``0..P-1``, order of first appearance) with its
+    ``observations`` (count) and, given ``odometry`` ``(T, 2)``, the mean ``x``, ``y`` of its
+    readings; one edge per pair with connection probability above ``min_probability``
+    (``edge_probabilities`` ``(P, P)``, e.g. :attr:`MapSummary.best_edge_probabilities`),
+    attribute ``probability``. Self-loops are kept (the ITM allows them)."""
+    import networkx as nx
+
+    canon = np.asarray(canonical_partition(places))
+    prob = np.asarray(edge_probabilities, dtype=np.float64)
+    P = int(canon.max()) + 1 if len(canon) else 0
+    if prob.shape != (P, P):
+        raise ValueError(f"map_graph: {P} places need a ({P}, {P}) edge-probability matrix, got {prob.shape}")
+    g = nx.Graph()
+    odo = None if odometry is None else np.asarray(odometry, dtype=np.float64)
+    for k in range(P):
+        members = np.flatnonzero(canon == k)
+        attrs = {"observations": int(len(members))}
+        if odo is not None:
+            attrs.update(x=float(odo[members, 0].mean()), y=float(odo[members, 1].mean()))
+        g.add_node(k, **attrs)
+    for i in range(P):
+        for j in range(i, P):
+            if prob[i, j] > min_probability:
+                g.add_edge(i, j, probability=float(prob[i, j]))
+    return g
+
+
+def write_graphml(graph, path) -> None:
+    """Write a :func:`map_graph` to ``path`` as GraphML (atomically)."""
+    import networkx as nx
+
+    from ignota.models.atomic import atomic_path
+
+    with atomic_path(path, suffix=".graphml", make_parents=True) as tmp:
+        nx.write_graphml(graph, tmp)
 
 
 def chain_diagnostics(traces: dict[str, Sequence[Sequence[float]]]) -> tuple[dict, dict]:

@@ -29,7 +29,8 @@ def register(sub) -> None:
                    help="ITM network model: exact marginal (default) or the thesis' eq. 7.13-7.25")
     p.add_argument("--g", type=float, default=0.5, help="ITM geometric ratio (default 0.5)")
     p.add_argument("--alpha", type=float, default=5.0, help="PTM concentration (default 5)")
-    p.add_argument("--out", metavar="DIR", help="write figures, samples.json and summary.json here")
+    p.add_argument("--out", metavar="DIR", help="write figures, samples.json, summary.json and best_map.graphml (the "
+                                                "best map and its edge probabilities; needs networkx) here")
     p.add_argument("--progress", action="store_true",
                    help="progress bars on stderr: scan matching (robot logs, cold cache) and every chain's sweeps")
     robot = p.add_argument_group("robot logs (austin, csail, a CARMEN log)")
@@ -127,6 +128,14 @@ def run(args) -> int:
                                            "log_joint": summary.log_joint,
                                            "adjusted_rand_index": summary.adjusted_rand_index,
                                            "truth": problem.truth})
+        try:
+            from ignota.inference.map_summary import map_graph, write_graphml
+
+            graph = map_graph(summary.best_places, summary.best_edge_probabilities, problem.odometry)
+            write_graphml(graph, out / "best_map.graphml")
+            result["graphml"] = str(out / "best_map.graphml")
+        except ImportError:  # networkx is the optional "graph" extra
+            result["graphml"] = None
         _write_json(out / "summary.json", result)
         result["figures"] = [str(f) for f in figures]
     if args.json:

@@ -19,8 +19,15 @@ def test_two_squares_json_and_out(tmp_path):
         assert key in out
     assert sum(out["places_histogram"].values()) == 30 and 1 <= out["distinct_samples"] <= 30
     assert len(out["best_places"]) == 39 and -1.0 <= out["best_adjusted_rand_index"] <= 1.0
-    for name in ("best_map.png", "places.png", "log_likelihood.png", "samples.json", "summary.json"):
+    for name in ("best_map.png", "places.png", "log_likelihood.png", "samples.json", "summary.json",
+                 "best_map.graphml"):
         assert (tmp_path / "o" / name).stat().st_size > 0
+    import networkx as nx
+
+    graph = nx.read_graphml(tmp_path / "o" / "best_map.graphml")
+    assert graph.number_of_nodes() == out["best_num_places"] == len(set(out["best_places"]))
+    assert sum(d["observations"] for _, d in graph.nodes(data=True)) == 39
+    assert out["distinct_assignments"] >= out["distinct_samples"]
     samples = json.loads((tmp_path / "o" / "samples.json").read_text())
     assert len(samples["assignment"]) == 30 and len(samples["assignment"][0]) == 39
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())

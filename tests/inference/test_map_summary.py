@@ -55,3 +55,40 @@ def test_itm_edge_probabilities_against_enumeration():
     ref = num / den
     ref = 0.5 * (ref + ref.T)  # labels 0, 1, 2 are already in order of first appearance
     np.testing.assert_allclose(edge_probabilities(z, prior), ref, atol=1e-12)
+
+
+def test_distinct_partitions_and_distinct_labelled_assignments():
+    """Three samples, two partitions: relabelled copies are one partition but two assignments."""
+    z = torch.tensor([[0, 0, 1], [1, 1, 0], [0, 1, 1]])
+    s = summarise_samples(z, [0.0] * 3, [0.0, 1.0, 2.0], PTMPrior(1.0))
+    assert s.distinct_samples == 2 and s.distinct_assignments == 3
+    assert s.to_json()["distinct_assignments"] == 3
+
+
+def test_chain_diagnostics_tell_mixed_from_stuck_chains():
+    from ignota.inference.map_summary import chain_diagnostics
+
+    g = torch.Generator().manual_seed(0)
+    mixed = torch.randn(4, 500, generator=g, dtype=torch.float64)
+    stuck = mixed + torch.arange(4, dtype=torch.float64)[:, None] * 3.0  # each chain at its own level
+    r, ess = chain_diagnostics({"mixed": mixed.tolist(), "stuck": stuck.tolist(), "flat": [[1.0] * 10] * 2})
+    assert abs(r["mixed"] - 1.0) < 0.02 and r["stuck"] > 2.0
+    assert 1000 < ess["mixed"] <= 2600 and ess["stuck"] < 50
+    assert r["flat"] == 1.0 and ess["flat"] == 20.0
+
+
+def test_map_graph_carries_places_and_edge_probabilities(tmp_path):
+    nx = pytest.importorskip("networkx")
+    from ignota.inference.map_summary import map_graph, write_graphml
+
+    places = [3, 3, 7, 3, 9]
+    prob = np.array([[0.0, 1.0, 0.2], [1.0, 0.5, 0.0], [0.2, 0.0, 0.0]])
+    odo = np.array([[0.0, 0.0], [2.0, 0.0], [5.0, 5.0], [1.0, 3.0], [9.0, 9.0]])
+    g = map_graph(places, prob, odo)
+    assert sorted(g.nodes) == [0, 1, 2] and g.nodes[0]["observations"] == 3 and g.nodes[0]["x"] == 1.0
+    assert {(a, b): d["probability"] for a, b, d in g.edges(data=True)} == {(0, 1): 1.0, (0, 2): 0.2, (1, 1): 0.5}
+    write_graphml(g, tmp_path / "m.graphml")
+    back = nx.read_graphml(tmp_path / "m.graphml")
+    assert back.number_of_edges() == 3 and back.nodes["1"]["observations"] == 1
+    with pytest.raises(ValueError, match="edge-probability"):
+        map_graph(places, prob[:2, :2])
