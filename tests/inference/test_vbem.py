@@ -428,3 +428,38 @@ def test_vbem_restarts_in_the_library():
     assert res.final_bound == max(singles)
     with pytest.raises(ValueError, match="restarts must be at least 1"):
         vbem(batch, prior, generator=g, restarts=0)
+
+
+def test_guide_backward_sampling_draws_the_smoothed_chain(generator):
+    """The guide's q(s) draws (forward filtering, backward sampling) against the exact path
+    distribution of the VB chain, on asymmetric parameters (not a symmetric fixed point): every
+    path's frequency within 4.5 binomial standard errors (16 paths: failure rate about 1e-4).
+    Independent draws from the filtered marginals (a plausible bug) miss by far more."""
+    import itertools
+
+    import pyro
+    from pyro import poutine
+
+    from ignota.inference.vbem import VariationalPosterior, _vb_parameters
+
+    q = DirichletPrior.uniform(2, 2, 3, count=1.0).map(lambda k, a: a + 6.0 * torch.rand(a.shape, generator=generator))
+    obs, acts = [0, 2, 1, 1], [1, 0, 1]
+    n = 6000
+    batch = EpisodeBatch.from_lists([obs] * n, [acts] * n, num_observations=3, num_actions=2)
+    guide = VariationalPosterior(q, q, hidden_states=True)
+    pyro.set_rng_seed(0)
+    tr = poutine.trace(guide).get_trace(batch)
+    paths = torch.stack([tr.nodes[f"s_{t}"]["value"] for t in range(4)], 1)  # (n, 4)
+    p = _vb_parameters(q, None, None)
+    weights = {}
+    for seq in itertools.product(range(2), repeat=4):
+        w = p.initial[seq[0]] * p.observation[seq[0], obs[0]]
+        for t in range(1, 4):
+            w = w * p.transition[acts[t - 1], seq[t - 1], seq[t]] * p.observation[seq[t], obs[t]]
+        weights[seq] = w.item()
+    total = sum(weights.values())
+    assert max(weights.values()) / total > 0.15  # a peaked, asymmetric posterior over paths
+    for seq, w in weights.items():
+        prob = w / total
+        freq = (paths == torch.tensor(seq)).all(1).double().mean().item()
+        assert abs(freq - prob) < 4.5 * math.sqrt(prob * (1 - prob) / n) + 1e-12, (seq, freq, prob)
