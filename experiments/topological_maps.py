@@ -235,8 +235,14 @@ def _summarise_maps(scale: str, results: dict, out_dir: Path, *, key: str, title
         return _fmt(r[k][key], digits) if r.get(k) else "not run"
 
     th = thesis
-    lines.append(f"| distinct samples | {th['itm']['distinct_samples']} of 5000 | {cell('itm-exact', 'distinct_samples')} | "
+    # the ITM's labels carry weight g^j, so its states are labelled assignments and the thesis'
+    # "distinct samples" are compared with those; the PTM's labels are renumbered by first
+    # appearance (a CRP state is a partition), so for it both counts are the partitions
+    lines.append(f"| distinct partitions (up to relabelling) | - | {cell('itm-exact', 'distinct_samples')} | "
                  f"{cell('itm-thesis', 'distinct_samples')} | {th['ptm']['distinct_samples']} of 5000 | {cell('ptm', 'distinct_samples')} |")
+    lines.append(f"| distinct labelled assignments | {th['itm']['distinct_samples']} of 5000 | "
+                 f"{cell('itm-exact', 'distinct_assignments')} | {cell('itm-thesis', 'distinct_assignments')} | - | "
+                 f"{cell('ptm', 'distinct_assignments')} |")
     lines.append(f"| log-likelihood variance | {th['itm']['log_likelihood_variance']} | {cell('itm-exact', 'log_likelihood_variance')} | "
                  f"{cell('itm-thesis', 'log_likelihood_variance')} | {th['ptm']['log_likelihood_variance']} | {cell('ptm', 'log_likelihood_variance')} |")
     lines.append(f"| places in the best map (truth {true_places}) | {fig_best} | {cell('itm-exact', 'best_num_places')} | "
@@ -274,11 +280,14 @@ def _summarise_maps(scale: str, results: dict, out_dir: Path, *, key: str, title
     for k, model in (("itm-exact", "itm"), ("ptm", "ptm")):
         if r.get(k):
             # distinct maps per sweep, so that chains of different lengths compare (the thesis: 5000 sweeps)
-            ours_rate = r[k]["distinct_samples"] / max(r[k]["iterations"], 1)
+            # (the ITM's as labelled assignments, see the table)
+            count = r[k].get("distinct_assignments") if model == "itm" else None
+            count = r[k]["distinct_samples"] if count is None else count
+            ours_rate = count / max(r[k]["iterations"], 1)
             thesis_rate = th[model]["distinct_samples"] / th["iterations"]
             close = 0.5 <= ours_rate / thesis_rate <= 2.0
             rows.append({"experiment": key, "quantity": f"{model.upper()} distinct samples per sweep (within a factor 2)",
-                         "ours": f"{r[k]['distinct_samples']} of {r[k]['iterations']}",
+                         "ours": f"{count} of {r[k]['iterations']}",
                          "thesis": f"{th[model]['distinct_samples']} of {th['iterations']}",
                          "agrees": close, **verdicts.exact(close)})
     data_out = {k: {kk: vv for kk, vv in v.items() if kk not in ("log_likelihood", "log_joint", "adjusted_rand_index",
