@@ -63,3 +63,35 @@ def test_simulate_user_errors(tmp_path, capsys):
     assert_user_error(in_process(capsys, "simulate", "tiger", "--episodes", -1, "--out", tmp_path / "x.jsonl"),
                       "--episodes")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.pomdp", "file"]
+
+
+def test_simulate_with_policy_files(tmp_path, capsys):
+    import torch
+
+    from ignota.policies.alpha_vectors import AlphaVectors
+    from ignota.policies.fsc import FSC
+    from ignota.policies.policy_files import write_fsc
+
+    # an FSC that always listens: every action in the episodes is 0
+    write_fsc(FSC(torch.tensor([[60.0, -60.0, -60.0]]), torch.zeros(1, 2, 1)), tmp_path / "listen.json")
+    out = tmp_path / "e.jsonl"
+    result = in_process(capsys, "simulate", "tiger", "--episodes", 3, "--max-steps", 10, "--policy",
+                        tmp_path / "listen.json", "--out", out)
+    assert result.returncode == 0, result.stderr
+    assert {a for ep in read_jsonl(out) for a in ep["actions"]} == {0}
+    # alpha vectors that prefer open-right (action 2) whatever the belief, tracked in another model
+    AlphaVectors(torch.tensor([[0.0, 0.0], [1.0, 1.0]]), torch.tensor([0, 2])).write(tmp_path / "v.alpha")
+    result = ignota("simulate", "tiger", "--episodes", 2, "--max-steps", 5, "--policy", tmp_path / "v.alpha",
+                    "--belief-model", "tiger", "--out", out)
+    assert result.returncode == 0, result.stderr
+    assert {a for ep in read_jsonl(out) for a in ep["actions"]} == {2}
+
+
+def test_simulate_policy_errors(tmp_path, capsys):
+    assert_user_error(in_process(capsys, "simulate", "tiger", "--episodes", 1, "--policy", tmp_path / "none.json",
+                                 "--out", tmp_path / "e.jsonl"), "none.json", "no such file")
+    (tmp_path / "bad.json").write_text("{}")
+    assert_user_error(ignota("simulate", "tiger", "--episodes", 1, "--policy", tmp_path / "bad.json",
+                             "--out", tmp_path / "e.jsonl"), "bad.json", "not an ignota FSC file")
+    assert_user_error(in_process(capsys, "simulate", "tiger", "--episodes", 1, "--policy", "random",
+                                 "--belief-model", "nowhere", "--out", tmp_path / "e.jsonl"), "--belief-model")
