@@ -11,7 +11,10 @@ Two settings, each with a 5-state stochastic FSC (weights U[0.1, 2], tau 1):
 Engines: baseline 1, a straightforward Python loop over precomputed cumulative tables
 (:func:`ignota.policies.rollout.rollout_python`); baseline 2, a straightforward torch batch of
 10,000 episodes advanced in lock step (:func:`ignota.policies.rollout.rollout_torch`); ignota's
-compiled kernel (:func:`ignota.policies.rollout.rollout`) with 1 and 2 threads.
+compiled kernel (:func:`ignota.policies.rollout.rollout`) with 1 and 2 threads; and the general
+path (:func:`ignota.policies.rollout.rollout_env`, what any gymnasium environment without a
+tabular model gets) on the same world as ignota's ``POMDPEnv``, single and as a sync vector env of
+8, so its cost per step against the fast path is measured in the same run.
 
 Run: ``.venv/bin/python benchmarks/bench_rollout.py`` (env steps per second and ratios).
 """
@@ -58,6 +61,16 @@ def bench(world: TabularPOMDP, max_steps: int, gen: torch.Generator) -> list[tup
         set_threads(threads)
         t, n = best_of(lambda: rollout(tables, fsc, 10000, gen, max_steps=max_steps).env_steps)
         rows.append((f"ignota kernel, {threads} thread(s), 10,000 episodes", n / t))
+    import gymnasium
+
+    from ignota.models.gym_env import make_env
+
+    env = make_env(world, max_steps=max_steps)
+    t, n = best_of(lambda: rollout(env, fsc, 200, gen, max_steps=max_steps, engine="general").env_steps, 2)
+    rows.append(("general path, POMDPEnv, 200 episodes", n / t))
+    venv = gymnasium.vector.SyncVectorEnv([lambda: make_env(world, max_steps=max_steps)] * 8)
+    t, n = best_of(lambda: rollout(venv, fsc, 200, gen, max_steps=max_steps, engine="general").env_steps, 2)
+    rows.append(("general path, SyncVectorEnv x 8, 200 episodes", n / t))
     return rows
 
 
@@ -67,9 +80,11 @@ def main() -> None:
     gen = torch.Generator().manual_seed(0)
     for world, max_steps in ((dense_world(gen), 200), (make_world("load-unload"), 1000)):
         rows = bench(world, max_steps, gen)
-        print(f"\n{world.name}: {'engine':50s} {'steps/s':>10s} {'x python':>9s} {'x torch':>8s}")
+        print(f"\n{world.name}: {'engine':50s} {'steps/s':>10s} {'x python':>9s} {'x torch':>8s} {'/ kernel 1':>10s}")
+        kernel = rows[2][1]
         for name, rate in rows:
-            print(f"  {name:60s} {rate / 1e6:8.2f} M {rate / rows[0][1]:9.1f} {rate / rows[1][1]:8.1f}")
+            print(f"  {name:60s} {rate / 1e6:8.3f} M {rate / rows[0][1]:9.2f} {rate / rows[1][1]:8.2f} "
+                  f"{kernel / rate:10.1f}")
 
 
 if __name__ == "__main__":
