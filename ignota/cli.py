@@ -86,10 +86,15 @@ INPUT_ERRORS = (CLIError, ValueError, OSError, KeyError, EOFError, RecursionErro
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if getattr(args, "max_memory", None) is not None:
-        from ignota.models.limits import set_max_memory
+    if getattr(args, "max_memory", None) is None:
+        return _run(args)
+    from ignota.models.limits import memory_limit
 
-        set_max_memory(args.max_memory)
+    with memory_limit(args.max_memory):  # for this command only (main may run again in this process)
+        return _run(args)
+
+
+def _run(args) -> int:
     try:
         result = args.func(args)
     except KeyboardInterrupt as error:

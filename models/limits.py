@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import os
 import re
+from contextlib import contextmanager
 
 __all__ = ["DEFAULT_MAX_MEMORY", "MemoryLimitError", "check_memory", "format_bytes", "max_memory",
-           "parse_size", "set_max_memory"]
+           "memory_limit", "parse_size", "set_max_memory"]
 
 #: The default limit on one estimated allocation, in bytes.
 DEFAULT_MAX_MEMORY = 8 * 2**30
@@ -49,6 +50,22 @@ def set_max_memory(limit: int | str | None) -> None:
         return
     _limit = parse_size(limit) if isinstance(limit, str) else int(limit)
     os.environ[ENV] = str(_limit)
+
+
+@contextmanager
+def memory_limit(limit: int | str):
+    """:func:`set_max_memory` for the block only; the previous limit (and environment) after it."""
+    global _limit
+    saved = (_limit, os.environ.get(ENV))
+    set_max_memory(limit)
+    try:
+        yield
+    finally:
+        _limit = saved[0]
+        if saved[1] is None:
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = saved[1]
 
 
 def max_memory() -> int:
