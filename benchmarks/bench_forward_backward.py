@@ -102,6 +102,30 @@ def time_hmmlearn(method: str, X, lengths, pi, T, Z, iterations: int, implementa
     return (time.perf_counter() - start) / iterations
 
 
+def time_pomegranate(X, lengths, pi, T, Z, iterations: int = 2) -> float:
+    """Seconds per Baum-Welch iteration of pomegranate's ``DenseHMM`` (PyTorch, float64), as the
+    difference of fits of 1 and 1 + ``iterations`` iterations (its setup excluded)."""
+    from pomegranate.distributions import Categorical
+    from pomegranate.hmm import DenseHMM
+
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)  # pomegranate builds its buffers in the default dtype
+    try:
+        S = T.shape[0]
+        x = torch.as_tensor(X[:, 0].reshape(len(lengths), -1, 1))
+
+        def fit(k):
+            dists = [Categorical(torch.tensor(Z[i:i + 1])) for i in range(S)]
+            m = DenseHMM(dists, edges=torch.tensor(T), starts=torch.tensor(pi), max_iter=k, tol=0.0, verbose=False)
+            start = time.perf_counter()
+            m.fit(x)
+            return time.perf_counter() - start
+
+        return (fit(1 + iterations) - fit(1)) / iterations
+    finally:
+        torch.set_default_dtype(old)
+
+
 def long_sequence(args) -> None:
     """1 x 10^5 steps, 11 states: one Baum-Welch iteration per implementation against hmmlearn."""
     from ignota.inference.forward_backward import choose_method
@@ -112,6 +136,9 @@ def long_sequence(args) -> None:
     lengths = np.array([n])
     pi, T, Z = rng.dirichlet(np.ones(S)), rng.dirichlet(np.ones(S), size=S), rng.dirichlet(np.ones(O), size=S)
     ref = min(time_hmmlearn("baum-welch", X, lengths, pi, T, Z, 1, "scaling") for _ in range(3))
+    if args.pomegranate:
+        pg = time_pomegranate(X, lengths, pi, T, Z, 1)
+        print(f"\npomegranate DenseHMM on the long sequence: {pg:.3f} s per iteration")
     print(f"\n1 sequence x {n} steps, {S} states, {O} symbols, one Baum-Welch iteration; hmmlearn scaling "
           f"{ref:.4f} s (best of 3); auto picks {choose_method(1, n, S, args.device)!r}")
     print("| implementation | ignota s/iter | hmmlearn / ignota |")
@@ -135,6 +162,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--long", action="store_true", help="also the 1 x 10^5-step sequence per implementation")
     ap.add_argument("--long-only", action="store_true", help="only the long sequence")
+    ap.add_argument("--pomegranate", action="store_true",
+                    help="also pomegranate's DenseHMM (Baum-Welch rows; pip install pomegranate, the bench extra)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     defaults = {11: 3, 50: 2, 200: 1}
@@ -159,6 +188,10 @@ def main() -> None:
                 log_cell, log_ratio = f"{ref_log:.3f}", f"x{ref_log / ours:.1f}"
             print(f"| {S} | {method} | {choose_method(100, 1000, S, args.device)} | {ours:.4f} | {ref:.3f} ({k} it) | "
                   f"x{ref / ours:.1f} | {log_cell} | {log_ratio} |", flush=True)
+            if args.pomegranate and method == "baum-welch":
+                pg = time_pomegranate(*data, 1 if S >= 200 else 2)
+                print(f"|   | pomegranate DenseHMM | | {pg:.4f} s/iter | ratio pomegranate / ignota x{pg / ours:.1f} | | | |",
+                      flush=True)
     if args.long:
         long_sequence(args)
 

@@ -102,3 +102,43 @@ def test_learn_new_options_user_errors(tmp_path, capsys):
                       "--rewards observation", "no")
     ok = in_process(capsys, "learn", path, "--states", 2, "--method", "vbem", "--iterations", 3, "--json")
     assert ok.returncode == 0 and json.loads(ok.stdout)["observation_model"] == "shared"  # one action: shared
+
+
+@pytest.mark.slow
+def test_learn_plan_and_act_from_the_command_line(tmp_path, capsys):
+    """simulate (random) -> learn (rewards as observations) -> solve (HSVI to a gap, not a time)
+    -> simulate with the learned policy, beliefs tracked in the learned model, acting in the true
+    Tiger: its mean discounted return is within three standard errors (of both means, 2000
+    evaluation episodes each) of the true model's policy. Fixed seeds throughout."""
+    import math
+
+    def run(*args):
+        result = in_process(capsys, *args)
+        assert result.returncode == 0, result.stderr
+        return result
+
+    def returns(path, discount=0.95):
+        values = [sum(r * discount ** t for t, r in enumerate(json.loads(line)["rewards"]))
+                  for line in path.read_text().splitlines() if line.strip()]
+        mean = sum(values) / len(values)
+        sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+        return mean, sd / math.sqrt(len(values)), len(values)
+
+    data, learned, alpha, true_alpha = (tmp_path / n for n in ("random.jsonl", "learned.POMDP", "learned.alpha",
+                                                               "true.alpha"))
+    run("simulate", "tiger", "--episodes", 200, "--seed", 1, "--max-steps", 15, "--out", data)
+    info = json.loads(run("learn", data, "--states", 2, "--method", "baum-welch", "--observations", "per-action",
+                          "--rewards", "observation", "--restarts", 3, "--iterations", 200, "--seed", 2,
+                          "--out", learned, "--json").stdout)
+    assert info["rewards"] == "observation"
+    run("solve", learned, "--gap", 0.05, "--time-limit", 600, "--out", alpha, "--quiet", "--json")
+    run("solve", "tiger", "--gap", 0.05, "--time-limit", 600, "--out", true_alpha, "--quiet", "--json")
+    ours, truth = tmp_path / "learned_eval.jsonl", tmp_path / "true_eval.jsonl"
+    run("simulate", "tiger", "--policy", alpha, "--belief-model", learned, "--episodes", 2000, "--max-steps", 60,
+        "--seed", 5, "--out", ours)
+    run("simulate", "tiger", "--policy", true_alpha, "--episodes", 2000, "--max-steps", 60, "--seed", 6,
+        "--out", truth)
+    (m1, se1, n1), (m2, se2, n2) = returns(ours), returns(truth)
+    assert n1 == n2 == 2000
+    assert abs(m1 - m2) < 3 * math.sqrt(se1 ** 2 + se2 ** 2), (m1, se1, m2, se2)
+    assert m1 > 5  # a policy that only listens earns -20

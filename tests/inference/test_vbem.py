@@ -463,3 +463,57 @@ def test_guide_backward_sampling_draws_the_smoothed_chain(generator):
         prob = w / total
         freq = (paths == torch.tensor(seq)).all(1).double().mean().item()
         assert abs(freq - prob) < 4.5 * math.sqrt(prob * (1 - prob) / n) + 1e-12, (seq, freq, prob)
+
+
+@pytest.mark.slow
+def test_nuts_on_an_edited_model_agrees_with_the_exact_posterior():
+    """NUTS on a structurally edited Tiger model (O[listen, tiger-left] fixed at its true value,
+    breaking the label symmetry; O[listen, tiger-right] learned under Beta(3, 5)) against the
+    exact Bayes-adaptive hyperbelief: the posterior mean of P(hear-right | tiger-right) within 4
+    Monte Carlo standard errors (effective sample size; failure rate about 6e-5 under the CLT,
+    seeds fixed). VBEM on the same model is reported beside, with its mean-field bias."""
+    import pyro
+    import pyro.distributions as dist
+    from pyro.infer import MCMC, NUTS
+    from pyro.ops.stats import effective_sample_size
+
+    from ignota.inference.bapomdp import BayesAdaptivePOMDP
+    from ignota.inference.vbem import DirichletGuide, vbem_model
+    from ignota.models.action_hmm import episode_likelihood
+
+    world, batch = _tiger_batch(seed=3, episodes=8, steps=10)
+    listen = world.action_names.index("listen")
+
+    def edited(batch):
+        right = pyro.sample("listen_right", dist.Dirichlet(torch.tensor([3.0, 5.0])))
+        Z = world.observation.expand(right.shape[:-1] + world.observation.shape).clone()
+        Z[..., listen, 1, :] = right
+        with pyro.plate("episodes", batch.num_episodes, dim=-1):
+            pyro.sample("observations", episode_likelihood(world.initial_belief, world.transition, Z, batch.actions,
+                                                           batch.lengths, tied=False,
+                                                           initial_observation=world.initial_observation),
+                        obs=batch.observations)
+
+    op = torch.zeros(3, 2, 2)
+    op[listen, 1] = torch.tensor([3.0, 5.0])
+    bap = BayesAdaptivePOMDP(world, observation_prior=op, max_hyperstates=None, condition_on_reward=False)
+    hb = None
+    for b in range(batch.num_episodes):
+        n = int(batch.lengths[b])
+        o, a = batch.observations[b, :n].tolist(), batch.actions[b, :n - 1].tolist()
+        hb = bap.initial_belief(o[0]) if hb is None else bap.restart(hb, o[0])
+        for act, obs in zip(a, o[1:]):
+            hb = bap.update(hb, act, obs)
+    phi = bap.alpha + hb.counts[0].to(bap.alpha.dtype)
+    exact = ((hb.weights[0] * phi[:, 1] / phi.sum(1)).sum() / hb.weights[0].sum()).item()
+
+    pyro.set_rng_seed(0)
+    mcmc = MCMC(NUTS(edited), num_samples=800, warmup_steps=300, disable_progbar=True)
+    mcmc.run(batch)
+    x = mcmc.get_samples()["listen_right"][:, 1]
+    ess = effective_sample_size(x.reshape(1, -1, 1), chain_dim=0, sample_dim=1).item()
+    se = x.std().item() / math.sqrt(ess)
+    vb = vbem_model(edited, batch, guide=DirichletGuide.from_model(edited, batch), iterations=300, tolerance=1e-10)
+    a = vb.guide.concentrations["listen_right"]
+    print(f"exact {exact:.4f}, NUTS {x.mean().item():.4f} +- {se:.4f} (ESS {ess:.0f}), VBEM {(a[1] / a.sum()).item():.4f}")
+    assert abs(x.mean().item() - exact) < 4 * se
