@@ -39,13 +39,17 @@ def test_an_outcome_dependent_reward_is_guarded(tmp_path, capsys):
     assert_user_error(in_process(capsys, "info", path), "r.POMDP:6:", "reward table 40x3000x3000x3000")
 
 
-def test_max_memory_lowers_and_raises_the_limit(tmp_path):
+def test_max_memory_lowers_and_raises_the_limit(tmp_path, capsys):
     path = tmp_path / "m.POMDP"
     path.write_text(PREAMBLE.format(S=100, A=2, O=2) + "T: * identity\nO: * uniform\n")
-    assert_user_error(ignota("info", path, "--max-memory", "10K"), "over the memory limit of 10 KiB")
-    assert ignota("info", path, "--max-memory", "1G", "--json").returncode == 0
-    bad = ignota("info", path, "--max-memory", "lots")  # argparse's own usage line, then the error
-    assert bad.returncode == 2 and "--max-memory: expected a size" in bad.stderr and "Traceback" not in bad.stderr
+    assert_user_error(ignota("info", path, "--max-memory", "10K"), "over the memory limit of 10 KiB")  # end to end
+    assert in_process(capsys, "info", path, "--max-memory", "1G", "--json").returncode == 0
+    with pytest.raises(SystemExit) as exit:  # argparse's own usage line, then the error
+        in_process(capsys, "info", path, "--max-memory", "lots")
+    assert exit.value.code == 2 and "--max-memory: expected a size" in capsys.readouterr().err
+    big = tmp_path / "big.POMDP"
+    big.write_text(PREAMBLE.format(S=50000, A=1, O=1))
+    assert_user_error(in_process(capsys, "info", big), "over the memory limit of 8 GiB")  # the limit did not leak
 
 
 def _jsonl(tmp_path, *records, raw=None):
@@ -64,6 +68,8 @@ def test_learn_refuses_a_huge_observation_or_state_count(tmp_path, capsys):
 
 
 def test_learn_checks_symbols_against_the_declared_counts(tmp_path, capsys):
+    assert_user_error(in_process(capsys, "learn", _jsonl(tmp_path, {"observations": [0]}), "--states", 2, "--method",
+                                 "vbem", "--num-actions", 0), "--num-actions must be at least 1")
     data = _jsonl(tmp_path, {"observations": [0, 1, 0], "actions": [0, 1]}, {"observations": [0, 1], "actions": [99]})
     assert_user_error(in_process(capsys, "learn", data, "--states", 2, "--method", "vbem", "--num-actions", 5),
                       "ep.jsonl:2: episode 2: actions[0] (step 0) is 99, expected in 0..4")
@@ -86,8 +92,6 @@ def test_learn_counts_end_to_end():
         data.write_text('{"observations": [0, 1], "actions": [3]}\n')
         assert_user_error(ignota("learn", data, "--states", 2, "--method", "vbem", "--num-actions", 2),
                           "actions[0] (step 0) is 3, expected in 0..1")
-        assert_user_error(ignota("learn", data, "--states", 2, "--method", "vbem", "--num-actions", 0),
-                          "--num-actions must be at least 1")
 
 
 # --------------------------------------------------------------------------- items 7, 8: JSONL field by field
