@@ -38,6 +38,8 @@ __all__ = [
     "annealing_run",
     "bounds_run",
     "run_policy_search",
+    "population_means",
+    "caption_summary",
     "TABLE_5_3",
     "TABLE_5_4",
     "TABLE_5_5",
@@ -107,6 +109,11 @@ class PolicySearchConfig:
     reestimate: bool = False
     """Re-estimate the incumbent's return at every proposal (Algorithm 5.1 read literally;
     see :class:`~ignota.policies.annealing.AnnealingConfig`)."""
+    acceptance: str = "text"
+    """Acceptance rule of worse proposals (``"text"``, ``"printed"``, ``"metropolis"``; see
+    :class:`~ignota.policies.annealing.AnnealingConfig`)."""
+    gaps_update: str = "batch"
+    """GAPS step along the batch average (``"batch"``) or after every episode (``"episode"``)."""
     runs_fraction: float = 1.0
     """Fraction of the thesis' number of runs to do (at least 2 per row)."""
     population_override: int | None = None
@@ -162,7 +169,8 @@ def annealing_run(world: str, population: int, cloning: float, jumping: float, g
                            cloning=cloning, jumping=jumping, gaps=gaps,
                            initial_temperature=cfg.initial_temperature, final_temperature=cfg.final_temperature,
                            cooling=cfg.cooling, max_steps=cfg.max_steps, tau=cfg.tau, gaps_step_size=cfg.gaps_step_size,
-                           reestimate=cfg.reestimate, cloning_source=cfg.cloning_source)
+                           reestimate=cfg.reestimate, cloning_source=cfg.cloning_source,
+                           acceptance=cfg.acceptance, gaps_update=cfg.gaps_update)
     cpu0 = time.process_time()
     result = population_annealing(pomdp, acfg, torch.Generator().manual_seed(seed), progress=False)
     cpu_seconds = time.process_time() - cpu0
@@ -174,10 +182,12 @@ def annealing_run(world: str, population: int, cloning: float, jumping: float, g
             exact_inf = float(fsc_value(pomdp, member))
         except ValueError:
             exact_inf = None
+        # every member's truncated exact value, for the caption's (population) reading
+        exact_all = [float(fsc_value(pomdp, m, horizon=cfg.max_steps)) for m in result.population.members()]
     out = result.to_json()
     out.update({
         "world": world, "population": population, "seed": seed, "cpu_seconds": cpu_seconds,
-        "best_exact_value": exact, "best_exact_value_infinite_horizon": exact_inf,
+        "best_exact_value": exact, "best_exact_value_infinite_horizon": exact_inf, "exact_values": exact_all,
         "history": [{k: h[k] for k in ("temperature", "acceptance_rate", "best_estimated_return",
                                        "mean_estimated_return", "env_steps")} for h in result.history],
     })
@@ -225,12 +235,21 @@ def run_policy_search(world: str, population: int = 10, runs: int = 1, variant: 
 
 
 # --------------------------------------------------------------------------- units
+#: config fields added after results were stored: left out of a unit's kwargs at their defaults,
+#: so stored runs stay current (the runner compares kwargs)
+_LATER_FIELDS = {"acceptance": "text", "gaps_update": "batch"}
+
+
+def _unit_config(cfg: PolicySearchConfig) -> dict:
+    return {k: v for k, v in asdict(cfg).items() if not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
+
+
 def _row_units(prefix: str, world: str, variant: str, population: int, runs: int, cfg: PolicySearchConfig) -> list[Unit]:
     c, j, g = VARIANTS[variant]
     pop = cfg.population(population)
     return [Unit(f"{prefix}-{world}-{variant}-pop{pop}-run{r}", annealing_run,
                  dict(world=world, population=pop, cloning=c, jumping=j, gaps=g,
-                      seed=_seed(world, pop, variant, r), config=asdict(cfg)))
+                      seed=_seed(world, pop, variant, r), config=_unit_config(cfg)))
             for r in range(cfg.runs(runs))]
 
 
@@ -288,13 +307,15 @@ def _welch_vs_thesis(ours: dict, mean: float, sd: float, n: int) -> float | None
 
 def _welch(a: list[float], b: list[float]) -> tuple[float | None, float | None]:
     """(t, two-sided p) of Welch's test, a minus b."""
-    from scipy.stats import ttest_ind
+    from scipy.stats import ttest_ind_from_stats
 
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     if a.size < 2 or b.size < 2 or (a.std() == 0 and b.std() == 0):
         return None, None
-    res = ttest_ind(a, b, equal_var=False)
+    # from the moments: the same test as ttest_ind, without its warning when one arm is constant
+    # (every run's best at the optimum -4.0, as happens on M-Maze)
+    res = ttest_ind_from_stats(a.mean(), a.std(ddof=1), a.size, b.mean(), b.std(ddof=1), b.size, equal_var=False)
     return float(res.statistic), float(res.pvalue)
 
 
@@ -325,13 +346,33 @@ def _row_summary(rows_in: list[dict]) -> tuple[dict, dict, dict]:
     return est, exact, pooled
 
 
+def population_means(rows_in: list[dict]) -> list[float]:
+    """The caption's reading of Tables 5.3-5.5 ("the mean ... of the estimated return in the final
+    population"): one number per run, the mean estimated return over its final population."""
+    return [float(np.mean(r["estimated_returns"])) for r in rows_in]
+
+
+def caption_summary(rows_in: list[dict]) -> dict:
+    """The caption's reading, per run and pooled: ``per_run`` (stats over runs of each run's
+    population mean), ``within_sd`` (mean over runs of each run's population sd), ``pooled`` (stats
+    over every final member of every run) and ``exact`` (stats over runs of each run's mean exact
+    value of its members, when the run stored them: ``exact_values``)."""
+    within = [float(np.std(r["estimated_returns"], ddof=1)) for r in rows_in if len(r["estimated_returns"]) > 1]
+    exact = [float(np.mean(r["exact_values"])) for r in rows_in if r.get("exact_values")]
+    return {"per_run": _stats(population_means(rows_in)), "within_sd": float(np.mean(within)) if within else None,
+            "pooled": _stats([q for r in rows_in for q in r["estimated_returns"]]), "exact": _stats(exact)}
+
+
 def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: PolicySearchConfig | None = None) -> Section:
     cfg = config or PolicySearchConfig.for_scale(scale)
     lines = ["### Table 5.3: scalability (perturbation, jumping, cloning)", "",
              "Per run: the estimated return of the best member of the final population (our best, worst, "
              "mean and sd over runs), and that controller's exact value (1000-step limit). Thesis in brackets.", "",
-             "| world | pop. | runs | best | worst | mean | sd | exact mean | exact sd | optimal | Welch p vs thesis |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "Caption's reading beside it: each run's final-population mean (mean and sd over runs), the sd "
+             "within a population (mean over runs), the members' exact values where stored.", "",
+             "| world | pop. | runs | best | worst | mean | sd | exact mean | exact sd | optimal | Welch p vs thesis "
+             "| pop. mean | pop. mean sd | within sd | pop. exact mean | Welch p vs thesis (caption) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     data, rows, labels, ours, thesis = {}, [], [], [], []
     for world, pop, runs, best, worst, mean, sd, optimal in TABLE_5_3:
         p = cfg.population(pop)
@@ -344,14 +385,18 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
                          **verdicts.matches_row(None, 0)})
             continue
         est, exact, pooled = _row_summary(got)
+        cap = caption_summary(got)
         pval = _welch_vs_thesis(est, mean, sd, runs)
+        pval_cap = _welch_vs_thesis(cap["per_run"], mean, sd, runs)
         # only the thesis' protocol (the same population) is compared with its row
         agrees = None if (pval is None or p != pop) else pval > 0.05
         verdict = verdicts.matches_row(pval if p == pop else None, est["n"] if p == pop else 0)
         lines.append(f"| {world} | {p} [{pop}] | {est['n']} [{runs}] | {_f(est['best'], 1)} [{best}] | {_f(est['worst'], 1)} [{worst}] "
                      f"| {_f(est['mean'])} [{mean}] | {_f(est['sd'])} [{sd}] | {_f(exact['mean'])} | {_f(exact['sd'])} | {optimal} "
-                     f"| {_f(pval, 3)} |")
+                     f"| {_f(pval, 3)} | {_f(cap['per_run']['mean'])} [{mean}] | {_f(cap['per_run']['sd'])} "
+                     f"| {_f(cap['within_sd'])} [{sd}] | {_f(cap['exact']['mean'])} | {_f(pval_cap, 3)} |")
         data[f"{world}-pop{p}"] = {"estimated": est, "exact": exact, "final_population": pooled, "welch_p_vs_thesis": pval,
+                                   "caption": cap, "welch_p_vs_thesis_caption": pval_cap,
                                    "seconds_mean": float(np.mean([r["seconds"] for r in got])),
                                    "env_steps_mean": float(np.mean([r["env_steps"] for r in got]))}
         rows.append({"experiment": "table-5.3", "key": key, "ours": est["mean"], "thesis": mean, "agrees": agrees,
@@ -409,8 +454,14 @@ def _timing_lines(results: dict[str, dict], prefix: str) -> list[str]:
 def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str, dict],
                    cfg: PolicySearchConfig, claims: list[tuple[str, str, str]], name: str, out_dir: Path) -> Section:
     lines = [f"### {title}", "",
-             "| world | variant | pop. | runs | max | min | mean | sd | exact mean | exact sd | Welch p vs thesis |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "Two readings of the thesis' columns (thesis in brackets, compared with both). Per-run best: each "
+             "run's best final member (max, min, mean, sd over runs; its exact value beside). Caption: \"the mean "
+             "and standard deviation of the estimated return in the final population\": each run's population "
+             "mean (mean and sd over runs), the sd within a population (mean over runs), and the members' exact "
+             "values where the runs stored them.", "",
+             "| world | variant | pop. | runs | max | min | mean | sd | exact mean | exact sd | Welch p vs thesis "
+             "| pop. mean | pop. mean sd | within sd | pop. exact mean | Welch p vs thesis (caption) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     data, rows, labels, ours, thesis, per_run, thesis_runs = {}, [], [], [], [], {}, {}
     for world, variant, pop, runs, mx, mn, mean, sd in table:
         p = cfg.population(pop)
@@ -423,12 +474,18 @@ def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str
             rows.append({"experiment": name, "quantity": key, "ours": None, "thesis": mean, **verdicts.matches_row(None, 0)})
             continue
         est, exact, pooled = _row_summary(got)
-        per_run[(world, variant)] = ([r["best_estimated_return"] for r in got], [r["best_exact_value"] for r in got])
+        cap = caption_summary(got)
+        per_run[(world, variant)] = ([r["best_estimated_return"] for r in got], [r["best_exact_value"] for r in got],
+                                     population_means(got))
         pval = _welch_vs_thesis(est, mean, sd, runs)
+        pval_cap = _welch_vs_thesis(cap["per_run"], mean, sd, runs)
         lines.append(f"| {world} | {VARIANT_NAMES[variant]} | {p} [{pop}] | {est['n']} [{runs}] | {_f(est['best'], 1)} [{mx}] "
                      f"| {_f(est['worst'], 1)} [{mn}] | {_f(est['mean'])} [{mean}] | {_f(est['sd'])} [{sd}] "
-                     f"| {_f(exact['mean'])} | {_f(exact['sd'])} | {_f(pval, 3)} |")
-        data[f"{world}-{variant}"] = {"estimated": est, "exact": exact, "final_population": pooled, "welch_p_vs_thesis": pval}
+                     f"| {_f(exact['mean'])} | {_f(exact['sd'])} | {_f(pval, 3)} | {_f(cap['per_run']['mean'])} [{mean}] "
+                     f"| {_f(cap['per_run']['sd'])} | {_f(cap['within_sd'])} [{sd}] | {_f(cap['exact']['mean'])} "
+                     f"| {_f(pval_cap, 3)} |")
+        data[f"{world}-{variant}"] = {"estimated": est, "exact": exact, "final_population": pooled, "welch_p_vs_thesis": pval,
+                                      "caption": cap, "welch_p_vs_thesis_caption": pval_cap}
         comparable = pval is not None and p == pop
         rows.append({"experiment": name, "quantity": key if p == pop else f"{key} (ours: pop {p})", "key": key,
                      "ours": est["mean"], "thesis": mean, "agrees": pval > 0.05 if comparable else None,
@@ -436,18 +493,26 @@ def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str
         labels.append(f"{world}\n{variant}")
         ours.append(est)
         thesis.append((mean, sd))
-    lines += ["", "Claims (Welch's t-test, two-sided, 0.05; the thesis reports all as significant):", "",
-              "| world | claim | t (estimated) | p (estimated) | t (exact) | p (exact) | holds here |", "|---|---|---|---|---|---|---|"]
+    lines += ["", "Claims (Welch's t-test, two-sided, 0.05; the thesis reports all as significant), under the "
+              "per-run-best reading (estimated and exact) and the caption's (population means):", "",
+              "| world | claim | t (estimated) | p (estimated) | t (exact) | p (exact) | holds here "
+              "| t (caption) | p (caption) | holds (caption) | reading that agrees with the thesis |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for world, better, worse in claims:
         if (world, better) not in per_run or (world, worse) not in per_run:
             continue
         t_e, p_e = _welch(per_run[(world, better)][0], per_run[(world, worse)][0])
         t_x, p_x = _welch(per_run[(world, better)][1], per_run[(world, worse)][1])
+        t_c, p_c = _welch(per_run[(world, better)][2], per_run[(world, worse)][2])
         holds = None if p_e is None else bool(p_e < 0.05 and t_e > 0)
+        holds_cap = None if p_c is None else bool(p_c < 0.05 and t_c > 0)
+        agreeing = [name for name, h in (("per-run best", holds), ("caption", holds_cap)) if h]
         lines.append(f"| {world} | {VARIANT_NAMES[better]} > {VARIANT_NAMES[worse]} | {_f(t_e)} | {_f(p_e, 4)} "
-                     f"| {_f(t_x)} | {_f(p_x, 4)} | {holds} |")
+                     f"| {_f(t_x)} | {_f(p_x, 4)} | {holds} | {_f(t_c)} | {_f(p_c, 4)} | {holds_cap} "
+                     f"| {', '.join(agreeing) or 'neither'} |")
         data[f"claim-{world}-{better}-vs-{worse}"] = {"t_estimated": t_e, "p_estimated": p_e, "t_exact": t_x,
-                                                      "p_exact": p_x, "holds": holds}
+                                                      "p_exact": p_x, "holds": holds, "t_caption": t_c,
+                                                      "p_caption": p_c, "holds_caption": holds_cap}
         n = min(len(per_run[(world, better)][0]), len(per_run[(world, worse)][0]))
         rows.append({"experiment": name, "quantity": f"{world}: {better} beats {worse}",
                      "ours": "-" if t_e is None else f"t = {t_e:.2f}", "thesis": "significant", "agrees": holds,

@@ -2,6 +2,8 @@
 
 import json
 
+import numpy as np
+
 import pytest
 
 from ignota.experiments import policy_search as ps
@@ -72,3 +74,38 @@ def test_every_row_has_a_verdict(quick_results, tmp_path):
     rows = ps._summarise_5_3("quick", quick_results["table-5.3"], tmp_path, TINY).summary_rows
     tunnels = next(r for r in rows if r["quantity"] == "tunnels pop 10: mean best estimated return")
     assert tunnels["verdict"] == "not enough runs (0)" and tunnels["ours"] is None
+
+
+def _fake_run(world, variant, r, best, others):
+    return {"world": world, "population": 10, "seed": r, "best_estimated_return": best, "best_exact_value": best,
+            "estimated_returns": [best] + others, "seconds": 1.0, "env_steps": 1}
+
+
+def test_the_two_readings_of_the_columns(tmp_path):
+    # Every run's best member finds the optimum -4 in both arms (per-run best: no difference),
+    # but with cloning the rest of the population follows it (caption: population means -4.5
+    # against -9): the claim "cloning helps" holds under the caption's reading only.
+    results = {}
+    for r in range(6):
+        jitter = 0.1 * (r % 3)
+        results[f"t54-load-unload-sharing-pop10-run{r}"] = _fake_run("load-unload", "sharing", r, -4.0,
+                                                                     [-4.5 - jitter] * 9)
+        results[f"t54-load-unload-no-sharing-pop10-run{r}"] = _fake_run("load-unload", "no-sharing", r, -3.9 - jitter,
+                                                                        [-9.5 - jitter] * 9)
+    cfg = ps.PolicySearchConfig.paper()
+    section = ps._summarise_5_4("paper", results, tmp_path, cfg)
+    claim = section.data["claim-load-unload-sharing-vs-no-sharing"]
+    assert claim["holds_caption"] is True and claim["holds"] is False
+    assert "| caption |" in section.markdown
+    cap = section.data["load-unload-sharing"]["caption"]
+    assert cap["per_run"]["mean"] == pytest.approx(np.mean([np.mean([-4.0] + [-4.5 - 0.1 * (r % 3)] * 9) for r in range(6)]))
+    assert cap["pooled"]["n"] == 60 and cap["exact"]["n"] == 0  # these runs stored no per-member exact values
+    assert section.data["load-unload-sharing"]["welch_p_vs_thesis_caption"] is not None
+
+
+def test_new_config_fields_keep_stored_units_current():
+    units = ps._units_5_4("paper", ps.PolicySearchConfig.paper())
+    assert "acceptance" not in units[0].kwargs["config"] and "gaps_update" not in units[0].kwargs["config"]
+    printed = ps._units_5_4("paper", ps.PolicySearchConfig(acceptance="printed", gaps_update="episode"))
+    assert printed[0].kwargs["config"]["acceptance"] == "printed"
+    assert printed[0].kwargs["config"]["gaps_update"] == "episode"
