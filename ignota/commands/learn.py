@@ -108,6 +108,7 @@ def run(args) -> int:
     generator = torch.Generator().manual_seed(args.seed)
     S, A, O = args.states, batch.num_actions, batch.num_observations
     check_learning_memory(S, A, O, batch, tied=args.observations == "shared", rewards=rewards is not None)
+    _note_unused_symbols(batch, args)  # (after the checks: an error stays one line)
     def log(iteration: int, value: float, restart: int = 0) -> None:
         # progress lines on stderr (stdout stays one JSON object with --json), every 10 iterations
         if (iteration + 1) % 10 == 0:
@@ -240,3 +241,19 @@ def check_learning_memory(S: int, A: int, O: int, batch, *, tied: bool, rewards:
     estimate = 8 * (6 * tables + 4 * T * B * S + B * S * S)
     check_memory(estimate, f"learning with states={S}, actions={A}, observations={O}"
                            f"{f', reward values={K}' if rewards else ''} on {B} episodes of up to {T} steps")
+
+
+def _note_unused_symbols(batch, args) -> None:
+    """A counts inferred from the largest symbol (no --num-actions / --num-observations) that
+    includes symbols the data never uses is said on stderr: action 99 alone means 100 actions."""
+    import torch
+
+    for what, flag, given, count, values in (
+            ("actions", "--num-actions", args.num_actions, batch.num_actions, batch.actions[batch.action_mask]),
+            ("observations", "--num-observations", args.num_observations, batch.num_observations,
+             batch.observations[batch.mask])):
+        if given is None and values.numel():
+            used = int(torch.unique(values).numel())
+            if used < count:
+                print(f"ignota learn: note: {count} {what} inferred from the largest value in the data, "
+                      f"{count - used} of them never occur; pass {flag} to state the count", file=sys.stderr)

@@ -167,3 +167,13 @@ def test_a_zip_error_is_one_line(capsys, monkeypatch):
 
     monkeypatch.setattr(info, "run", boom)
     assert_user_error(in_process(capsys, "info", "tiger"), "damaged archive")
+
+
+def test_an_inferred_count_with_unused_symbols_is_noted(tmp_path, capsys):
+    data = _jsonl(tmp_path, {"observations": [0, 1], "actions": [99]})
+    result = in_process(capsys, "learn", data, "--states", 2, "--method", "vbem", "--iterations", 2, "--json")
+    assert result.returncode == 0 and json.loads(result.stdout)["actions"] == 100
+    assert "note: 100 actions inferred from the largest value in the data, 99 of them never occur" in result.stderr
+    quiet = in_process(capsys, "learn", data, "--states", 2, "--method", "vbem", "--iterations", 2, "--json",
+                       "--num-actions", 100)
+    assert "note" not in quiet.stderr
