@@ -324,8 +324,13 @@ class _Parser:
         sizes[field] = count
         S, A, O = sizes["states"], sizes["actions"], sizes["observations"]
         estimate = 8 * (A * S * S + A * S * O + A * S + S * O + S) + 100 * (S + A + O)
+        known = {"states": hasattr(self, "S") or field == "states", "actions": hasattr(self, "A") or field == "actions",
+                 "observations": hasattr(self, "O") or field == "observations"}
+        sizes_text = ", ".join(f"{sizes[k]} {k}" for k in sizes if known[k])
+        unknown = [k for k in sizes if not known[k]]
+        note = f"; {' and '.join(unknown)} not yet declared, counted as 1" if unknown else ""
         try:
-            check_memory(estimate, f"a model with {S} states, {A} actions and {O} observations (dense float64 tables)")
+            check_memory(estimate, f"a model with {sizes_text} (dense float64 tables{note})")
         except ValueError as error:
             raise self.error(str(error), self.pos) from None
 
