@@ -44,6 +44,7 @@ def svi_steps(args) -> None:
     batch = EpisodeBatch(torch.randint(O, (B, T), generator=g), torch.randint(A, (B, T - 1), generator=g),
                          torch.full((B,), T), num_observations=O, num_actions=A)
     prior = DirichletPrior.uniform(S, A, O, tied=False)
+    vbem(batch, prior, generator=g, iterations=1)  # warm-up: numba's import and first call
     start = time.perf_counter()
     res = vbem(batch, prior, generator=g, iterations=6, tolerance=-1.0)
     vb = (time.perf_counter() - start) / 7  # 6 iterations + the final VBE step
