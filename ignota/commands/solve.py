@@ -53,6 +53,9 @@ def register(sub) -> None:
                         "larger is faster, and the bounds widen by at most 2 |O| D / (1 - gamma); default 1e-9)")
     p.add_argument("--out", default=None, metavar="FILE.alpha",
                    help="write the lower-bound alpha vectors in pomdp-solve's .alpha format")
+    p.add_argument("--checkpoint", default=None, metavar="FILE.npz",
+                   help="exact: write the value function after every epoch (atomically); a rerun with the same "
+                        "model and settings continues from it to the result an uninterrupted run gives")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     add_common(p, seed=False)
     p.set_defaults(func=run)
@@ -142,6 +145,10 @@ def run(args) -> int:
 
     _check(args)
     out = check_writable(args.out) if args.out else None
+    if args.checkpoint:
+        if args.method != "exact":
+            raise CLIError("--checkpoint applies to --method exact")
+        check_writable(args.checkpoint)
     pomdp = load_source(args.source).to(dtype=torch.float64)  # planning in double precision
     torch.set_num_threads(1)  # small tensors: the thread pool only adds latency
     b0 = pomdp.initial_belief
@@ -167,8 +174,14 @@ def run(args) -> int:
         mdp_upper, _, _ = _mdp_upper(pomdp, args.horizon, args.epsilon)
         blind = float(_blind(pomdp, args.horizon).values(b0))
         left = None if args.time_limit is None else max(args.time_limit - (time.perf_counter() - start), 1e-3)
-        result = exact_value_iteration(pomdp, horizon=args.horizon, epsilon=args.epsilon,
-                                       time_limit=left, tolerance=args.tolerance)
+        if args.checkpoint:
+            from ignota.policies.exact_checkpoint import resumable_exact_value_iteration
+
+            result = resumable_exact_value_iteration(pomdp, args.checkpoint, horizon=args.horizon, epsilon=args.epsilon,
+                                                     time_limit=left, tolerance=args.tolerance)
+        else:
+            result = exact_value_iteration(pomdp, horizon=args.horizon, epsilon=args.epsilon,
+                                           time_limit=left, tolerance=args.tolerance)
         alpha = result.alpha
         converged = result.converged
         lower, upper = result.bounds(b0)
@@ -178,6 +191,8 @@ def run(args) -> int:
                 "tolerance": args.tolerance, "stopped_by": result.stopped_by, "interrupted": result.interrupted}
         if args.time_limit is not None:
             info["time_limit"] = args.time_limit
+        if args.checkpoint:
+            info["checkpoint"] = str(args.checkpoint)
     else:
         if args.horizon is None and pomdp.discount >= 1:
             raise CLIError(f"{args.source} is undiscounted: value iteration here needs --horizon")
