@@ -34,6 +34,9 @@ _EXPORTS = {
     # exact_value_iteration
     "ExactResult": "exact_value_iteration",
     "exact_backup": "exact_value_iteration",
+    # exact_checkpoint
+    "resumable_exact_value_iteration": "exact_checkpoint",
+    "model_fingerprint": "exact_checkpoint",
     # fsc
     "FSC": "fsc",
     "FSCAgent": "fsc",
