@@ -17,7 +17,7 @@ class PTMGibbs(MapGibbsKernel):
     """``PTMGibbs(sensor, observations, alpha=5.0, seed=0)``; capacity ``T`` labels."""
 
     def __init__(self, sensor, observations, alpha: float = 5.0, seed: int = 0, generator: torch.Generator | None = None,
-                 init: str = "random", prepared: bool = False):
+                 init: str = "random", prepared: bool = False, split_merge: int = 0):
         data0 = observations if prepared else sensor.prepare(observations)
         super().__init__(make_data(sensor, data0, PTMPrior(float(alpha)), prepared=True), seed=seed,
-                         generator=generator, init=init)
+                         generator=generator, init=init, split_merge=split_merge)

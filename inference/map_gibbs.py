@@ -675,12 +675,79 @@ def _label_swaps(z: np.ndarray, data: MapData, generator: torch.Generator) -> No
             current = new
 
 
-def step(state: MapState, data: MapData, generator: torch.Generator, compiled: bool = True) -> MapState:
+def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves: int = 1) -> int:
+    """Random-launch split-merge Metropolis-Hastings moves (Jain and Neal 2004 with no
+    intermediate restricted scans), exact for the joint of :func:`log_joint_parts`, in place on
+    ``z``; returns the number accepted.
+
+    Each move draws an ordered pair of observations ``(i, j)``, ``i != j``, uniformly. If they
+    share a place ``S``, it proposes to split it: ``i`` keeps ``S``'s label, ``j`` opens a place
+    with a label drawn uniformly from the ``U`` unused ones, every other member of ``S`` joins
+    either side with probability 1/2 (proposal probability ``2^-(|S|-2) / U``). Otherwise it
+    proposes to merge ``j``'s place into ``i``'s (probability 1; ``i``'s label stays). The split
+    of ``S`` and the merge of its two halves are each other's only reverse moves, so the
+    acceptance ratio is ``p(z') / p(z)`` times ``2^(|S|-2) U`` for a split and
+    ``2^-(|S'|-2) / U'`` for a merge (``S'`` the merged place, ``U'`` the unused labels after).
+    The PTM's state is a partition (its labels are renumbered after every move), so there the
+    new place takes the lowest unused label and ``U = U' = 1``.
+    Moves whole places at once, which single-site Gibbs does only through unlikely intermediate
+    states. Cost: two evaluations of the joint per move."""
+    T, K = data.num_observations, data.capacity
+    if T < 2:
+        return 0
+    labelled = isinstance(data.prior, ITMPrior)
+    u = torch.rand(4 * moves, generator=generator, dtype=torch.float64).numpy()
+    ll, lp = log_joint_parts(z, data)
+    current = ll + lp
+    accepted = 0
+    for r in range(moves):
+        i = min(int(u[4 * r] * T), T - 1)
+        j = min(int(u[4 * r + 1] * (T - 1)), T - 2)
+        j += j >= i
+        proposal = z.copy()
+        used = np.bincount(z, minlength=K) > 0
+        if z[i] == z[j]:
+            unused = np.flatnonzero(~used)
+            if len(unused) == 0:
+                continue
+            members = np.flatnonzero(z == z[i])
+            n_new = len(unused) if labelled else 1
+            new = int(unused[min(int(u[4 * r + 2] * n_new), n_new - 1)])
+            others = members[(members != i) & (members != j)]
+            side = torch.rand(len(others), generator=generator, dtype=torch.float64).numpy() < 0.5
+            proposal[others[side]] = new
+            proposal[j] = new
+            log_q = (len(members) - 2) * math.log(2.0) + math.log(n_new)
+        else:
+            proposal[z == z[j]] = z[i]
+            merged = int((proposal == z[i]).sum())
+            unused_after = int(K - (used.sum() - 1)) if labelled else 1
+            log_q = -(merged - 2) * math.log(2.0) - math.log(unused_after)
+        pll, plp = log_joint_parts(proposal, data)
+        if plp + pll == -math.inf:
+            continue
+        if math.log(max(u[4 * r + 3], 1e-300)) < pll + plp - current + log_q:
+            z[:] = proposal
+            current = pll + plp
+            accepted += 1
+    return accepted
+
+
+def step(state: MapState, data: MapData, generator: torch.Generator, compiled: bool = True,
+         split_merge_moves: int = 0, gibbs: bool = True) -> MapState:
     """One Gibbs sweep over the observations in order ``0..T-1`` (for the ITM followed by label
-    swaps, :func:`_label_swaps`); a pure function of its inputs (randomness only from the
-    generator). With a sensor that has a :meth:`conjugate_form` the
-    whole sweep is compiled (``compiled=False`` forces the generic path through the sensor
-    object's methods; both draw the same samples)."""
+    swaps, :func:`_label_swaps`) and then ``split_merge_moves`` moves of :func:`split_merge`; a
+    pure function of its inputs (randomness only from the generator). With a sensor that has a
+    :meth:`conjugate_form` the whole sweep is compiled (``compiled=False`` forces the generic
+    path through the sensor object's methods; both draw the same samples). ``gibbs=False``
+    skips the sweep (split-merge moves alone, for tests)."""
+    if not gibbs or split_merge_moves:
+        new = step(state, data, generator, compiled) if gibbs else state
+        z = new.assignment.cpu().numpy().astype(np.int64).copy()
+        split_merge(z, data, generator, split_merge_moves)
+        if not isinstance(data.prior, ITMPrior):
+            z = _first_appearance(z)
+        return _state(z, data, state.sweeps + 1)
     sensor, d = data.sensor, data.data
     T, K = data.num_observations, data.capacity
     z = state.assignment.cpu().numpy().astype(np.int64).copy()
@@ -800,12 +867,14 @@ class MapGibbsKernel(MCMCKernel):
     init : initial assignment, see :func:`initial_state`
     """
 
-    def __init__(self, data: MapData, seed: int = 0, generator: torch.Generator | None = None, init: str = "random"):
+    def __init__(self, data: MapData, seed: int = 0, generator: torch.Generator | None = None, init: str = "random",
+                 split_merge: int = 0):
         if not isinstance(data, MapData):
             raise TypeError(f"{type(self).__name__}: data must be a MapData (see make_data), got {type(data).__name__}")
         self.data = data
         self.generator = generator if generator is not None else torch.Generator().manual_seed(int(seed))
         self.init = init
+        self.split_merge = int(split_merge)
         self.transforms = {}
         self.model = None
         self.state: MapState | None = None
@@ -843,7 +912,7 @@ class MapGibbsKernel(MCMCKernel):
         given = params["assignment"].long()
         if self.state is None or not torch.equal(given, self.state.assignment):
             self.state = _state(given.cpu().numpy().astype(np.int64), self.data, self.state.sweeps if self.state else 0)
-        self.state = step(self.state, self.data, self.generator)
+        self.state = step(self.state, self.data, self.generator, split_merge_moves=self.split_merge)
         if self.state.sweeps > self._warmup:
             self.history["log_likelihood"].append(self.state.log_likelihood)
             self.history["log_joint"].append(self.state.log_joint)
@@ -874,4 +943,4 @@ def run_mcmc(kernel: MapGibbsKernel, num_samples: int, warmup_steps: int = 0, pr
     return (samples, mcmc) if return_mcmc else samples
 
 
-__all__ += ["MapGibbsKernel", "run_mcmc"]
+__all__ += ["MapGibbsKernel", "run_mcmc", "split_merge"]

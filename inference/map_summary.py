@@ -256,7 +256,7 @@ def chain_diagnostics(traces: dict[str, Sequence[Sequence[float]]]) -> tuple[dic
 
 def fit_map(sensor, observations, model: str = "itm", iterations: int = 5000, seed: int = 0, truth=None,
             g: float = 0.5, alpha: float = 5.0, edge_model: str = "exact", capacity: int | None = None,
-            warmup: int = 0, progress: bool = False, prepared: bool = False, chains: int = 1):
+            warmup: int = 0, progress: bool = False, prepared: bool = False, chains: int = 1, split_merge: int = 0):
     """Run the ITM (``model="itm"``) or PTM (``"ptm"``) Gibbs kernel under ``pyro.infer.MCMC``
     for ``iterations`` recorded sweeps and summarise. Returns ``(summary, samples, kernel)``.
 
@@ -264,7 +264,8 @@ def fit_map(sensor, observations, model: str = "itm", iterations: int = 5000, se
     summary pools every chain's samples (``samples`` is ``(chains * iterations, T)``, chain by
     chain; ``kernel`` is the last chain's), and ``summary.extra`` holds ``chains`` and the split
     R-hat and effective sample size of the log joint and the number of places
-    (:func:`chain_diagnostics`; with one chain, its two halves)."""
+    (:func:`chain_diagnostics`; with one chain, its two halves). ``split_merge`` adds that many
+    split-merge moves (:func:`ignota.inference.map_gibbs.split_merge`) to every sweep."""
     if model not in ("itm", "ptm"):
         raise ValueError(f"fit_map: model must be 'itm' or 'ptm', got {model!r}")
     if iterations < 1:
@@ -278,9 +279,9 @@ def fit_map(sensor, observations, model: str = "itm", iterations: int = 5000, se
     for c in range(int(chains)):
         if model == "itm":
             kernel = ITMGibbs(sensor, data, g=g, capacity=capacity, edge_model=edge_model, seed=seed + c,
-                              prepared=True)
+                              prepared=True, split_merge=split_merge)
         else:
-            kernel = PTMGibbs(sensor, data, alpha=alpha, seed=seed + c, prepared=True)
+            kernel = PTMGibbs(sensor, data, alpha=alpha, seed=seed + c, prepared=True, split_merge=split_merge)
         all_samples.append(run_mcmc(kernel, iterations, warmup_steps=warmup, progress=progress))
         ll.append(list(kernel.history["log_likelihood"]))
         lj.append(list(kernel.history["log_joint"]))

@@ -54,6 +54,8 @@ def register(sub) -> None:
     p.add_argument("--chains", type=int, default=1, metavar="C",
                    help="independent chains (seeds S, S+1, ...); the summary pools them and reports split R-hat and "
                         "effective sample size of the log joint and the number of places (default 1)")
+    p.add_argument("--split-merge", type=int, default=0, metavar="M",
+                   help="split-merge Metropolis-Hastings moves (Jain and Neal 2004) after every sweep (default 0)")
     add_common(p)
     p.set_defaults(func=run)
 
@@ -70,6 +72,8 @@ def run(args) -> int:
         raise CLIError(f"--g must lie in (0, 1), got {args.g}")
     if not args.alpha > 0.0:
         raise CLIError(f"--alpha must be positive, got {args.alpha}")
+    if args.split_merge < 0:
+        raise CLIError(f"--split-merge must be non-negative, got {args.split_merge}")
     if args.chains < 1:
         raise CLIError(f"--chains must be positive, got {args.chains}")
     if args.places is not None and args.places < 1:
@@ -100,7 +104,7 @@ def run(args) -> int:
     summary, samples, kernel = fit_map(problem.sensor, problem.observations, model=args.model,
                                        iterations=args.iterations, seed=args.seed, truth=problem.truth, g=args.g,
                                        alpha=args.alpha, edge_model=args.edge_model, progress=args.progress,
-                                       chains=args.chains)
+                                       chains=args.chains, split_merge=args.split_merge)
     result = summary.to_json(traces=False)
     result.pop("extra", None)
     for key in ("chains", "r_hat", "effective_samples"):

@@ -64,7 +64,8 @@ def test_help_lists_every_knob():
 
 
 def test_chains_report_r_hat_and_effective_samples():
-    r = ignota("map", "two-squares", "--model", "ptm", "--iterations", "20", "--chains", "3", "--json")
+    r = ignota("map", "two-squares", "--model", "ptm", "--iterations", "20", "--chains", "3", "--split-merge", "2",
+               "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     for key in KEYS:
@@ -105,6 +106,7 @@ def test_knob_errors(capsys):
     base = ("map", "two-squares", "--model", "itm")
     assert_user_error(ignota(*base, "--place-separation", "2"), "--place-separation", "twice")
     assert_user_error(in_process(capsys, *base, "--chains", "0"), "--chains")
+    assert_user_error(in_process(capsys, *base, "--split-merge", "-1"), "--split-merge")
     assert_user_error(in_process(capsys, *base, "--places", "0"), "--places")
     assert_user_error(in_process(capsys, *base, "--place-radius", "-1"), "--place-radius")
     assert_user_error(in_process(capsys, *base, "--laser-scale", "wide"), "--laser-scale")

@@ -106,3 +106,24 @@ def test_runs_under_pyro_mcmc_with_diagnostics():
     diag = mcmc.diagnostics()
     assert "log_likelihood" in diag and "n_eff" in diag["log_likelihood"]
     assert torch.allclose(mcmc.get_samples()["log_likelihood"], torch.tensor(kernel.history["log_likelihood"]))
+
+
+@pytest.mark.slow
+def test_split_merge_moves_alone_match_exact_itm_posterior():
+    """The ITM's split-merge moves (labels drawn for new places) alone, against the exact
+    posterior summed over labelled assignments (capacity 5, g = 0.8: up to four unused labels)."""
+    from .map_exact import empirical, tv_bound
+
+    sensor = _sensor()
+    kernel = ITMGibbs(sensor, OBS, g=0.8, capacity=5, seed=4)
+    exact = exact_partition_posterior(kernel.data, 5)
+    g = torch.Generator().manual_seed(12)
+    kernel.setup(0)
+    state, out = kernel.state, []
+    n, thin = 6000, 3
+    for i in range(n * thin + 60):
+        state = step(state, kernel.data, g, split_merge_moves=2, gibbs=False)
+        if i >= 60 and (i - 60) % thin == 0:
+            out.append([int(v) for v in state.assignment])
+    emp = empirical(torch.tensor(out))
+    assert tv(emp, exact) < tv_bound(exact, n)

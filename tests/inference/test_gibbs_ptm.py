@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from ignota.inference.gibbs_ptm import PTMGibbs
 from ignota.inference.map_gibbs import make_data
 from ignota.models.itm import ITMPrior
@@ -65,3 +67,45 @@ def test_generic_sweep_costs_observations_times_places():
     a = step(fast.state, fast.data, torch.Generator().manual_seed(1))
     b = step(kernel.state, kernel.data, torch.Generator().manual_seed(1))
     assert np.array_equal(a.assignment.numpy(), b.assignment.numpy())
+
+
+@pytest.mark.slow
+def test_split_merge_moves_alone_match_exact_posterior():
+    """Split-merge moves with no Gibbs sweep (an irreducible chain on partitions by itself): the
+    PTM's samples against the exact CRP posterior; a chain whose merge ratio drops the
+    proposal term is rejected by the same bound (negative control)."""
+    import math
+
+    import torch
+
+    import ignota.inference.map_gibbs as mg
+    from ignota.inference.map_gibbs import step
+
+    sensor = _sensor()
+    kernel = PTMGibbs(sensor, OBS, alpha=1.5, seed=4)
+    exact = exact_partition_posterior(kernel.data, 5, labelled=False)
+
+    def draws(n, thin=3):
+        g = torch.Generator().manual_seed(11)
+        kernel.setup(0)
+        state, out = kernel.state, []
+        for i in range(n * thin + 60):
+            state = step(state, kernel.data, g, split_merge_moves=2, gibbs=False)
+            if i >= 60 and (i - 60) % thin == 0:
+                out.append(tuple(int(v) for v in state.assignment))
+        return out
+
+    from .map_exact import empirical, tv_bound
+
+    n = 6000
+    emp = empirical(torch.tensor(draws(n)))
+    bound = tv_bound(exact, n)
+    assert tv(emp, exact) < bound, (tv(emp, exact), bound)
+    real_log = math.log
+    try:  # drop the 2^(|S|-2) proposal factor: the chain then over-splits
+        mg.math = type("m", (), {"log": staticmethod(lambda x: 0.0 if x == 2.0 else real_log(x)),
+                                 "inf": math.inf, "exp": math.exp})
+        wrong = empirical(torch.tensor(draws(n)))
+    finally:
+        mg.math = math
+    assert tv(wrong, exact) > bound
