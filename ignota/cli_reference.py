@@ -72,6 +72,7 @@ JSON_KEYS: dict[str, dict[str, str]] = {
         "gap_target": "only with --method hsvi: --gap",
         "time_limit": "only with --method hsvi or --time-limit: the time limit used (seconds)",
         "out": "only with --out: the .alpha file written",
+        "checkpoint": "only with --checkpoint (--method exact): the checkpoint file, written after every epoch",
     },
     "anneal": {
         "best_estimated_return": "the best member's estimated return (mean of --episodes episodes)",
@@ -86,11 +87,17 @@ JSON_KEYS: dict[str, dict[str, str]] = {
         "iterations": "temperature steps run",
         "stopped": "why the run stopped (final temperature reached, --max-iterations, ...)",
         "source": "SOURCE as given",
-        "best_exact_value": "the best member's exact value (a linear solve; truncated backups when singular)",
+        "task": "goal (terminal states end episodes), discounted, or environment (a gym: source, only sampled)",
+        "engine": "fast (the compiled engine on the tabular model) or general (any gymnasium environment)",
+        "best_exact_value": "the best member's exact value (a linear solve; truncated backups when singular); "
+                            "null without a tabular model",
         "best_exact_value_method": "how best_exact_value was computed",
         "best_exact_value_truncated": "the best member's value over --max-steps steps",
         "seed": "--seed",
         "config": "the AnnealingConfig the run used (every field, by name)",
+        "policy_file": "only with --out: the best controller's ignota FSC file",
+        "policy_graph_file": "only with --out: the pomdp-solve .pg file beside it when the controller is "
+                             "deterministic, else null",
     },
     "learn": {
         "method": "baum-welch or vbem (--method)",
@@ -120,6 +127,7 @@ JSON_KEYS: dict[str, dict[str, str]] = {
         "model": "itm or ptm (--model)",
         "iterations": "Gibbs sweeps recorded",
         "distinct_samples": "distinct maps among the samples, up to relabelling",
+        "distinct_assignments": "distinct labelled assignments among the samples (labels count)",
         "log_likelihood_variance": "variance of log p(x | z) over the samples",
         "places_histogram": "{number of places: number of samples}",
         "best_index": "index of the sample of highest log joint",
@@ -137,6 +145,7 @@ JSON_KEYS: dict[str, dict[str, str]] = {
         "observations": "number of observations T",
         "true_places": "number of places in the ground truth, or null",
         "figures": "only with --out: the figures written",
+        "graphml": "only with --out: the best map as GraphML (null without networkx, the graph extra)",
     },
 }
 

@@ -74,11 +74,13 @@ def printed(tmp_path_factory) -> dict[str, list[dict]]:
         "solve": [_run_json("solve", "tiger", "--method", method, "--json", "--quiet", "--time-limit", "2", *extra)
                   for method, extra in (("value-iteration", ("--out", tmp / "v.alpha")), ("exact", ()),
                                         ("hsvi", ()))]
-                 + [_run_json("solve", "tiger", "--method", "value-iteration", "--horizon", "3", "--json", "--quiet")],
+                 + [_run_json("solve", "tiger", "--method", "value-iteration", "--horizon", "3", "--json", "--quiet"),
+                    _run_json("solve", "tiger", "--method", "exact", "--horizon", "2", "--json", "--quiet",
+                              "--checkpoint", tmp / "exact.npz")],
         "learn": [_run_json("learn", episodes, "--states", "2", "--method", method, "--iterations", "3", "--json",
                             *extra)
                   for method, extra in (("baum-welch", ("--decode",)), ("vbem", ("--save-result", tmp / "r.npz")))],
-        "anneal": [_run_json("anneal", "tiger", *quick_anneal, "--json")],
+        "anneal": [_run_json("anneal", "tiger", *quick_anneal, "--json", "--out", tmp / "best.fsc.json")],
         "map": [_run_json("map", "two-squares", "--model", "itm", "--iterations", "3", "--json", "--out", tmp / "map")],
     }
 
