@@ -8,6 +8,10 @@ Ratios are against baselines measured in the same run. ``--quick`` uses fewer pa
 the full matrices.
 
     .venv/bin/python benchmarks/bench_scan_matching.py [--quick] [--device cuda]
+    .venv/bin/python benchmarks/bench_scan_matching.py --front-end austin csail   # cold-cache front end
+    .venv/bin/python benchmarks/bench_scan_matching.py --ari austin csail          # laser scale by ARI
+
+``--front-end`` and ``--ari`` need an empty ``$IGNOTA_CACHE`` for cold-cache numbers.
 """
 
 from __future__ import annotations
@@ -43,13 +47,101 @@ def brute_force_correlative(ref, new, table, translation_window, rotation_step):
     return best
 
 
+def _clock():
+    return time.perf_counter(), time.process_time()
+
+
+def _since(start):
+    w, c = start
+    return time.perf_counter() - w, time.process_time() - c
+
+
+def front_end(names, baseline_scans: int, iterations: int, device: str) -> None:
+    """The front end of ``ignota map LOG`` from a cold cache, today's against the batched one,
+    in one run: the full pairwise matrix with the batched correlative matcher (the default),
+    pairs per second of the IDC matcher (today's command line) and of the pair-by-pair
+    correlative loop on the matrix of the first ``baseline_scans`` scans (the full IDC matrix of
+    a 345-point log is many CPU minutes), and 1000 sweeps of the ITM on the result."""
+    from ignota.inference.map_summary import fit_map
+    from ignota.models.laser import LaserSensor
+    from ignota.models.robot_data import csail_dataset
+    from ignota.models.sensors import OdometrySensor, ProductSensor
+
+    torch.set_default_dtype(torch.float64)
+    for name in names:
+        ds = austin_dataset() if name == "austin" else csail_dataset()
+        pts = ds.points()
+        T = len(pts)
+        n = T * (T - 1)
+        sub = pts[:baseline_scans]
+        m = len(sub) * (len(sub) - 1)
+        print(f"{name}: {T} observations, {np.mean([len(p) for p in pts]):.0f} points per scan, {n} ordered pairs")
+        rates = {}
+        for key, label, kw in (("idc", "IDC (today's CLI)", dict(method="idc")),
+                               ("loop", "correlative, pair by pair", dict(method="correlative", batched=False))):
+            t = _clock()
+            pairwise_match_errors(sub, device=device, **kw)
+            wall, cpu = _since(t)
+            rates[key] = m / cpu
+            print(f"  {label:28s}: {m / cpu:7.1f} pairs per CPU second ({m} pairs; full matrix ~{n / (m / cpu):6.0f} CPU s)")
+        t = _clock()
+        errors = pairwise_match_errors(pts, "correlative", device=device)
+        wall, cpu = _since(t)
+        new = n / cpu
+        print(f"  {'correlative, batched':28s}: {new:7.1f} pairs per CPU second ({n} pairs: {cpu:.1f} CPU s, {wall:.1f} s wall)"
+              f"  -> {new / rates['idc']:.1f}x IDC, {new / rates['loop']:.1f}x the loop")
+        odo = ds.odometry[:, :2]
+        sensor = ProductSensor(LaserSensor(), OdometrySensor(odo.mean(0).tolist(), 10.0, 3.0))
+        t = _clock()
+        summary, _, _ = fit_map(sensor, (errors, odo), model="itm", iterations=iterations, truth=ds.labels.tolist())
+        swall, scpu = _since(t)
+        idc_total = n / rates["idc"] + scpu
+        print(f"  {iterations} ITM sweeps: {scpu:.1f} CPU s; best ARI {summary.best_adjusted_rand_index:.3f}")
+        print(f"  end to end (CPU): batched {cpu + scpu:.1f} s against IDC ~{idc_total:.0f} s -> {idc_total / (cpu + scpu):.1f}x")
+
+
+def laser_scale_ari(names, seeds, iterations: int) -> None:
+    """Best-map ARI of the ITM (the CLI's defaults otherwise) for each LaserSensor scale, on data
+    sets drawn with several seeds (docs/deviations.md, Chapter 7: the default laser scale)."""
+    from ignota.inference.map_summary import fit_map
+    from ignota.models.laser import LaserSensor
+    from ignota.models.robot_data import csail_dataset
+    from ignota.models.sensors import OdometrySensor, ProductSensor
+
+    torch.set_default_dtype(torch.float64)
+    for name in names:
+        table = {}
+        for seed in seeds:
+            ds = austin_dataset(seed=seed) if name == "austin" else csail_dataset(seed=seed)
+            errors = ds.match_errors("correlative")
+            odo = ds.odometry[:, :2]
+            for scale in ("std", "rms", "mean"):
+                sensor = ProductSensor(LaserSensor(scale=scale), OdometrySensor(odo.mean(0).tolist(), 10.0, 3.0))
+                s, _, _ = fit_map(sensor, (errors, odo), model="itm", iterations=iterations, truth=ds.labels.tolist())
+                table.setdefault(scale, []).append(s.best_adjusted_rand_index)
+        for scale, v in table.items():
+            print(f"{name} scale={scale:4s}: best ARI {' '.join(f'{a:.3f}' for a in v)}  mean {np.mean(v):.3f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--front-end", nargs="*", metavar="LOG", choices=("austin", "csail"),
+                    help="time the map front end on these shared logs (cold cache) and stop")
+    ap.add_argument("--baseline-scans", type=int, default=8, help="scans whose matrix times the baselines")
+    ap.add_argument("--ari", nargs="*", metavar="LOG", choices=("austin", "csail"),
+                    help="best-map ARI per laser scale on these logs (seeds 0-2) and stop")
+    ap.add_argument("--iterations", type=int, default=1000)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.front_end is not None:
+        front_end(args.front_end or ["austin", "csail"], args.baseline_scans, args.iterations, args.device)
+        return
+    if args.ari is not None:
+        laser_scale_ari(args.ari or ["austin", "csail"], [0, 1, 2], args.iterations)
+        return
     d = austin_dataset()
     pts = d.points()
     T = len(pts)

@@ -10,6 +10,7 @@ grows with the number of observations.
    those of the data, not of a poor start).
 
 Run: ``.venv/bin/python benchmarks/bench_topological_maps.py [--quick]``. CPU, one thread.
+``--mixing [SWEEPS]`` compares single-site sweeps with sweeps plus split-merge moves instead.
 """
 
 from __future__ import annotations
@@ -79,10 +80,61 @@ def scaling(sizes, sweeps: int) -> None:
             print(f"{T:6d} {name:<11} {places:7d} {cpu:9.2e} {1e6 * cpu / (T * places):14.3f} {1e6 * cpu / (T * cap):9.4f}")
 
 
+def mixing(sweeps: int, moves: int) -> None:
+    """Effective samples per CPU second of the log joint and the number of places on Two
+    Squares, single-site sweeps (today's sampler) against the same sweeps plus ``moves``
+    split-merge moves, measured in one run, and the sweeps a chain started with every
+    observation at one place takes to first reach the mode's number of places (the mode of the
+    random-start chains); two chains of each kind per sampler."""
+    from ignota.inference.map_gibbs import run_mcmc
+    from ignota.inference.map_summary import chain_diagnostics
+
+    torch.set_default_dtype(torch.float64)
+    cfg = TwoSquaresConfig()
+    d = two_squares_data(cfg)
+    obs = (d["obstacle"], d["odometry"])
+    for model in ("itm", "ptm"):
+        rows = {}
+        for m in (0, moves):
+            make = (lambda **kw: ITMGibbs(two_squares_sensor(cfg), obs, **kw)) if model == "itm" else \
+                (lambda **kw: PTMGibbs(two_squares_sensor(cfg), obs, **kw))
+            lj, pl, cpu, reach = [], [], 0.0, []
+            for c in range(2):
+                for init in ("random", "one"):
+                    k = make(seed=c, init=init, split_merge=m)
+                    t = time.process_time()
+                    run_mcmc(k, sweeps)
+                    cpu += time.process_time() - t
+                    if init == "random":
+                        lj.append(k.history["log_joint"])
+                        pl.append(k.history["num_places"])
+                    else:
+                        reach.append(k.history["num_places"])
+            r_hat, ess = chain_diagnostics({"log_joint": lj, "num_places": pl})
+            rows[m] = (ess, cpu, reach, r_hat, pl)
+        # the mode of the random-start chains of both samplers
+        mode = np.bincount(np.concatenate([np.asarray(v[4]).ravel() for v in rows.values()])).argmax()
+        base = rows[0]
+        for m, (ess, cpu, reach, r_hat, _) in rows.items():
+            first = [next((i + 1 for i, v in enumerate(tr) if v == mode), None) for tr in reach]
+            per_s = {k: ess[k] / cpu for k in ess}
+            ratio = {k: per_s[k] / (base[0][k] / base[1]) for k in ess}
+            print(f"{model} split-merge {m}: ESS/CPU s log joint {per_s['log_joint']:.1f} ({ratio['log_joint']:.2f}x), "
+                  f"places {per_s['num_places']:.1f} ({ratio['num_places']:.2f}x); R-hat {r_hat['log_joint']:.3f}; "
+                  f"single-place start reaches {mode} places after {first} sweeps")
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--mixing", type=int, nargs="?", const=1000, metavar="SWEEPS",
+                   help="only the mixing comparison (single-site against split-merge), SWEEPS per chain")
+    p.add_argument("--moves", type=int, default=10, help="split-merge moves per sweep in --mixing")
     args = p.parse_args()
+    if args.mixing:
+        torch.set_num_threads(1)
+        mixing(args.mixing, args.moves)
+        return
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
     if args.quick:
