@@ -59,8 +59,10 @@ class ForwardBackwardResult:
 
 
 def check_episode_tensors(likelihood: Tensor, actions: Tensor, lengths: Tensor | None,
-                          num_actions: int) -> Tensor:
-    """Validate shapes and ranges; return ``lengths`` as a long tensor of shape ``(B,)``."""
+                          num_actions: int, check_actions: bool = True) -> Tensor:
+    """Validate shapes and ranges; return ``lengths`` as a long tensor of shape ``(B,)``.
+    ``check_actions=False`` skips the scan of the actions' range (for callers whose data an
+    :class:`~ignota.models.bayes_pomdp.EpisodeBatch` has already checked)."""
     if likelihood.dim() != 3:
         raise ValueError(f"likelihood must have shape (B, T, S), got {tuple(likelihood.shape)}")
     B, T, _ = likelihood.shape
@@ -76,7 +78,7 @@ def check_episode_tensors(likelihood: Tensor, actions: Tensor, lengths: Tensor |
             raise ValueError(f"lengths must have shape (B={B},), got {tuple(lengths.shape)}")
         if B and (lengths.min() < 1 or lengths.max() > T):
             raise ValueError(f"lengths must lie in 1..{T} (the padded length), got {lengths.min().item()}..{lengths.max().item()}")
-    if actions.numel():
+    if check_actions and actions.numel():
         valid = torch.arange(T - 1, device=actions.device) < (lengths - 1).unsqueeze(1)
         a = actions[valid]
         if a.numel() and (a.min() < 0 or a.max() >= num_actions):
@@ -169,13 +171,13 @@ def forward_backward(
     return _plain(res)
 
 
-def _checked(initial, transition, likelihood, actions, lengths):
+def _checked(initial, transition, likelihood, actions, lengths, trusted=False):
     """The argument checks shared by the implementations; returns (actions, lengths)."""
     if transition.dim() != 3 or transition.shape[1] != transition.shape[2]:
         raise ValueError(f"transition must have shape (A, S, S), got {tuple(transition.shape)}")
     A, S, _ = transition.shape
     actions = torch.as_tensor(actions, dtype=torch.long, device=likelihood.device)
-    lengths = check_episode_tensors(likelihood, actions, lengths, A)
+    lengths = check_episode_tensors(likelihood, actions, lengths, A, check_actions=not trusted)
     B, T, S_l = likelihood.shape
     if S_l != S:
         raise ValueError(f"likelihood has {S_l} states, transition {S}")
@@ -191,12 +193,12 @@ def _zero_probability(b: int, t: int) -> ValueError:
     )
 
 
-def _forward_backward_numba(initial, transition, likelihood, actions, lengths) -> ForwardBackwardResult:
+def _forward_backward_numba(initial, transition, likelihood, actions, lengths, trusted=False) -> ForwardBackwardResult:
     import numpy as np
 
     from .fb_numba import forward_backward_kernel
 
-    actions, lengths = _checked(initial, transition, likelihood, actions, lengths)
+    actions, lengths = _checked(initial, transition, likelihood, actions, lengths, trusted)
     dtype, device = likelihood.dtype, likelihood.device
     B, T, S = likelihood.shape
     np64 = lambda x: np.ascontiguousarray(x.detach().to("cpu", torch.float64).numpy())  # noqa: E731
@@ -426,6 +428,9 @@ def _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_post
     lik = params.likelihood(batch, reward_symbols)
     if method == "loop":
         res = _forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths)
+    elif method == "numba":
+        # the batch's actions were checked by EpisodeBatch and against the model by likelihood()
+        res = _forward_backward_numba(params.initial, params.transition, lik, batch.actions, batch.lengths, trusted=True)
     else:
         res = forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths, method)
     gamma = res.posterior  # (B, T, S), zero past the end
