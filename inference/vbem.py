@@ -22,6 +22,20 @@ Typical use (learn only the observation rows of a known world, plan in the MAP m
     fixed = FixedParts.learn_only("observation")
     result = vbem(batch, prior, init=prior, fixed=fixed, known=known, iterations=100)
     planner_model = result.map_model().to_pomdp(template=world)   # or result.posterior_mean()
+
+The same algorithm on a model you wrote (:func:`vbem_model`): its Dirichlet sites, tied rows and
+fixed rows are read from a trace, and the result's guide trains under SVI or sits beside NUTS::
+
+    def model(batch):                       # e.g. one transition Dirichlet per state, shared by all actions
+        I = pyro.sample("initial", dist.Dirichlet(torch.ones(S)))
+        T = pyro.sample("transition", dist.Dirichlet(torch.ones(S, S)).to_event(1)).expand(A, S, S)
+        Z = pyro.sample("observation", dist.Dirichlet(torch.ones(S, O)).to_event(1))
+        with pyro.plate("episodes", batch.num_episodes, dim=-1):
+            pyro.sample("observations", episode_likelihood(I, T, Z, batch.actions, batch.lengths, tied=True),
+                        obs=batch.observations)
+
+    result = vbem_model(model, batch, generator=torch.Generator().manual_seed(0), restarts=3)
+    result.posterior_mean(), result.guide.concentrations
 """
 
 from __future__ import annotations
