@@ -219,8 +219,8 @@ def hsvi_run(problem: str, gap: float, time_limit: float) -> dict:
         return _skipped(path)
     pomdp = read_pomdp(path).to(dtype=torch.float64)
     start = time.perf_counter()
-    # bounds about 300 times a run (each trial at most), so that the figure shows them tighten
-    result = hsvi(pomdp, gap=gap, time_limit=time_limit, log_every=min(1.0, time_limit / 300))
+    # bounds up to 1000 times a run (each trial at most), so that the figure shows them tighten
+    result = hsvi(pomdp, gap=gap, time_limit=time_limit, log_every=min(1.0, time_limit / 1000))
     seconds = time.perf_counter() - start  # includes building the initial bounds
     setup = seconds - result.seconds
     lower, upper = float(result.lower), float(result.upper)
