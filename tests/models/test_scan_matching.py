@@ -218,7 +218,8 @@ def test_batched_correlative_recovers_transforms_of_a_real_scan(aces_scan, T):
     from ignota.models.laser import BATCH_DEFAULTS
 
     new = _moved_copy(aces_scan, T, np.random.default_rng(1))
-    out, _, exact = correlative_batch([aces_scan], [new], [(0, 0)], **BATCH_DEFAULTS)
+    search = {k: v for k, v in BATCH_DEFAULTS.items() if k != "refine"}  # refine is pairwise_match_errors'
+    out, _, exact = correlative_batch([aces_scan], [new], [(0, 0)], **search)
     assert not exact.any()  # a coarse rotation step proves nothing
     assert np.abs(out[0, :2] - T[:2]).max() <= 0.1 + 1e-9
     assert abs((out[0, 2] - T[2] + math.pi) % (2 * math.pi) - math.pi) <= math.radians(1.0) + 1e-9
