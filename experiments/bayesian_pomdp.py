@@ -477,7 +477,7 @@ register(Experiment(
     title="Tiger: VBEM against the Bayes-adaptive POMDP (thesis 6.4.1, fig. 6.1)",
     units=_tiger_units,
     summarise=lambda scale, results, out_dir: _tiger_summarise(scale, results, out_dir),
-    estimated_seconds=lambda scale: 50 * 4.0 if scale == "quick" else 14.0 * 1000,
+    estimated_seconds=lambda scale: 100 * 3.6 if scale == "quick" else 14.0 * 1000,
 ))
 
 
