@@ -122,6 +122,7 @@ JSON_KEYS: dict[str, dict[str, str]] = {
         "lower_bound": "only with --method vbem: the final variational lower bound F",
         "decoded": "only with --decode: the Viterbi state path of each episode under the point model",
         "saved_result": "only with --save-result: the .npz file holding the whole result",
+        "checkpoint": "only with --checkpoint: the checkpoint file, written after every iteration",
     },
     "map": {
         "model": "itm or ptm (--model)",

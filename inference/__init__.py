@@ -74,6 +74,10 @@ _EXPORTS = {
     "load_hyperbelief": "io",
     "save_map_samples": "io",
     "load_map_samples": "io",
+    # resumable
+    "resumable_vbem": "resumable",
+    "resumable_baum_welch": "resumable",
+    "data_fingerprint": "resumable",
     # map_gibbs
     "MapData": "map_gibbs",
     "MapState": "map_gibbs",

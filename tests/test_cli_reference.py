@@ -79,7 +79,8 @@ def printed(tmp_path_factory) -> dict[str, list[dict]]:
                               "--checkpoint", tmp / "exact.npz")],
         "learn": [_run_json("learn", episodes, "--states", "2", "--method", method, "--iterations", "3", "--json",
                             *extra)
-                  for method, extra in (("baum-welch", ("--decode",)), ("vbem", ("--save-result", tmp / "r.npz")))],
+                  for method, extra in (("baum-welch", ("--decode", "--observations", "shared", "--checkpoint", tmp / "bw.npz")),
+                                        ("vbem", ("--save-result", tmp / "r.npz")))],
         "anneal": [_run_json("anneal", "tiger", *quick_anneal, "--json", "--out", tmp / "best.fsc.json")],
         "map": [_run_json("map", "two-squares", "--model", "itm", "--iterations", "3", "--json", "--out", tmp / "map")],
     }

@@ -55,6 +55,11 @@ def register(sub) -> None:
     p.add_argument("--discount", type=float, default=0.95, metavar="G", help="discount of the written model (default 0.95)")
     p.add_argument("--out", metavar="MODEL.POMDP",
                    help="write the learned point model as a .POMDP file ('-' for standard output)")
+    p.add_argument("--checkpoint", metavar="FILE.npz", default=None,
+                   help="write the run after every iteration (atomically); a rerun with the same data and settings "
+                        "continues from it to the result an uninterrupted run gives (a larger --iterations "
+                        "continues a run that stopped at its limit); needs --restarts 1 and, with more than one "
+                        "action, --observations shared or per-action")
     p.add_argument("--save-result", metavar="RESULT.npz", default=None,
                    help="also write the whole result losslessly (VBEM: the full Dirichlet posterior with the "
                         "first-observation row and reward model; Baum-Welch: the point model, trace and counts) "
@@ -93,6 +98,10 @@ def run(args) -> int:
         raise CLIError(f"--prior-count must be {'positive' if args.method == 'vbem' else 'non-negative'} and finite, got {count}")
     out = _output(args.out, args.json)
     saved = check_writable(args.save_result) if args.save_result else None
+    if args.checkpoint:
+        check_writable(args.checkpoint)
+        if args.restarts != 1:
+            raise CLIError("--checkpoint needs --restarts 1 (one random start)")
     for flag, value in (("--num-actions", args.num_actions), ("--num-observations", args.num_observations)):
         if value is not None and value < 1:
             raise CLIError(f"{flag} must be at least 1, got {value}")
@@ -116,19 +125,34 @@ def run(args) -> int:
 
     def fit(tied: bool, gen):
         """One observation model: (params, trace, iterations, converged, point, extra, reward, score, values)."""
-        if args.method == "baum-welch":
+        resume = {"seed": args.seed, "method": args.method}  # a checkpoint of another seed is refused
+        if args.method == "baum-welch" and args.checkpoint:
+            from ignota.inference.resumable import resumable_baum_welch
+
+            res = resumable_baum_welch(batch, S, args.checkpoint, generator=gen, iterations=args.iterations,
+                                       tolerance=args.tolerance, prior_count=0.0 if count is None else count,
+                                       tied=tied, rewards=rewards, progress=lambda it, v: log(it, v), settings=resume)
+        elif args.method == "baum-welch":
             res = baum_welch(batch, S, restarts=args.restarts, generator=gen, iterations=args.iterations,
                              tolerance=args.tolerance, prior_count=0.0 if count is None else count, tied=tied,
                              rewards=rewards, progress=lambda r, it, v: log(it, v, r))
+        if args.method == "baum-welch":
             point = "maximum-likelihood" if not count else "map"
             score = res.log_likelihood - 0.5 * _free_parameters(res.params) * math.log(batch.num_steps)
             return (res.params, res.trace, res.iterations, res.converged, point, {"restarts": res.restarts},
                     res.reward_function, score, res.reward_values, res)
         K = 0 if rewards != "observation" else int(batch.reward_values().numel())
         prior = DirichletPrior.uniform(S, A, O, count=1.0 if count is None else count, tied=tied, num_rewards=K)
-        res = vbem(batch, prior, generator=gen, iterations=args.iterations, tolerance=args.tolerance,
-                   rewards=rewards, restarts=args.restarts,
-                   progress=lambda it, v, restart=0: log(it, v, restart))
+        if args.checkpoint:
+            from ignota.inference.resumable import resumable_vbem
+
+            res = resumable_vbem(batch, prior, args.checkpoint, generator=gen, iterations=args.iterations,
+                                 tolerance=args.tolerance, rewards=rewards, progress=lambda it, v: log(it, v),
+                                 settings=resume)
+        else:
+            res = vbem(batch, prior, generator=gen, iterations=args.iterations, tolerance=args.tolerance,
+                       rewards=rewards, restarts=args.restarts,
+                       progress=lambda it, v, restart=0: log(it, v, restart))
         params = res.posterior_mean() if args.point == "mean" else res.map_model()
         point = "posterior-mean" if args.point == "mean" else "posterior-mode"
         return (params, res.trace, res.iterations, res.converged, point,
@@ -137,6 +161,8 @@ def run(args) -> int:
 
     start = time.perf_counter()
     choice = None
+    if args.checkpoint and args.observations == "auto" and A > 1:
+        raise CLIError("--checkpoint needs --observations shared or per-action (auto fits two models)")
     if args.observations == "auto" and A > 1:
         # both observation models from the same seed; the criterion is said in --help and in the JSON
         fits = {name: fit(name == "shared", torch.Generator().manual_seed(args.seed)) for name in ("shared", "per-action")}
@@ -181,6 +207,8 @@ def run(args) -> int:
         "rewards": rewards or "none",
         **extra,
     }
+    if args.checkpoint:
+        summary["checkpoint"] = str(args.checkpoint)
     if saved is not None:
         from ignota.inference.io import save_em, save_vbem
 
