@@ -51,11 +51,13 @@ class GAPSEstimate:
     env_steps: int
 
 
-def gaps_gradient(world, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000) -> GAPSEstimate:
+def gaps_gradient(world, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000,
+                  engine: str = "auto") -> GAPSEstimate:
     """Estimate ``d E[sum_t gamma^t r_t] / d weights`` from ``episodes`` episodes per member
-    (thesis eq. 4.12, 4.14-4.15, with the full softmax score)."""
+    (thesis eq. 4.12, 4.14-4.15, with the full softmax score). ``world`` and ``engine`` as in
+    :func:`ignota.policies.rollout.rollout` (a gymnasium environment works too)."""
     pop = _as_population(policy)
-    res = rollout(world, pop, episodes, generator, max_steps=max_steps, gradient=True)
+    res = rollout(world, pop, episodes, generator, max_steps=max_steps, gradient=True, engine=engine)
     return GAPSEstimate(res.action_gradient, res.transition_gradient, res.mean_returns(pop.population), res.env_steps)
 
 
@@ -101,13 +103,14 @@ def gaps_surrogate(policy, estimate: GAPSEstimate) -> Tensor:
     return -sum((param * g).sum() for param, g in _ascent(policy, estimate))
 
 
-def gaps_backward(world, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000) -> GAPSEstimate:
+def gaps_backward(world, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000,
+                  engine: str = "auto") -> GAPSEstimate:
     """Estimate the GAPS gradient from ``episodes`` episodes and add ``-Delta w`` into the
     ``.grad`` of ``policy``'s weights (each in its own dtype and device; ``.grad`` is created
     when None, accumulated otherwise, as ``backward()`` does). Returns the estimate.
 
     ``policy`` is an FSC or an FSCPopulation (padded entries get zero gradient)."""
-    estimate = gaps_gradient(world, policy, episodes, generator, max_steps)
+    estimate = gaps_gradient(world, policy, episodes, generator, max_steps, engine)
     for param, g in _ascent(policy, estimate):
         if param.grad is None:
             param.grad = -g
@@ -117,7 +120,8 @@ def gaps_backward(world, policy, episodes: int, generator: torch.Generator, max_
 
 
 def gaps(world, policy, iterations: int, episodes: int, step_size: float, generator: torch.Generator,
-         max_steps: int = 1000, callback=None, optimizer: torch.optim.Optimizer | None = None):
+         max_steps: int = 1000, callback=None, optimizer: torch.optim.Optimizer | None = None,
+         engine: str = "auto"):
     """Plain GAPS: ``iterations`` batches of ``episodes`` episodes, one step after each.
 
     Without ``optimizer`` the step is eq. 4.16-4.17 with ``step_size`` and a new policy is
@@ -127,15 +131,16 @@ def gaps(world, policy, iterations: int, episodes: int, step_size: float, genera
     member)."""
     if iterations < 0 or episodes < 1:
         raise ValueError(f"need iterations >= 0 and episodes >= 1, got {iterations}, {episodes}")
-    tables = _as_world(world)
+    tables = _as_world(world, engine)
+    engine = "auto" if engine == "fast" else engine
     history = []
     for it in range(iterations):
         if optimizer is None:
-            est = gaps_gradient(tables, policy, episodes, generator, max_steps)
+            est = gaps_gradient(tables, policy, episodes, generator, max_steps, engine)
             policy = gaps_step(policy, est, step_size)
         else:
             optimizer.zero_grad(set_to_none=True)
-            est = gaps_backward(tables, policy, episodes, generator, max_steps)
+            est = gaps_backward(tables, policy, episodes, generator, max_steps, engine)
             optimizer.step()
         history.append(est.mean_return.tolist())
         if callback is not None:
