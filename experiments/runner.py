@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from ignota.models.atomic import write_text_atomic
+from ignota.models.atomic import dumps_strict, finite_or_null, write_text_atomic
 
 from .registry import Experiment, Section, Unit, check_scale, select
 
@@ -51,7 +51,10 @@ class Interrupted(KeyboardInterrupt):
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=1, sort_keys=False, default=_json_default) + "\n", make_parents=True)
+    """Strict JSON (numpy and torch values converted): a non-finite number is written as null,
+    with one warning on stderr naming the file and where it was."""
+    text = dumps_strict(obj, str(path), default=_json_default, indent=1, sort_keys=False)
+    write_text_atomic(path, text + "\n", make_parents=True)
 
 
 def _json_default(obj):
@@ -106,7 +109,7 @@ class ResultStore:
             return None  # a damaged file is recomputed
         if not isinstance(stored, dict) or not isinstance(stored.get("result"), dict):
             return None
-        if stored.get("kwargs") != json.loads(json.dumps(unit.kwargs, default=_json_default)):
+        if stored.get("kwargs") != json.loads(json.dumps(finite_or_null(unit.kwargs, default=_json_default))):
             return None  # arguments changed: recompute
         if stored.get("ignota") != self.version or stored.get("revision", 0) != self.revisions.get(experiment, 0):
             return None  # written by another version or revision of the code: recompute

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
-import math
 import sys
 import zipfile
 
@@ -128,28 +126,12 @@ def _one_line(error: BaseException) -> str:
 
 def print_json(obj) -> None:
     """One JSON object on one line of stdout, strict JSON (no ``NaN`` or ``Infinity``): a
-    non-finite number is written as ``null``, with a warning on stderr naming where it was."""
-    try:
-        text = json.dumps(obj, sort_keys=False, allow_nan=False)
-    except ValueError:
-        bad: list[str] = []
-        text = json.dumps(_finite_or_null(obj, "", bad), sort_keys=False, allow_nan=False)
-        shown = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
-        print(f"ignota: warning: non-finite values written as null in the JSON output: {shown}",
-              file=sys.stderr)
-    sys.stdout.write(text + "\n")
+    non-finite number is written as ``null``, with a warning on stderr naming where it was
+    (:func:`ignota.models.atomic.dumps_strict`)."""
+    from ignota.models.atomic import dumps_strict
+
+    sys.stdout.write(dumps_strict(obj, "the JSON output", sort_keys=False) + "\n")
     sys.stdout.flush()
-
-
-def _finite_or_null(obj, where: str, bad: list[str]):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        bad.append(f"{where or '(top)'}={obj}")
-        return None
-    if isinstance(obj, dict):
-        return {k: _finite_or_null(v, f"{where}.{k}" if where else str(k), bad) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_or_null(v, f"{where}[{i}]", bad) for i, v in enumerate(obj)]
-    return obj
 
 
 if __name__ == "__main__":

@@ -7,10 +7,15 @@ so a link planted where a temporary file might go is never followed. A destinati
 symbolic link is written through to the file it points at (the link stays a link); a destination
 that exists and is not a regular file (a device such as ``/dev/stdout``, a FIFO, a socket, a
 folder) is refused with a ``ValueError`` rather than replaced.
+
+JSON written by ignota is strict (no ``NaN`` or ``Infinity``, which are not JSON): :func:`dumps_strict`
+writes a non-finite number as ``null`` and warns once on stderr, naming where each one was.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import stat
 import sys
@@ -19,7 +24,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["STDOUT", "atomic_path", "resolve_target", "write_text_atomic", "write_output"]
+__all__ = ["STDOUT", "atomic_path", "dumps_strict", "finite_or_null", "resolve_target", "write_text_atomic",
+           "write_output"]
 
 #: The ``--out`` value that means standard output, where a command writes a single file.
 STDOUT = "-"
@@ -90,3 +96,42 @@ def write_output(path: str | os.PathLike, text: str, make_parents: bool = False)
         sys.stdout.flush()
         return None
     return write_text_atomic(path, text, make_parents=make_parents)
+
+
+def finite_or_null(obj, bad: list[str] | None = None, where: str = "", default=None):
+    """A copy of ``obj`` (dicts, lists and tuples, at any depth) with every non-finite float
+    (``nan``, ``inf``, ``-inf``) replaced by ``None``; each one's path (``"upper=nan"``,
+    ``"result.trace[2]=inf"``) is appended to ``bad``. ``default`` (as for :func:`json.dumps`)
+    first converts what JSON cannot hold (numpy scalars and arrays, tensors), so their values are
+    checked too."""
+    bad = [] if bad is None else bad
+    if isinstance(obj, float):
+        if math.isfinite(obj):
+            return obj
+        bad.append(f"{where or '(top)'}={obj}")
+        return None
+    if obj is None or isinstance(obj, (str, int)):
+        return obj
+    if isinstance(obj, dict):
+        return {k: finite_or_null(v, bad, f"{where}.{k}" if where else str(k), default) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_null(v, bad, f"{where}[{i}]", default) for i, v in enumerate(obj)]
+    if default is not None:
+        return finite_or_null(default(obj), bad, where, default)
+    return obj  # json.dumps reports it
+
+
+def dumps_strict(obj, what: str = "the JSON output", default=None, **kwargs) -> str:
+    """``json.dumps(obj, allow_nan=False, default=default, **kwargs)``, with non-finite numbers
+    written as ``null``: then one warning on stderr names ``what`` (the file) and where the
+    values were (the first five)."""
+    try:
+        return json.dumps(obj, allow_nan=False, default=default, **kwargs)
+    except ValueError:
+        pass
+    bad: list[str] = []
+    text = json.dumps(finite_or_null(obj, bad, "", default), allow_nan=False, default=default, **kwargs)
+    if bad:
+        shown = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+        print(f"ignota: warning: non-finite values written as null in {what}: {shown}", file=sys.stderr)
+    return text

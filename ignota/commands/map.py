@@ -3,10 +3,8 @@ sample topological maps (thesis chapter 7) and summarise them."""
 
 from __future__ import annotations
 
-import json
-
 from ignota.commands import CLIError, add_common, check_writable
-from ignota.models.atomic import write_text_atomic
+from ignota.models.atomic import dumps_strict, write_text_atomic
 
 
 JSON_FORMAT = """A JSON data set is one object with "obstacle" (a list of T lists of 0/1 readings, any
@@ -172,4 +170,5 @@ def _laser_scale(text):
 
 
 def _write_json(path, obj) -> None:
-    write_text_atomic(path, json.dumps(obj))
+    """Strict JSON: a non-finite number is written as null, with one warning naming it."""
+    write_text_atomic(path, dumps_strict(obj, str(path)))
