@@ -1,16 +1,12 @@
 """Save and load what the learners return, losslessly and without pickle (the format is
 :mod:`ignota.models.serialize`'s ``.npz`` with a JSON manifest).
 
-=========================  ===========================================  =================
-what                       save / load                                  kind in the file
-=========================  ===========================================  =================
-VBEM (thesis 6.3.3)        :func:`save_vbem` / :func:`load_vbem`        ``vbem-result``
-Baum-Welch (6.3.2)         :func:`save_em` / :func:`load_em`            ``em-result``
-a Dirichlet posterior      :func:`save_dirichlet` / :func:`load_dirichlet`  ``dirichlet``
-point parameters           :func:`save_parameters` / :func:`load_parameters`  ``pomdp-parameters``
-BAPOMDP hyperbeliefs       :func:`save_hyperbelief` / :func:`load_hyperbelief`  ``hyperbelief``
-topological map samples    :func:`save_map_samples` / :func:`load_map_samples`  ``map-samples``
-=========================  ===========================================  =================
+- VBEM (thesis 6.3.3): :func:`save_vbem` / :func:`load_vbem` (kind ``vbem-result``);
+- Baum-Welch (6.3.2): :func:`save_em` / :func:`load_em` (``em-result``);
+- a Dirichlet prior or posterior: :func:`save_dirichlet` / :func:`load_dirichlet` (``dirichlet``);
+- point parameters: :func:`save_parameters` / :func:`load_parameters` (``pomdp-parameters``);
+- BAPOMDP hyperbeliefs: :func:`save_hyperbelief` / :func:`load_hyperbelief` (``hyperbelief``);
+- topological map samples: :func:`save_map_samples` / :func:`load_map_samples` (``map-samples``).
 
 Every field of the result is kept: for VBEM the full posterior q(theta) (every Dirichlet table,
 including the first-observation row ``initial_observation`` and the reward table when there is

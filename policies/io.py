@@ -1,12 +1,10 @@
 """Save and load what policy search returns, losslessly and without pickle (the format is
 :mod:`ignota.models.serialize`'s ``.npz`` with a JSON manifest).
 
-=============================  ===========================================================  ====================
-what                           save / load                                                  kind in the file
-=============================  ===========================================================  ====================
-an FSC population (5.3.1)      :func:`save_population` / :func:`load_population`            ``fsc-population``
-a population annealing run     :func:`save_annealing_result` / :func:`load_annealing_result`  ``annealing-result``
-=============================  ===========================================================  ====================
+- an FSC population (thesis 5.3.1): :func:`save_population` / :func:`load_population` (kind
+  ``fsc-population``);
+- a population annealing run: :func:`save_annealing_result` / :func:`load_annealing_result`
+  (``annealing-result``).
 
 A population keeps its padded weights in their dtype, the sizes, the shared ``tau`` and the
 initial states; an annealing result also keeps the estimated returns, the per-iteration
