@@ -38,7 +38,7 @@ import torch
 
 from ignota.models import TabularPOMDP
 
-__all__ = ["GenerativeModel", "TabularGenerative", "POMCP", "POMCPStats"]
+__all__ = ["GenerativeModel", "TabularGenerative", "POMCP", "POMCPStats", "CompiledTabularSearch"]
 
 
 @runtime_checkable
@@ -172,13 +172,28 @@ class POMCP:
     max_rejections : draws tried per reinvigoration before giving up (then the particles
         that matched are kept; with none at all the belief restarts from the prior, which is
         logged in :attr:`stats`)
+    compiled : run the search in the numba kernel (:class:`CompiledTabularSearch`); default:
+        whenever the model is tabular. The compiled path rebuilds the tree at every step and
+        carries the belief as ``num_particles`` particles updated by rejection.
+    rollout : ``"random"`` (uniform actions, the default and the paper's domain-free choice) or
+        ``"mdp"`` (the underlying MDP's optimal action at the simulated state, from policy
+        iteration: no domain knowledge beyond the model; compiled path only)
     """
 
     def __init__(self, model: GenerativeModel | TabularPOMDP, simulations: int = 1000, exploration: float | None = None,
                  max_depth: int = 100, epsilon: float = 0.01, min_particles: int = 100, num_particles: int = 1000,
-                 max_rejections: int = 20_000):
+                 max_rejections: int = 20_000, compiled: bool | None = None, rollout: str = "random"):
         if isinstance(model, TabularPOMDP):
             model = TabularGenerative(model)
+        if compiled is None:
+            compiled = isinstance(model, TabularGenerative)
+        if compiled and not isinstance(model, TabularGenerative):
+            raise ValueError("compiled=True needs a tabular model (a TabularPOMDP)")
+        if rollout != "random" and not compiled:
+            raise ValueError("rollout='mdp' is available on the compiled tabular path only")
+        self._fast = CompiledTabularSearch(model.pomdp, rollout) if compiled else None
+        self._particles = np.zeros(0, np.int64)
+        self._rng_state = np.array([0x9E3779B97F4A7C15], np.uint64)
         if not isinstance(model, GenerativeModel):
             raise TypeError(f"POMCP needs a generative model (discount, num_actions, initial_state, step), "
                             f"got {type(model).__name__}")
@@ -217,8 +232,10 @@ class POMCP:
         observation, draws seeded from ``generator``."""
         if generator is not None:
             self.rng = np.random.default_rng(int(torch.randint(2**62, (), generator=generator)))
+        self._rng_state[0] = np.uint64(int(self.rng.integers(1, 2**63)))
         self.root = _Node(self.model.num_actions)
         self.root.particles = [self.model.initial_state(self.rng, observation) for _ in range(self.num_particles)]
+        self._particles = np.array(self.root.particles, np.int64) if self._fast is not None else self._particles
 
     def act(self, generator: torch.Generator | None = None) -> int:
         """Search from the current root and return the best action."""
@@ -228,6 +245,16 @@ class POMCP:
     def observe(self, action: int, observation: int, reward: float) -> None:
         """Move the root to ``h a o`` (keeping its subtree and particles), reinvigorated by
         rejection when it holds fewer than ``min_particles``."""
+        if self._fast is not None:
+            new = self._fast.reinvigorate(self._particles, action, observation, self.num_particles,
+                                          self.max_rejections, self._rng_state)
+            if new.shape[0] == 0:  # nothing matched: start again from the prior
+                new = np.array([self.model.initial_state(self.rng) for _ in range(self.num_particles)], np.int64)
+            self.stats.reinvigorated = int(new.shape[0])
+            self._particles = new
+            self.root = _Node(self.model.num_actions)
+            self.root.particles = new.tolist()
+            return
         old = self.root
         child = old.children.get((action, observation))
         new = child if child is not None else _Node(self.model.num_actions)
@@ -262,6 +289,16 @@ class POMCP:
 
         n = self.simulations if simulations is None else int(simulations)
         root = self.root
+        if self._fast is not None:
+            if self._particles.shape[0] == 0:
+                self._particles = np.array([self.model.initial_state(self.rng) for _ in range(self.num_particles)],
+                                           np.int64)
+            start = time.perf_counter()
+            self._fast.search(self._particles, n, self._horizon, self.exploration, self._rng_state)
+            seconds = time.perf_counter() - start
+            root.visits, root.counts, root.values = self._fast.root()
+            self.stats = POMCPStats(n, seconds, root.visits, int(self._particles.shape[0]), self.stats.reinvigorated)
+            return self.stats
         if not root.particles:
             root.particles = [self.model.initial_state(self.rng) for _ in range(self.num_particles)]
         particles = list(root.particles)  # draws come from the belief as the step began
@@ -319,3 +356,211 @@ class POMCP:
                 break
             weight *= gamma
         return total
+
+
+# --------------------------------------------------------------------------- compiled fast path
+# For a TabularPOMDP the whole search runs in one numba kernel: the tree as flat arrays (node
+# visits, per-action counts and means, children[node, a, o]), the model as CSR rows of
+# cumulative probabilities, and an explicit xorshift64* generator whose state is passed in (no
+# global random state). It is the same algorithm as the Python path above except that the tree
+# is rebuilt at every real step (no reuse) and the belief is carried by particles updated by
+# rejection; tests hold the two to the same root values on Tiger.
+import numba  # noqa: E402
+from numba import njit  # noqa: E402
+
+
+@njit(cache=True)
+def _uniform01(state):
+    x = state[0]
+    x ^= x >> np.uint64(12)
+    x ^= x << np.uint64(25)
+    x ^= x >> np.uint64(27)
+    state[0] = x
+    return float((x * np.uint64(0x2545F4914F6CDD1D)) >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True)
+def _draw_row(ptr, idx, cum, row, u):
+    lo, hi = ptr[row], ptr[row + 1]
+    target = u * cum[hi - 1]
+    k = lo + np.searchsorted(cum[lo:hi], target, side="right")
+    if k >= hi:
+        k = hi - 1
+    return idx[k]
+
+
+@njit(cache=True)
+def _step(s, a, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rng):
+    s2 = _draw_row(t_ptr, t_idx, t_cum, a * num_states + s, _uniform01(rng))
+    o = _draw_row(o_ptr, o_idx, o_cum, a * num_states + s2, _uniform01(rng))
+    ra = a if reward.shape[0] > 1 else 0
+    rs = s if reward.shape[1] > 1 else 0
+    rt = s2 if reward.shape[2] > 1 else 0
+    ro = o if reward.shape[3] > 1 else 0
+    return s2, o, reward[ra, rs, rt, ro]
+
+
+@njit(cache=True)
+def _search_kernel(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum,
+                   reward, terminal, gamma, horizon, c, rng, visits, counts, values, children, rollout_policy):
+    visits[0] = 0
+    counts[0, :] = 0
+    values[0, :] = 0.0
+    children[0, :, :] = -1
+    n_nodes = 1
+    path_node = np.empty(horizon, np.int64)
+    path_action = np.empty(horizon, np.int64)
+    path_reward = np.empty(horizon, np.float64)
+    n_particles = particles.shape[0]
+    for _ in range(n_sims):
+        s = particles[min(int(_uniform01(rng) * n_particles), n_particles - 1)]
+        node = 0
+        depth = 0
+        leaf = 0.0
+        while depth < horizon:
+            # UCB1, an untried action first (a random one among them)
+            untried = 0
+            for a in range(num_actions):
+                if counts[node, a] == 0:
+                    untried += 1
+            if untried > 0:
+                pick = min(int(_uniform01(rng) * untried), untried - 1)
+                action = 0
+                for a in range(num_actions):
+                    if counts[node, a] == 0:
+                        if pick == 0:
+                            action = a
+                            break
+                        pick -= 1
+            else:
+                log_n = np.log(visits[node])
+                best = -np.inf
+                action = 0
+                for a in range(num_actions):
+                    score = values[node, a] + c * np.sqrt(log_n / counts[node, a])
+                    if score > best:
+                        best = score
+                        action = a
+            s2, o, r = _step(s, action, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rng)
+            path_node[depth] = node
+            path_action[depth] = action
+            path_reward[depth] = r
+            depth += 1
+            if terminal[s2]:
+                break
+            child = children[node, action, o]
+            if child < 0:
+                child = n_nodes
+                n_nodes += 1
+                visits[child] = 0
+                counts[child, :] = 0
+                values[child, :] = 0.0
+                children[child, :, :] = -1
+                children[node, action, o] = child
+                # rollout of random actions from s2 up to the horizon
+                weight = 1.0
+                state = s2
+                for _k in range(depth, horizon):
+                    if rollout_policy.shape[0] > 0:
+                        a = rollout_policy[state]
+                    else:
+                        a = min(int(_uniform01(rng) * num_actions), num_actions - 1)
+                    state, _o, rr = _step(state, a, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rng)
+                    leaf += weight * rr
+                    if terminal[state]:
+                        break
+                    weight *= gamma
+                break
+            node = child
+            s = s2
+        ret = leaf
+        for k in range(depth - 1, -1, -1):
+            ret = path_reward[k] + gamma * ret
+            nd, a = path_node[k], path_action[k]
+            visits[nd] += 1
+            counts[nd, a] += 1
+            values[nd, a] += (ret - values[nd, a]) / counts[nd, a]
+    return n_nodes
+
+
+@njit(cache=True)
+def _reinvigorate_kernel(old, action, observation, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum,
+                         reward, terminal, out, max_tries, rng):
+    n = 0
+    tries = 0
+    while n < out.shape[0] and tries < max_tries:
+        tries += 1
+        s = old[min(int(_uniform01(rng) * old.shape[0]), old.shape[0] - 1)]
+        s2, o, _r = _step(s, action, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rng)
+        if o == observation and not terminal[s2]:
+            out[n] = s2
+            n += 1
+    return n
+
+
+def _csr(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows ``(R, K)`` of distributions as CSR ``(ptr, indices, cumulative)`` over non-zeros."""
+    mask = rows > 0
+    ptr = np.zeros(rows.shape[0] + 1, np.int64)
+    ptr[1:] = np.cumsum(mask.sum(1))
+    r, k = np.nonzero(mask)
+    vals = rows[r, k]
+    cum = np.empty_like(vals)
+    for i in range(rows.shape[0]):  # cumulative within each row
+        lo, hi = ptr[i], ptr[i + 1]
+        cum[lo:hi] = np.cumsum(vals[lo:hi])
+    return ptr, k.astype(np.int64), cum
+
+
+class CompiledTabularSearch:
+    """The numba kernel's inputs for one :class:`TabularPOMDP` (built once per model)."""
+
+    def __init__(self, pomdp: TabularPOMDP, rollout: str = "random"):
+        cpu = pomdp.to("cpu", dtype=torch.float64)
+        n_a, n_s, n_o = pomdp.num_actions, pomdp.num_states, pomdp.num_observations
+        self.shape = (n_a, n_s, n_o)
+        self.rollout_policy = np.zeros(0, np.int64)
+        if rollout == "mdp":  # the underlying MDP's optimal policy, acting on the simulated state
+            from .value_iteration import policy_iteration
+
+            self.rollout_policy = policy_iteration(cpu).policy.numpy().astype(np.int64)
+        elif rollout != "random":
+            raise ValueError(f"rollout must be 'random' or 'mdp', got {rollout!r}")
+        self.t = _csr(cpu.transition.numpy().reshape(n_a * n_s, n_s))
+        self.o = _csr(cpu.observation.numpy().reshape(n_a * n_s, n_o))
+        self.reward = np.ascontiguousarray(cpu.reward.numpy())
+        self.terminal = cpu.terminal.numpy().astype(np.bool_)
+        self.gamma = float(pomdp.discount)
+        self._capacity = 0
+
+    def _arrays(self, n_sims: int):
+        n_a, _, n_o = self.shape
+        if self._capacity < n_sims + 1:
+            cap = n_sims + 1
+            self._visits = np.zeros(cap, np.int64)
+            self._counts = np.zeros((cap, n_a), np.int64)
+            self._values = np.zeros((cap, n_a), np.float64)
+            self._children = np.full((cap, n_a, n_o), -1, np.int64)
+            self._capacity = cap
+        return self._visits, self._counts, self._values, self._children
+
+    def search(self, particles: np.ndarray, n_sims: int, horizon: int, c: float, rng_state: np.ndarray) -> int:
+        visits, counts, values, children = self._arrays(n_sims)
+        n_a, n_s, _ = self.shape
+        return _search_kernel(n_sims, particles, n_s, n_a, *self.t, *self.o, self.reward, self.terminal,
+                              self.gamma, horizon, c, rng_state, visits, counts, values, children,
+                              self.rollout_policy)
+
+    def reinvigorate(self, old: np.ndarray, action: int, observation: int, count: int, max_tries: int,
+                     rng_state: np.ndarray) -> np.ndarray:
+        out = np.empty(count, np.int64)
+        n_a, n_s, _ = self.shape
+        n = _reinvigorate_kernel(old, action, observation, n_s, *self.t, *self.o, self.reward, self.terminal,
+                                 out, max_tries, rng_state)
+        return out[:n]
+
+    def root(self) -> tuple[int, list[int], list[float]]:
+        return int(self._visits[0]), self._counts[0].tolist(), self._values[0].tolist()
+
+
+del numba
