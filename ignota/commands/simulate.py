@@ -20,7 +20,7 @@ def register(sub) -> None:
     p.add_argument("source", metavar="SOURCE", help="built-in world name or path to a .POMDP file")
     p.add_argument("--episodes", type=int, required=True, metavar="N", help="number of episodes")
     p.add_argument("--policy", default="random", metavar="POLICY",
-                   help="behaviour policy: 'random' (default), an FSC file written by 'ignota anneal --out' "
+                   help="behaviour policy: 'random' (default), 'pomcp' (online tree search in SOURCE, see --simulations), an FSC file written by 'ignota anneal --out' "
                         "(stochastic weights kept), a pomdp-solve policy graph FILE.pg, or alpha vectors FILE.alpha "
                         "(greedy on the belief tracked in the model)")
     p.add_argument("--belief-model", metavar="MODEL", default=None,
