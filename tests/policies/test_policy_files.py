@@ -14,6 +14,7 @@ from ignota.policies.fsc_evaluation import fsc_value
 from ignota.policies.policy_files import load_policy, read_fsc, read_pg, write_fsc
 
 from .test_fsc_evaluation import outcome_world
+from .test_rollout import memory_fsc
 
 
 def test_fsc_file_round_trip_is_exact(tmp_path, generator):
@@ -72,7 +73,7 @@ def test_fsc_agent_in_sample_episode_has_the_exact_value(generator):
     # 4000 episodes of a stochastic controller: the mean return within 4.5 standard errors of
     # the exact 30-step value (failure rate about 7e-6 were the seed free).
     pomdp = outcome_world()
-    fsc = FSC.random(2, 2, 2, generator)
+    fsc = memory_fsc()  # its value depends on the memory moves
     agent = FSCAgent(fsc)
     g = [sample_episode(pomdp, agent, generator, max_steps=30).discounted_return(pomdp.discount) for _ in range(4000)]
     exact = float(fsc_value(pomdp, fsc, horizon=30).detach())
@@ -84,7 +85,7 @@ def test_fsc_agent_in_a_gymnasium_loop(generator):
 
     pomdp = outcome_world()
     env = make_env(pomdp, max_steps=30)
-    fsc = FSC.random(2, 2, 2, generator)
+    fsc = memory_fsc()  # its value depends on the memory moves
     agent = FSCAgent(fsc, generator)
     returns = []
     for episode in range(3000):

@@ -123,6 +123,14 @@ def test_dense_rows_use_alias_tables_exactly(generator):
 
 
 # --------------------------------------------------------------------------- the general path
+def memory_fsc() -> FSC:
+    """Two states that remember the last observation (probability 1 - 2.5e-3) and act on it:
+    in outcome_world its 12-step value is -1.17, and -0.43 if the memory ignored observations."""
+    tw = torch.full((2, 2, 2), -3.0)
+    tw[:, 0, 0] = tw[:, 1, 1] = 3.0
+    return FSC(torch.tensor([[3.0, -3.0], [-3.0, 3.0]]), tw)
+
+
 def _vector(pomdp, mode, n=4, max_steps=30):
     import gymnasium
 
@@ -144,7 +152,7 @@ def test_general_path_has_the_fast_paths_distribution(mode, generator):
     from ignota.models.gym_env import make_env
 
     pomdp = outcome_world()
-    fsc = FSC.random(2, 2, 2, generator)
+    fsc = memory_fsc()
     env = make_env(pomdp, max_steps=30) if mode == "single" else _vector(pomdp, mode)
     fast = rollout(env, fsc, 3000, generator, max_steps=12)  # auto: the env exposes its model
     general = rollout(env, fsc, 3000, generator, max_steps=12, engine="general")
