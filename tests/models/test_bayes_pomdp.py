@@ -268,3 +268,28 @@ def test_compiled_and_scan_likelihoods_agree_with_gradients(generator):
     f = lambda i, t, l: compiled_log_likelihood(i, t, l, acts, lengths)  # noqa: E731
     assert torch.autograd.gradcheck(f, [x.detach()[:1].clone().requires_grad_(True) for x in (init, trans, lik)],
                                     eps=1e-6, atol=1e-7)
+
+
+@pytest.mark.gpu
+def test_model_likelihood_on_cuda_matches_cpu(generator):
+    """On CUDA the model's likelihood takes the log-space scan; its value and gradients match the
+    CPU's compiled path (needs a CUDA device)."""
+    if not torch.cuda.is_available():
+        pytest.fail("the gpu tier needs a CUDA device")
+    from ignota.models.action_hmm import episode_likelihood
+
+    batch, g = _batch(4, tied=False, episodes=6, steps=40)
+    theta = DirichletPrior.uniform(3, 2, 3, tied=False).sample(g)
+
+    def score(device):
+        t = {k: v.to(device).requires_grad_(True) for k, v in theta.tables().items()}
+        d = episode_likelihood(t["initial"], t["transition"], t["observation"], batch.actions.to(device),
+                               batch.lengths.to(device), tied=False, initial_observation=t["initial_observation"])
+        lp = d.log_prob(batch.observations.to(device)).sum()
+        grads = torch.autograd.grad(lp, list(t.values()))
+        return lp.item(), [x.cpu() for x in grads]
+
+    (a, ga), (b, gb) = score("cpu"), score("cuda")
+    assert a == pytest.approx(b, abs=1e-9)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, atol=1e-9, rtol=0)
