@@ -12,8 +12,8 @@ import os
 import re
 from contextlib import contextmanager
 
-__all__ = ["DEFAULT_MAX_MEMORY", "MemoryLimitError", "check_memory", "format_bytes", "max_memory",
-           "memory_limit", "parse_size", "set_max_memory"]
+__all__ = ["DEFAULT_MAX_MEMORY", "MemoryLimitError", "belief_mdp_bytes", "belief_mdp_nonzeros", "check_memory",
+           "check_planner_memory", "format_bytes", "max_memory", "memory_limit", "parse_size", "set_max_memory"]
 
 #: The default limit on one estimated allocation, in bytes.
 DEFAULT_MAX_MEMORY = 8 * 2**30
@@ -96,3 +96,83 @@ def check_memory(estimate: float, what: str, limit: int | None = None) -> None:
         raise MemoryLimitError(f"{what} needs about {format_bytes(estimate)}, over the memory limit of "
                                f"{format_bytes(limit)} (raise it with --max-memory, e.g. --max-memory "
                                f"{max(1, int(-(-estimate // 2**30)))}G, if the machine has the memory)")
+
+
+# --------------------------------------------------------------------------- planners
+def belief_mdp_bytes(num_states: int, num_actions: int, num_observations: int, itemsize: int = 8,
+                     nonzeros: int | None = None, transition_nonzeros: int | None = None) -> int:
+    """Bytes of the belief-state MDP the planners build (``policies/belief_mdp.py``).
+
+    Dense (``nonzeros`` None): the ``(A, O, S, S)`` tensor ``T[a, s, s'] O[a, s', o]`` is kept in
+    three layouts (``dynamics``, ``successor_matrix``, ``backup_matrix``) and the einsum that
+    forms it leaves one more copy while they are built, so the peak is ``4 A O S^2`` entries, plus
+    ``A S^2`` for the live transition. Sparse: each of the three layouts holds ``nonzeros``
+    entries (a value and an int64 index each) and a row pointer per row, and the live transition
+    ``transition_nonzeros`` entries (``A S^2`` when not given)."""
+    s, a, o = int(num_states), int(num_actions), int(num_observations)
+    if nonzeros is None:
+        return itemsize * (4 * a * o * s * s + a * s * s)
+    entry = itemsize + 8
+    t = a * s * s if transition_nonzeros is None else int(transition_nonzeros)
+    return 3 * int(nonzeros) * entry + 8 * (a * o * s + a * s + s + 3) + t * entry
+
+
+def _column_counts(t):
+    """Per (batch, column) non-zero counts of a 3-D tensor (dense or sparse): shape (A, S')."""
+    import torch
+
+    if t.layout == torch.strided:
+        return (t != 0).sum(1)
+    coo = (t if t.layout == torch.sparse_coo else t.to_sparse_coo()).coalesce()
+    idx = coo.indices()[:, coo.values() != 0]
+    a, _, n = t.shape
+    return torch.bincount(idx[0] * n + idx[2], minlength=a * n).reshape(a, n)
+
+
+def _row_counts(t):
+    """Per (batch, row) non-zero counts of a 3-D tensor (dense or sparse): shape (A, S')."""
+    import torch
+
+    if t.layout == torch.strided:
+        return (t != 0).sum(2)
+    coo = (t if t.layout == torch.sparse_coo else t.to_sparse_coo()).coalesce()
+    idx = coo.indices()[:, coo.values() != 0]
+    a, n, _ = t.shape
+    return torch.bincount(idx[0] * n + idx[1], minlength=a * n).reshape(a, n)
+
+
+def belief_mdp_nonzeros(transition, observation) -> int:
+    """Non-zeros of ``T[a, s, s'] O[a, s', o]`` (shape ``(A, O, S, S)``) without forming it:
+    ``sum_{a, s'} #{s : T[a, s, s'] != 0} * #{o : O[a, s', o] != 0}``. ``transition`` ``(A, S, S)``
+    and ``observation`` ``(A, S, O)`` may be dense or sparse (COO or CSR) tensors."""
+    return int((_column_counts(transition) * _row_counts(observation)).sum())
+
+
+def check_planner_memory(pomdp, sparse: bool | None = None, limit: int | None = None) -> int:
+    """Refuse (:class:`MemoryLimitError`, one line naming the sizes and the estimate) a POMDP
+    whose belief-state MDP (:func:`belief_mdp_bytes`) is over the limit; returns the estimate.
+
+    ``pomdp`` needs only ``num_states``, ``num_actions``, ``num_observations``, ``dtype``,
+    ``transition`` and ``observation``; nothing of size ``A O S^2`` is allocated. ``sparse``
+    says whether the planner will store the model sparse; by default, when ``transition`` or
+    ``observation`` is a sparse tensor (then the non-zeros are counted)."""
+    import torch
+
+    s, a, o = int(pomdp.num_states), int(pomdp.num_actions), int(pomdp.num_observations)
+    itemsize = torch.empty((), dtype=pomdp.dtype).element_size()
+    if sparse is None:
+        sparse = any(getattr(t, "layout", torch.strided) != torch.strided
+                     for t in (pomdp.transition, pomdp.observation))
+    dtype = str(pomdp.dtype).replace("torch.", "")
+    sizes = f"{s} states, {a} actions, {o} observations"
+    if sparse:
+        nnz = belief_mdp_nonzeros(pomdp.transition, pomdp.observation)
+        nnz_t = int((_column_counts(pomdp.transition)).sum())
+        estimate = belief_mdp_bytes(s, a, o, itemsize, nonzeros=nnz, transition_nonzeros=nnz_t)
+        what = f"planning on {sizes} (the belief-state MDP, sparse: {nnz} non-zeros of T*O in {dtype})"
+    else:
+        estimate = belief_mdp_bytes(s, a, o, itemsize)
+        what = (f"planning on {sizes} (the belief-state MDP: dense (A, O, S, S) = ({a}, {o}, {s}, {s}) "
+                f"tensors in {dtype}, 4 copies while built)")
+    check_memory(estimate, what, limit)
+    return estimate

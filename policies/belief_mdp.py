@@ -55,6 +55,9 @@ class BeliefMDP:
 
     @classmethod
     def from_pomdp(cls, pomdp: TabularPOMDP) -> "BeliefMDP":
+        from ignota.models.limits import check_planner_memory
+
+        check_planner_memory(pomdp)  # one line naming the sizes, before the (A, O, S, S) tensors
         live = ~pomdp.terminal
         mask = live.to(pomdp.dtype)
         reward = pomdp.expected_reward * mask
