@@ -49,7 +49,7 @@ from .scan_matching import (
 )
 from .sensors import Sensor
 
-__all__ = ["LaserSensor", "MatchErrors", "default_cache_dir", "pairwise_match_errors"]
+__all__ = ["LaserSensor", "MatchErrors", "default_cache_dir", "odometry_candidates", "pairwise_match_errors"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 METHODS = ("idc", "correlative")
@@ -162,6 +162,7 @@ def pairwise_match_errors(
     batch: int = 128,
     batched: bool = True,
     symmetric_search: bool = True,
+    candidates: np.ndarray | None = None,
     **options,
 ) -> MatchErrors:
     """Match every ordered pair of scans (thesis 7.3.1: the author also computed the full,
@@ -189,6 +190,12 @@ def pairwise_match_errors(
         :func:`~ignota.models.scan_matching.correlative_batch` (settings :data:`BATCH_DEFAULTS`,
         overridden by ``options``); ``False`` runs :func:`correlative_match` pair by pair (the
         earlier front end, kept as the benchmarks' baseline).
+    candidates : numpy.ndarray of bool, shape ``(T, T)``, optional
+        A candidate filter: only pairs ``(i, j)`` with ``candidates[i, j]`` (or, under
+        ``symmetric_search``, ``candidates[j, i]``) are matched; every other pair gets the
+        largest error the truncation allows, ``max_distance**2`` ("no correspondence"),
+        matched fraction 0 and a zero transform. :func:`odometry_candidates` builds one.
+        Matched pairs get exactly the values of the unfiltered matrix.
     symmetric_search : bool
         Batched correlative only: search each unordered pair once, scan ``j`` against reference
         ``i < j``, and take the reverse transform as its inverse; the directed errors of both
@@ -214,6 +221,12 @@ def pairwise_match_errors(
     if method == "correlative" and batched:
         options = {**BATCH_DEFAULTS, **options}
     settings = dict(options, max_distance=max_distance)
+    if candidates is not None:
+        candidates = np.asarray(candidates, dtype=bool)
+        if candidates.shape != (T, T):
+            raise ValueError(f"candidates must be a ({T}, {T}) boolean matrix, got shape {candidates.shape}")
+        candidates = candidates | candidates.T
+        settings["candidates"] = hashlib.sha1(np.packbits(candidates).tobytes()).hexdigest()[:16]
     if method == "correlative":
         settings.update(batched=bool(batched), symmetric_search=bool(symmetric_search and batched))
     path = None
@@ -226,7 +239,10 @@ def pairwise_match_errors(
     errors = np.zeros((T, T))
     transforms = np.zeros((T, T, 3))
     frac = np.ones((T, T))
-    pairs = [(i, j) for i in range(T) for j in range(T) if i != j]
+    pairs = [(i, j) for i in range(T) for j in range(T) if i != j and (candidates is None or candidates[i, j])]
+    if candidates is not None:
+        skipped = ~candidates & ~np.eye(T, dtype=bool)
+        errors[skipped], frac[skipped] = max_distance * max_distance, 0.0
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -278,7 +294,7 @@ def pairwise_match_errors(
         for i in range(T):
             table = CorrelativeTable(sets[i], max_shift=window, device=device, **table_opts)
             for j in range(T):
-                if i == j:
+                if i == j or (candidates is not None and not candidates[i, j]):
                     continue
                 init = (0.0, 0.0, 0.0) if initial is None else initial[i, j]
                 r = correlative_match(
@@ -294,6 +310,18 @@ def pairwise_match_errors(
         with atomic_path(path, suffix=".npz", make_parents=True) as tmp:
             np.savez(tmp, errors=errors, transforms=transforms, matched_fraction=frac)
     return result
+
+
+def odometry_candidates(odometry, gate: float) -> np.ndarray:
+    """The odometry-consistent candidate filter: pairs whose odometry positions ``(T, 2)`` lie
+    within ``gate`` metres of each other, a ``(T, T)`` boolean matrix for
+    :func:`pairwise_match_errors`. Odometry drifts, so the gate must exceed the drift between
+    visits (on the shared logs' simulated walks the farthest same-place pair is 18 m apart on
+    ACES and 9 m on CSAIL)."""
+    p = np.asarray(odometry, dtype=np.float64)[:, :2]
+    if not gate > 0:
+        raise ValueError(f"odometry_candidates: gate must be positive, got {gate}")
+    return np.linalg.norm(p[:, None] - p[None], axis=-1) <= gate
 
 
 def _inverse(T) -> np.ndarray:

@@ -69,6 +69,28 @@ def test_batched_correlative_pairwise_equals_its_matcher_and_inverts_each_search
     assert np.abs(both.errors - E.errors).max() < 0.01
 
 
+@pytest.mark.parametrize("method, kw", [("correlative", {}), ("idc", {}), ("correlative", {"batched": False})])
+def test_candidate_filter_against_the_unfiltered_matrix(tmp_path, method, kw):
+    """The unfiltered matrix is the oracle: filtered by odometry, every candidate pair has
+    exactly its unfiltered error and transform, every other pair the truncation's worst error
+    (and a different cache entry)."""
+    from ignota.models.laser import odometry_candidates
+
+    rng = np.random.default_rng(3)
+    scans = _scan_family(rng, 5)
+    odo = np.array([[0.0, 0.0], [1.0, 0.0], [9.0, 0.0], [0.5, 0.5], [20.0, 3.0]])
+    mask = odometry_candidates(odo, 2.0)
+    full = pairwise_match_errors(scans, method, cache_dir=tmp_path, **kw)
+    part = pairwise_match_errors(scans, method, cache_dir=tmp_path, candidates=mask, **kw)
+    off = ~np.eye(5, dtype=bool)
+    np.testing.assert_array_equal(part.errors[mask & off], full.errors[mask & off])
+    np.testing.assert_array_equal(part.transforms[mask & off], full.transforms[mask & off])
+    assert np.all(part.errors[~mask] == 1.0) and np.all(part.matched_fraction[~mask] == 0.0)
+    assert mask.sum() == 5 + 6 and len(list(tmp_path.glob("*.npz"))) == 2
+    with pytest.raises(ValueError, match="candidates"):
+        pairwise_match_errors(scans, method, candidates=mask[:4, :4], **kw)
+
+
 def test_pairwise_input_errors():
     with pytest.raises(ValueError, match="method"):
         pairwise_match_errors([np.zeros((5, 2))], "icp")
