@@ -436,14 +436,17 @@ DEFAULT_MATCHER = "correlative"
 
 
 def robot_problem(dataset, matcher: str = "idc", combine: str = "mean", cache_dir=None, *,
-                  laser_scale: str | float = "std", device: str = "cpu", progress: bool = False) -> MapProblem:
+                  laser_scale: str | float = "std", device: str = "cpu", progress: bool = False,
+                  odometry_gate: float | None = None) -> MapProblem:
     """A :class:`ignota.models.robot_data.RobotDataset` with the laser sensor on pairwise
     ``matcher`` errors and the odometry sensor (prior mean the odometry's mean, thesis 7.5.2).
     ``laser_scale`` is :class:`~ignota.models.laser.LaserSensor`'s ``scale``; ``device`` and
-    ``progress`` go to the matcher (a progress bar on stderr)."""
-    from ignota.models.laser import LaserSensor
+    ``progress`` go to the matcher (a progress bar on stderr). ``odometry_gate`` (m) matches only
+    pairs whose odometry lies that close (:func:`ignota.models.laser.odometry_candidates`)."""
+    from ignota.models.laser import LaserSensor, odometry_candidates
 
-    errors = dataset.match_errors(matcher, cache_dir=cache_dir, device=device, progress=progress)
+    extra = {} if odometry_gate is None else {"candidates": odometry_candidates(dataset.odometry, odometry_gate)}
+    errors = dataset.match_errors(matcher, cache_dir=cache_dir, device=device, progress=progress, **extra)
     odo = np.asarray(dataset.odometry)[:, :2]
     sensor = ProductSensor(LaserSensor(combine=combine, scale=laser_scale), OdometrySensor(odo.mean(0).tolist(), 10.0, 3.0))
     return MapProblem(dataset.name, sensor, (errors, odo), odo, np.asarray(dataset.labels).tolist(),
@@ -452,14 +455,15 @@ def robot_problem(dataset, matcher: str = "idc", combine: str = "mean", cache_di
 
 def load_problem(dataset: str, seed: int = 0, cache_dir=None, *, matcher: str = "idc", laser_scale: str | float = "std",
                  places: int | None = None, place_radius: float = 1.5, place_separation: float = 8.0,
-                 walk: str = "simulated", device: str = "cpu", progress: bool = False) -> MapProblem:
+                 walk: str = "simulated", device: str = "cpu", progress: bool = False,
+                 odometry_gate: float | None = None) -> MapProblem:
     """``two-squares``, ``austin``, ``csail``, a CARMEN log (``.log``, ``.log.gz``, ``.clf``,
     ``.gfs``) or a JSON data set. For the robot logs: the matcher and laser scale of the laser
     sensor, and the place selection of :func:`ignota.models.robot_data.carmen_dataset`
     (``places``: how many, default all that qualify, nine for Austin; ``place_radius``,
     ``place_separation`` in m; ``walk``: ``"simulated"`` or ``"log"``)."""
     robot = dict(matcher=matcher, laser_scale=laser_scale, device=device, progress=progress,
-                 cache_dir=cache_dir or default_cache_dir())
+                 cache_dir=cache_dir or default_cache_dir(), odometry_gate=odometry_gate)
     select = dict(radius=place_radius, min_separation=place_separation, walk=walk, seed=seed)
     if dataset == "two-squares":
         config = TwoSquaresConfig(data_seed=seed)
