@@ -232,7 +232,7 @@ def _summarise_maps(scale: str, results: dict, out_dir: Path, *, key: str, title
     r = {k: results.get(k) for k in _MODELS}
 
     def cell(k, key, digits=2):
-        return _fmt(r[k][key], digits) if r.get(k) else "not run"
+        return _fmt(r[k].get(key), digits) if r.get(k) else "not run"  # older results lack newer keys
 
     th = thesis
     # the ITM's labels carry weight g^j, so its states are labelled assignments and the thesis'
