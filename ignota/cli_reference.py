@@ -147,6 +147,7 @@ JSON_KEYS: dict[str, dict[str, str]] = {
         "true_places": "number of places in the ground truth, or null",
         "figures": "only with --out: the figures written",
         "graphml": "only with --out: the best map as GraphML (null without networkx, the graph extra)",
+        "checkpoint": "only with --checkpoint: the checkpoint file, written every 100 sweeps",
     },
 }
 

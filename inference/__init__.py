@@ -88,6 +88,8 @@ _EXPORTS = {
     "itm_log_conditional": "map_gibbs",
     "MapGibbsKernel": "map_gibbs",
     "run_mcmc": "map_gibbs",
+    # map_resumable
+    "resumable_fit_map": "map_resumable",
     # map_summary
     "MapSummary": "map_summary",
     "adjusted_rand_index": "map_summary",

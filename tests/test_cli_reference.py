@@ -82,7 +82,8 @@ def printed(tmp_path_factory) -> dict[str, list[dict]]:
                   for method, extra in (("baum-welch", ("--decode", "--observations", "shared", "--checkpoint", tmp / "bw.npz")),
                                         ("vbem", ("--save-result", tmp / "r.npz")))],
         "anneal": [_run_json("anneal", "tiger", *quick_anneal, "--json", "--out", tmp / "best.fsc.json")],
-        "map": [_run_json("map", "two-squares", "--model", "itm", "--iterations", "3", "--json", "--out", tmp / "map")],
+        "map": [_run_json("map", "two-squares", "--model", "itm", "--iterations", "3", "--json", "--out", tmp / "map",
+                          "--checkpoint", tmp / "map.npz")],
     }
 
 

@@ -29,6 +29,9 @@ def register(sub) -> None:
     p.add_argument("--alpha", type=float, default=5.0, help="PTM concentration (default 5)")
     p.add_argument("--out", metavar="DIR", help="write figures, samples.json, summary.json and best_map.graphml (the "
                                                 "best map and its edge probabilities; needs networkx) here")
+    p.add_argument("--checkpoint", metavar="FILE.npz", default=None,
+                   help="write the sampler's state every 100 sweeps (atomically); a rerun with the same arguments "
+                        "continues from it to the samples an uninterrupted run gives")
     p.add_argument("--progress", action="store_true",
                    help="progress bars on stderr: scan matching (robot logs, cold cache) and every chain's sweeps")
     robot = p.add_argument_group("robot logs (austin, csail, a CARMEN log)")
@@ -90,6 +93,8 @@ def run(args) -> int:
         except (RuntimeError, AssertionError) as e:
             raise CLIError(f"--device {args.device}: not available here ({str(e).splitlines()[0][:100]})") from None
     out = check_writable(args.out, directory=True) if args.out else None
+    if args.checkpoint:
+        check_writable(args.checkpoint)
     import torch
 
     from ignota.experiments.topological_maps import DEFAULT_MATCHER, load_problem
@@ -99,10 +104,21 @@ def run(args) -> int:
     problem = load_problem(args.dataset, seed=args.seed, matcher=args.matcher or DEFAULT_MATCHER, laser_scale=scale,
                            places=args.places, place_radius=args.place_radius, place_separation=args.place_separation,
                            walk=args.walk, device=args.device, progress=args.progress)
-    summary, samples, kernel = fit_map(problem.sensor, problem.observations, model=args.model,
-                                       iterations=args.iterations, seed=args.seed, truth=problem.truth, g=args.g,
-                                       alpha=args.alpha, edge_model=args.edge_model, progress=args.progress,
-                                       chains=args.chains, split_merge=args.split_merge)
+    if args.checkpoint:
+        from ignota.inference.map_resumable import resumable_fit_map
+
+        same = {k: v for k, v in sorted(vars(args).items())  # what the data and the run depend on
+                if k not in ("func", "checkpoint", "out", "json", "progress", "device", "max_memory")}
+        summary, samples, kernel = resumable_fit_map(problem.sensor, problem.observations, args.checkpoint,
+                                                     model=args.model, iterations=args.iterations, seed=args.seed,
+                                                     truth=problem.truth, g=args.g, alpha=args.alpha,
+                                                     edge_model=args.edge_model, chains=args.chains,
+                                                     split_merge=args.split_merge, settings=same)
+    else:
+        summary, samples, kernel = fit_map(problem.sensor, problem.observations, model=args.model,
+                                           iterations=args.iterations, seed=args.seed, truth=problem.truth, g=args.g,
+                                           alpha=args.alpha, edge_model=args.edge_model, progress=args.progress,
+                                           chains=args.chains, split_merge=args.split_merge)
     result = summary.to_json(traces=False)
     result.pop("extra", None)
     for key in ("chains", "r_hat", "effective_samples"):
@@ -110,6 +126,8 @@ def run(args) -> int:
     result["dataset"] = problem.name
     result["observations"] = int(samples.shape[1])
     result["true_places"] = len(set(problem.truth)) if problem.truth is not None else None
+    if args.checkpoint:
+        result["checkpoint"] = str(args.checkpoint)
     if out is not None:
         from ignota.experiments.map_plots import save_map, save_places_histogram, save_traces
 
