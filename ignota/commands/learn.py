@@ -28,7 +28,8 @@ def register(sub) -> None:
                     "written as its posterior mean or (--point map) its mode. With rewards in the data the "
                     "written model's reward R[a, s] is the reward distributed over states by occupancy "
                     "(thesis 6.3.3, 'Incorporating Rewards'); without, zero. The .POMDP format cannot hold the "
-                    "learned distribution of the first observation, which is dropped (a comment says so).")
+                    "learned distribution of the first observation, which is dropped (a comment says so); "
+                    "--save-result keeps the whole result.")
     p.add_argument("episodes", metavar="EPISODES.jsonl", help="episodes, one JSON object per line")
     p.add_argument("--states", type=int, required=True, metavar="K", help="number of hidden states")
     p.add_argument("--method", required=True, choices=METHODS, help="learning algorithm")
