@@ -109,3 +109,13 @@ def test_round_trip_through_ignotas_pomdpx_reader(tmp_path):
     assert torch.equal(back.transition, pomdp.transition) and torch.equal(back.observation, pomdp.observation)
     assert torch.equal(back.initial_belief, pomdp.initial_belief) and back.discount == pomdp.discount
     assert torch.equal(torch.broadcast_to(back.reward, (3, 4, 4, 2)), torch.broadcast_to(pomdp.reward, (3, 4, 4, 2)))
+
+
+def test_tiger_round_trips_through_the_reader_with_its_names(tmp_path):
+    reader = pytest.importorskip("ignota.models.pomdpx", reason="the POMDPX reader (models/pomdpx.py) is not there yet")
+    tiger = make_world("tiger").to(dtype=torch.float64)
+    back = reader.read_pomdpx(write_pomdpx(tiger, tmp_path / "tiger.pomdpx"))
+    assert list(back.state_names) == list(tiger.state_names) and list(back.action_names) == list(tiger.action_names)
+    assert list(back.observation_names) == list(tiger.observation_names)
+    assert torch.equal(back.transition, tiger.transition) and torch.equal(back.observation, tiger.observation)
+    assert torch.equal(back.expected_reward, tiger.expected_reward) and back.discount == tiger.discount
