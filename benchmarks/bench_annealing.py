@@ -5,6 +5,10 @@ measured in the same run: the same number of episodes of the same controllers th
 straightforward torch batch engine, extrapolated from one iteration.
 
 Run: ``.venv/bin/python benchmarks/bench_annealing.py [WORLD ...]`` (default load-unload m-maze).
+
+``--general [WORLD ...]``: instead, two temperature steps of a small search (population 10, 20
+proposals, 10 episodes) on the world's gymnasium view through the compiled kernel and through
+the general path (Python chains over ``rollout_env``), env steps per second and their ratio.
 """
 
 from __future__ import annotations
@@ -42,5 +46,27 @@ def main(worlds: list[str]) -> None:
               f"best estimated return {res.estimated_returns.max().item():.2f}")
 
 
+def general_vs_fast(worlds: list[str]) -> None:
+    from ignota.models.gym_env import make_env
+
+    torch.set_num_threads(1)
+    torch.set_default_dtype(torch.float64)
+    set_threads(1)
+    cfg = AnnealingConfig(proposals=20, max_iterations=2)
+    for name in worlds:
+        env = make_env(make_world(name))
+        rates = {}
+        for engine in ("fast", "general"):
+            population_annealing(env, AnnealingConfig(proposals=1, max_iterations=1), torch.Generator(), engine=engine)
+            t0 = time.perf_counter()
+            res = population_annealing(env, cfg, torch.Generator().manual_seed(0), engine=engine, progress=False)
+            rates[engine] = res.env_steps / (time.perf_counter() - t0)
+        print(f"{name}: kernel {rates['fast'] / 1e6:.2f} M steps/s, general path {rates['general'] / 1e3:.1f} k steps/s "
+              f"(kernel / general = {rates['fast'] / rates['general']:.0f})")
+
+
 if __name__ == "__main__":
-    main(sys.argv[1:] or ["load-unload", "m-maze"])
+    if sys.argv[1:2] == ["--general"]:
+        general_vs_fast(sys.argv[2:] or ["load-unload"])
+    else:
+        main(sys.argv[1:] or ["load-unload", "m-maze"])
