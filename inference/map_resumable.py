@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -23,8 +24,8 @@ from ignota.models.serialize import load_tree, save_tree
 
 from .gibbs_itm import ITMGibbs
 from .gibbs_ptm import PTMGibbs
-from .map_gibbs import MapState
-from .map_summary import chain_diagnostics, summarise_samples
+from .map_gibbs import MapGibbsKernel, MapState
+from .map_summary import MapSummary, chain_diagnostics, summarise_samples
 
 __all__ = ["resumable_fit_map"]
 
@@ -32,10 +33,11 @@ _KIND = "map-checkpoint"
 _TYPES = {"MapState": MapState}
 
 
-def resumable_fit_map(sensor, observations, checkpoint: str | os.PathLike, *, model: str = "itm",
-                      iterations: int = 5000, seed: int = 0, truth=None, g: float = 0.5, alpha: float = 5.0,
+def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathLike, *, model: str = "itm",
+                      iterations: int = 5000, seed: int = 0, truth: Any = None, g: float = 0.5, alpha: float = 5.0,
                       edge_model: str = "exact", capacity: int | None = None, warmup: int = 0, prepared: bool = False,
-                      chains: int = 1, split_merge: int = 0, every: int = 100, settings: dict | None = None):
+                      chains: int = 1, split_merge: int = 0, every: int = 100,
+                      settings: dict | None = None) -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
     """:func:`~ignota.inference.map_summary.fit_map` (same arguments and returns), checkpointed to
     ``checkpoint`` every ``every`` sweeps and resumed from it. ``settings`` names the data (e.g.
     the data set and its options); a checkpoint of other data or arguments is refused

@@ -19,10 +19,11 @@ import hashlib
 import os
 import time
 from pathlib import Path
+from typing import Callable
 
 import torch
 
-from ignota.models.bayes_pomdp import EpisodeBatch
+from ignota.models.bayes_pomdp import DirichletPrior, EpisodeBatch, FixedParts, POMDPParameters
 from ignota.models.serialize import encode, load_tree, save_tree
 
 from .baum_welch import EMResult, baum_welch
@@ -80,9 +81,10 @@ def _run(checkpoint, kind: str, types: dict, settings: dict, iterations: int, st
     return result
 
 
-def resumable_vbem(batch: EpisodeBatch, prior, checkpoint: str | os.PathLike, *, generator: torch.Generator | None = None,
-                   iterations: int = 100, tolerance: float = 1e-6, fixed=None, known=None, rewards: str | None = None,
-                   monitor_round_off: float = 1e-9, progress=None, settings: dict | None = None) -> VBEMResult:
+def resumable_vbem(batch: EpisodeBatch, prior: DirichletPrior, checkpoint: str | os.PathLike, *, generator: torch.Generator | None = None,
+                   iterations: int = 100, tolerance: float = 1e-6, fixed: FixedParts | None = None,
+                   known: POMDPParameters | None = None, rewards: str | None = None,
+                   monitor_round_off: float = 1e-9, progress: Callable | None = None, settings: dict | None = None) -> VBEMResult:
     """:func:`~ignota.inference.vbem.vbem` (one random start), checkpointed to ``checkpoint``
     after every iteration and resumed from it. ``settings`` (e.g. the seed) is stored with the
     data's fingerprint; a checkpoint made with other data, prior, known rows, masks, tolerance,
@@ -90,7 +92,7 @@ def resumable_vbem(batch: EpisodeBatch, prior, checkpoint: str | os.PathLike, *,
     keyed = {"data": data_fingerprint(batch, prior, known, fixed), "tolerance": float(tolerance), "rewards": rewards,
              "round_off": float(monitor_round_off), "extra": settings or {}}
 
-    def step(previous):
+    def step(previous: VBEMResult | None) -> VBEMResult:
         init = None if previous is None else previous.posterior
         return vbem(batch, prior, init=init, generator=generator if init is None else None, iterations=1,
                     tolerance=tolerance, fixed=fixed, known=known, rewards=rewards, monitor_round_off=monitor_round_off)
@@ -101,8 +103,9 @@ def resumable_vbem(batch: EpisodeBatch, prior, checkpoint: str | os.PathLike, *,
 
 def resumable_baum_welch(batch: EpisodeBatch, num_states: int, checkpoint: str | os.PathLike, *,
                          generator: torch.Generator | None = None, iterations: int = 100, tolerance: float = 1e-6,
-                         prior_count: float = 0.0, tied: bool = True, fixed=None, known=None,
-                         rewards: str | None = None, monitor_round_off: float = 1e-9, progress=None,
+                         prior_count: float = 0.0, tied: bool = True, fixed: FixedParts | None = None,
+                         known: POMDPParameters | None = None, rewards: str | None = None,
+                         monitor_round_off: float = 1e-9, progress: Callable | None = None,
                          settings: dict | None = None) -> EMResult:
     """:func:`~ignota.inference.baum_welch.baum_welch` (one random start), checkpointed and
     resumed as :func:`resumable_vbem`."""
@@ -110,7 +113,7 @@ def resumable_baum_welch(batch: EpisodeBatch, num_states: int, checkpoint: str |
              "prior_count": float(prior_count), "tied": bool(tied), "rewards": rewards,
              "round_off": float(monitor_round_off), "extra": settings or {}}
 
-    def step(previous):
+    def step(previous: EMResult | None) -> EMResult:
         init = None if previous is None else previous.params
         return baum_welch(batch, num_states, init=init, generator=generator if init is None else None, iterations=1,
                           tolerance=tolerance, prior_count=prior_count, tied=tied, fixed=fixed, known=known,

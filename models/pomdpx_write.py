@@ -27,6 +27,7 @@ import math
 import os
 import re
 from pathlib import Path
+from typing import Sequence
 from xml.sax.saxutils import escape
 
 import numpy as np
@@ -40,7 +41,7 @@ __all__ = ["format_pomdpx", "write_pomdpx", "pomdpx_names"]
 _TOKEN = re.compile(r"[A-Za-z][A-Za-z0-9_.\-]*\Z")
 
 
-def pomdpx_names(names, prefix: str) -> list[str]:
+def pomdpx_names(names: Sequence[str], prefix: str) -> list[str]:
     """``names`` when every one is a valid, unique POMDPX value token, else ``prefix0, prefix1, ...``."""
     names = [str(n) for n in names]
     if all(_TOKEN.match(n) for n in names) and len(set(names)) == len(names):
