@@ -50,6 +50,9 @@ def register(sub) -> None:
     robot.add_argument("--walk", choices=("simulated", "log"), default="simulated",
                        help="observations: a simulated walk on the place graph drawing real scans (default) or the "
                             "log's own visits in order")
+    robot.add_argument("--odometry-gate", type=float, default=None, metavar="M",
+                       help="candidate filter: match only scans whose odometry lies within M m (others count as "
+                            "no match); default off")
     robot.add_argument("--device", default="cpu", metavar="DEV",
                        help="torch device for scan matching, e.g. cuda (default cpu; sampling runs on the CPU)")
     p.add_argument("--chains", type=int, default=1, metavar="C",
@@ -85,6 +88,8 @@ def run(args) -> int:
         raise CLIError(f"--place-separation must be at least twice --place-radius ({2 * args.place_radius:g}), got "
                        f"{args.place_separation:g}")
     scale = _laser_scale(args.laser_scale)
+    if args.odometry_gate is not None and not args.odometry_gate > 0.0:
+        raise CLIError(f"--odometry-gate must be positive, got {args.odometry_gate}")
     if args.device != "cpu":
         import torch
 
@@ -103,7 +108,8 @@ def run(args) -> int:
     torch.set_default_dtype(torch.float64)
     problem = load_problem(args.dataset, seed=args.seed, matcher=args.matcher or DEFAULT_MATCHER, laser_scale=scale,
                            places=args.places, place_radius=args.place_radius, place_separation=args.place_separation,
-                           walk=args.walk, device=args.device, progress=args.progress)
+                           walk=args.walk, device=args.device, progress=args.progress,
+                           odometry_gate=args.odometry_gate)
     if args.checkpoint:
         from ignota.inference.map_resumable import resumable_fit_map
 

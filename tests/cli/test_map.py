@@ -53,7 +53,7 @@ def test_user_errors(tmp_path):
 
 
 KNOBS = ("--laser-scale", "--matcher", "--places", "--place-radius", "--place-separation", "--walk", "--chains",
-         "--device", "--progress")
+         "--device", "--progress", "--split-merge", "--odometry-gate")
 
 
 def test_help_lists_every_knob():
@@ -98,6 +98,9 @@ def test_robot_log_knobs_and_one_cache(tmp_path, monkeypatch):
     assert again.returncode == 0 and "matches" not in again.stderr
     assert json.loads(again.stdout)["best_places"] == out["best_places"]
     assert list((tmp_path / "scan_matching").glob("*.npz")) == cached
+    gated = ignota(*args, "--odometry-gate", "3")  # the candidate filter: its own cache entry
+    assert gated.returncode == 0, gated.stderr
+    assert len(list((tmp_path / "scan_matching").glob("*.npz"))) == 2
 
 
 def test_knob_errors(capsys):
@@ -112,3 +115,4 @@ def test_knob_errors(capsys):
     assert_user_error(in_process(capsys, *base, "--laser-scale", "wide"), "--laser-scale")
     assert_user_error(in_process(capsys, *base, "--laser-scale", "-0.5"), "--laser-scale")
     assert_user_error(in_process(capsys, *base, "--device", "nonsense"), "--device")
+    assert_user_error(in_process(capsys, *base, "--odometry-gate", "0"), "--odometry-gate")
