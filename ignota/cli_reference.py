@@ -89,8 +89,9 @@ JSON_KEYS: dict[str, dict[str, str]] = {
         "source": "SOURCE as given",
         "task": "goal (terminal states end episodes), discounted, or environment (a gym: source, only sampled)",
         "engine": "fast (the compiled engine on the tabular model) or general (any gymnasium environment)",
-        "best_exact_value": "the best member's exact value (a linear solve; truncated backups when singular); "
-                            "null without a tabular model",
+        "best_exact_value": "the best member's exact value without the step limit (a linear solve; the truncated "
+                            "value when the controller can loop forever in an undiscounted task); null without a "
+                            "tabular model",
         "best_exact_value_method": "how best_exact_value was computed",
         "best_exact_value_truncated": "the best member's value over --max-steps steps",
         "seed": "--seed",
