@@ -360,26 +360,30 @@ def _forward_backward(
 
     # Backward (eq. 6.21-6.22) on the scaled quantities: weighted[t] = L[t] beta[t] / c[t] is what
     # both the recursion (beta[t-1] = T[a] weighted[t]) and the transition counts need.
-    weighted = L / scale.unsqueeze(-1)  # becomes L * beta / c in place, step by step
-    beta = torch.empty(T, B, S, dtype=dtype, device=device)
-    beta[T - 1] = 1.0
-    be, we = beta.unbind(0), weighted.unbind(0)
-    if single:
-        for t in range(T - 2, -1, -1):
+    # Fused, one step at a time (no full-size temporaries): weighted[t] = L[t] / c[t] * beta[t],
+    # and beta[t]'s buffer becomes gamma[t] = alpha[t] * beta[t] once weighted[t] has used it
+    # (alpha itself stays intact for the transition counts).
+    inv_scale = scale.unsqueeze(-1).reciprocal()  # (T, B, 1)
+    weighted = torch.empty(T, B, S, dtype=dtype, device=device)
+    gamma = torch.empty(T, B, S, dtype=dtype, device=device)  # holds beta[t] until it is turned into gamma[t]
+    gamma[T - 1] = 1.0
+    be, we, isc = gamma.unbind(0), weighted.unbind(0), inv_scale.unbind(0)
+    torch.mul(Ls[T - 1], isc[T - 1], out=we[T - 1])
+    be[T - 1].mul_(al[T - 1])
+    for t in range(T - 2, -1, -1):
+        if single:
             torch.mm(we[t + 1], bwd_mat, out=be[t])
-            if t > 0:
-                we[t].mul_(be[t])
-    else:
-        for t in range(T - 2, -1, -1):
+        else:
             torch.index_select((we[t + 1] @ bwd_mat).view(B * n_act, S), 0, rws[t], out=be[t])
-            if t > 0:
-                we[t].mul_(be[t])
-    gamma = alpha * beta
+        if t > 0:
+            torch.mul(Ls[t], isc[t], out=we[t])
+            we[t].mul_(be[t])
+        be[t].mul_(al[t])
 
     log_lik = scale.log()
     if padded:
         log_lik = torch.where(valid, log_lik, torch.zeros((), dtype=dtype, device=device))
-        gamma = gamma * valid.unsqueeze(-1)
+        gamma.mul_(valid.unsqueeze(-1))
     log_lik = log_lik.sum(0)
 
     if T > 1:
@@ -436,12 +440,16 @@ def _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_post
     gamma = res.posterior  # (B, T, S), zero past the end
     obs = batch.observations
     dtype = gamma.dtype
+    # sum over all steps: read gamma in the order it lies (the loop's is time-major), not a copy
+    time_major = not gamma.is_contiguous() and gamma.transpose(0, 1).is_contiguous()
+    order = (lambda x: x.transpose(0, 1)) if time_major else (lambda x: x)  # noqa: E731
+    flat_gamma = order(gamma).reshape(-1, S)
     if params.tied:
-        obs_counts = gamma.new_zeros(O, S).index_add_(0, obs.reshape(-1), gamma.reshape(-1, S)).transpose(0, 1)
+        obs_counts = gamma.new_zeros(O, S).index_add_(0, order(obs).reshape(-1), flat_gamma).transpose(0, 1)
         init_obs_counts = None
     else:
         e = torch.cat([torch.zeros_like(obs[:, :1]), batch.actions + 1], 1)
-        full = gamma.new_zeros((A + 1) * O, S).index_add_(0, (e * O + obs).reshape(-1), gamma.reshape(-1, S))
+        full = gamma.new_zeros((A + 1) * O, S).index_add_(0, order(e * O + obs).reshape(-1), flat_gamma)
         full = full.view(A + 1, O, S).transpose(1, 2)
         init_obs_counts, obs_counts = full[0].contiguous(), full[1:].contiguous()
     reward_counts = reward_sum = reward_weight = None
