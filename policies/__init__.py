@@ -45,6 +45,7 @@ _EXPORTS = {
     # fsc_evaluation
     "chain_matrices": "fsc_evaluation",
     "fsc_state_values": "fsc_evaluation",
+    "never_ending": "fsc_evaluation",
     "fsc_value": "fsc_evaluation",
     "population_values": "fsc_evaluation",
     # gaps
