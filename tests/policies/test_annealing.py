@@ -313,3 +313,16 @@ def test_in_place_updates_the_module(generator):
     res = population_annealing(outcome_world(), cfg, generator, initial_population=pop, in_place=True)
     assert res.population is pop and pop.transition_weights is weights
     assert not bool((pop.transition_weights == 0).all()) and pop.sizes.tolist() == res.history[-1]["sizes"]
+
+
+def test_general_path_on_a_vector_env_is_reproducible():
+    import gymnasium
+
+    from ignota.models.gym_env import make_env
+
+    world = outcome_world()
+    env = gymnasium.vector.SyncVectorEnv([lambda: make_env(world, max_steps=30)] * 3)
+    cfg = AnnealingConfig(population=3, proposals=5, episodes=4, gaps=0.3, max_iterations=1, max_steps=30, max_states=2)
+    runs = [population_annealing(env, cfg, torch.Generator().manual_seed(0), engine="general") for _ in range(2)]
+    assert torch.equal(runs[0].estimated_returns, runs[1].estimated_returns)
+    assert sum(runs[0].history[0]["operator_tries"].values()) == 15 and runs[0].env_steps > 0
