@@ -14,6 +14,7 @@ from ignota._lazy import lazy_exports
 _EXPORTS = {
     # alpha_vectors
     "AlphaVectors": "alpha_vectors",
+    "PruneInterrupted": "alpha_vectors",
     "pointwise_dominated": "alpha_vectors",
     "pair_dominated": "alpha_vectors",
     "prune": "alpha_vectors",
@@ -73,6 +74,12 @@ _EXPORTS = {
     "read_fsc": "policy_files",
     "write_fsc": "policy_files",
     "read_pg": "policy_files",
+    # pomcp
+    "POMCP": "pomcp",
+    "GenerativeModel": "pomcp",
+    "TabularGenerative": "pomcp",
+    "POMCPStats": "pomcp",
+    "CompiledTabularSearch": "pomcp",
     # rollout
     "WorldTables": "rollout",
     "world_tables": "rollout",
@@ -96,6 +103,8 @@ _EXPORTS = {
     "ValueIterationResult": "value_iteration",
     "NotConvergedError": "value_iteration",
     "one_value_iteration": "value_iteration",
+    "policy_iteration": "value_iteration",
+    "mdp_upper_margin": "value_iteration",
     "evaluate_policy": "value_iteration",
     "expected_return": "value_iteration",
     "qmdp_action": "value_iteration",
