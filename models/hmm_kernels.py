@@ -86,13 +86,14 @@ def _compile():
                 inv = 1.0 / alpha_scale[t]
                 for j in range(S):
                     w[j] = likelihood[b, t, j] * beta[j] * inv
+                # xi accumulates sum alpha_{t-1}(i) w_t(j) (a rank-one update, one multiply less per
+                # entry); the caller multiplies by T[a, i, j] once at the end
                 for i in range(S):
                     ai = alpha[t - 1, i] * wb
                     acc = 0.0
                     for j in range(S):
-                        v = transition[a, i, j] * w[j]
-                        acc += v
-                        xi[a, i, j] += ai * v
+                        acc += transition[a, i, j] * w[j]
+                        xi[a, i, j] += ai * w[j]
                     new_beta[i] = acc
                 for j in range(S):
                     alpha[t, j] *= beta[j]
@@ -163,6 +164,7 @@ def forward_backward_kernel(initial, transition, likelihood, actions, lengths, w
     if weights is None:
         weights = np.ones(B)
     k(initial, transition, likelihood, actions, lengths, weights, gamma, log_lik, xi, init_counts, status)
+    xi *= transition
     return log_lik, gamma, xi, init_counts, status
 
 
