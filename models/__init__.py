@@ -13,6 +13,7 @@ from .pomdp import (  # first: pomdp.py imports the agent protocol from agents.p
 )
 from .agents import Agent, BeliefAgent, BeliefPolicy, RandomAgent, as_agent  # noqa: I001
 from .pomdp_file import POMDPParseError, format_pomdp, parse_pomdp, read_pomdp, write_pomdp
+from .pomdpx import POMDPXError, parse_pomdpx, read_pomdpx
 
 # The gymnasium view is imported on first use (it imports gymnasium and every world, and
 # registers the worlds' gymnasium ids): ``from ignota.models import make_env`` works. The ids
@@ -37,6 +38,9 @@ __all__ = [
     "make_env",
     "parse_pomdp",
     "read_pomdp",
+    "POMDPXError",
+    "parse_pomdpx",
+    "read_pomdpx",
     "register_envs",
     "run_episode",
     "write_pomdp",
