@@ -193,7 +193,10 @@ def _zero_probability(b: int, t: int) -> ValueError:
     )
 
 
-def _forward_backward_numba(initial, transition, likelihood, actions, lengths, trusted=False) -> ForwardBackwardResult:
+def _forward_backward_numba(initial, transition, likelihood, actions, lengths, trusted=False, emission_rows=None,
+                            num_emission_rows=0):
+    """The compiled path; with ``emission_rows`` (B, T) it returns ``(result, emission_counts)``,
+    the E-step's observation counts accumulated in the same pass (:func:`forward_backward_kernel`)."""
     import numpy as np
 
     from .fb_numba import forward_backward_kernel
@@ -203,13 +206,16 @@ def _forward_backward_numba(initial, transition, likelihood, actions, lengths, t
     B, T, S = likelihood.shape
     np64 = lambda x: np.ascontiguousarray(x.detach().to("cpu", torch.float64).numpy())  # noqa: E731
     acts = actions.clamp(0, transition.shape[0] - 1) if actions.numel() else actions
-    ll, gamma, xi, init_counts, status = forward_backward_kernel(
+    rows = None if emission_rows is None else np.ascontiguousarray(emission_rows.cpu().numpy())
+    ll, gamma, xi, init_counts, status, *emissions = forward_backward_kernel(
         np64(initial.expand(B, S)), np64(transition), np64(likelihood),
-        np.ascontiguousarray(acts.cpu().numpy()), np.ascontiguousarray(lengths.cpu().numpy()))
+        np.ascontiguousarray(acts.cpu().numpy()), np.ascontiguousarray(lengths.cpu().numpy()),
+        emission_rows=rows, num_emission_rows=num_emission_rows)
     if status[0] >= 0:
         raise _zero_probability(int(status[0]), int(status[1]))
     out = lambda x: torch.from_numpy(x).to(device=device, dtype=dtype)  # noqa: E731
-    return ForwardBackwardResult(out(ll), out(gamma), out(xi), out(init_counts))
+    res = ForwardBackwardResult(out(ll), out(gamma), out(xi), out(init_counts))
+    return res if emission_rows is None else (res, out(emissions[0]))
 
 
 def _forward_backward_scan(initial, transition, likelihood, actions, lengths) -> ForwardBackwardResult:
@@ -430,26 +436,33 @@ def _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_post
     if params.reward is not None and reward_symbols is None:
         reward_symbols = batch.reward_symbols()
     lik = params.likelihood(batch, reward_symbols)
+    obs = batch.observations
+    fused = None  # observation counts (rows as obs_rows) from the compiled pass
+    if params.tied:
+        obs_rows, n_rows = obs, O
+    else:
+        e = torch.cat([torch.zeros_like(obs[:, :1]), batch.actions + 1], 1)
+        obs_rows, n_rows = e * O + obs, (A + 1) * O
     if method == "loop":
         res = _forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths)
     elif method == "numba":
         # the batch's actions were checked by EpisodeBatch and against the model by likelihood()
-        res = _forward_backward_numba(params.initial, params.transition, lik, batch.actions, batch.lengths, trusted=True)
+        res, fused = _forward_backward_numba(params.initial, params.transition, lik, batch.actions, batch.lengths,
+                                             trusted=True, emission_rows=obs_rows, num_emission_rows=n_rows)
     else:
         res = forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths, method)
     gamma = res.posterior  # (B, T, S), zero past the end
-    obs = batch.observations
     dtype = gamma.dtype
     # sum over all steps: read gamma in the order it lies (the loop's is time-major), not a copy
     time_major = not gamma.is_contiguous() and gamma.transpose(0, 1).is_contiguous()
     order = (lambda x: x.transpose(0, 1)) if time_major else (lambda x: x)  # noqa: E731
-    flat_gamma = order(gamma).reshape(-1, S)
+    if fused is None:
+        fused = gamma.new_zeros(n_rows, S).index_add_(0, order(obs_rows).reshape(-1), order(gamma).reshape(-1, S))
     if params.tied:
-        obs_counts = gamma.new_zeros(O, S).index_add_(0, order(obs).reshape(-1), flat_gamma).transpose(0, 1)
+        obs_counts = fused.transpose(0, 1)
         init_obs_counts = None
     else:
-        e = torch.cat([torch.zeros_like(obs[:, :1]), batch.actions + 1], 1)
-        full = gamma.new_zeros((A + 1) * O, S).index_add_(0, order(e * O + obs).reshape(-1), flat_gamma)
+        full = fused
         full = full.view(A + 1, O, S).transpose(1, 2)
         init_obs_counts, obs_counts = full[0].contiguous(), full[1:].contiguous()
     reward_counts = reward_sum = reward_weight = None

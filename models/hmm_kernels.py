@@ -31,8 +31,12 @@ def _compile():
 
     # reassociation lets the inner sums vectorise; no nnan/ninf, so the zero-probability checks stay
     @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-    def fb(initial, transition, likelihood, actions, lengths, weights, gamma, log_lik, xi, init_counts, status):
+    def fb(initial, transition, likelihood, actions, lengths, weights, gamma, log_lik, xi, init_counts, status,
+           emission_rows, emission_counts):
         B, T, S = likelihood.shape
+        # emission_counts[emission_rows[b, t], s] += weight_b gamma_t(s) (the E-step's observation
+        # counts, fused); skipped when emission_counts has no rows
+        count_emissions = emission_counts.shape[0] > 0
         alpha_scale = np.empty(T)
         beta = np.empty(S)
         new_beta = np.empty(S)
@@ -98,9 +102,17 @@ def _compile():
                 for j in range(S):
                     alpha[t, j] *= beta[j]
                     beta[j] = new_beta[j]
+                if count_emissions:
+                    r = emission_rows[b, t]
+                    for j in range(S):
+                        emission_counts[r, j] += wb * alpha[t, j]
             for j in range(S):
                 alpha[0, j] *= beta[j]
                 init_counts[j] += wb * alpha[0, j]
+            if count_emissions:
+                r = emission_rows[b, 0]
+                for j in range(S):
+                    emission_counts[r, j] += wb * alpha[0, j]
             for t in range(n, T):
                 for j in range(S):
                     alpha[t, j] = 0.0
@@ -148,11 +160,17 @@ def _compile():
     return _KERNELS
 
 
-def forward_backward_kernel(initial, transition, likelihood, actions, lengths, weights=None):
+def forward_backward_kernel(initial, transition, likelihood, actions, lengths, weights=None, emission_rows=None,
+                            num_emission_rows=0):
     """Run the compiled forward-backward; returns (log_lik (B,), gamma (B, T, S), xi (A, S, S),
     initial_counts (S,), status) with ``status = (b, t)`` of the first step of probability zero,
     or ``(-1, -1)``. ``weights`` (B,), default 1: the counts xi and initial_counts are
-    sum_b weights[b] * (episode b's counts) (gamma is unweighted)."""
+    sum_b weights[b] * (episode b's counts) (gamma is unweighted).
+
+    With ``emission_rows`` (B, T) int64 in ``0..num_emission_rows - 1``, the result has a sixth
+    element, ``emission_counts`` (num_emission_rows, S): sum over the steps of each episode
+    (weighted) of gamma_t at row ``emission_rows[b, t]`` (the observation counts of the E-step,
+    accumulated in the same pass)."""
     k = _compile()["fb"]
     B, T, S = likelihood.shape
     A = transition.shape[0]
@@ -163,9 +181,16 @@ def forward_backward_kernel(initial, transition, likelihood, actions, lengths, w
     status = np.full(2, -1, dtype=np.int64)
     if weights is None:
         weights = np.ones(B)
-    k(initial, transition, likelihood, actions, lengths, weights, gamma, log_lik, xi, init_counts, status)
+    if emission_rows is None:
+        rows, emission_counts = np.zeros((B, 1), dtype=np.int64), np.zeros((0, S))
+    else:
+        rows, emission_counts = emission_rows, np.zeros((num_emission_rows, S))
+    k(initial, transition, likelihood, actions, lengths, weights, gamma, log_lik, xi, init_counts, status,
+      rows, emission_counts)
     xi *= transition
-    return log_lik, gamma, xi, init_counts, status
+    if emission_rows is None:
+        return log_lik, gamma, xi, init_counts, status
+    return log_lik, gamma, xi, init_counts, status, emission_counts
 
 
 def viterbi_kernel(log_initial, log_transition, log_likelihood, actions, lengths):

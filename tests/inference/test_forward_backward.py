@@ -151,9 +151,11 @@ def test_cuda_matches_cpu(generator):
     torch.testing.assert_close(dev.transition_counts.cpu(), cpu.transition_counts)
 
 
-def test_expected_counts_against_enumeration():
+@pytest.mark.parametrize("method", ["numba", "loop", "scan"])
+def test_expected_counts_against_enumeration(method):
     """The POMDP E-step (action-dependent observations with a first-observation row, rewards as
-    observations, occupancy rewards) against enumeration of all state paths of each episode."""
+    observations, occupancy rewards) against enumeration of all state paths of each episode, for
+    each forward-backward (the compiled one accumulates the observation counts in its pass)."""
     from ignota.inference.forward_backward import expected_counts
     from ignota.models.bayes_pomdp import EpisodeBatch, POMDPParameters
 
@@ -164,7 +166,7 @@ def test_expected_counts_against_enumeration():
     batch = EpisodeBatch.from_lists([[0, 1, 1, 0], [1, 0], [1, 1, 0]], [[0, 1, 1], [1], [1, 0]],
                                     [[-1.0, 2.0, 2.0], [-1.0], [2.0, -1.0]], num_observations=O, num_actions=A)
     symbols = batch.reward_symbols(values)
-    got = expected_counts(p, batch, symbols, occupancy_rewards=True)
+    got = expected_counts(p, batch, symbols, occupancy_rewards=True, method=method)
     want = {k: torch.zeros_like(v) for k, v in p.tables().items()}
     r_sum, r_w, total_ll = torch.zeros(A, S), torch.zeros(A, S), 0.0
     for b in range(batch.num_episodes):
