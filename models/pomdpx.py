@@ -242,7 +242,6 @@ class _Reader:
         if values_el is None:
             raise self.error(f"{where}: missing <{tag}>")
         text = (values_el.text or "").strip()
-        target_shape = [table.shape[p] for p in dash + star] if axes else []
         sliced = sorted(dash + star)
         if text == "identity":
             if len(dash) != 2 or table.shape[dash[0]] != table.shape[dash[1]]:
@@ -270,7 +269,6 @@ class _Reader:
             raise self.error(f"{where}: <{tag}> has {numbers.size} numbers, expected {expected} "
                              f"(one per combination of the '-' positions) or 1")
         shape = [table.shape[p] if p in dash else 1 for p in sliced]
-        del target_shape
         table[tuple(index)] = numbers.reshape(shape) if sliced else numbers.reshape(())
 
     def tables(self, section: str, *, child: bool, required: bool = True) -> list[tuple[list[str], np.ndarray]]:

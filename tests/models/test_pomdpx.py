@@ -106,7 +106,7 @@ def test_factored_file_equals_its_product_by_hand():
     (FACTORED.replace("<NumValues>2</NumValues>", "<NumValues>100000000</NumValues>"), "NumValues"),
 ])
 def test_bad_and_hostile_files_are_one_clear_error(text, message):
-    with pytest.raises(ValueError, match=None) as info:
+    with pytest.raises(POMDPXError) as info:
         parse_pomdpx(text, source="f.pomdpx")
     assert message in str(info.value) and "\n" not in str(info.value)
 
