@@ -517,6 +517,9 @@ def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str
         rows.append({"experiment": name, "quantity": f"{world}: {better} beats {worse}",
                      "ours": "-" if t_e is None else f"t = {t_e:.2f}", "thesis": "significant", "agrees": holds,
                      **verdicts.claim(t_e, p_e, n, min(thesis_runs[(world, better)], thesis_runs[(world, worse)]))})
+        rows.append({"experiment": name, "quantity": f"{world}: {better} beats {worse} (caption: population means)",
+                     "ours": "-" if t_c is None else f"t = {t_c:.2f}", "thesis": "significant", "agrees": holds_cap,
+                     **verdicts.claim(t_c, p_c, n, min(thesis_runs[(world, better)], thesis_runs[(world, worse)]))})
     lines += _timing_lines(results, prefix)
     if scale == "quick":
         lines += ["", _QUICK_NOTE]

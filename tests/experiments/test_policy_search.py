@@ -101,6 +101,9 @@ def test_the_two_readings_of_the_columns(tmp_path):
     assert cap["per_run"]["mean"] == pytest.approx(np.mean([np.mean([-4.0] + [-4.5 - 0.1 * (r % 3)] * 9) for r in range(6)]))
     assert cap["pooled"]["n"] == 60 and cap["exact"]["n"] == 0  # these runs stored no per-member exact values
     assert section.data["load-unload-sharing"]["welch_p_vs_thesis_caption"] is not None
+    verdict = {r["quantity"]: r["verdict"] for r in section.summary_rows}
+    assert verdict["load-unload: sharing beats no-sharing (caption: population means)"] == "agrees"
+    assert verdict["load-unload: sharing beats no-sharing"] != "agrees"
 
 
 def test_new_config_fields_keep_stored_units_current():
