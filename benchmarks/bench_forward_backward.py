@@ -158,6 +158,7 @@ def main() -> None:
     ap.add_argument("--hmmlearn-iterations", type=int, nargs="+", default=None,
                     help="hmmlearn iterations per state count (default 3, 2, 1 for 11, 50, 200)")
     ap.add_argument("--log-at-200", action="store_true", help="also time hmmlearn's log implementation at 200 states")
+    ap.add_argument("--no-log", action="store_true", help="skip hmmlearn's (slow) log implementation everywhere")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--long", action="store_true", help="also the 1 x 10^5-step sequence per implementation")
@@ -181,7 +182,7 @@ def main() -> None:
         for method in ("baum-welch", "vbem"):
             ours = statistics.median(time_ours(method, *data, args.iterations, args.device)[1:] or [float("nan")])
             ref = time_hmmlearn(method, *data, k, "scaling")
-            if S >= 200 and not args.log_at_200:
+            if args.no_log or (S >= 200 and not args.log_at_200):
                 log_cell, log_ratio = "skipped", ""
             else:
                 ref_log = time_hmmlearn(method, *data, k, "log")

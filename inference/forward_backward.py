@@ -194,26 +194,33 @@ def _zero_probability(b: int, t: int) -> ValueError:
 
 
 def _forward_backward_numba(initial, transition, likelihood, actions, lengths, trusted=False, emission_rows=None,
-                            num_emission_rows=0):
+                            num_emission_rows=0, likelihood_rows=None, keep_posterior=True):
     """The compiled path; with ``emission_rows`` (B, T) it returns ``(result, emission_counts)``,
-    the E-step's observation counts accumulated in the same pass (:func:`forward_backward_kernel`)."""
+    the E-step's observation counts accumulated in the same pass (:func:`forward_backward_kernel`).
+    With ``likelihood_rows`` (B, T), ``likelihood`` is an (R, S) table indexed by them; with
+    ``keep_posterior=False`` the result's posterior is None (for the E-step only)."""
     import numpy as np
 
     from .fb_numba import forward_backward_kernel
 
-    actions, lengths = _checked(initial, transition, likelihood, actions, lengths, trusted)
+    if likelihood_rows is None:
+        actions, lengths = _checked(initial, transition, likelihood, actions, lengths, trusted)
+        B, T, S = likelihood.shape
+    else:  # the E-step's own call: shapes are the model's and the batch's
+        (B, T), S = likelihood_rows.shape, likelihood.shape[1]
     dtype, device = likelihood.dtype, likelihood.device
-    B, T, S = likelihood.shape
     np64 = lambda x: np.ascontiguousarray(x.detach().to("cpu", torch.float64).numpy())  # noqa: E731
     acts = actions.clamp(0, transition.shape[0] - 1) if actions.numel() else actions
     rows = None if emission_rows is None else np.ascontiguousarray(emission_rows.cpu().numpy())
     ll, gamma, xi, init_counts, status, *emissions = forward_backward_kernel(
         np64(initial.expand(B, S)), np64(transition), np64(likelihood),
         np.ascontiguousarray(acts.cpu().numpy()), np.ascontiguousarray(lengths.cpu().numpy()),
-        emission_rows=rows, num_emission_rows=num_emission_rows)
+        emission_rows=rows, num_emission_rows=num_emission_rows,
+        likelihood_rows=None if likelihood_rows is None else np.ascontiguousarray(likelihood_rows.cpu().numpy()),
+        keep_posterior=keep_posterior)
     if status[0] >= 0:
         raise _zero_probability(int(status[0]), int(status[1]))
-    out = lambda x: torch.from_numpy(x).to(device=device, dtype=dtype)  # noqa: E731
+    out = lambda x: None if x is None else torch.from_numpy(x).to(device=device, dtype=dtype)  # noqa: E731
     res = ForwardBackwardResult(out(ll), out(gamma), out(xi), out(init_counts))
     return res if emission_rows is None else (res, out(emissions[0]))
 
@@ -435,7 +442,6 @@ def _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_post
     A, S, O = params.num_actions, params.num_states, params.num_observations
     if params.reward is not None and reward_symbols is None:
         reward_symbols = batch.reward_symbols()
-    lik = params.likelihood(batch, reward_symbols)
     obs = batch.observations
     fused = None  # observation counts (rows as obs_rows) from the compiled pass
     if params.tied:
@@ -443,20 +449,37 @@ def _expected_counts(params, batch, reward_symbols, occupancy_rewards, keep_post
     else:
         e = torch.cat([torch.zeros_like(obs[:, :1]), batch.actions + 1], 1)
         obs_rows, n_rows = e * O + obs, (A + 1) * O
-    if method == "loop":
-        res = _forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths)
-    elif method == "numba":
-        # the batch's actions were checked by EpisodeBatch and against the model by likelihood()
-        res, fused = _forward_backward_numba(params.initial, params.transition, lik, batch.actions, batch.lengths,
-                                             trusted=True, emission_rows=obs_rows, num_emission_rows=n_rows)
+    if method == "numba" and params.reward is None:
+        # the likelihood is a row of the observation table at each step: the kernel reads the
+        # table through obs_rows (no (B, T, S) likelihood), and keeps no posterior unless asked
+        if obs.numel() and int(obs.max()) >= O:
+            raise ValueError(f"observation symbol {int(obs.max())} in the data, but the model has {O}")
+        if batch.num_actions > A:
+            raise ValueError(f"the data has {batch.num_actions} actions, the model {A}")
+        if params.tied:
+            table = params.observation.transpose(0, 1)  # (O, S)
+        else:
+            table = torch.cat([params.initial_observation.unsqueeze(0), params.observation], 0)  # (A + 1, S, O)
+            table = table.transpose(1, 2).reshape((A + 1) * O, S)
+        res, fused = _forward_backward_numba(params.initial, params.transition, table, batch.actions, batch.lengths,
+                                             trusted=True, emission_rows=obs_rows, num_emission_rows=n_rows,
+                                             likelihood_rows=obs_rows, keep_posterior=keep_posterior or occupancy_rewards)
     else:
-        res = forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths, method)
-    gamma = res.posterior  # (B, T, S), zero past the end
-    dtype = gamma.dtype
+        lik = params.likelihood(batch, reward_symbols)
+        if method == "loop":
+            res = _forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths)
+        elif method == "numba":
+            # the batch's actions were checked by EpisodeBatch and against the model by likelihood()
+            res, fused = _forward_backward_numba(params.initial, params.transition, lik, batch.actions, batch.lengths,
+                                                 trusted=True, emission_rows=obs_rows, num_emission_rows=n_rows)
+        else:
+            res = forward_backward(params.initial, params.transition, lik, batch.actions, batch.lengths, method)
+    gamma = res.posterior  # (B, T, S), zero past the end; None when the compiled pass kept none
+    dtype = res.log_likelihood.dtype
     # sum over all steps: read gamma in the order it lies (the loop's is time-major), not a copy
-    time_major = not gamma.is_contiguous() and gamma.transpose(0, 1).is_contiguous()
-    order = (lambda x: x.transpose(0, 1)) if time_major else (lambda x: x)  # noqa: E731
     if fused is None:
+        time_major = not gamma.is_contiguous() and gamma.transpose(0, 1).is_contiguous()
+        order = (lambda x: x.transpose(0, 1)) if time_major else (lambda x: x)  # noqa: E731
         fused = gamma.new_zeros(n_rows, S).index_add_(0, order(obs_rows).reshape(-1), order(gamma).reshape(-1, S))
     if params.tied:
         obs_counts = fused.transpose(0, 1)

@@ -31,9 +31,13 @@ def _compile():
 
     # reassociation lets the inner sums vectorise; no nnan/ninf, so the zero-probability checks stay
     @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-    def fb(initial, transition, likelihood, actions, lengths, weights, gamma, log_lik, xi, init_counts, status,
-           emission_rows, emission_counts):
-        B, T, S = likelihood.shape
+    def fb(initial, transition, lik_table, lik_rows, actions, lengths, weights, gamma, keep_gamma, log_lik, xi,
+           init_counts, status, emission_rows, emission_counts):
+        # the likelihood of step t of episode b is the row lik_table[lik_rows[b, t]] (the table's
+        # own rows for an observation model, or a (B*T, S) likelihood with rows b*T + t); with
+        # keep_gamma False, gamma is one (1, T, S) scratch episode (no posterior is returned)
+        B, T = lik_rows.shape
+        S = lik_table.shape[1]
         # emission_counts[emission_rows[b, t], s] += weight_b gamma_t(s) (the E-step's observation
         # counts, fused); skipped when emission_counts has no rows
         count_emissions = emission_counts.shape[0] > 0
@@ -44,10 +48,11 @@ def _compile():
         for b in range(B):
             n = lengths[b]
             wb = weights[b]
-            alpha = gamma[b]  # (T, S): alpha_hat_t, turned into gamma_t in the backward pass
+            alpha = gamma[b] if keep_gamma else gamma[0]  # (T, S): alpha_hat_t, then gamma_t
             s = 0.0
+            r0 = lik_rows[b, 0]
             for j in range(S):
-                v = initial[b, j] * likelihood[b, 0, j]
+                v = initial[b, j] * lik_table[r0, j]
                 alpha[0, j] = v
                 s += v
             if not (s > 0.0) or not np.isfinite(s):
@@ -67,8 +72,9 @@ def _compile():
                         for j in range(S):
                             alpha[t, j] += ai * transition[a, i, j]
                 s = 0.0
+                rt = lik_rows[b, t]
                 for j in range(S):
-                    v = alpha[t, j] * likelihood[b, t, j]
+                    v = alpha[t, j] * lik_table[rt, j]
                     alpha[t, j] = v
                     s += v
                 if not (s > 0.0) or not np.isfinite(s):
@@ -88,8 +94,9 @@ def _compile():
             for t in range(n - 1, 0, -1):
                 a = actions[b, t - 1]
                 inv = 1.0 / alpha_scale[t]
+                rt = lik_rows[b, t]
                 for j in range(S):
-                    w[j] = likelihood[b, t, j] * beta[j] * inv
+                    w[j] = lik_table[rt, j] * beta[j] * inv
                 # xi accumulates sum alpha_{t-1}(i) w_t(j) (a rank-one update, one multiply less per
                 # entry); the caller multiplies by T[a, i, j] once at the end
                 for i in range(S):
@@ -113,9 +120,10 @@ def _compile():
                 r = emission_rows[b, 0]
                 for j in range(S):
                     emission_counts[r, j] += wb * alpha[0, j]
-            for t in range(n, T):
-                for j in range(S):
-                    alpha[t, j] = 0.0
+            if keep_gamma:
+                for t in range(n, T):
+                    for j in range(S):
+                        alpha[t, j] = 0.0
 
     @numba.njit(cache=True, nogil=True)
     def vit(log_initial, log_transition, log_likelihood, actions, lengths, paths, best):
@@ -161,7 +169,7 @@ def _compile():
 
 
 def forward_backward_kernel(initial, transition, likelihood, actions, lengths, weights=None, emission_rows=None,
-                            num_emission_rows=0):
+                            num_emission_rows=0, likelihood_rows=None, keep_posterior=True):
     """Run the compiled forward-backward; returns (log_lik (B,), gamma (B, T, S), xi (A, S, S),
     initial_counts (S,), status) with ``status = (b, t)`` of the first step of probability zero,
     or ``(-1, -1)``. ``weights`` (B,), default 1: the counts xi and initial_counts are
@@ -170,11 +178,21 @@ def forward_backward_kernel(initial, transition, likelihood, actions, lengths, w
     With ``emission_rows`` (B, T) int64 in ``0..num_emission_rows - 1``, the result has a sixth
     element, ``emission_counts`` (num_emission_rows, S): sum over the steps of each episode
     (weighted) of gamma_t at row ``emission_rows[b, t]`` (the observation counts of the E-step,
-    accumulated in the same pass)."""
+    accumulated in the same pass).
+
+    With ``likelihood_rows`` (B, T) int64, ``likelihood`` is a table (R, S) and step t of episode
+    b has the likelihood ``likelihood[likelihood_rows[b, t]]`` (no (B, T, S) array is built).
+    ``keep_posterior=False`` returns ``gamma = None`` (the pass keeps one episode's messages)."""
     k = _compile()["fb"]
-    B, T, S = likelihood.shape
+    if likelihood_rows is None:
+        B, T, S = likelihood.shape
+        table = likelihood.reshape(B * T, S)
+        rows_lik = np.arange(B * T, dtype=np.int64).reshape(B, T)
+    else:
+        (B, T), S = likelihood_rows.shape, likelihood.shape[1]
+        table, rows_lik = likelihood, likelihood_rows
     A = transition.shape[0]
-    gamma = np.empty((B, T, S))
+    gamma = np.empty((B if keep_posterior else 1, T, S))
     log_lik = np.zeros(B)
     xi = np.zeros((A, S, S))
     init_counts = np.zeros(S)
@@ -185,9 +203,10 @@ def forward_backward_kernel(initial, transition, likelihood, actions, lengths, w
         rows, emission_counts = np.zeros((B, 1), dtype=np.int64), np.zeros((0, S))
     else:
         rows, emission_counts = emission_rows, np.zeros((num_emission_rows, S))
-    k(initial, transition, likelihood, actions, lengths, weights, gamma, log_lik, xi, init_counts, status,
-      rows, emission_counts)
+    k(initial, transition, table, rows_lik, actions, lengths, weights, gamma, keep_posterior, log_lik, xi, init_counts,
+      status, rows, emission_counts)
     xi *= transition
+    gamma = gamma if keep_posterior else None
     if emission_rows is None:
         return log_lik, gamma, xi, init_counts, status
     return log_lik, gamma, xi, init_counts, status, emission_counts

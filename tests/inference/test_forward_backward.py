@@ -307,3 +307,28 @@ def test_viterbi_against_enumeration(generator, method):
         assert paths[b, :n].tolist() == list(seq)
         assert paths[b, n:].abs().sum().item() == 0
         assert best[b].item() == pytest.approx(logp(seq), abs=1e-10)
+
+
+@pytest.mark.parametrize("tied", [True, False])
+def test_compiled_e_step_reads_the_observation_table(tied):
+    """Without a reward table the compiled E-step reads the observation table through the
+    symbols (no likelihood array, no posterior unless asked): every count, the log-likelihood and
+    the posterior equal the reference loop's on ragged episodes with several actions."""
+    from ignota.inference.forward_backward import expected_counts
+    from ignota.models.bayes_pomdp import EpisodeBatch, POMDPParameters
+
+    g = torch.Generator().manual_seed(11)
+    S, A, O = 4, 3, 5
+    p = POMDPParameters.random(S, A, O, g, tied=tied)
+    obs = [[int(x) for x in torch.randint(O, (n,), generator=g)] for n in (7, 1, 4, 9)]
+    acts = [[int(x) for x in torch.randint(A, (len(o) - 1,), generator=g)] for o in obs]
+    batch = EpisodeBatch.from_lists(obs, acts, num_observations=O, num_actions=A)
+    for keep in (False, True):
+        ref = expected_counts(p, batch, keep_posterior=keep, method="loop")
+        got = expected_counts(p, batch, keep_posterior=keep, method="numba")
+        for name in ("initial", "transition", "observation", "initial_observation", "log_likelihood", "posterior"):
+            want, have = getattr(ref, name), getattr(got, name)
+            if want is None:
+                assert have is None, name
+            else:
+                torch.testing.assert_close(have, want, rtol=1e-10, atol=1e-12, msg=name)
