@@ -16,6 +16,10 @@ candidate; unused labels are the "new places".
 PTM: ``p(z, x) = CRP_alpha(partition of z) prod_places p(x at place)``; the usual conditional
 (existing place ``k``: ``n_k``; the first unused label: ``alpha``).
 
+Besides the sweep, :func:`split_merge` moves whole places (Jain and Neal 2004), exact for the
+same joints. The PTM's labels are renumbered by first appearance after every sweep (its joint
+is a function of the partition), which keeps a sweep's work O(T x places).
+
 The network part of an ITM conditional is compiled with numba; the sensor part calls the sensor
 object (any :class:`ignota.models.sensors.Sensor`). The sampler is sequential and runs on the
 CPU; states hold CPU tensors.
@@ -865,6 +869,7 @@ class MapGibbsKernel(MCMCKernel):
     data : :class:`MapData` (from :func:`make_data`)
     seed : seed of the kernel's own ``torch.Generator`` (or pass ``generator``)
     init : initial assignment, see :func:`initial_state`
+    split_merge : split-merge moves (:func:`split_merge`) after every sweep (default 0)
     """
 
     def __init__(self, data: MapData, seed: int = 0, generator: torch.Generator | None = None, init: str = "random",
