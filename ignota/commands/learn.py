@@ -177,7 +177,10 @@ def run(args) -> int:
     params, trace, iterations, converged, point, extra, reward, _, values, result = fitted
     seconds = time.perf_counter() - start
     symbols = batch.reward_symbols(values) if params.reward is not None else None
-    log_likelihood = float(expected_counts(params, batch, symbols).log_likelihood)
+    if args.method == "baum-welch" and not args.checkpoint:
+        log_likelihood = float(result.log_likelihood)  # baum_welch's final E-step on these params
+    else:
+        log_likelihood = float(expected_counts(params, batch, symbols).log_likelihood)
     if out is not None:
         from ignota.models.pomdp_file import write_pomdp
 
