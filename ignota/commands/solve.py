@@ -43,7 +43,8 @@ def register(sub) -> None:
     p.add_argument("--gap", type=float, default=0.01, metavar="G",
                    help="hsvi: stop when upper - lower <= G at b0 (default 0.01)")
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
-                   help="stop after this many seconds (default: 60 for hsvi, none otherwise)")
+                   help="stop after this many seconds, setup included; checked inside HSVI trials and exact-VI "
+                        "epochs, and the bounds printed stay true (default: 60 for hsvi, none otherwise)")
     p.add_argument("--horizon", type=int, default=None, metavar="H",
                    help="exact, value-iteration: the H-step value instead of the infinite-horizon one")
     p.add_argument("--epsilon", type=float, default=1e-6, metavar="E",
