@@ -88,6 +88,7 @@ _EXPORTS = {
     "itm_log_conditional": "map_gibbs",
     "MapGibbsKernel": "map_gibbs",
     "run_mcmc": "map_gibbs",
+    "split_merge": "map_gibbs",
     # map_resumable
     "resumable_fit_map": "map_resumable",
     # map_summary
@@ -97,6 +98,9 @@ _EXPORTS = {
     "edge_probabilities": "map_summary",
     "summarise_samples": "map_summary",
     "fit_map": "map_summary",
+    "chain_diagnostics": "map_summary",
+    "map_graph": "map_summary",
+    "write_graphml": "map_summary",
     # vbem
     "VBEMResult": "vbem",
     "vb_e_step": "vbem",
