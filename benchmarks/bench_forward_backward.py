@@ -14,7 +14,10 @@ Baum-Welch iteration) for each forward-backward implementation (``numba``, ``loo
 and what ``auto`` picks), against hmmlearn's scaling implementation measured in the same run.
 The table says which implementation ``auto`` ran for each row.
 
-Run: ``.venv/bin/python benchmarks/bench_forward_backward.py [--states 11 50 200] [--long] [--device cuda]``.
+``--cli``: instead, the per-iteration cost through ``ignota learn`` (Baum-Welch, shared
+observations) as a difference of two fresh runs, against hmmlearn's fit in fresh processes.
+
+Run: ``.venv/bin/python benchmarks/bench_forward_backward.py [--states 11 50 200] [--long] [--no-log] [--cli] [--device cuda]``.
 """
 
 from __future__ import annotations
@@ -151,6 +154,61 @@ def long_sequence(args) -> None:
         print(f"| {fb} | {ours:.4f} | x{ref / ours:.2f} |", flush=True)
 
 
+#: (ours, hmmlearn) iteration counts differenced by ``--cli`` per state count.
+CLI_ITERATIONS = {11: ((5, 25), (5, 25)), 50: ((5, 20), (5, 20)), 200: ((3, 8), (1, 3))}
+
+
+def cli_per_iteration(S: int) -> None:
+    """Per iteration through ``ignota learn`` as a difference of two fresh runs (their JSON
+    ``seconds`` and their wall time) against hmmlearn's fit in fresh processes, same data and
+    iteration counts (:data:`CLI_ITERATIONS`); the data of ``bench_bayes_pomdp.py --cli``."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from bench_bayes_pomdp import HMMLEARN_SCRIPT
+
+    (lo, hi), (hlo, hhi) = CLI_ITERATIONS.get(S, ((3, 8), (1, 3)))
+    O, n_seq, length = 10, 100, 1000
+    rng = np.random.default_rng(0)
+    X = rng.integers(O, size=(n_seq * length, 1))
+    lengths = np.full(n_seq, length)
+    pi, T, Z = rng.dirichlet(np.ones(S)), rng.dirichlet(np.ones(S), size=S), rng.dirichlet(np.ones(O), size=S)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        npz, episodes, script = tmp / "data.npz", tmp / "episodes.jsonl", tmp / "hl.py"
+        np.savez(npz, X=X, lengths=lengths, pi=pi, T=T, Z=Z)
+        episodes.write_text("".join(json.dumps({"observations": X[i * length:(i + 1) * length, 0].tolist()}) + "\n"
+                                    for i in range(n_seq)))
+        script.write_text(HMMLEARN_SCRIPT)
+
+        def run(cmd):
+            start = time.perf_counter()
+            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            if out.returncode != 0:
+                raise RuntimeError(out.stderr)
+            return time.perf_counter() - start, out.stdout
+
+        def ours(k):
+            wall, out = run([sys.executable, "-m", "ignota", "learn", str(episodes), "--states", str(S), "--method",
+                             "baum-welch", "--iterations", str(k), "--tolerance", "0", "--observations", "shared",
+                             "--json"])
+            return wall, json.loads(out)["seconds"]
+
+        run([sys.executable, "-m", "ignota", "learn", str(episodes), "--states", "2", "--method", "baum-welch",
+             "--iterations", "1"])  # warm the numba cache and the page cache
+        h_lo, _ = run([sys.executable, str(script), str(npz), str(hlo)])
+        h_hi, _ = run([sys.executable, str(script), str(npz), str(hhi)])
+        (w_lo, s_lo), (w_hi, s_hi) = ours(lo), ours(hi)
+    hl, by_seconds, by_wall = (h_hi - h_lo) / (hhi - hlo), (s_hi - s_lo) / (hi - lo), (w_hi - w_lo) / (hi - lo)
+    print(f"| {S} | {lo}, {hi} / {hlo}, {hhi} | {by_seconds:.4f} / {by_wall:.4f} | {hl:.4f} | "
+          f"x{hl / by_seconds:.2f} / x{hl / by_wall:.2f} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, nargs="+", default=[11, 50, 200])
@@ -159,6 +217,8 @@ def main() -> None:
                     help="hmmlearn iterations per state count (default 3, 2, 1 for 11, 50, 200)")
     ap.add_argument("--log-at-200", action="store_true", help="also time hmmlearn's log implementation at 200 states")
     ap.add_argument("--no-log", action="store_true", help="skip hmmlearn's (slow) log implementation everywhere")
+    ap.add_argument("--cli", action="store_true",
+                    help="only the per-iteration cost through `ignota learn` (difference of fresh runs) per --states")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--long", action="store_true", help="also the 1 x 10^5-step sequence per implementation")
@@ -171,6 +231,13 @@ def main() -> None:
     hl_iters = args.hmmlearn_iterations or [defaults.get(s, 1) for s in args.states]
     if args.long_only:
         long_sequence(args)
+        return
+    if args.cli:
+        print("| states | iterations differenced (ours / hmmlearn) | ignota s/iter (seconds / wall) | hmmlearn s/iter | "
+              "ratio (seconds / wall) |")
+        print("|---|---|---|---|---|")
+        for S in args.states:
+            cli_per_iteration(S)
         return
     from ignota.inference.forward_backward import choose_method
 
