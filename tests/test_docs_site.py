@@ -1,5 +1,5 @@
 """The reference site (mkdocs.yml, docs/): every page the navigation names exists, every module
-has an API page, and (slow tier) ``mkdocs build --strict`` succeeds, so a broken link or
+has an API page, and ``mkdocs build --strict`` succeeds (default tier, so CI builds the site), so a broken link or
 reference, or a docstring mkdocstrings cannot parse, fails."""
 
 from __future__ import annotations
@@ -52,7 +52,6 @@ def test_chapter_pages_link_to_modules_that_exist():
             assert path.with_suffix(".py").exists() or (path / "__init__.py").exists(), (page.name, target)
 
 
-@pytest.mark.slow
 def test_the_site_builds_strictly(tmp_path):
     pytest.importorskip("mkdocs", reason="mkdocs is not installed (pip install -e '.[docs]')")
     pytest.importorskip("mkdocstrings", reason="mkdocstrings is not installed (pip install -e '.[docs]')")
