@@ -99,6 +99,7 @@ _EXPORTS = {
     "summarise_samples": "map_summary",
     "fit_map": "map_summary",
     "chain_diagnostics": "map_summary",
+    "chain_kernel": "map_summary",
     "map_graph": "map_summary",
     "write_graphml": "map_summary",
     # vbem

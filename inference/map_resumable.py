@@ -22,10 +22,8 @@ import torch
 
 from ignota.models.serialize import load_tree, save_tree
 
-from .gibbs_itm import ITMGibbs
-from .gibbs_ptm import PTMGibbs
 from .map_gibbs import MapGibbsKernel, MapState
-from .map_summary import MapSummary, chain_diagnostics, summarise_samples
+from .map_summary import MapSummary, chain_diagnostics, chain_kernel, summarise_samples
 
 __all__ = ["resumable_fit_map"]
 
@@ -61,11 +59,8 @@ def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathL
     start = time.perf_counter()
     kernel = None
     for c in range(int(chains)):
-        if model == "itm":
-            kernel = ITMGibbs(sensor, data, g=g, capacity=capacity, edge_model=edge_model, seed=seed + c,
-                              prepared=True, split_merge=split_merge)
-        else:
-            kernel = PTMGibbs(sensor, data, alpha=alpha, seed=seed + c, prepared=True, split_merge=split_merge)
+        kernel = chain_kernel(sensor, data, model, seed + c, g=g, alpha=alpha, edge_model=edge_model,
+                              capacity=capacity, split_merge=split_merge)
         if c < len(done):
             continue
         kernel.setup(warmup)

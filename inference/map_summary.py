@@ -28,6 +28,7 @@ __all__ = [
     "edge_probabilities",
     "summarise_samples",
     "chain_diagnostics",
+    "chain_kernel",
     "fit_map",
     "map_graph",
     "write_graphml",
@@ -254,6 +255,16 @@ def chain_diagnostics(traces: dict[str, Sequence[Sequence[float]]]) -> tuple[dic
     return r_hat, ess
 
 
+def chain_kernel(sensor, data, model: str, seed: int, *, g: float = 0.5, alpha: float = 5.0,
+                 edge_model: str = "exact", capacity: int | None = None, split_merge: int = 0) -> MapGibbsKernel:
+    """The Gibbs kernel of one chain of :func:`fit_map`: the ITM's (``model="itm"``) or the PTM's
+    (``"ptm"``) over prepared ``data``, seeded with ``seed``."""
+    if model == "itm":
+        return ITMGibbs(sensor, data, g=g, capacity=capacity, edge_model=edge_model, seed=seed, prepared=True,
+                        split_merge=split_merge)
+    return PTMGibbs(sensor, data, alpha=alpha, seed=seed, prepared=True, split_merge=split_merge)
+
+
 def fit_map(sensor, observations, model: str = "itm", iterations: int = 5000, seed: int = 0, truth=None,
             g: float = 0.5, alpha: float = 5.0, edge_model: str = "exact", capacity: int | None = None,
             warmup: int = 0, progress: bool = False, prepared: bool = False, chains: int = 1, split_merge: int = 0):
@@ -277,11 +288,8 @@ def fit_map(sensor, observations, model: str = "itm", iterations: int = 5000, se
     start = time.perf_counter()
     kernel: MapGibbsKernel
     for c in range(int(chains)):
-        if model == "itm":
-            kernel = ITMGibbs(sensor, data, g=g, capacity=capacity, edge_model=edge_model, seed=seed + c,
-                              prepared=True, split_merge=split_merge)
-        else:
-            kernel = PTMGibbs(sensor, data, alpha=alpha, seed=seed + c, prepared=True, split_merge=split_merge)
+        kernel = chain_kernel(sensor, data, model, seed + c, g=g, alpha=alpha, edge_model=edge_model,
+                              capacity=capacity, split_merge=split_merge)
         all_samples.append(run_mcmc(kernel, iterations, warmup_steps=warmup, progress=progress))
         ll.append(list(kernel.history["log_likelihood"]))
         lj.append(list(kernel.history["log_joint"]))

@@ -488,6 +488,16 @@ class CorrelativeTable:
         return t[cells[..., :, None] + shifts[..., None, :]].sum(-2)
 
 
+def _rotation_steps(rotation_window: float, rotation_step: float, device) -> torch.Tensor:
+    """The rotation offsets searched, in units of ``rotation_step``: the whole circle once (no
+    angle twice) when the window reaches pi, else ``-n..n`` with ``n = floor(window / step)``."""
+    if rotation_window >= math.pi - 1e-12:
+        n_rot = int(math.ceil(math.pi / rotation_step))
+        return torch.arange(-n_rot, n_rot, device=device, dtype=torch.float64)
+    n_rot = int(math.floor(rotation_window / rotation_step + 1e-9))
+    return torch.arange(-n_rot, n_rot + 1, device=device, dtype=torch.float64)
+
+
 def correlative_match(
     reference,
     scan,
@@ -546,12 +556,7 @@ def correlative_match(
             f"translation_window={translation_window} exceeds the table's max_shift; build the "
             "CorrelativeTable with a larger max_shift"
         )
-    if rotation_window >= math.pi - 1e-12:
-        n_rot = int(math.ceil(math.pi / rotation_step))
-        steps = torch.arange(-n_rot, n_rot, device=dev, dtype=torch.float64)
-    else:
-        n_rot = int(math.floor(rotation_window / rotation_step + 1e-9))
-        steps = torch.arange(-n_rot, n_rot + 1, device=dev, dtype=torch.float64)
+    steps = _rotation_steps(rotation_window, rotation_step, dev)
     angles = init[2] + rotation_step * steps
     P = torch.as_tensor(new, dtype=torch.float64, device=dev)
     c, s = torch.cos(angles)[:, None], torch.sin(angles)[:, None]
@@ -775,12 +780,7 @@ def correlative_batch(
                         translation_window, block, dev, max_range)
     thin = {j: decimate(_check_points(scans[j], "scan"), spacing) for j in sorted(set(pairs[:, 1].tolist()))}
     n_t = int(math.floor(translation_window / resolution + 1e-9))
-    if rotation_window >= math.pi - 1e-12:
-        n_rot = int(math.ceil(math.pi / rotation_step))
-        steps = torch.arange(-n_rot, n_rot, device=dev, dtype=torch.float64)
-    else:
-        n_rot = int(math.floor(rotation_window / rotation_step + 1e-9))
-        steps = torch.arange(-n_rot, n_rot + 1, device=dev, dtype=torch.float64)
+    steps = _rotation_steps(rotation_window, rotation_step, dev)
     A = steps.numel()
     ratio = 1 if coarse_rotation_step is None else max(1, int(round(coarse_rotation_step / rotation_step)))
     coarse_a = torch.arange(0, A, ratio, device=dev)  # (Ac,) fine indices of the coarse rotations
