@@ -70,7 +70,9 @@ JSON_KEYS: dict[str, dict[str, str]] = {
         "trials": "only with --method hsvi: HSVI trials run",
         "upper_points": "only with --method hsvi: belief points in the sawtooth upper bound",
         "gap_target": "only with --method hsvi: --gap",
-        "time_limit": "only with --method hsvi or --time-limit: the time limit used (seconds)",
+        "time_limit": "only with --method hsvi or --time-limit: the time limit used (seconds; null with "
+                      "--max-trials alone)",
+        "max_trials": "only with --max-trials (--method hsvi): the trial budget",
         "out": "only with --out: the .alpha file written",
         "checkpoint": "only with --checkpoint (--method exact): the checkpoint file, written after every epoch",
     },

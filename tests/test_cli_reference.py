@@ -73,7 +73,7 @@ def printed(tmp_path_factory) -> dict[str, list[dict]]:
         "info": [_run_json("info", "tiger", "--json")],
         "solve": [_run_json("solve", "tiger", "--method", method, "--json", "--quiet", "--time-limit", "2", *extra)
                   for method, extra in (("value-iteration", ("--out", tmp / "v.alpha")), ("exact", ()),
-                                        ("hsvi", ()))]
+                                        ("hsvi", ("--max-trials", "5")))]
                  + [_run_json("solve", "tiger", "--method", "value-iteration", "--horizon", "3", "--json", "--quiet"),
                     _run_json("solve", "tiger", "--method", "exact", "--horizon", "2", "--json", "--quiet",
                               "--checkpoint", tmp / "exact.npz")],

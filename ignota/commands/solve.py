@@ -45,6 +45,9 @@ def register(sub) -> None:
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                    help="stop after this many seconds, setup included; checked inside HSVI trials and exact-VI "
                         "epochs, and the bounds printed stay true (default: 60 for hsvi, none otherwise)")
+    p.add_argument("--max-trials", type=int, default=None, metavar="N",
+                   help="hsvi: stop after N trials; given without --time-limit, no wall-clock limit applies, so "
+                        "the same input gives the same bounds on any machine (default: no trial budget)")
     p.add_argument("--horizon", type=int, default=None, metavar="H",
                    help="exact, value-iteration: the H-step value instead of the infinite-horizon one")
     p.add_argument("--epsilon", type=float, default=1e-6, metavar="E",
@@ -67,6 +70,10 @@ def _check(args) -> None:
         raise CLIError(f"--gap must be positive, got {args.gap}")
     if args.time_limit is not None and not args.time_limit > 0:
         raise CLIError(f"--time-limit must be positive, got {args.time_limit}")
+    if args.max_trials is not None and args.max_trials < 1:
+        raise CLIError(f"--max-trials must be positive, got {args.max_trials}")
+    if args.max_trials is not None and args.method != "hsvi":
+        raise CLIError("--max-trials applies to --method hsvi")
     if args.horizon is not None and args.horizon < 0:
         raise CLIError(f"--horizon must be non-negative, got {args.horizon}")
     if args.horizon is not None and args.method == "hsvi":
@@ -160,11 +167,14 @@ def run(args) -> int:
 
         if not 0 < pomdp.discount < 1:
             raise CLIError(f"hsvi needs a discount in (0, 1); {args.source} has {pomdp.discount}")
-        limit = 60.0 if args.time_limit is None else args.time_limit
-        result = hsvi(pomdp, gap=args.gap, time_limit=limit, progress=not args.quiet)
+        # a trial budget alone means no wall-clock limit (reproducible); otherwise 60 s by default
+        limit = args.time_limit if args.time_limit is not None or args.max_trials is not None else 60.0
+        result = hsvi(pomdp, gap=args.gap, time_limit=limit, max_trials=args.max_trials, progress=not args.quiet)
         lower, upper, converged, alpha = result.lower, result.upper, result.converged, result.alpha
         info = {"trials": result.trials, "upper_points": result.upper_points, "gap_target": args.gap,
                 "time_limit": limit}
+        if args.max_trials is not None:
+            info["max_trials"] = args.max_trials
     elif args.method == "exact":
         from ignota.policies.exact_value_iteration import exact_value_iteration
 

@@ -131,8 +131,8 @@ def test_learn_plan_and_act_from_the_command_line(tmp_path, capsys):
                           "--rewards", "observation", "--restarts", 3, "--iterations", 200, "--seed", 2,
                           "--out", learned, "--json").stdout)
     assert info["rewards"] == "observation"
-    run("solve", learned, "--gap", 0.05, "--time-limit", 600, "--out", alpha, "--quiet", "--json")
-    run("solve", "tiger", "--gap", 0.05, "--time-limit", 600, "--out", true_alpha, "--quiet", "--json")
+    run("solve", learned, "--gap", 0.05, "--max-trials", 5000, "--out", alpha, "--quiet", "--json")
+    run("solve", "tiger", "--gap", 0.05, "--max-trials", 5000, "--out", true_alpha, "--quiet", "--json")
     ours, truth = tmp_path / "learned_eval.jsonl", tmp_path / "true_eval.jsonl"
     run("simulate", "tiger", "--policy", alpha, "--belief-model", learned, "--episodes", 2000, "--max-steps", 60,
         "--seed", 5, "--out", ours)

@@ -59,6 +59,8 @@ def test_text_output_and_progress_on_stderr():
     [
         (["--gap", "0"], "--gap must be positive"),
         (["--time-limit", "-1"], "--time-limit must be positive"),
+        (["--max-trials", "0"], "--max-trials must be positive"),
+        (["--method", "exact", "--max-trials", "3"], "--max-trials applies to"),
         (["--method", "hsvi", "--horizon", "3"], "--horizon applies to"),
         (["--method", "exact", "--horizon", "-2"], "--horizon must be non-negative"),
     ],
@@ -108,3 +110,13 @@ def test_non_finite_bounds_print_as_null(capsys):
     assert out == {"lower": None, "upper": None, "trace": [{"upper": None}], "seconds": 1.0}
     assert json.loads(json.dumps(out, allow_nan=False)) == out
     assert "printed as null" in capsys.readouterr().err
+
+
+def test_hsvi_trial_budget_is_reproducible_without_a_clock(capsys):
+    """--max-trials alone: no wall-clock limit, HSVI stops after exactly that many trials, and two
+    runs print the same bounds."""
+    runs = [json.loads(in_process(capsys, "solve", "tiger", "--method", "hsvi", "--gap", "1e-9", "--max-trials", "7",
+                                  "--quiet", "--json").stdout) for _ in range(2)]
+    assert runs[0]["trials"] == 7 and runs[0]["max_trials"] == 7 and runs[0]["time_limit"] is None
+    assert not runs[0]["converged"] and runs[0]["lower"] < runs[0]["upper"]
+    assert (runs[0]["lower"], runs[0]["upper"]) == (runs[1]["lower"], runs[1]["upper"])
