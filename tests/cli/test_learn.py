@@ -106,7 +106,7 @@ def test_learn_new_options_user_errors(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_learn_plan_and_act_from_the_command_line(tmp_path, capsys):
-    """simulate (random) -> learn (rewards as observations) -> solve (HSVI to a gap, not a time)
+    """simulate (random) -> learn (rewards as observations) -> solve (HSVI to a gap within a trial budget, not a time)
     -> simulate with the learned policy, beliefs tracked in the learned model, acting in the true
     Tiger: its mean discounted return is within three standard errors (of both means, 2000
     evaluation episodes each) of the true model's policy. Fixed seeds throughout."""
