@@ -1,0 +1,326 @@
+"""Public functions and methods carry full type annotations (issue 17: ``py.typed`` is shipped).
+
+Walks every module of the installed packages, and for each public function and each public method of
+a public class *defined in that module* requires an annotation on every named parameter (``self``/``cls``
+excepted, ``*args``/``**kwargs`` included) and on the return (``__init__`` may omit it). Annotations are
+read from ``inspect.signature(..., eval_str=False)``, so string annotations (``from __future__ import
+annotations``) are never evaluated.
+"""
+from __future__ import annotations
+
+import importlib
+import inspect
+import pkgutil
+from collections.abc import Iterator
+
+import ignota
+import ignota.experiments
+import ignota.inference
+import ignota.models
+import ignota.policies
+
+PACKAGES = (ignota, ignota.models, ignota.inference, ignota.policies, ignota.experiments)
+
+# Public functions not yet annotated, as "module:qualname". This set should only ever shrink: annotate a
+# function and delete its line here. A new public function must be annotated (the test fails otherwise),
+# and a line here that is annotated now fails too, so the list cannot go stale.
+ALLOWLIST: set[str] = {
+    "ignota._gym_ids:register",
+    "ignota.cli:print_json",
+    "ignota.commands.anneal:register",
+    "ignota.commands.anneal:run",
+    "ignota.commands.info:register",
+    "ignota.commands.info:run",
+    "ignota.commands.learn:check_learning_memory",
+    "ignota.commands.learn:register",
+    "ignota.commands.learn:run",
+    "ignota.commands.map:register",
+    "ignota.commands.map:run",
+    "ignota.commands.reproduce:register",
+    "ignota.commands.reproduce:run",
+    "ignota.commands.simulate:register",
+    "ignota.commands.simulate:run",
+    "ignota.commands.solve:register",
+    "ignota.commands.solve:run",
+    "ignota.commands.worlds:register",
+    "ignota.commands.worlds:run",
+    "ignota.commands:add_common",
+    "ignota.experiments.bayesian_pomdp:mmaze_prior",
+    "ignota.experiments.map_plots:draw_map",
+    "ignota.experiments.map_plots:save_map",
+    "ignota.experiments.map_plots:save_places_histogram",
+    "ignota.experiments.map_plots:save_traces",
+    "ignota.experiments.notebook:markdown_table",
+    "ignota.experiments.notebook:show",
+    "ignota.experiments.notebook:table",
+    "ignota.experiments.plotting:draw_walls",
+    "ignota.experiments.plotting:new_figure",
+    "ignota.experiments.registry:Experiment.estimated_seconds",
+    "ignota.experiments.runner:write_json_atomic",
+    "ignota.experiments.topological_maps:json_problem",
+    "ignota.experiments.topological_maps:load_problem",
+    "ignota.experiments.topological_maps:robot_problem",
+    "ignota.experiments.topological_maps:run_austin",
+    "ignota.inference.bapomdp:BAPOMDPAgent.__init__",
+    "ignota.inference.bapomdp:BayesAdaptivePOMDP.step",
+    "ignota.inference.baum_welch:baum_welch",
+    "ignota.inference.conjugate:read_structure",
+    "ignota.inference.estep:learned_reward",
+    "ignota.inference.estep:prepare_rewards",
+    "ignota.inference.fb_scan:scan_forward_backward",
+    "ignota.inference.forward_backward:expected_counts",
+    "ignota.inference.gibbs_itm:ITMGibbs.__init__",
+    "ignota.inference.gibbs_ptm:PTMGibbs.__init__",
+    "ignota.inference.map_gibbs:MapGibbsKernel.diagnostics",
+    "ignota.inference.map_gibbs:MapGibbsKernel.initial_params",
+    "ignota.inference.map_gibbs:MapGibbsKernel.logging",
+    "ignota.inference.map_gibbs:MapGibbsKernel.sample",
+    "ignota.inference.map_gibbs:MapGibbsKernel.setup",
+    "ignota.inference.map_gibbs:log_joint_parts",
+    "ignota.inference.map_gibbs:make_data",
+    "ignota.inference.map_gibbs:run_mcmc",
+    "ignota.inference.map_summary:chain_kernel",
+    "ignota.inference.map_summary:edge_probabilities",
+    "ignota.inference.map_summary:fit_map",
+    "ignota.inference.map_summary:map_graph",
+    "ignota.inference.map_summary:summarise_samples",
+    "ignota.inference.map_summary:write_graphml",
+    "ignota.inference.resumable:data_fingerprint",
+    "ignota.inference.vbem:DirichletGuide.from_model",
+    "ignota.inference.vbem:lower_bound",
+    "ignota.inference.vbem:model_and_guide",
+    "ignota.inference.vbem:vb_e_step",
+    "ignota.inference.vbem:vbem",
+    "ignota.inference.vbem:vbem_model",
+    "ignota.inference.viterbi:decode",
+    "ignota.models.action_hmm:episode_likelihood",
+    "ignota.models.action_hmm:step_matrices",
+    "ignota.models.agents:as_agent",
+    "ignota.models.atomic:dumps_strict",
+    "ignota.models.atomic:finite_or_null",
+    "ignota.models.bayes_pomdp:DirichletPrior.uniform",
+    "ignota.models.bayes_pomdp:EpisodeBatch.from_episodes",
+    "ignota.models.bayes_pomdp:EpisodeBatch.from_jsonl",
+    "ignota.models.bayes_pomdp:EpisodeBatch.from_lists",
+    "ignota.models.bayes_pomdp:EpisodeBatch.to",
+    "ignota.models.bayes_pomdp:POMDPParameters.random",
+    "ignota.models.gym_env:POMDPEnv.render",
+    "ignota.models.gym_env:POMDPEnv.reset",
+    "ignota.models.gym_env:POMDPEnv.step",
+    "ignota.models.gym_env:make_env",
+    "ignota.models.hmm_kernels:forward_backward_kernel",
+    "ignota.models.hmm_kernels:viterbi_kernel",
+    "ignota.models.itm:itm_model",
+    "ignota.models.itm:sample_itm",
+    "ignota.models.laser:LaserSensor.add",
+    "ignota.models.laser:LaserSensor.empty_stats",
+    "ignota.models.laser:LaserSensor.log_marginal",
+    "ignota.models.laser:LaserSensor.log_predictive",
+    "ignota.models.laser:LaserSensor.num_observations",
+    "ignota.models.laser:LaserSensor.prepare",
+    "ignota.models.laser:LaserSensor.remove",
+    "ignota.models.laser:odometry_candidates",
+    "ignota.models.laser:pairwise_match_errors",
+    "ignota.models.limits:belief_mdp_nonzeros",
+    "ignota.models.limits:check_planner_memory",
+    "ignota.models.limits:memory_limit",
+    "ignota.models.pomdp:TabularPOMDP.from_arrays",
+    "ignota.models.pomdp:TabularPOMDP.replace",
+    "ignota.models.pomdp:belief_update",
+    "ignota.models.pomdp_file:read_pomdp",
+    "ignota.models.pomdp_file:write_pomdp",
+    "ignota.models.pomdpx_write:write_pomdpx",
+    "ignota.models.ptm:ptm_model",
+    "ignota.models.ptm:sample_ptm",
+    "ignota.models.robot_data:RobotDataset.match_errors",
+    "ignota.models.robot_data:RobotDataset.observations",
+    "ignota.models.robot_data:austin_dataset",
+    "ignota.models.robot_data:austin_subset_check",
+    "ignota.models.robot_data:carmen_dataset",
+    "ignota.models.robot_data:csail_dataset",
+    "ignota.models.robot_data:select_places",
+    "ignota.models.robot_data:synthesise_odometry",
+    "ignota.models.scan_matching:CorrelativeTable.__init__",
+    "ignota.models.scan_matching:compose",
+    "ignota.models.scan_matching:correlative_batch",
+    "ignota.models.scan_matching:correlative_match",
+    "ignota.models.scan_matching:decimate",
+    "ignota.models.scan_matching:idc",
+    "ignota.models.scan_matching:match_error",
+    "ignota.models.scan_matching:relative_pose",
+    "ignota.models.scan_matching:transform_points",
+    "ignota.models.sensors:ObstacleSensor.__init__",
+    "ignota.models.sensors:ObstacleSensor.add",
+    "ignota.models.sensors:ObstacleSensor.conjugate_form",
+    "ignota.models.sensors:ObstacleSensor.empty_stats",
+    "ignota.models.sensors:ObstacleSensor.likelihood",
+    "ignota.models.sensors:ObstacleSensor.log_likelihood",
+    "ignota.models.sensors:ObstacleSensor.log_marginal",
+    "ignota.models.sensors:ObstacleSensor.log_predictive",
+    "ignota.models.sensors:ObstacleSensor.prepare",
+    "ignota.models.sensors:ObstacleSensor.prior",
+    "ignota.models.sensors:ObstacleSensor.remove",
+    "ignota.models.sensors:ObstacleSensor.sample_observation",
+    "ignota.models.sensors:ObstacleSensor.sample_parameters",
+    "ignota.models.sensors:OdometrySensor.__init__",
+    "ignota.models.sensors:OdometrySensor.add",
+    "ignota.models.sensors:OdometrySensor.conjugate_form",
+    "ignota.models.sensors:OdometrySensor.empty_stats",
+    "ignota.models.sensors:OdometrySensor.likelihood",
+    "ignota.models.sensors:OdometrySensor.log_likelihood",
+    "ignota.models.sensors:OdometrySensor.log_marginal",
+    "ignota.models.sensors:OdometrySensor.log_predictive",
+    "ignota.models.sensors:OdometrySensor.posterior",
+    "ignota.models.sensors:OdometrySensor.prepare",
+    "ignota.models.sensors:OdometrySensor.prior",
+    "ignota.models.sensors:OdometrySensor.remove",
+    "ignota.models.sensors:OdometrySensor.sample_observation",
+    "ignota.models.sensors:OdometrySensor.sample_parameters",
+    "ignota.models.sensors:ProductSensor.add",
+    "ignota.models.sensors:ProductSensor.conjugate_form",
+    "ignota.models.sensors:ProductSensor.empty_stats",
+    "ignota.models.sensors:ProductSensor.log_likelihood",
+    "ignota.models.sensors:ProductSensor.log_marginal",
+    "ignota.models.sensors:ProductSensor.log_predictive",
+    "ignota.models.sensors:ProductSensor.num_observations",
+    "ignota.models.sensors:ProductSensor.prepare",
+    "ignota.models.sensors:ProductSensor.pyro_observation",
+    "ignota.models.sensors:ProductSensor.pyro_parameters",
+    "ignota.models.sensors:ProductSensor.remove",
+    "ignota.models.sensors:ProductSensor.sample_observation",
+    "ignota.models.sensors:ProductSensor.sample_parameters",
+    "ignota.models.sensors:ProductSensor.stack",
+    "ignota.models.sensors:Sensor.add",
+    "ignota.models.sensors:Sensor.conjugate_form",
+    "ignota.models.sensors:Sensor.empty_stats",
+    "ignota.models.sensors:Sensor.likelihood",
+    "ignota.models.sensors:Sensor.log_likelihood",
+    "ignota.models.sensors:Sensor.log_marginal",
+    "ignota.models.sensors:Sensor.log_predictive",
+    "ignota.models.sensors:Sensor.num_observations",
+    "ignota.models.sensors:Sensor.prepare",
+    "ignota.models.sensors:Sensor.prior",
+    "ignota.models.sensors:Sensor.pyro_observation",
+    "ignota.models.sensors:Sensor.pyro_parameters",
+    "ignota.models.sensors:Sensor.remove",
+    "ignota.models.sensors:Sensor.sample_observation",
+    "ignota.models.sensors:Sensor.sample_parameters",
+    "ignota.models.sensors:Sensor.stack",
+    "ignota.models.sources:load_source",
+    "ignota.models.worlds:make_world",
+    "ignota.policies.alpha_vectors:AlphaVectors.action",
+    "ignota.policies.alpha_vectors:AlphaVectors.best",
+    "ignota.policies.alpha_vectors:AlphaVectors.to",
+    "ignota.policies.alpha_vectors:AlphaVectors.values",
+    "ignota.policies.alpha_vectors:prune",
+    "ignota.policies.annealing:population_annealing",
+    "ignota.policies.exact_value_iteration:ExactResult.action",
+    "ignota.policies.exact_value_iteration:ExactResult.bounds",
+    "ignota.policies.exact_value_iteration:ExactResult.value",
+    "ignota.policies.fsc:FSC.random",
+    "ignota.policies.fsc:FSC.uniform",
+    "ignota.policies.fsc:FSCPopulation.__init__",
+    "ignota.policies.fsc:FSCPopulation.uniform",
+    "ignota.policies.gaps:gaps",
+    "ignota.policies.gaps:gaps_backward",
+    "ignota.policies.gaps:gaps_gradient",
+    "ignota.policies.gaps:gaps_step",
+    "ignota.policies.gaps:gaps_surrogate",
+    "ignota.policies.hsvi:HSVI.action",
+    "ignota.policies.hsvi:HSVI.policy",
+    "ignota.policies.hsvi:HSVIResult.action",
+    "ignota.policies.hsvi:HSVIResult.policy",
+    "ignota.policies.hsvi:hsvi",
+    "ignota.policies.lookahead:LookaheadPolicy.action",
+    "ignota.policies.lookahead:LookaheadPolicy.q_values",
+    "ignota.policies.lookahead:LookaheadPolicy.value",
+    "ignota.policies.policy_files:load_policy",
+    "ignota.policies.rollout:rollout",
+    "ignota.policies.rollout:rollout_env",
+    "ignota.policies.rollout:rollout_python",
+    "ignota.policies.rollout:rollout_torch",
+    "ignota.policies.rollout:tabular_model",
+    "ignota.policies.rollout:world_sizes",
+    "ignota.policies.value_iteration:QMDPPolicy.__init__",
+}
+
+
+def _modules() -> Iterator[str]:
+    seen: set[str] = set()
+    for package in PACKAGES:
+        names = [package.__name__]
+        names += [info.name for info in pkgutil.walk_packages(package.__path__, package.__name__ + ".")]
+        for name in names:
+            if name not in seen and not name.endswith(".__main__"):
+                seen.add(name)
+                yield name
+
+
+def _callables(module: object, module_name: str) -> Iterator[tuple[str, object]]:
+    for name, obj in vars(module).items():
+        if name.startswith("_"):
+            continue
+        if inspect.isfunction(obj) and obj.__module__ == module_name:
+            yield name, obj
+        elif inspect.isclass(obj) and obj.__module__ == module_name:
+            for attr, member in vars(obj).items():
+                if attr.startswith("_") and attr != "__init__":
+                    continue
+                if isinstance(member, (staticmethod, classmethod)):
+                    member = member.__func__
+                elif isinstance(member, property):
+                    member = member.fget
+                if inspect.isfunction(member) and member.__module__ == module_name:
+                    # dataclass-generated __init__ is fully annotated from the fields; skip generated code
+                    if attr == "__init__" and member.__qualname__ != f"{obj.__qualname__}.__init__":
+                        continue
+                    yield f"{name}.{attr}", member
+
+
+def _missing(function: object, qualname: str) -> list[str]:
+    signature = inspect.signature(function, eval_str=False)
+    missing = []
+    for index, (name, parameter) in enumerate(signature.parameters.items()):
+        if index == 0 and "." in qualname and name in ("self", "cls"):
+            continue
+        if parameter.annotation is inspect.Parameter.empty:
+            missing.append(name)
+    if signature.return_annotation is inspect.Signature.empty and not qualname.endswith(".__init__"):
+        missing.append("return")
+    return missing
+
+
+def unannotated() -> dict[str, list[str]]:
+    found: dict[str, list[str]] = {}
+    for module_name in _modules():
+        module = importlib.import_module(module_name)
+        for qualname, function in _callables(module, module_name):
+            missing = _missing(function, qualname)
+            if missing:
+                found[f"{module_name}:{qualname}"] = missing
+    return found
+
+
+def test_public_functions_are_annotated() -> None:
+    found = unannotated()
+    new = sorted(key for key in found if key not in ALLOWLIST)
+    assert not new, "public functions without full annotations (missing parameters / return):\n" + "\n".join(
+        f"  {key}: {', '.join(found[key])}" for key in new
+    )
+
+
+def test_allowlist_only_shrinks() -> None:
+    found = unannotated()
+    stale = sorted(key for key in ALLOWLIST if key not in found)
+    assert not stale, "annotated (or removed) now, delete from ALLOWLIST:\n" + "\n".join(f"  {k}" for k in stale)
+
+
+def test_the_check_catches_a_missing_annotation() -> None:
+    def public(x, y: int):  # noqa: ANN001, ANN202
+        return x
+
+    def typed(x: int, *args: int, **kwargs: str) -> int:
+        return x
+
+    assert _missing(public, "public") == ["x", "return"]
+    assert _missing(typed, "typed") == []
