@@ -23,10 +23,13 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = [
     "TabularPOMDP",
@@ -196,7 +199,7 @@ class TabularPOMDP:
         """True when the reward depends on the next state or the observation."""
         return self.reward.shape[-1] != 1 or self.reward.shape[-2] != 1
 
-    def replace(self, **changes) -> "TabularPOMDP":
+    def replace(self, **changes: Any) -> "TabularPOMDP":
         """A checked copy with the given fields replaced (the type is immutable)."""
         return dataclasses.replace(self, **changes)
 
@@ -219,12 +222,12 @@ class TabularPOMDP:
     @classmethod
     def from_arrays(
         cls,
-        transition,
-        observation,
-        reward,
-        initial_belief=None,
+        transition: ArrayLike,
+        observation: ArrayLike,
+        reward: ArrayLike,
+        initial_belief: ArrayLike | None = None,
         discount: float = 0.95,
-        **kwargs,
+        **kwargs: Any,
     ) -> "TabularPOMDP":
         """Build from array-likes; ``observation`` may be ``(S, O)`` (the thesis' Z) or ``(A, S, O)``;
         ``reward`` may be ``(A, S)``, ``(A, S, S)`` or ``(A, S, S, O)``; ``initial_belief``
@@ -319,7 +322,9 @@ def check_pomdp(pomdp: TabularPOMDP, tolerance: float | None = None) -> None:
 
 
 # --------------------------------------------------------------------------- belief
-def belief_update(pomdp: TabularPOMDP, belief: Tensor, action, observation) -> tuple[Tensor, Tensor]:
+def belief_update(
+    pomdp: TabularPOMDP, belief: Tensor, action: int | Tensor, observation: int | Tensor
+) -> tuple[Tensor, Tensor]:
     """The state estimator SE(b, a, o) (thesis eq. 2.17), batched.
 
     Parameters

@@ -8,7 +8,7 @@ the thesis section it comes from.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 from ..pomdp import TabularPOMDP
 from .grid_4x3 import grid_4x3
@@ -39,7 +39,7 @@ WORLDS: dict[str, WorldSpec] = {
 }
 
 
-def make_world(name: str, **options) -> TabularPOMDP:
+def make_world(name: str, **options: Any) -> TabularPOMDP:
     """Build the built-in world ``name`` with keyword ``options`` passed to its function."""
     try:
         spec = WORLDS[name]
