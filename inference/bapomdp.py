@@ -26,6 +26,7 @@ call. Index order follows :mod:`ignota.models.pomdp`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from torch import Tensor
@@ -305,7 +306,8 @@ class BayesAdaptivePOMDP:
         return torch.where(self.pomdp.terminal[belief.states], torch.zeros_like(belief.weights), belief.weights)
 
     # ------------------------------------------------------------------ update
-    def step(self, belief: HyperBelief, action, observation, reward=None, normalise: bool = True,
+    def step(self, belief: HyperBelief, action: int | Tensor, observation: int | Tensor,
+             reward: float | Tensor | None = None, normalise: bool = True,
              prune: bool = True) -> tuple[HyperBelief, Tensor]:
         """The BAPOMDP belief update of every node for ``action`` and ``observation``.
 
@@ -439,7 +441,7 @@ class BAPOMDPAgent:
     Call :meth:`end_episode` after each episode so that the next :meth:`reset` carries the
     counts over (``terminated`` conditions on the episode having ended in a terminal state)."""
 
-    def __init__(self, model: BayesAdaptivePOMDP, choose):
+    def __init__(self, model: BayesAdaptivePOMDP, choose: Callable[[HyperBelief], int | Tensor]):
         self.model = model
         self.choose = choose
         self.belief: HyperBelief | None = None

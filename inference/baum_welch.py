@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import torch
 from torch import Tensor
@@ -105,7 +106,7 @@ def baum_welch(
     known: POMDPParameters | None = None,
     rewards: str | None = None,
     monitor_round_off: float = 1e-9,
-    progress=None,
+    progress: Callable[[int, int, float], object] | None = None,
 ) -> EMResult:
     """Maximum-likelihood EM for a POMDP with actions (thesis 6.3.2).
 

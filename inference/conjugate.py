@@ -19,6 +19,7 @@ Rows are numbered in row-major order of a table's rows (``transition[a, s]`` is 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import torch
 from torch import Tensor
@@ -126,7 +127,9 @@ def _trace(model, args, kwargs, data=None):
         return poutine.trace(m).get_trace(*args, **kwargs)
 
 
-def read_structure(model, *args, generator: torch.Generator | None = None, **kwargs) -> ConjugateStructure:
+def read_structure(
+    model: Callable[..., object], *args: Any, generator: torch.Generator | None = None, **kwargs: Any
+) -> ConjugateStructure:
     """Trace ``model(*args, **kwargs)`` and read its conjugate structure.
 
     The model must score its data with one observed site whose distribution is

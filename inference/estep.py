@@ -65,7 +65,7 @@ class ConvergenceMonitor:
         return len(self.history) >= 2 and self.history[-1] - self.history[-2] < self.tolerance
 
 
-def prepare_rewards(batch: EpisodeBatch, rewards: str | None):
+def prepare_rewards(batch: EpisodeBatch, rewards: str | None) -> tuple[Tensor, Tensor] | tuple[None, None]:
     """Check the reward treatment; return (reward_values (K,), reward_symbols (B, T - 1)) for
     "observation", else (None, None)."""
     if rewards not in REWARD_TREATMENTS:
@@ -98,7 +98,9 @@ def e_step(params: POMDPParameters, batch: EpisodeBatch, reward_symbols: Tensor 
     return expected_counts(params, batch, reward_symbols, occupancy_rewards)
 
 
-def learned_reward(counts: ExpectedCounts, params: POMDPParameters, rewards, values):
+def learned_reward(
+    counts: ExpectedCounts, params: POMDPParameters, rewards: str | None, values: Tensor | None
+) -> Tensor | None:
     if rewards == "observation":
         return params.expected_reward(values)
     if rewards == "occupancy":

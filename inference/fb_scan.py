@@ -7,6 +7,7 @@ so :func:`scan_forward_backward` returns what the recursion returns. Shapes as t
 from __future__ import annotations
 
 import torch
+from torch import Tensor
 
 from ignota.models.action_hmm import _batch_shape, _log_likelihood, log_matmul, scan_log_likelihood, step_matrices
 
@@ -14,7 +15,7 @@ __all__ = ["log_matmul", "scan_log_likelihood", "scan_forward_backward", "step_m
 
 
 def scan_forward_backward(log_initial: Tensor, log_transition: Tensor, log_likelihood: Tensor, actions: Tensor,
-                          lengths: Tensor | None = None):
+                          lengths: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """(log_lik ``batch``, gamma ``batch + (T, S)``, xi per step ``batch + (T - 1, S, S)``) by the
     gradient identities of the module docstring. gamma and xi are zero past each episode's end."""
     batch = _batch_shape(log_initial, log_transition, log_likelihood)

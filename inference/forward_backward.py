@@ -23,9 +23,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from ignota.models.bayes_pomdp import EpisodeBatch, ExpectedCounts, POMDPParameters
 
 __all__ = ["ForwardBackwardResult", "forward_backward", "log_likelihood", "choose_method", "METHODS", "expected_counts",
            "transition_counts", "check_episode_tensors"]
@@ -413,8 +417,9 @@ def _forward_backward(
     )
 
 
-def expected_counts(params, batch, reward_symbols: Tensor | None = None, occupancy_rewards: bool = False,
-                    keep_posterior: bool = False, method: str = "auto"):
+def expected_counts(params: POMDPParameters, batch: EpisodeBatch, reward_symbols: Tensor | None = None,
+                    occupancy_rewards: bool = False, keep_posterior: bool = False,
+                    method: str = "auto") -> ExpectedCounts:
     """The E-step over a POMDP: forward-backward on ``params`` (a
     :class:`~ignota.models.bayes_pomdp.POMDPParameters`, possibly sub-normalised) and ``batch``
     (an :class:`~ignota.models.bayes_pomdp.EpisodeBatch`), returning

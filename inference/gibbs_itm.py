@@ -5,10 +5,15 @@ generative model with C and E summed out, or ``"thesis"``, eq. 7.13-7.25 as an u
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import torch
 
 from ignota.inference.map_gibbs import MapGibbsKernel, make_data
 from ignota.models.itm import ITMPrior, default_capacity
+
+if TYPE_CHECKING:
+    from ignota.models.sensors import Sensor
 
 __all__ = ["ITMGibbs"]
 
@@ -21,7 +26,7 @@ class ITMGibbs(MapGibbsKernel):
     :func:`ignota.inference.map_gibbs.run_mcmc`.
     """
 
-    def __init__(self, sensor, observations, g: float = 0.5, capacity: int | None = None, edge_model: str = "exact",
+    def __init__(self, sensor: Sensor, observations: Any, g: float = 0.5, capacity: int | None = None, edge_model: str = "exact",
                  seed: int = 0, generator: torch.Generator | None = None, init: str = "random", prepared: bool = False,
                  split_merge: int = 0):
         data0 = observations if prepared else sensor.prepare(observations)

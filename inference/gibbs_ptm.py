@@ -5,10 +5,15 @@ shared :func:`ignota.inference.map_gibbs.step`. Edges are synthesised afterwards
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import torch
 
 from ignota.inference.map_gibbs import MapGibbsKernel, make_data
 from ignota.models.ptm import PTMPrior
+
+if TYPE_CHECKING:
+    from ignota.models.sensors import Sensor
 
 __all__ = ["PTMGibbs"]
 
@@ -16,7 +21,7 @@ __all__ = ["PTMGibbs"]
 class PTMGibbs(MapGibbsKernel):
     """``PTMGibbs(sensor, observations, alpha=5.0, seed=0)``; capacity ``T`` labels."""
 
-    def __init__(self, sensor, observations, alpha: float = 5.0, seed: int = 0, generator: torch.Generator | None = None,
+    def __init__(self, sensor: Sensor, observations: Any, alpha: float = 5.0, seed: int = 0, generator: torch.Generator | None = None,
                  init: str = "random", prepared: bool = False, split_merge: int = 0):
         data0 = observations if prepared else sensor.prepare(observations)
         super().__init__(make_data(sensor, data0, PTMPrior(float(alpha)), prepared=True), seed=seed,

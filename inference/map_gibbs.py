@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numba
 import numpy as np
@@ -37,6 +37,12 @@ import torch
 
 from ignota.models.itm import ITMPrior, pb_support, poisson_binomial
 from ignota.models.ptm import PTMPrior, crp_log_prob
+
+if TYPE_CHECKING:
+    from pyro.infer import MCMC
+    from torch import Tensor
+
+    from ignota.models.sensors import Sensor
 
 __all__ = ["MapData", "MapState", "make_data", "initial_state", "step", "log_joint_parts", "itm_log_conditional"]
 
@@ -77,7 +83,7 @@ class MapData:
     """The sensor's :meth:`conjugate_form` arrays when it has one: the sweep is then compiled."""
 
 
-def make_data(sensor, observations, prior, capacity: int | None = None, prepared: bool = False) -> MapData:
+def make_data(sensor: Sensor, observations: Any, prior: ITMPrior | PTMPrior, capacity: int | None = None, prepared: bool = False) -> MapData:
     """Prepare observations for a sampler. ``capacity`` defaults to the ITM's truncation
     (``prior.capacity``) or, for the PTM, to ``T`` (a partition has at most T blocks)."""
     data = observations if prepared else sensor.prepare(observations)
@@ -612,7 +618,7 @@ def _network_log_prior(z: np.ndarray, data: MapData) -> float:
     return crp_log_prob(z.tolist(), float(data.prior.alpha))
 
 
-def log_joint_parts(assignment, data: MapData) -> tuple[float, float]:
+def log_joint_parts(assignment: Tensor | np.ndarray | Sequence[int], data: MapData) -> tuple[float, float]:
     """``(log p(x | z), log p(z))`` of an assignment (labels as given)."""
     z = np.asarray(torch.as_tensor(assignment).cpu().numpy(), dtype=np.int64)
     if data.conjugate is not None:
@@ -887,7 +893,7 @@ class MapGibbsKernel(MCMCKernel):
         self._warmup = 0
         self._given: torch.Tensor | None = None
 
-    def setup(self, warmup_steps, *args, **kwargs):
+    def setup(self, warmup_steps: int, *args: Any, **kwargs: Any) -> None:
         self._warmup = int(warmup_steps)
         self.history = {"log_likelihood": [], "log_joint": [], "num_places": []}
         if self._given is not None:
@@ -901,7 +907,7 @@ class MapGibbsKernel(MCMCKernel):
                 "num_places": torch.tensor(float(self.state.active.sum()), dtype=torch.float64)}
 
     @property
-    def initial_params(self):
+    def initial_params(self) -> dict[str, torch.Tensor]:
         if self.state is None:
             self.setup(0)
         return self._params()
@@ -913,7 +919,7 @@ class MapGibbsKernel(MCMCKernel):
             raise ValueError(f"initial assignment must be {self.data.num_observations} labels in 0..{self.data.capacity - 1}")
         self._given = z
 
-    def sample(self, params):
+    def sample(self, params: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         given = params["assignment"].long()
         if self.state is None or not torch.equal(given, self.state.assignment):
             self.state = _state(given.cpu().numpy().astype(np.int64), self.data, self.state.sweeps if self.state else 0)
@@ -924,17 +930,17 @@ class MapGibbsKernel(MCMCKernel):
             self.history["num_places"].append(int(self.state.active.sum()))
         return self._params()
 
-    def logging(self):
+    def logging(self) -> dict[str, float] | None:
         if self.state is None:
             return None
         return {"places": int(self.state.active.sum()), "loglik": round(self.state.log_likelihood, 2)}
 
-    def diagnostics(self):
+    def diagnostics(self) -> dict[str, int]:
         return {"sweeps": self.state.sweeps if self.state else 0}
 
 
 def run_mcmc(kernel: MapGibbsKernel, num_samples: int, warmup_steps: int = 0, progress: bool = False,
-             return_mcmc: bool = False):
+             return_mcmc: bool = False) -> torch.Tensor | tuple[torch.Tensor, MCMC]:
     """Run ``kernel`` under :class:`pyro.infer.MCMC`; returns the samples of ``assignment``,
     shape ``(num_samples, T)`` (long), and leaves the traces in ``kernel.history``; with
     ``return_mcmc`` also the ``MCMC`` object (for ``.diagnostics()`` and ``.summary()``)."""

@@ -10,7 +10,7 @@ import math
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
-from typing import Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
@@ -19,7 +19,14 @@ from ignota.inference.gibbs_itm import ITMGibbs
 from ignota.inference.gibbs_ptm import PTMGibbs
 from ignota.inference.map_gibbs import MapGibbsKernel, run_mcmc
 from ignota.models.itm import ITMPrior, poisson_binomial
-from ignota.models.ptm import canonical_partition, synthesised_edges
+from ignota.models.ptm import PTMPrior, canonical_partition, synthesised_edges
+
+if TYPE_CHECKING:
+    import os
+
+    import networkx as nx
+
+    from ignota.models.sensors import Sensor
 
 __all__ = [
     "MapSummary",
@@ -71,7 +78,7 @@ def variation_of_information(a: Sequence[int], b: Sequence[int]) -> float:
     return float(max(ha + hb - 2.0 * mi, 0.0))
 
 
-def edge_probabilities(places: Sequence[int], prior) -> np.ndarray:
+def edge_probabilities(places: Sequence[int], prior: ITMPrior | PTMPrior) -> np.ndarray:
     """Connection probabilities between the places of one map, shape ``(P, P)`` over its
     canonical labels, averaged over both directions (the thesis' figures draw the mean).
 
@@ -151,7 +158,7 @@ class MapSummary:
         return d
 
 
-def summarise_samples(samples: torch.Tensor, log_likelihood: Sequence[float], log_joint: Sequence[float], prior,
+def summarise_samples(samples: torch.Tensor, log_likelihood: Sequence[float], log_joint: Sequence[float], prior: ITMPrior | PTMPrior,
                       truth: Sequence[int] | None = None, model: str = "", seconds: float = 0.0) -> MapSummary:
     """Summarise ``samples`` (shape ``(N, T)``, labels) with their traces. The best map is the
     sample of highest log joint; distinct samples are counted up to relabelling."""
@@ -195,7 +202,8 @@ def summarise_samples(samples: torch.Tensor, log_likelihood: Sequence[float], lo
     return out
 
 
-def map_graph(places: Sequence[int], edge_probabilities, odometry=None, min_probability: float = 0.0):
+def map_graph(places: Sequence[int], edge_probabilities: np.ndarray | torch.Tensor,
+              odometry: np.ndarray | torch.Tensor | None = None, min_probability: float = 0.0) -> nx.Graph:
     """The map as a ``networkx.Graph`` (needs the optional ``graph`` extra): one node per place
     of ``places`` (canonical labels ``0..P-1``, order of first appearance) with its
     ``observations`` (count) and, given ``odometry`` ``(T, 2)``, the mean ``x``, ``y`` of its
@@ -224,7 +232,7 @@ def map_graph(places: Sequence[int], edge_probabilities, odometry=None, min_prob
     return g
 
 
-def write_graphml(graph, path) -> None:
+def write_graphml(graph: nx.Graph, path: str | os.PathLike) -> None:
     """Write a :func:`map_graph` to ``path`` as GraphML (atomically)."""
     import networkx as nx
 
@@ -255,7 +263,7 @@ def chain_diagnostics(traces: dict[str, Sequence[Sequence[float]]]) -> tuple[dic
     return r_hat, ess
 
 
-def chain_kernel(sensor, data, model: str, seed: int, *, g: float = 0.5, alpha: float = 5.0,
+def chain_kernel(sensor: Sensor, data: Any, model: str, seed: int, *, g: float = 0.5, alpha: float = 5.0,
                  edge_model: str = "exact", capacity: int | None = None, split_merge: int = 0) -> MapGibbsKernel:
     """The Gibbs kernel of one chain of :func:`fit_map`: the ITM's (``model="itm"``) or the PTM's
     (``"ptm"``) over prepared ``data``, seeded with ``seed``."""
@@ -265,9 +273,11 @@ def chain_kernel(sensor, data, model: str, seed: int, *, g: float = 0.5, alpha: 
     return PTMGibbs(sensor, data, alpha=alpha, seed=seed, prepared=True, split_merge=split_merge)
 
 
-def fit_map(sensor, observations, model: str = "itm", iterations: int = 5000, seed: int = 0, truth=None,
+def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: int = 5000, seed: int = 0,
+            truth: Sequence[int] | None = None,
             g: float = 0.5, alpha: float = 5.0, edge_model: str = "exact", capacity: int | None = None,
-            warmup: int = 0, progress: bool = False, prepared: bool = False, chains: int = 1, split_merge: int = 0):
+            warmup: int = 0, progress: bool = False, prepared: bool = False, chains: int = 1,
+            split_merge: int = 0) -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
     """Run the ITM (``model="itm"``) or PTM (``"ptm"``) Gibbs kernel under ``pyro.infer.MCMC``
     for ``iterations`` recorded sweeps and summarise. Returns ``(summary, samples, kernel)``.
 

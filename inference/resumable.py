@@ -34,7 +34,7 @@ from .vbem import VBEMResult, vbem
 __all__ = ["resumable_vbem", "resumable_baum_welch", "data_fingerprint"]
 
 
-def data_fingerprint(*objects) -> str:
+def data_fingerprint(*objects: object) -> str:
     """A SHA-256 of episodes, priors, known rows and masks (tensors by dtype, shape and bytes)."""
     h = hashlib.sha256()
     arrays: list = []

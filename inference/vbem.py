@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import torch
 from torch import Tensor
@@ -110,8 +111,9 @@ def _vb_parameters(q: DirichletPrior, known, fixed) -> POMDPParameters:
     return with_known(q.expected_log(), known, fixed)
 
 
-def vb_e_step(q: DirichletPrior, batch: EpisodeBatch, reward_symbols=None, occupancy_rewards=False,
-              known=None, fixed=None) -> ExpectedCounts:
+def vb_e_step(q: DirichletPrior, batch: EpisodeBatch, reward_symbols: Tensor | None = None,
+              occupancy_rewards: bool = False, known: POMDPParameters | None = None,
+              fixed: FixedParts | None = None) -> ExpectedCounts:
     """Forward-backward on exp(E_q[ln theta]) (eq. 6.49-6.51); ``log_likelihood`` is ln Z(o)."""
     return e_step(_vb_parameters(q, known, fixed), batch, reward_symbols, occupancy_rewards)
 
@@ -128,7 +130,7 @@ def vb_m_step(prior: DirichletPrior, counts: ExpectedCounts, fixed: FixedParts |
     return _at_prior(prior.update(counts), prior, fixed)
 
 
-def lower_bound(q: DirichletPrior, prior: DirichletPrior, counts: ExpectedCounts, fixed=None) -> Tensor:
+def lower_bound(q: DirichletPrior, prior: DirichletPrior, counts: ExpectedCounts, fixed: FixedParts | None = None) -> Tensor:
     """F = ln Z(o) - KL(q(theta) || p(theta)) for the q(theta) that gave ``counts``."""
     return counts.log_likelihood - q.kl(prior, fixed)
 
@@ -154,7 +156,7 @@ def vbem(
     init_baum_welch: bool = False,
     baum_welch_iterations: int = 20,
     monitor_round_off: float = 1e-9,
-    progress=None,
+    progress: Callable[..., object] | None = None,
     restarts: int = 1,
 ) -> VBEMResult:
     """Variational Bayesian EM (thesis 6.3.3).
@@ -356,7 +358,8 @@ def _filter(params: POMDPParameters, lik: Tensor, batch: EpisodeBatch) -> Tensor
     return out
 
 
-def model_and_guide(result: VBEMResult, batch: EpisodeBatch, hidden_states: bool = False):
+def model_and_guide(result: VBEMResult, batch: EpisodeBatch,
+                    hidden_states: bool = False) -> tuple[Callable[..., object], Callable[..., object]]:
     """(model, guide) closures for ``pyro.infer.SVI`` / ``TraceEnum_ELBO`` over ``batch``."""
     guide = result.guide(hidden_states)
 
@@ -384,7 +387,8 @@ class DirichletGuide:
         self.learnable = learnable
 
     @classmethod
-    def from_model(cls, model, *args, learnable: bool = False, **kwargs) -> "DirichletGuide":
+    def from_model(cls, model: Callable[..., object], *args: Any, learnable: bool = False,
+                   **kwargs: Any) -> "DirichletGuide":
         """A guide at the model's prior concentrations (its Dirichlet sites read from a trace)."""
         from .conjugate import read_structure
 
@@ -461,16 +465,16 @@ def _kl_rows(a: Tensor, b: Tensor) -> Tensor:
 
 
 def vbem_model(
-    model,
-    *args,
+    model: Callable[..., object],
+    *args: Any,
     guide: DirichletGuide | None = None,
     generator: torch.Generator | None = None,
     restarts: int = 1,
     iterations: int = 100,
     tolerance: float = 1e-6,
     monitor_round_off: float = 1e-9,
-    progress=None,
-    **kwargs,
+    progress: Callable[[int, float], object] | None = None,
+    **kwargs: Any,
 ) -> ModelVBEMResult:
     """Variational Bayesian EM (thesis 6.3.3) on the user's Pyro model, as coordinate ascent on
     the concentrations of a :class:`DirichletGuide`.

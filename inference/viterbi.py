@@ -9,8 +9,13 @@ or ``(B, S)``, ``transition`` ``(A, S, S)``, ``likelihood`` ``(B, T, S)``, ``act
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from ignota.models.bayes_pomdp import EpisodeBatch, POMDPParameters
 
 from .forward_backward import _checked, _numba_available
 
@@ -68,7 +73,7 @@ def _viterbi_loop(li, lt, lL, acts, lengths):
     return paths, score
 
 
-def decode(params, batch, reward_symbols: Tensor | None = None, method: str = "auto") -> tuple[Tensor, Tensor]:
+def decode(params: POMDPParameters, batch: EpisodeBatch, reward_symbols: Tensor | None = None, method: str = "auto") -> tuple[Tensor, Tensor]:
     """Viterbi paths of an :class:`~ignota.models.bayes_pomdp.EpisodeBatch` under point parameters
     (:class:`~ignota.models.bayes_pomdp.POMDPParameters`), rewards included when the model has a
     reward table (then ``reward_symbols``, default the batch's)."""
