@@ -74,7 +74,8 @@ JSON_KEYS: dict[str, dict[str, str]] = {
                       "--max-trials alone)",
         "max_trials": "only with --max-trials (--method hsvi): the trial budget",
         "out": "only with --out: the .alpha file written",
-        "checkpoint": "only with --checkpoint (--method exact): the checkpoint file, written after every epoch",
+        "checkpoint": "only with --checkpoint (--method exact or hsvi): the checkpoint file, written after every "
+                      "epoch (exact) or every 10 trials and at the end (hsvi)",
     },
     "anneal": {
         "best_estimated_return": "the best member's estimated return (mean of --episodes episodes)",

@@ -38,6 +38,10 @@ _EXPORTS = {
     # exact_checkpoint
     "resumable_exact_value_iteration": "exact_checkpoint",
     "model_fingerprint": "exact_checkpoint",
+    # hsvi_checkpoint
+    "resumable_hsvi": "hsvi_checkpoint",
+    "hsvi_state": "hsvi_checkpoint",
+    "load_hsvi_state": "hsvi_checkpoint",
     # fsc
     "FSC": "fsc",
     "FSCAgent": "fsc",

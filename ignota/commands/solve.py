@@ -58,8 +58,10 @@ def register(sub) -> None:
     p.add_argument("--out", default=None, metavar="FILE.alpha",
                    help="write the lower-bound alpha vectors in pomdp-solve's .alpha format")
     p.add_argument("--checkpoint", default=None, metavar="FILE.npz",
-                   help="exact: write the value function after every epoch (atomically); a rerun with the same "
-                        "model and settings continues from it to the result an uninterrupted run gives")
+                   help="exact: write the value function after every epoch; hsvi: write both bounds and the trial "
+                        "count every 10 trials and at the end (atomically, both); a rerun with the same model and "
+                        "settings continues from it to the result an uninterrupted run gives (hsvi: with the same "
+                        "--max-trials, which counts the trials of every run)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     add_common(p, seed=False)
     p.set_defaults(func=run)
@@ -154,8 +156,8 @@ def run(args) -> int:
     _check(args)
     out = check_writable(args.out) if args.out else None
     if args.checkpoint:
-        if args.method != "exact":
-            raise CLIError("--checkpoint applies to --method exact")
+        if args.method not in ("exact", "hsvi"):
+            raise CLIError("--checkpoint applies to --method exact and hsvi")
         check_writable(args.checkpoint)
     pomdp = load_source(args.source).to(dtype=torch.float64)  # planning in double precision
     torch.set_num_threads(1)  # small tensors: the thread pool only adds latency
@@ -169,12 +171,20 @@ def run(args) -> int:
             raise CLIError(f"hsvi needs a discount in (0, 1); {args.source} has {pomdp.discount}")
         # a trial budget alone means no wall-clock limit (reproducible); otherwise 60 s by default
         limit = args.time_limit if args.time_limit is not None or args.max_trials is not None else 60.0
-        result = hsvi(pomdp, gap=args.gap, time_limit=limit, max_trials=args.max_trials, progress=not args.quiet)
+        if args.checkpoint:
+            from ignota.policies.hsvi_checkpoint import resumable_hsvi
+
+            result = resumable_hsvi(pomdp, args.checkpoint, gap=args.gap, time_limit=limit, max_trials=args.max_trials,
+                                    progress=not args.quiet)
+        else:
+            result = hsvi(pomdp, gap=args.gap, time_limit=limit, max_trials=args.max_trials, progress=not args.quiet)
         lower, upper, converged, alpha = result.lower, result.upper, result.converged, result.alpha
         info = {"trials": result.trials, "upper_points": result.upper_points, "gap_target": args.gap,
                 "time_limit": limit}
         if args.max_trials is not None:
             info["max_trials"] = args.max_trials
+        if args.checkpoint:
+            info["checkpoint"] = str(args.checkpoint)
     elif args.method == "exact":
         from ignota.policies.exact_value_iteration import exact_value_iteration
 

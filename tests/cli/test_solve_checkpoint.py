@@ -30,8 +30,8 @@ def test_resumed_equals_uninterrupted(tmp_path):
 
 
 def test_user_errors(tmp_path, capsys):
-    assert_user_error(in_process(capsys, "solve", "tiger", "--method", "hsvi", "--checkpoint", tmp_path / "c.npz"),
-                      "--checkpoint applies to --method exact")
+    assert_user_error(in_process(capsys, "solve", "tiger", "--method", "value-iteration", "--checkpoint",
+                                 tmp_path / "c.npz"), "--checkpoint applies to --method exact and hsvi")
     in_process(capsys, "solve", "tiger", "--method", "exact", "--horizon", "2", "--checkpoint", tmp_path / "c.npz")
     assert_user_error(in_process(capsys, "solve", "tiger", "--method", "exact", "--horizon", "3", "--checkpoint",
                                  tmp_path / "c.npz"), "another model or other settings")

@@ -1,0 +1,84 @@
+"""HSVI's checkpoint: the state round-trips, and a run stopped at a trial budget and resumed
+reaches the bounds of an uninterrupted run with the same budget, bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.models import TabularPOMDP
+from ignota.models.worlds import tiger
+from ignota.policies.hsvi import HSVI, hsvi
+from ignota.policies.hsvi_checkpoint import hsvi_state, load_hsvi_state, resumable_hsvi
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def random_pomdp(seed, s=4, a=3, o=2, discount=0.9):
+    g = torch.Generator().manual_seed(seed)
+    t = torch.rand(a, s, s, generator=g) ** 3
+    z = torch.rand(a, s, o, generator=g) ** 2
+    r = torch.randn(a, s, generator=g)
+    return TabularPOMDP.from_arrays(t / t.sum(-1, keepdim=True), z / z.sum(-1, keepdim=True), r, discount=discount)
+
+
+def _same_state(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if isinstance(a[key], np.ndarray):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+        else:
+            assert a[key] == b[key], key
+
+
+def test_state_round_trips_through_the_file(tmp_path):
+    p = tiger().to(dtype=torch.float64)
+    path = tmp_path / "h.npz"
+    first = resumable_hsvi(p, path, gap=1e-6, max_trials=7, every=3)
+    solver = HSVI(p)
+    from ignota.models.serialize import load_tree
+
+    load_hsvi_state(solver, load_tree(path, "hsvi-checkpoint")["state"])
+    state = hsvi_state(solver)
+    assert state["trials"] == 7 and state["upper_size"] > 0 and len(state["vectors"]) > 2
+    again = HSVI(p)
+    load_hsvi_state(again, state)
+    _same_state(state, hsvi_state(again))
+    assert solver.bounds() == (first.lower, first.upper)
+
+
+@pytest.mark.parametrize("make", [lambda: tiger().to(dtype=torch.float64), lambda: random_pomdp(3)],
+                         ids=["tiger", "random"])
+def test_interrupted_then_resumed_equals_uninterrupted(tmp_path, make):
+    p = make()
+    whole = hsvi(p, gap=1e-9, max_trials=30)
+    path = tmp_path / "h.npz"
+    part = resumable_hsvi(p, path, gap=1e-9, max_trials=13, every=4)
+    assert part.trials == 13
+    resumed = resumable_hsvi(p, path, gap=1e-9, max_trials=30, every=4)
+    assert resumed.trials == whole.trials == 30
+    assert (resumed.lower, resumed.upper) == (whole.lower, whole.upper)
+    assert (part.lower, part.upper) != (whole.lower, whole.upper)  # the second run did work
+    assert torch.equal(resumed.alpha.vectors, whole.alpha.vectors)
+    assert resumed.upper_points == whole.upper_points
+    # the same state as the uninterrupted solver's, rerunning nothing past the budget
+    solver = HSVI(p)
+    solver.run(gap=1e-9, max_trials=30)
+    from ignota.models.serialize import load_tree
+
+    saved = load_tree(path, "hsvi-checkpoint")["state"]
+    mine = hsvi_state(solver)
+    for key in ("vectors", "actions", "visited", "upper_points", "upper_delta", "fib"):
+        np.testing.assert_array_equal(saved[key], mine[key], err_msg=key)
+    again = resumable_hsvi(p, path, gap=1e-9, max_trials=30)  # budget spent: nothing more
+    assert (again.lower, again.upper, again.trials) == (whole.lower, whole.upper, 30)
+
+
+def test_another_model_or_gap_is_refused(tmp_path):
+    path = tmp_path / "h.npz"
+    resumable_hsvi(tiger().to(dtype=torch.float64), path, gap=0.01, max_trials=3)
+    with pytest.raises(ValueError, match="another model"):
+        resumable_hsvi(random_pomdp(1), path, gap=0.01, max_trials=3)
+    with pytest.raises(ValueError, match="other settings"):
+        resumable_hsvi(tiger().to(dtype=torch.float64), path, gap=0.02, max_trials=3)
