@@ -82,3 +82,27 @@ def test_another_model_or_gap_is_refused(tmp_path):
         resumable_hsvi(random_pomdp(1), path, gap=0.01, max_trials=3)
     with pytest.raises(ValueError, match="other settings"):
         resumable_hsvi(tiger().to(dtype=torch.float64), path, gap=0.02, max_trials=3)
+
+
+def test_a_run_killed_mid_chunk_resumes_from_the_last_checkpoint(tmp_path, monkeypatch):
+    p = tiger().to(dtype=torch.float64)
+    whole = hsvi(p, gap=1e-9, max_trials=25)
+    path = tmp_path / "h.npz"
+    trial = HSVI.trial
+    calls = []
+
+    def dying(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 14:  # mid-chunk: the checkpoint holds 12 trials
+            raise KeyboardInterrupt
+        return trial(self, *args, **kwargs)
+
+    monkeypatch.setattr(HSVI, "trial", dying)
+    with pytest.raises(KeyboardInterrupt):
+        resumable_hsvi(p, path, gap=1e-9, max_trials=25, every=4)
+    monkeypatch.setattr(HSVI, "trial", trial)
+    from ignota.models.serialize import load_tree
+
+    assert load_tree(path, "hsvi-checkpoint")["state"]["trials"] == 12
+    resumed = resumable_hsvi(p, path, gap=1e-9, max_trials=25, every=4)
+    assert (resumed.lower, resumed.upper, resumed.trials) == (whole.lower, whole.upper, 25)
