@@ -72,7 +72,7 @@ class AlphaVectors:
     def num_states(self) -> int:
         return self.vectors.shape[1]
 
-    def to(self, device=None, dtype=None) -> "AlphaVectors":
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "AlphaVectors":
         return AlphaVectors(self.vectors.to(device=device, dtype=dtype), self.actions.to(device=device))
 
     def _beliefs(self, beliefs) -> Tensor:
@@ -81,16 +81,16 @@ class AlphaVectors:
             raise ValueError(f"beliefs must have shape (..., S={self.num_states}), got {tuple(b.shape)}")
         return b
 
-    def values(self, beliefs) -> Tensor:
+    def values(self, beliefs: Tensor) -> Tensor:
         """``V(b) = max_k b . alpha_k`` for ``beliefs`` of shape ``batch_shape + (S,)``; returns
         ``batch_shape``. Positively homogeneous: unnormalised beliefs give scaled values."""
         return (self._beliefs(beliefs) @ self.vectors.T).max(-1).values
 
-    def best(self, beliefs) -> Tensor:
+    def best(self, beliefs: Tensor) -> Tensor:
         """Index of the maximising vector, shape ``batch_shape`` (ties: lowest index)."""
         return (self._beliefs(beliefs) @ self.vectors.T).argmax(-1)
 
-    def action(self, belief) -> int:
+    def action(self, belief: Tensor) -> int:
         """The greedy action at one belief ``(S,)`` (the lower-bound policy of HSVI)."""
         return int(self.actions[self.best(belief)].item())
 
@@ -314,7 +314,7 @@ def _sample_beliefs(num_states: int, dtype, device, count: int = 256) -> Tensor:
 
 
 def prune(vectors: Tensor, tolerance: float = 1e-9, beliefs: Tensor | None = None,
-          return_witnesses: bool = False, deadline: float | None = None):
+          return_witnesses: bool = False, deadline: float | None = None) -> Tensor | tuple[Tensor, Tensor]:
     """Indices (sorted LongTensor) of a minimal subset of ``vectors`` ``(K, S)`` with the same
     upper surface over the belief simplex (thesis 2.6.3, the ``prune`` of eq. 2.37).
 

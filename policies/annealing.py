@@ -40,6 +40,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -65,6 +66,11 @@ from .rollout import (
     seed_streams,
     world_sizes,
 )
+
+if TYPE_CHECKING:
+    import gymnasium
+
+    from ignota.models import TabularPOMDP
 
 __all__ = ["AnnealingConfig", "AnnealingResult", "population_annealing", "cloning_weights", "OPERATORS"]
 
@@ -533,7 +539,7 @@ def _load_checkpoint(path: Path) -> dict:
     return state
 
 
-def population_annealing(world, config: AnnealingConfig | None = None, generator: torch.Generator | None = None,
+def population_annealing(world: TabularPOMDP | WorldTables | gymnasium.Env | gymnasium.vector.VectorEnv, config: AnnealingConfig | None = None, generator: torch.Generator | None = None,
                          *, checkpoint: str | os.PathLike | None = None, resume: bool = True,
                          progress: bool | None = None, initial_population: FSCPopulation | None = None,
                          in_place: bool = False, engine: str = "auto", discount: float | None = None) -> AnnealingResult:

@@ -85,10 +85,10 @@ class ExactResult:
     horizon: int | None = None
     stopped_by: str = "converged"
 
-    def value(self, belief) -> float:
+    def value(self, belief: Tensor) -> float:
         return float(self.alpha.values(belief))
 
-    def bounds(self, belief) -> tuple[float, float]:
+    def bounds(self, belief: Tensor) -> tuple[float, float]:
         """``(lower, upper)`` on ``V*(belief)`` (on the ``horizon``-step value with a horizon)
         from the last complete epoch, its residual and the pruning error (module docstring);
         ``(-inf, inf)`` when no epoch finished (an infinite-horizon run stopped in its first).
@@ -105,7 +105,7 @@ class ExactResult:
         slack = (gamma * self.residual + e) / (1.0 - gamma)
         return value - slack, value + slack
 
-    def action(self, belief) -> int:
+    def action(self, belief: Tensor) -> int:
         """The greedy action of the last epoch's value function at one belief ``(S,)``."""
         return self.alpha.action(belief)
 

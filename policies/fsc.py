@@ -70,7 +70,8 @@ class FSC(nn.Module):
 
     @classmethod
     def uniform(cls, num_states: int, num_actions: int, num_observations: int, value: float = 1.0,
-                tau: float = 1.0, dtype=None, device=None) -> "FSC":
+                tau: float = 1.0, dtype: torch.dtype | None = None,
+                device: torch.device | str | None = None) -> "FSC":
         """All weights equal to ``value`` (the thesis' initial controller uses one, 5.5)."""
         if num_states < 1:
             raise ValueError(f"num_states must be at least 1, got {num_states}")
@@ -81,7 +82,8 @@ class FSC(nn.Module):
 
     @classmethod
     def random(cls, num_states: int, num_actions: int, num_observations: int, generator: torch.Generator,
-               low: float = 0.1, high: float = 2.0, tau: float = 1.0, dtype=None, device=None) -> "FSC":
+               low: float = 0.1, high: float = 2.0, tau: float = 1.0, dtype: torch.dtype | None = None,
+               device: torch.device | str | None = None) -> "FSC":
         """Weights drawn from ``U[low, high]`` (the jumping operator's range, thesis 5.3.2)."""
         dtype = dtype or torch.get_default_dtype()
         aw = low + (high - low) * torch.rand((num_states, num_actions), generator=generator, dtype=dtype)
@@ -241,8 +243,9 @@ class FSCPopulation(nn.Module):
     the softmax) and :meth:`member` drops them.
     """
 
-    def __init__(self, action_weights: Tensor, transition_weights: Tensor, sizes, tau: float = 1.0,
-                 initial_states=None, requires_grad: bool = True):
+    def __init__(self, action_weights: Tensor, transition_weights: Tensor, sizes: Tensor | Sequence[int],
+                 tau: float = 1.0, initial_states: Tensor | Sequence[int] | None = None,
+                 requires_grad: bool = True):
         aw = torch.as_tensor(action_weights)
         if not aw.is_floating_point():
             aw = aw.to(torch.get_default_dtype())
@@ -297,7 +300,8 @@ class FSCPopulation(nn.Module):
 
     @classmethod
     def uniform(cls, population: int, num_states: int, max_states: int, num_actions: int,
-                num_observations: int, value: float = 1.0, tau: float = 1.0, dtype=None, device=None) -> "FSCPopulation":
+                num_observations: int, value: float = 1.0, tau: float = 1.0, dtype: torch.dtype | None = None,
+                device: torch.device | str | None = None) -> "FSCPopulation":
         """``population`` copies of the controller with ``num_states`` states and all weights ``value``."""
         if not 1 <= num_states <= max_states:
             raise ValueError(f"num_states must lie in 1..max_states={max_states}, got {num_states}")

@@ -28,12 +28,20 @@ exactly the step of eq. 4.16-4.17 in place and ``Adam`` or any other optimiser c
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable
 
 import torch
 from torch import Tensor
 
 from .fsc import FSC, FSCPopulation
 from .rollout import _as_population, _as_world, rollout
+
+if TYPE_CHECKING:
+    import gymnasium
+
+    from ignota.models import TabularPOMDP
+
+    from .rollout import WorldTables
 
 __all__ = ["GAPSEstimate", "gaps_gradient", "gaps_step", "gaps_backward", "gaps_surrogate", "gaps"]
 
@@ -51,7 +59,7 @@ class GAPSEstimate:
     env_steps: int
 
 
-def gaps_gradient(world, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000,
+def gaps_gradient(world: TabularPOMDP | WorldTables | gymnasium.Env | gymnasium.vector.VectorEnv, policy: FSC | FSCPopulation, episodes: int, generator: torch.Generator, max_steps: int = 1000,
                   engine: str = "auto") -> GAPSEstimate:
     """Estimate ``d E[sum_t gamma^t r_t] / d weights`` from ``episodes`` episodes per member
     (thesis eq. 4.12, 4.14-4.15, with the full softmax score). ``world`` and ``engine`` as in
@@ -61,7 +69,7 @@ def gaps_gradient(world, policy, episodes: int, generator: torch.Generator, max_
     return GAPSEstimate(res.action_gradient, res.transition_gradient, res.mean_returns(pop.population), res.env_steps)
 
 
-def gaps_step(policy, estimate: GAPSEstimate, step_size: float):
+def gaps_step(policy: FSC | FSCPopulation, estimate: GAPSEstimate, step_size: float) -> FSC | FSCPopulation:
     """Eq. 4.16-4.17: weights plus ``step_size`` times the estimate (a new FSC or population)."""
     if isinstance(policy, FSC):
         n = policy.num_states
@@ -96,14 +104,14 @@ def _ascent(policy, estimate: GAPSEstimate) -> list[tuple[Tensor, Tensor]]:
     return pairs
 
 
-def gaps_surrogate(policy, estimate: GAPSEstimate) -> Tensor:
+def gaps_surrogate(policy: FSC | FSCPopulation, estimate: GAPSEstimate) -> Tensor:
     """A scalar loss whose gradient in the policy's weights is ``-Delta w`` (the GAPS estimate,
     negated for minimisation): ``-(sum w * Delta w)`` with ``Delta w`` held constant. Its value
     means nothing; ``surrogate.backward()`` followed by an optimiser step is a GAPS step."""
     return -sum((param * g).sum() for param, g in _ascent(policy, estimate))
 
 
-def gaps_backward(world, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000,
+def gaps_backward(world: TabularPOMDP | WorldTables | gymnasium.Env | gymnasium.vector.VectorEnv, policy: FSC | FSCPopulation, episodes: int, generator: torch.Generator, max_steps: int = 1000,
                   engine: str = "auto") -> GAPSEstimate:
     """Estimate the GAPS gradient from ``episodes`` episodes and add ``-Delta w`` into the
     ``.grad`` of ``policy``'s weights (each in its own dtype and device; ``.grad`` is created
@@ -119,9 +127,9 @@ def gaps_backward(world, policy, episodes: int, generator: torch.Generator, max_
     return estimate
 
 
-def gaps(world, policy, iterations: int, episodes: int, step_size: float, generator: torch.Generator,
-         max_steps: int = 1000, callback=None, optimizer: torch.optim.Optimizer | None = None,
-         engine: str = "auto"):
+def gaps(world: TabularPOMDP | WorldTables | gymnasium.Env | gymnasium.vector.VectorEnv, policy: FSC | FSCPopulation, iterations: int, episodes: int, step_size: float, generator: torch.Generator,
+         max_steps: int = 1000, callback: Callable[[int, GAPSEstimate], object] | None = None, optimizer: torch.optim.Optimizer | None = None,
+         engine: str = "auto") -> tuple[FSC | FSCPopulation, list[float | list[float]]]:
     """Plain GAPS: ``iterations`` batches of ``episodes`` episodes, one step after each.
 
     Without ``optimizer`` the step is eq. 4.16-4.17 with ``step_size`` and a new policy is

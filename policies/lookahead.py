@@ -178,14 +178,14 @@ class LookaheadPolicy:
         self.leaf = leaf
         self.merge = merge
 
-    def q_values(self, belief) -> Tensor:
+    def q_values(self, belief: Tensor) -> Tensor:
         """``Q_depth(b, a)``, shape ``(A,)`` (terminal mass of ``belief`` is dropped first)."""
         return lookahead(self.model, live_belief(self.pomdp, belief), self.depth, self.leaf, self.merge)
 
-    def value(self, belief) -> float:
+    def value(self, belief: Tensor) -> float:
         return float(self.q_values(belief).max())
 
-    def action(self, belief) -> int:
+    def action(self, belief: Tensor) -> int:
         return int(self.q_values(belief).argmax())
 
     __call__ = action

@@ -39,12 +39,17 @@ import json
 import math
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
 from ignota.models.atomic import write_text_atomic
 
 from .fsc import FSC, FSCAgent
+
+if TYPE_CHECKING:
+    from ignota.models import TabularPOMDP
+    from ignota.models.agents import Agent
 
 __all__ = ["write_fsc", "read_fsc", "read_pg", "load_policy"]
 
@@ -163,8 +168,8 @@ def read_pg(path: str | os.PathLike, num_actions: int, num_observations: int) ->
 
 
 # --------------------------------------------------------------------------- specifications
-def load_policy(spec: str, pomdp, *, belief_model=None, generator: torch.Generator | None = None,
-                simulations: int | None = None):
+def load_policy(spec: str, pomdp: TabularPOMDP, *, belief_model: TabularPOMDP | None = None,
+                generator: torch.Generator | None = None, simulations: int | None = None) -> Agent:
     """The agent a policy specification names (see the module docstring for the forms).
 
     Parameters

@@ -33,12 +33,16 @@ import math
 import os
 import weakref
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 import torch
 from numba import njit, prange
 from torch import Tensor
+
+if TYPE_CHECKING:
+    import gymnasium
 
 from ignota.models import TabularPOMDP
 
@@ -188,7 +192,7 @@ def _cached_tables(pomdp: TabularPOMDP) -> WorldTables:
     return tables
 
 
-def tabular_model(env) -> TabularPOMDP | None:
+def tabular_model(env: TabularPOMDP | gymnasium.Env | gymnasium.vector.VectorEnv) -> TabularPOMDP | None:
     """The tabular model behind a gymnasium environment, or None.
 
     Found on the unwrapped environment's ``pomdp`` attribute (ignota's ``POMDPEnv``); for a
@@ -263,7 +267,7 @@ def _check_discrete(env) -> tuple[int, int]:
     return int(act_space.n), int(obs_space.n)
 
 
-def world_sizes(world) -> tuple[int, int]:
+def world_sizes(world: TabularPOMDP | WorldTables | gymnasium.Env | gymnasium.vector.VectorEnv) -> tuple[int, int]:
     """``(A, O)`` of a TabularPOMDP, WorldTables or gymnasium environment."""
     if isinstance(world, WorldTables):
         return world.num_actions, world.num_observations
@@ -560,7 +564,7 @@ def _as_population(policy) -> FSCPopulation:
     raise TypeError(f"expected an FSC or FSCPopulation, got {type(policy).__name__}")
 
 
-def rollout(world, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000,
+def rollout(world: TabularPOMDP | WorldTables | gymnasium.Env | gymnasium.vector.VectorEnv, policy: FSC | FSCPopulation, episodes: int, generator: torch.Generator, max_steps: int = 1000,
             gradient: bool = False, engine: str = "auto", discount: float | None = None) -> RolloutResult:
     """Simulate ``episodes`` episodes of every member of ``policy`` (an FSC or FSCPopulation).
 
@@ -638,7 +642,7 @@ class _SingleAsVector:
         return np.array([obs]), np.array([r], dtype=np.float64), np.array([term]), np.array([trunc]), {}
 
 
-def rollout_env(env, policy, episodes: int, generator: torch.Generator, max_steps: int = 1000,
+def rollout_env(env: gymnasium.Env | gymnasium.vector.VectorEnv, policy: FSC | FSCPopulation, episodes: int, generator: torch.Generator, max_steps: int = 1000,
                 gradient: bool = False, discount: float | None = None) -> RolloutResult:
     """The general path of :func:`rollout`: controllers acting in a gymnasium environment.
 
@@ -828,7 +832,8 @@ def _gaps_trace(trace, p, prob_a, prob_c, sizes, tau, g_a, g_c) -> None:
 
 
 # --------------------------------------------------------------------------- references
-def rollout_python(world, fsc: FSC, episodes: int, rng: np.random.Generator, max_steps: int = 1000):
+def rollout_python(world: TabularPOMDP | WorldTables, fsc: FSC, episodes: int, rng: np.random.Generator,
+                   max_steps: int = 1000) -> tuple[np.ndarray, np.ndarray]:
     """A straightforward Python loop over precomputed cumulative tables (reference and baseline).
 
     Returns ``(returns, lengths)`` as numpy arrays of shape ``(episodes,)``."""
@@ -881,7 +886,7 @@ def rollout_python(world, fsc: FSC, episodes: int, rng: np.random.Generator, max
 
 
 def rollout_torch(pomdp: TabularPOMDP, fsc: FSC, episodes: int, generator: torch.Generator,
-                  max_steps: int = 1000, device=None):
+                  max_steps: int = 1000, device: torch.device | str | None = None) -> tuple[Tensor, Tensor]:
     """Vectorised torch rollouts of one controller: a batch of ``episodes`` episodes advanced in
     lock step, finished ones dropped from the batch (reference implementation; runs on ``device``).
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -332,7 +333,7 @@ class QMDPPolicy:
     result : ValueIterationResult, optional (computed by :func:`value_iteration` if omitted)
     """
 
-    def __init__(self, pomdp: TabularPOMDP, result: ValueIterationResult | None = None, **vi_options):
+    def __init__(self, pomdp: TabularPOMDP, result: ValueIterationResult | None = None, **vi_options: Any):
         self.pomdp = pomdp
         self.result = result if result is not None else value_iteration(pomdp, **vi_options)
 
