@@ -8,6 +8,8 @@ so it works in a fresh interpreter with no other import.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 NAMESPACE = "ignota"
 
 #: the names of :data:`ignota.models.worlds.WORLDS`, in its order (``tests/models/test_gym_env.py``
@@ -33,7 +35,7 @@ def env_id(world: str, version: int = 0) -> str:
     return f"{NAMESPACE}/{camel}-v{version}"
 
 
-def register(worlds=WORLD_NAMES) -> list[str]:
+def register(worlds: Iterable[str] = WORLD_NAMES) -> list[str]:
     """Register ``worlds`` with gymnasium (ids from :func:`env_id`, kwargs ``{"source": world}``);
     ids already registered are left alone. Returns the ids (none if gymnasium is missing)."""
     try:

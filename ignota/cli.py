@@ -124,7 +124,7 @@ def _one_line(error: BaseException) -> str:
     return message or type(error).__name__
 
 
-def print_json(obj) -> None:
+def print_json(obj: object) -> None:
     """One JSON object on one line of stdout, strict JSON (no ``NaN`` or ``Infinity``): a
     non-finite number is written as ``null``, with a warning on stderr naming where it was
     (:func:`ignota.models.atomic.dumps_strict`)."""

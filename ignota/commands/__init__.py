@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 from pathlib import Path
 
@@ -23,7 +24,7 @@ class CLIError(Exception):
     """A user error on the command line: reported as one line, exit status 2."""
 
 
-def add_common(parser, *, seed: bool = True, json: bool = True) -> None:
+def add_common(parser: argparse.ArgumentParser, *, seed: bool = True, json: bool = True) -> None:
     """Options that every subcommand spells the same way."""
     if seed:
         parser.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")

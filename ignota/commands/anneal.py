@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import logging
 import sys
@@ -9,7 +10,7 @@ import sys
 from ignota.commands import CLIError, add_common, check_writable
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "anneal", help="population simulated annealing over finite state controllers (thesis ch. 5)",
         description="Run population simulated annealing (thesis Algorithm 5.1, operators of Table 5.1) on SOURCE "
@@ -131,7 +132,7 @@ def _write_policy(best, path: str, metadata: dict) -> tuple[str, str | None]:
     return str(out), pg
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     import torch
 
     from ignota.cli import print_json

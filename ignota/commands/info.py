@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
+
 from ignota.commands import add_common
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("info", help="summarise a world, .POMDP or .pomdpx file",
                        description="Print a summary of SOURCE (a built-in world's name, a .POMDP file or a SARSOP .pomdpx file).")
     p.add_argument("source", metavar="SOURCE", help="built-in world name or path to a .POMDP or .pomdpx file")
@@ -13,7 +15,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from ignota.cli import print_json
     from ignota.models.sources import load_source
 

@@ -9,17 +9,22 @@ posterior mean (``--point mean``, default) or its mode (``--point map``).
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 import time
+from typing import TYPE_CHECKING
 
 from ignota.commands import CLIError, add_common, check_writable
 from ignota.models.atomic import STDOUT, resolve_target, write_output
 
+if TYPE_CHECKING:
+    from ignota.models.bayes_pomdp import EpisodeBatch
+
 METHODS = ("baum-welch", "vbem")
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "learn", help="learn a POMDP from episodes (Baum-Welch or variational Bayes)",
         description="Learn a POMDP with K hidden states from EPISODES.jsonl (the format `ignota simulate` writes: "
@@ -75,7 +80,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     import torch
 
     from ignota.cli import print_json
@@ -256,7 +261,7 @@ def _output(path: str | None, as_json: bool):
     return out
 
 
-def check_learning_memory(S: int, A: int, O: int, batch, *, tied: bool, rewards: bool) -> None:
+def check_learning_memory(S: int, A: int, O: int, batch: EpisodeBatch, *, tied: bool, rewards: bool) -> None:
     """Refuse (one line, before allocating) a problem whose estimated float64 working set is over
     the memory limit: the model's tables (transition A*S*S, observation (A+1)*S*O, initial S,
     reward A*S*K) held about six times over (parameters, expected counts, prior, posterior, the

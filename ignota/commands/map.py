@@ -3,6 +3,8 @@ sample topological maps (thesis chapter 7) and summarise them."""
 
 from __future__ import annotations
 
+import argparse
+
 from ignota.commands import CLIError, add_common, check_writable
 from ignota.models.atomic import dumps_strict, write_text_atomic
 
@@ -14,7 +16,7 @@ ground-truth labels, for the agreement figures) and "prior" with any of "obstacl
 "odometry_variance" (default 3)."""
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("map", help="infer a topological map (ITM or PTM) by collapsed Gibbs sampling",
                        description="Sample topological maps of DATASET (two-squares, austin, csail, a CARMEN log "
                                    "with corrected poses, or a JSON file of observations) with the ITM or the PTM "
@@ -64,7 +66,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     if args.dataset not in ("two-squares", "austin", "csail") and not Path(args.dataset).exists():

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
+
 from ignota.commands import CLIError
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "reproduce",
         help="reproduce the thesis' tables and figures into a report",
@@ -26,7 +28,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from ignota.experiments.registry import check_scale, experiments, select
     from ignota.experiments.runner import reproduce
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -12,7 +13,7 @@ from ignota.models.atomic import STDOUT, atomic_path, resolve_target
 POLICIES = ("random",)
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("simulate", help="simulate episodes to a JSONL file",
                        description="Simulate episodes of SOURCE and write one JSON object per line with the lists "
                                    "observations, actions, rewards and states (thesis eq. 6.8 order: an episode "
@@ -35,7 +36,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     import torch
 
     from ignota.models import sample_episode

@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
+
 from ignota.commands import add_common
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("worlds", help="list the built-in worlds", description="List the built-in worlds with their sizes.")
     add_common(p, seed=False)
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from ignota.cli import print_json
     from ignota.models.worlds import WORLDS, make_world
 
