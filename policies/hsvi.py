@@ -38,6 +38,7 @@ import logging
 import sys
 import time
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -284,11 +285,11 @@ class HSVIResult:
     def gap(self) -> float:
         return self.upper - self.lower
 
-    def policy(self):
+    def policy(self) -> Callable[[Tensor], int]:
         """``belief (S,) -> action``: greedy on the lower bound (usable with ``BeliefAgent``)."""
         return self.alpha.action
 
-    def action(self, belief) -> int:
+    def action(self, belief: Tensor) -> int:
         """The greedy action on the lower bound at one belief ``(S,)``."""
         return self.alpha.action(belief)
 
@@ -398,11 +399,11 @@ class HSVI:
         b = self._b0[None]
         return float(self._lower(b)[0]), float(self._upper(b)[0])
 
-    def policy(self):
+    def policy(self) -> Callable[[Tensor], int]:
         """The lower-bound policy now: ``belief -> action``."""
         return self.alpha.action
 
-    def action(self, belief) -> int:
+    def action(self, belief: Tensor) -> int:
         """The greedy action on the lower bound now, at one belief ``(S,)``."""
         return self.alpha.action(belief)
 
@@ -610,7 +611,7 @@ class HSVI:
 
 
 def hsvi(pomdp: TabularPOMDP, gap: float = 0.01, time_limit: float | None = None,
-         max_trials: int | None = None, progress: bool = False, log_every: float = 1.0, **options) -> HSVIResult:
+         max_trials: int | None = None, progress: bool = False, log_every: float = 1.0, **options: Any) -> HSVIResult:
     """Solve ``pomdp`` by HSVI to ``gap`` at ``b0`` or the time limit (see :class:`HSVI`).
 
     ``time_limit`` counts the setup (the belief-MDP tensors, the blind and fast informed

@@ -88,7 +88,7 @@ def load_hsvi_state(solver: HSVI, state: dict[str, Any]) -> None:
 
 def resumable_hsvi(pomdp: TabularPOMDP, checkpoint: str | os.PathLike, *, gap: float = 0.01,
                    time_limit: float | None = None, max_trials: int | None = None, every: int = 10,
-                   progress: bool = False, log_every: float = 1.0, **options) -> HSVIResult:
+                   progress: bool = False, log_every: float = 1.0, **options: Any) -> HSVIResult:
     """HSVI as :func:`~ignota.policies.hsvi.hsvi` (same arguments; ``options`` go to :class:`HSVI`),
     checkpointed to ``checkpoint`` every ``every`` trials and at the end, and resumed from it when it
     exists. ``max_trials`` is the total over all runs (the trial counter continues); ``time_limit``

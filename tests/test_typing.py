@@ -25,8 +25,6 @@ PACKAGES = (ignota, ignota.models, ignota.inference, ignota.policies, ignota.exp
 # function and delete its line here. A new public function must be annotated (the test fails otherwise),
 # and a line here that is annotated now fails too, so the list cannot go stale.
 ALLOWLIST: set[str] = {
-    "ignota.commands.solve:register",
-    "ignota.commands.solve:run",
     "ignota.experiments.bayesian_pomdp:mmaze_prior",
     "ignota.experiments.map_plots:draw_map",
     "ignota.experiments.map_plots:save_map",
@@ -154,11 +152,6 @@ ALLOWLIST: set[str] = {
     "ignota.models.sensors:Sensor.sample_parameters",
     "ignota.models.sensors:Sensor.stack",
     "ignota.models.sources:load_source",
-    "ignota.policies.hsvi:HSVI.action",
-    "ignota.policies.hsvi:HSVI.policy",
-    "ignota.policies.hsvi:HSVIResult.action",
-    "ignota.policies.hsvi:HSVIResult.policy",
-    "ignota.policies.hsvi:hsvi",
 }
 
 

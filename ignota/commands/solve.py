@@ -24,6 +24,7 @@ Non-finite bounds are printed as ``null`` in ``--json`` (strict JSON), with a wa
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 import time
@@ -33,7 +34,7 @@ from ignota.commands import CLIError, add_common, check_writable
 METHODS = ("value-iteration", "exact", "hsvi")
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("solve", help="plan in a known POMDP: bounds on V(b0)",
                        description="Solve SOURCE with MDP value iteration, exact POMDP value iteration "
                                    "(incremental pruning) or HSVI, and report bounds on the value of the "
@@ -147,7 +148,7 @@ def _finite_or_null(summary: dict) -> dict:
     return out
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     import torch
 
     from ignota.cli import print_json
