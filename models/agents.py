@@ -101,7 +101,7 @@ class BeliefAgent:
         self.belief, _ = belief_update(self.pomdp, self.belief, action, observation)
 
 
-def as_agent(policy, pomdp: TabularPOMDP | None = None) -> Agent:
+def as_agent(policy: Agent | BeliefPolicy | Callable[[Tensor], int], pomdp: TabularPOMDP | None = None) -> Agent:
     """``policy`` as an :class:`Agent`: an agent is returned as it is; a planner (anything with
     ``action(belief)``, or a callable on beliefs) is wrapped in a :class:`BeliefAgent` over
     ``pomdp`` (default: the planner's own ``pomdp`` attribute)."""

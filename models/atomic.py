@@ -22,7 +22,7 @@ import sys
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Callable, Iterator
 
 __all__ = ["STDOUT", "atomic_path", "dumps_strict", "finite_or_null", "resolve_target", "write_text_atomic",
            "write_output"]
@@ -98,7 +98,8 @@ def write_output(path: str | os.PathLike, text: str, make_parents: bool = False)
     return write_text_atomic(path, text, make_parents=make_parents)
 
 
-def finite_or_null(obj, bad: list[str] | None = None, where: str = "", default=None):
+def finite_or_null(obj: Any, bad: list[str] | None = None, where: str = "",
+                   default: Callable[[Any], Any] | None = None) -> Any:
     """A copy of ``obj`` (dicts, lists and tuples, at any depth) with every non-finite float
     (``nan``, ``inf``, ``-inf``) replaced by ``None``; each one's path (``"upper=nan"``,
     ``"result.trace[2]=inf"``) is appended to ``bad``. ``default`` (as for :func:`json.dumps`)
@@ -121,7 +122,8 @@ def finite_or_null(obj, bad: list[str] | None = None, where: str = "", default=N
     return obj  # json.dumps reports it
 
 
-def dumps_strict(obj, what: str = "the JSON output", default=None, **kwargs) -> str:
+def dumps_strict(obj: Any, what: str = "the JSON output", default: Callable[[Any], Any] | None = None,
+                 **kwargs: Any) -> str:
     """``json.dumps(obj, allow_nan=False, default=default, **kwargs)``, with non-finite numbers
     written as ``null``: then one warning on stderr names ``what`` (the file) and where the
     values were (the first five)."""

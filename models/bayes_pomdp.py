@@ -152,7 +152,7 @@ class EpisodeBatch:
             raise ValueError(f"reward {r[b, t].item()} of episode {b} step {t} is not among the values {values.tolist()}")
         return torch.where(self.action_mask, idx, torch.zeros_like(idx))
 
-    def to(self, device) -> "EpisodeBatch":
+    def to(self, device: torch.device | str) -> "EpisodeBatch":
         mv = lambda x: None if x is None else x.to(device)  # noqa: E731
         return dataclasses.replace(self, observations=mv(self.observations), actions=mv(self.actions),
                                    lengths=mv(self.lengths), rewards=mv(self.rewards), states=mv(self.states))
@@ -175,7 +175,7 @@ class EpisodeBatch:
         states: Sequence[Sequence[int]] | None = None,
         num_observations: int = 0,
         num_actions: int = 1,
-        device=None,
+        device: torch.device | str | None = None,
         where: str = "episode",
     ) -> "EpisodeBatch":
         """From per-episode lists; ``actions``/``rewards``/``states`` optional (None: HMM data).
@@ -224,7 +224,7 @@ class EpisodeBatch:
 
     @classmethod
     def from_episodes(cls, episodes: Iterable[Episode], num_observations: int = 0, num_actions: int = 1,
-                      with_states: bool = False, device=None) -> "EpisodeBatch":
+                      with_states: bool = False, device: torch.device | str | None = None) -> "EpisodeBatch":
         """From :class:`ignota.models.Episode` objects (as :func:`ignota.models.sample_episodes` makes)."""
         eps = list(episodes)
         return cls.from_lists([e.observations for e in eps], [e.actions for e in eps], [e.rewards for e in eps],
@@ -233,7 +233,7 @@ class EpisodeBatch:
 
     @classmethod
     def from_jsonl(cls, path: str | Path, num_observations: int | None = None, num_actions: int | None = None,
-                   with_states: bool = False, device=None) -> "EpisodeBatch":
+                   with_states: bool = False, device: torch.device | str | None = None) -> "EpisodeBatch":
         """From the JSONL that ``ignota simulate`` writes: one object per line with a list
         ``observations`` and optional lists ``actions``, ``rewards`` (and ``states``). Episodes
         without actions are plain HMM data (one action).
@@ -476,7 +476,8 @@ class POMDPParameters(_Tables):
 
     @classmethod
     def random(cls, num_states: int, num_actions: int, num_observations: int, generator: torch.Generator,
-               tied: bool = True, num_rewards: int = 0, concentration: float = 1.0, dtype=None, device=None) -> "POMDPParameters":
+               tied: bool = True, num_rewards: int = 0, concentration: float = 1.0, dtype: torch.dtype | None = None,
+               device: torch.device | str | None = None) -> "POMDPParameters":
         """Rows drawn from a symmetric Dirichlet(``concentration``) with ``generator`` (seeded inits)."""
         dtype = dtype or torch.float64
 
@@ -566,7 +567,8 @@ class DirichletPrior(_Tables):
 
     @classmethod
     def uniform(cls, num_states: int, num_actions: int, num_observations: int, count: float = 1.0,
-                tied: bool = True, num_rewards: int = 0, dtype=None, device=None) -> "DirichletPrior":
+                tied: bool = True, num_rewards: int = 0, dtype: torch.dtype | None = None,
+                device: torch.device | str | None = None) -> "DirichletPrior":
         """Every concentration equal to ``count``."""
         f = lambda *s: torch.full(s, float(count), dtype=dtype or torch.float64, device=device)  # noqa: E731
         S, A, O = num_states, num_actions, num_observations

@@ -97,7 +97,7 @@ class POMDPEnv(gymnasium.Env):
         return {"state": self._state, "state_name": self.pomdp.state_names[self._state],
                 "terminal": bool(self._terminal[self._state]), "steps": self._steps}
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[int, dict[str, Any]]:
         """Start an episode: ``s_1 ~ b0``, ``o_1 ~ initial_observation[s_1]``; returns ``(o_1, info)``."""
         super().reset(seed=seed)
         if options:
@@ -110,7 +110,7 @@ class POMDPEnv(gymnasium.Env):
         self._last = (None, obs, 0.0)
         return obs, self._info()
 
-    def step(self, action):
+    def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
         """One transition: ``s' ~ T[a, s]``, ``o ~ O[a, s']``, reward ``R(a, s, s', o)``.
 
         Returns ``(observation, reward, terminated, truncated, info)``.
@@ -135,7 +135,7 @@ class POMDPEnv(gymnasium.Env):
         self._last = (a, obs, reward)
         return obs, reward, terminated, truncated, self._info()
 
-    def render(self):
+    def render(self) -> str | None:
         if self.render_mode != "ansi":
             return None
         if self._last is None:
@@ -148,7 +148,7 @@ class POMDPEnv(gymnasium.Env):
 
 
 def make_env(source: str | os.PathLike | TabularPOMDP, max_steps: int = 1000,
-             render_mode: str | None = None, **world_options) -> POMDPEnv:
+             render_mode: str | None = None, **world_options: Any) -> POMDPEnv:
     """A :class:`POMDPEnv` for a built-in world's name, a ``.POMDP`` path or a model.
 
     ``world_options`` go to the world's function (e.g. ``discount=0.9`` for ``tiger``)."""

@@ -10,7 +10,12 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["DEFAULT_MAX_MEMORY", "MemoryLimitError", "belief_mdp_bytes", "belief_mdp_nonzeros", "check_memory",
            "check_planner_memory", "format_bytes", "max_memory", "memory_limit", "parse_size", "set_max_memory"]
@@ -53,7 +58,7 @@ def set_max_memory(limit: int | str | None) -> None:
 
 
 @contextmanager
-def memory_limit(limit: int | str):
+def memory_limit(limit: int | str) -> Iterator[None]:
     """:func:`set_max_memory` for the block only; the previous limit (and environment) after it."""
     global _limit
     saved = (_limit, os.environ.get(ENV))
@@ -141,7 +146,7 @@ def _row_counts(t):
     return torch.bincount(idx[0] * n + idx[1], minlength=a * n).reshape(a, n)
 
 
-def belief_mdp_nonzeros(transition, observation) -> int:
+def belief_mdp_nonzeros(transition: torch.Tensor, observation: torch.Tensor) -> int:
     """Non-zeros of ``T[a, s, s'] O[a, s', o]`` (shape ``(A, O, S, S)``) without forming it:
     ``sum_{a, s'} #{s : T[a, s, s'] != 0} * #{o : O[a, s', o] != 0}``. ``transition`` ``(A, S, S)``
     and ``observation`` ``(A, S, O)`` may be dense or sparse (COO or CSR) tensors."""

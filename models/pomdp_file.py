@@ -31,6 +31,7 @@ import math
 import os
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -625,7 +626,7 @@ def _locate_invalid(parser: _Parser, error: POMDPError, tolerance: float) -> POM
     return POMDPParseError(f"{message} (set by the {kind} entry here)", parser.filename, line, column)
 
 
-def read_pomdp(path: str | os.PathLike, **options) -> TabularPOMDP:
+def read_pomdp(path: str | os.PathLike, **options: Any) -> TabularPOMDP:
     """Read a ``.POMDP`` file; the model's name is the file's stem (``tiger.95.POMDP`` -> ``tiger.95``).
 
     ``options`` go to :func:`parse_pomdp` (``dtype``, ``device``, ``name``)."""
@@ -742,7 +743,7 @@ def _write_table(out: list[str], key: str, table: np.ndarray, columns: int) -> N
             out.extend(_row(m[i]) for i in range(m.shape[0]))
 
 
-def write_pomdp(pomdp: TabularPOMDP, path: str | os.PathLike, **options) -> Path:
+def write_pomdp(pomdp: TabularPOMDP, path: str | os.PathLike, **options: Any) -> Path:
     """Write :func:`format_pomdp` of ``pomdp`` to ``path`` atomically (a temporary file, then
     ``os.replace``); ``options`` go to :func:`format_pomdp`. Returns the path."""
     return write_text_atomic(path, format_pomdp(pomdp, **options))

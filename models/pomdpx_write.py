@@ -27,6 +27,7 @@ import math
 import os
 import re
 from pathlib import Path
+from typing import Any
 from typing import Sequence
 from xml.sax.saxutils import escape
 
@@ -135,6 +136,6 @@ def format_pomdpx(pomdp: TabularPOMDP, *, allow_lossy: bool = False, description
     return "\n".join(out)
 
 
-def write_pomdpx(pomdp: TabularPOMDP, path: str | os.PathLike, **options) -> Path:
+def write_pomdpx(pomdp: TabularPOMDP, path: str | os.PathLike, **options: Any) -> Path:
     """Write :func:`format_pomdpx` of ``pomdp`` to ``path`` atomically; returns the path."""
     return write_text_atomic(path, format_pomdpx(pomdp, **options))

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from .pomdp import TabularPOMDP
 
 
-def load_source(source: str, **world_options) -> TabularPOMDP:
+def load_source(source: str, **world_options: Any) -> TabularPOMDP:
     """A built-in world by name (``ignota.models.worlds.WORLDS``) or a Cassandra file by path.
 
     Raises ``ValueError`` naming the source when it is neither."""
