@@ -21,6 +21,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -28,6 +29,9 @@ from ignota.experiments import verdicts
 from ignota.experiments.registry import Experiment, Section, Unit, check_scale, register
 from ignota.inference.bapomdp import BAPOMDPAgent, BayesAdaptivePOMDP
 from ignota.models import TabularPOMDP, sample_episode
+
+if TYPE_CHECKING:
+    from ignota.models.bayes_pomdp import DirichletPrior
 from ignota.models.worlds import make_world
 from ignota.policies.bapomdp_lookahead import BAPOMDPLookahead
 from ignota.policies.lookahead import LookaheadPolicy
@@ -787,7 +791,7 @@ _PRIOR_PARAMETERS = {"weak": (1.0, 0.5), "strong": (5.0, 20.0)}
 OPTIMAL_RETURN = -3.95
 
 
-def mmaze_prior(world: TabularPOMDP, prior: str):
+def mmaze_prior(world: TabularPOMDP, prior: str) -> DirichletPrior:
     """The Dirichlet prior over I, T and the thesis' action-free Z of the M-Maze (eq. 6.53)."""
     from ignota.models.bayes_pomdp import DirichletPrior, biased_prior
 

@@ -90,7 +90,7 @@ def save_map(path, odometry, places, edges=None, sensor=None, title: str = "", t
     return save_figure(fig, path)
 
 
-def save_places_histogram(path, histograms: dict[str, dict], truth: int | None = None, title: str = "") -> Path:
+def save_places_histogram(path: str | Path, histograms: dict[str, dict], truth: int | None = None, title: str = "") -> Path:
     """Bars of the number of samples with each number of places, one series per model."""
     fig, ax = new_figure(figsize=(6, 3.5))
     keys = sorted({int(k) for h in histograms.values() for k in h})
@@ -107,7 +107,7 @@ def save_places_histogram(path, histograms: dict[str, dict], truth: int | None =
     return save_figure(fig, path)
 
 
-def save_traces(path, traces: dict[str, Sequence[float]], ylabel: str = "log-likelihood", title: str = "") -> Path:
+def save_traces(path: str | Path, traces: dict[str, Sequence[float]], ylabel: str = "log-likelihood", title: str = "") -> Path:
     fig, ax = new_figure(figsize=(6, 3.5))
     for name, tr in traces.items():
         ax.plot(np.asarray(tr), lw=0.6, label=name)

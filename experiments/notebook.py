@@ -10,6 +10,11 @@ from __future__ import annotations
 
 import io
 import os
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["SCALES", "notebook_scale", "markdown_table", "table", "show"]
 
@@ -29,7 +34,7 @@ def notebook_scale(default: str = "quick") -> str:
     return scale
 
 
-def markdown_table(header, rows, digits: int = 4) -> str:
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]], digits: int = 4) -> str:
     """A markdown table: floats to ``digits`` significant digits, ``|`` escaped in cells."""
     def fmt(x) -> str:
         return (f"{x:.{digits}g}" if isinstance(x, float) else str(x)).replace("|", "\\|")
@@ -39,14 +44,14 @@ def markdown_table(header, rows, digits: int = 4) -> str:
     return "\n".join(lines)
 
 
-def table(header, rows, digits: int = 4) -> None:
+def table(header: Sequence[str], rows: Iterable[Sequence[Any]], digits: int = 4) -> None:
     """Show a small markdown table in the notebook (no pandas needed)."""
     from IPython.display import Markdown, display
 
     display(Markdown(markdown_table(header, rows, digits)))
 
 
-def show(fig, dpi: int = 90) -> None:
+def show(fig: Figure, dpi: int = 90) -> None:
     """Display a figure as PNG whatever the matplotlib backend, then close it."""
     import matplotlib.pyplot as plt
     from IPython.display import Image, display

@@ -4,15 +4,20 @@ writing a report's PNGs never changes the backend of a notebook or script that i
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from matplotlib.figure import Figure
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
 
 from ignota.models.atomic import atomic_path
 
 __all__ = ["new_figure", "save_figure", "draw_walls"]
 
 
-def new_figure(figsize: tuple[float, float] = (6.4, 4.0), nrows: int = 1, ncols: int = 1, **kwargs):
+def new_figure(figsize: tuple[float, float] = (6.4, 4.0), nrows: int = 1, ncols: int = 1,
+               **kwargs: Any) -> tuple[Figure, Any]:
     """A ``(figure, axes)`` pair like ``pyplot.subplots``, with no global figure manager."""
     fig = Figure(figsize=figsize)
     axes = fig.subplots(nrows, ncols, **kwargs)
@@ -26,7 +31,8 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
     return Path(path)
 
 
-def draw_walls(ax, walls: dict[int, tuple[bool, bool, bool, bool]], size: int, color: str = "k", lw: float = 2.5):
+def draw_walls(ax: Axes, walls: dict[int, tuple[bool, bool, bool, bool]], size: int, color: str = "k",
+               lw: float = 2.5) -> int:
     """Draw a grid maze's walls over an ``imshow`` of its ``size x size`` squares (square ``k``,
     numbered from 1 row by row, is centred at column ``(k - 1) % size``, row ``(k - 1) // size``);
     ``walls[k]`` says whether walls bound it to the north, east, south and west."""

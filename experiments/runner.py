@@ -33,7 +33,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 from ignota.models.atomic import dumps_strict, finite_or_null, write_text_atomic
 
@@ -50,7 +50,7 @@ class Interrupted(KeyboardInterrupt):
         self.signum = int(signum)
 
 
-def write_json_atomic(path: Path, obj) -> None:
+def write_json_atomic(path: Path, obj: Any) -> None:
     """Strict JSON (numpy and torch values converted): a non-finite number is written as null,
     with one warning on stderr naming the file and where it was."""
     text = dumps_strict(obj, str(path), default=_json_default, indent=1, sort_keys=False)

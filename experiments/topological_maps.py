@@ -25,6 +25,8 @@ experiment's units one model each.
 from __future__ import annotations
 
 import math
+import os
+from typing import TYPE_CHECKING
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -35,6 +37,9 @@ from ignota.experiments import verdicts
 from ignota.experiments.registry import Experiment, Section, Unit, check_scale, register
 from ignota.inference.map_summary import MapSummary, fit_map
 from ignota.models.sensors import ObstacleSensor, OdometrySensor, ProductSensor
+
+if TYPE_CHECKING:
+    from ignota.models.robot_data import RobotDataset
 
 __all__ = [
     "TWO_SQUARES_EDGES",
@@ -329,7 +334,7 @@ class MapProblem:
     metadata: dict = field(default_factory=dict)
 
 
-def json_problem(path) -> MapProblem:
+def json_problem(path: str | os.PathLike) -> MapProblem:
     """Read a JSON data set: one object with "obstacle" (a list of T lists of 0/1 readings, any
     number of detectors), "odometry" (a list of T [x, y] pairs), or both; optional "places" (T
     ground-truth labels) and "prior" with any of "obstacle" [a, b], "odometry_mean" [x, y]
@@ -435,7 +440,8 @@ DEFAULT_LASER_SCALE = "std"
 DEFAULT_MATCHER = "correlative"
 
 
-def robot_problem(dataset, matcher: str = "idc", combine: str = "mean", cache_dir=None, *,
+def robot_problem(dataset: RobotDataset, matcher: str = "idc", combine: str = "mean",
+                  cache_dir: str | os.PathLike | None = None, *,
                   laser_scale: str | float = "std", device: str = "cpu", progress: bool = False,
                   odometry_gate: float | None = None) -> MapProblem:
     """A :class:`ignota.models.robot_data.RobotDataset` with the laser sensor on pairwise
@@ -453,7 +459,7 @@ def robot_problem(dataset, matcher: str = "idc", combine: str = "mean", cache_di
                       np.asarray(dataset.place_positions), dict(dataset.metadata))
 
 
-def load_problem(dataset: str, seed: int = 0, cache_dir=None, *, matcher: str = "idc", laser_scale: str | float = "std",
+def load_problem(dataset: str, seed: int = 0, cache_dir: str | os.PathLike | None = None, *, matcher: str = "idc", laser_scale: str | float = "std",
                  places: int | None = None, place_radius: float = 1.5, place_separation: float = 8.0,
                  walk: str = "simulated", device: str = "cpu", progress: bool = False,
                  odometry_gate: float | None = None) -> MapProblem:
@@ -519,7 +525,7 @@ class AustinConfig:
     combine: str = "mean"
 
 
-def run_austin(config: AustinConfig = AustinConfig(), model: str = "itm", robot_dir=None) -> tuple[MapSummary, MapProblem]:
+def run_austin(config: AustinConfig = AustinConfig(), model: str = "itm", robot_dir: str | os.PathLike | None = None) -> tuple[MapSummary, MapProblem]:
     from ignota.models import robot_data
 
     ds = robot_data.austin_dataset(robot_dir, seed=config.data_seed, n_observations=config.num_observations)

@@ -25,22 +25,8 @@ PACKAGES = (ignota, ignota.models, ignota.inference, ignota.policies, ignota.exp
 # function and delete its line here. A new public function must be annotated (the test fails otherwise),
 # and a line here that is annotated now fails too, so the list cannot go stale.
 ALLOWLIST: set[str] = {
-    "ignota.experiments.bayesian_pomdp:mmaze_prior",
     "ignota.experiments.map_plots:draw_map",
     "ignota.experiments.map_plots:save_map",
-    "ignota.experiments.map_plots:save_places_histogram",
-    "ignota.experiments.map_plots:save_traces",
-    "ignota.experiments.notebook:markdown_table",
-    "ignota.experiments.notebook:show",
-    "ignota.experiments.notebook:table",
-    "ignota.experiments.plotting:draw_walls",
-    "ignota.experiments.plotting:new_figure",
-    "ignota.experiments.registry:Experiment.estimated_seconds",
-    "ignota.experiments.runner:write_json_atomic",
-    "ignota.experiments.topological_maps:json_problem",
-    "ignota.experiments.topological_maps:load_problem",
-    "ignota.experiments.topological_maps:robot_problem",
-    "ignota.experiments.topological_maps:run_austin",
     "ignota.models.action_hmm:episode_likelihood",
     "ignota.models.action_hmm:step_matrices",
     "ignota.models.hmm_kernels:forward_backward_kernel",
@@ -154,9 +140,10 @@ def _callables(module: object, module_name: str) -> Iterator[tuple[str, object]]
         if inspect.isfunction(obj) and obj.__module__ == module_name:
             yield name, obj
         elif inspect.isclass(obj) and obj.__module__ == module_name:
+            fields = getattr(obj, "__dataclass_fields__", {})
             for attr, member in vars(obj).items():
-                if attr.startswith("_") and attr != "__init__":
-                    continue
+                if (attr.startswith("_") and attr != "__init__") or attr in fields:
+                    continue  # a dataclass field whose default is a function is data, not a method
                 if isinstance(member, (staticmethod, classmethod)):
                     member = member.__func__
                 elif isinstance(member, property):
