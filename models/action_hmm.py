@@ -21,8 +21,13 @@ The posteriors (gradients of this log-likelihood) are in :mod:`ignota.inference.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from pyro.distributions import TorchDistribution
 
 __all__ = ["log_matmul", "scan_log_likelihood", "step_matrices", "episode_likelihood", "compiled_log_likelihood",
            "compiled_applies"]
@@ -53,7 +58,7 @@ def _product(x: Tensor) -> Tensor:
     return x.squeeze(-3)
 
 
-def step_matrices(log_transition: Tensor, actions: Tensor, lengths: Tensor | None, batch_shape) -> Tensor:
+def step_matrices(log_transition: Tensor, actions: Tensor, lengths: Tensor | None, batch_shape: torch.Size | tuple[int, ...]) -> Tensor:
     """ln T[a_t] per step, ``batch_shape + (T - 1, S, S)``, the log-identity past each episode's end."""
     A, S = log_transition.shape[-3], log_transition.shape[-1]
     steps = actions.shape[-1]
@@ -151,7 +156,7 @@ def _distribution_class():
 
 def episode_likelihood(initial: Tensor, transition: Tensor, observation: Tensor, actions: Tensor, lengths: Tensor,
                        *, tied: bool, initial_observation: Tensor | None = None, reward: Tensor | None = None,
-                       reward_symbols: Tensor | None = None, method: str = "auto"):
+                       reward_symbols: Tensor | None = None, method: str = "auto") -> TorchDistribution:
     """The episodes' observations as one Pyro distribution, the hidden chain summed out.
 
     Parameters (probabilities, any batch shape on the left that broadcasts with ``(B,)``)

@@ -36,10 +36,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from .sensors import Sensor
 
 __all__ = [
     "EDGE_MODELS",
@@ -183,7 +186,7 @@ def _beta(a: torch.Tensor, b: torch.Tensor, generator: torch.Generator) -> torch
     return out
 
 
-def sample_itm(prior: ITMPrior, sensor, num_observations: int, generator: torch.Generator,
+def sample_itm(prior: ITMPrior, sensor: Sensor, num_observations: int, generator: torch.Generator,
                start: int | None = None) -> ITMSample:
     """Draw ``C``, ``E``, theta, a walk of ``num_observations`` places and its observations from
     the (truncated) generative model, with randomness only from ``generator``."""
@@ -213,7 +216,8 @@ def sample_itm(prior: ITMPrior, sensor, num_observations: int, generator: torch.
     return ITMSample(edges, conn, params, torch.tensor(places), sensor.stack(xs), complete)
 
 
-def itm_model(sensor, num_observations: int, prior: ITMPrior, num_maps: int = 1, observations=None):
+def itm_model(sensor: Sensor, num_observations: int, prior: ITMPrior, num_maps: int = 1,
+              observations: Any = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The ITM as a Pyro model, vectorised over ``num_maps`` independent maps (plate ``maps``).
 
     Sites: ``C`` and ``E`` of shape ``(num_maps, K, K)`` (``edge_model="exact"``; the thesis'

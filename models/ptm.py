@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from .sensors import Sensor
 
 __all__ = ["PTMPrior", "crp_log_prob", "canonical_partition", "synthesised_edges", "ptm_model", "sample_ptm"]
 
@@ -58,7 +61,7 @@ def synthesised_edges(places: Sequence[int], capacity: int | None = None) -> np.
     return out
 
 
-def ptm_model(sensor, num_observations: int, prior: PTMPrior, observations=None):
+def ptm_model(sensor: Sensor, num_observations: int, prior: PTMPrior, observations: Any = None) -> torch.Tensor:
     """The PTM as a Pyro model: ``z_t`` from the CRP's sequential form, a place's theta drawn
     when it opens, ``x_t ~ F(theta_{z_t})``. Returns the (T,) long tensor of places."""
     import pyro
@@ -81,7 +84,8 @@ def ptm_model(sensor, num_observations: int, prior: PTMPrior, observations=None)
     return torch.tensor(places)
 
 
-def sample_ptm(prior: PTMPrior, sensor, num_observations: int, generator: torch.Generator):
+def sample_ptm(prior: PTMPrior, sensor: Sensor, num_observations: int,
+               generator: torch.Generator) -> tuple[torch.Tensor, list[Any], Any]:
     """Draw a partition, per-place theta and observations, randomness only from ``generator``.
     Returns ``(places (T,) long, parameters list, observations)``."""
     if not isinstance(generator, torch.Generator):
