@@ -39,9 +39,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = [
     "CorrelativeTable",
@@ -91,7 +95,7 @@ def _wrap(a):
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def relative_pose(reference_pose, new_pose) -> np.ndarray:
+def relative_pose(reference_pose: ArrayLike, new_pose: ArrayLike) -> np.ndarray:
     """The transform ``(dx, dy, dtheta)`` taking points of a scan taken at ``new_pose`` into
     the frame of a scan taken at ``reference_pose`` (world poses ``(x, y, theta)``), ``(3,)``."""
     xr, yr, tr = (float(v) for v in reference_pose)
@@ -101,7 +105,7 @@ def relative_pose(reference_pose, new_pose) -> np.ndarray:
     return np.array([c * dx + s * dy, -s * dx + c * dy, float(_wrap(tn - tr))])
 
 
-def compose(a, b) -> np.ndarray:
+def compose(a: ArrayLike, b: ArrayLike) -> np.ndarray:
     """Compose transforms: apply ``b`` then ``a`` (``p -> R_a (R_b p + t_b) + t_a``), ``(3,)``."""
     ca, sa = math.cos(a[2]), math.sin(a[2])
     return np.array(
@@ -109,7 +113,7 @@ def compose(a, b) -> np.ndarray:
     )
 
 
-def transform_points(points, transform) -> np.ndarray:
+def transform_points(points: ArrayLike, transform: ArrayLike) -> np.ndarray:
     """``R(dtheta) p + (dx, dy)`` for points ``(n, 2)``; returns ``(n, 2)``."""
     p = np.asarray(points, dtype=np.float64)
     dx, dy, th = (float(v) for v in transform)
@@ -321,7 +325,7 @@ def idc_batch(
     return T, iterations, ~active
 
 
-def match_error(reference, scan, transform, max_distance: float = 1.0) -> tuple[float, float]:
+def match_error(reference: ArrayLike, scan: ArrayLike, transform: ArrayLike, max_distance: float = 1.0) -> tuple[float, float]:
     """Truncated mean squared closest-point distance of a match (thesis 7.3.1, see module doc).
 
     Parameters
@@ -353,13 +357,13 @@ def _nearest_d2(ref: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def idc(
-    reference,
-    scan,
-    initial=(0.0, 0.0, 0.0),
+    reference: ArrayLike,
+    scan: ArrayLike,
+    initial: ArrayLike = (0.0, 0.0, 0.0),
     *,
     max_distance: float = 1.0,
     device: str | torch.device = "cpu",
-    **options,
+    **options: Any,
 ) -> MatchResult:
     """Match ``scan`` against ``reference`` by Iterative Dual Correspondence (:func:`idc_batch`).
 
@@ -416,7 +420,7 @@ class CorrelativeTable:
 
     def __init__(
         self,
-        reference,
+        reference: ArrayLike,
         resolution: float = 0.05,
         sigma: float = 0.1,
         max_shift: float = 3.0,
@@ -499,9 +503,9 @@ def _rotation_steps(rotation_window: float, rotation_step: float, device) -> tor
 
 
 def correlative_match(
-    reference,
-    scan,
-    initial=(0.0, 0.0, 0.0),
+    reference: ArrayLike,
+    scan: ArrayLike,
+    initial: ArrayLike = (0.0, 0.0, 0.0),
     *,
     table: CorrelativeTable | None = None,
     translation_window: float = 2.0,
@@ -630,7 +634,7 @@ def _polish(ref: np.ndarray, new: np.ndarray, T: np.ndarray, device) -> tuple[np
 # batched correlative matching: many pairs and candidate transforms in one tensor program
 
 
-def decimate(points, spacing: float = 0.1) -> np.ndarray:
+def decimate(points: ArrayLike, spacing: float = 0.1) -> np.ndarray:
     """Thin a scan for correlative scoring: walk the points in bearing order and keep one only
     when it lies at least ``spacing`` (m) from the last one kept (Olson 2009 decimates scans the
     same way; near walls at 1 degree a scan's points are a few cm apart). ``(n, 2) -> (n', 2)``."""
@@ -706,8 +710,8 @@ class _TableStack:
 def correlative_batch(
     references: list,
     scans: list,
-    pairs,
-    initial=None,
+    pairs: ArrayLike,
+    initial: ArrayLike | None = None,
     *,
     translation_window: float = 2.0,
     rotation_window: float = math.pi,
@@ -722,7 +726,7 @@ def correlative_batch(
     max_range: float = 0.0,
     budget: int = 20_000_000,
     device: str | torch.device = "cpu",
-    progress=None,
+    progress: Callable[[int], object] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Correlative scan matching (Olson 2009) of many pairs at once, every candidate transform of
     a chunk of pairs scored in one gather; the same grid and optimum as :func:`correlative_match`.
