@@ -54,11 +54,17 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from .carmen import LaserScan, read_austin_points, read_carmen
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from .laser import MatchErrors
 
 __all__ = [
     "PlaceSelection",
@@ -87,8 +93,8 @@ def _normal(generator, size: int) -> np.ndarray:
 
 
 def synthesise_odometry(
-    positions,
-    generator,
+    positions: ArrayLike,
+    generator: torch.Generator | np.random.Generator,
     *,
     initial_heading: float | None = None,
     turn_sd: float = 0.01,
@@ -195,7 +201,7 @@ class PlaceSelection:
 
 
 def select_places(
-    poses,
+    poses: ArrayLike,
     *,
     n_places: int | None = None,
     radius: float = 1.5,
@@ -305,7 +311,8 @@ class RobotDataset:
         """Each scan's valid end points in its laser frame, ``(n_t, 2)`` each."""
         return [s.points() for s in self.scans]
 
-    def match_errors(self, method: str = "correlative", cache_dir=None, **options):
+    def match_errors(self, method: str = "correlative", cache_dir: str | os.PathLike | None = None,
+                     **options: Any) -> MatchErrors:
         """Pairwise match errors of the scans (:func:`ignota.models.laser.pairwise_match_errors`),
         cached in ``cache_dir`` (default :func:`ignota.models.laser.default_cache_dir`; ``False``
         for no cache). The laser sensor's observations for this data set."""
@@ -315,14 +322,15 @@ class RobotDataset:
             cache_dir = default_cache_dir()
         return pairwise_match_errors(self.points(), method, cache_dir=cache_dir or None, **options)
 
-    def observations(self, method: str = "correlative", cache_dir=None, **options) -> tuple:
+    def observations(self, method: str = "correlative", cache_dir: str | os.PathLike | None = None,
+                     **options: Any) -> tuple:
         """``(match errors, odometry (T, 2))``: the observations of
         ``ProductSensor(LaserSensor(...), OdometrySensor(...))``."""
         return self.match_errors(method, cache_dir, **options), self.odometry[:, :2].copy()
 
 
 def carmen_dataset(
-    path,
+    path: str | os.PathLike,
     *,
     name: str | None = None,
     n_places: int | None = None,
@@ -461,7 +469,7 @@ def carmen_dataset(
     )
 
 
-def austin_dataset(robot_dir=None, *, seed: int = 0, walk: str = "simulated", n_observations: int = 31,
+def austin_dataset(robot_dir: str | os.PathLike | None = None, *, seed: int = 0, walk: str = "simulated", n_observations: int = 31,
                    radius: float = 1.5, n_places: int | None = 9, min_separation: float = 8.0) -> RobotDataset:
     """The Austin (ACES) data set of thesis 7.5.2: nine places chosen by :func:`select_places`
     from ``aces-corrected.log.gz`` (its corridor crossings and corners, 8 m apart), a simulated
@@ -472,7 +480,7 @@ def austin_dataset(robot_dir=None, *, seed: int = 0, walk: str = "simulated", n_
                           min_separation=min_separation, walk=walk, n_observations=n_observations, seed=seed)
 
 
-def csail_dataset(robot_dir=None, *, seed: int = 0, walk: str = "simulated", n_observations: int | None = None,
+def csail_dataset(robot_dir: str | os.PathLike | None = None, *, seed: int = 0, walk: str = "simulated", n_observations: int | None = None,
                   n_places: int | None = None, radius: float = 1.5, min_separation: float = 8.0) -> RobotDataset:
     """The MIT CSAIL log through the same procedure (every qualifying place, 8 m apart)."""
     root = Path(robot_dir) if robot_dir is not None else _shared_robot_dir()
@@ -493,7 +501,7 @@ def _rigid_fit_2d(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, 
     return ang, t, float(np.sqrt((res**2).sum(1).mean()))
 
 
-def austin_subset_check(dataset: RobotDataset, subset_path=None, *, cluster_radius: float = 4.0,
+def austin_subset_check(dataset: RobotDataset, subset_path: str | os.PathLike | None = None, *, cluster_radius: float = 4.0,
                         match_scans: bool = False, per_place: int = 2) -> dict:
     """Cross-check the chosen places against the author's 31-scan subset.
 
