@@ -33,10 +33,13 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 from .atomic import atomic_path
 from .scan_matching import (
@@ -163,7 +166,7 @@ def pairwise_match_errors(
     batched: bool = True,
     symmetric_search: bool = True,
     candidates: np.ndarray | None = None,
-    **options,
+    **options: Any,
 ) -> MatchErrors:
     """Match every ordered pair of scans (thesis 7.3.1: the author also computed the full,
     asymmetric matrix).
@@ -312,7 +315,7 @@ def pairwise_match_errors(
     return result
 
 
-def odometry_candidates(odometry, gate: float) -> np.ndarray:
+def odometry_candidates(odometry: ArrayLike, gate: float) -> np.ndarray:
     """The odometry-consistent candidate filter: pairs whose odometry positions ``(T, 2)`` lie
     within ``gate`` metres of each other, a ``(T, T)`` boolean matrix for
     :func:`pairwise_match_errors`. Odometry drifts, so the gate must exceed the drift between
@@ -364,7 +367,7 @@ class LaserSensor(Sensor):
             raise ValueError(f"LaserSensor: a numeric scale must be positive, got {scale!r}")
         self.combine, self.scale, self.symmetric = combine, scale, bool(symmetric)
 
-    def prepare(self, observations) -> dict:
+    def prepare(self, observations: MatchErrors | np.ndarray | torch.Tensor) -> dict[str, Any]:
         if isinstance(observations, MatchErrors):
             e = observations.errors
         else:
@@ -389,20 +392,20 @@ class LaserSensor(Sensor):
             raise ValueError(f"LaserSensor: the scale computed from the errors is {s}; all scans match perfectly?")
         return {"d": d, "s": float(s)}
 
-    def num_observations(self, data) -> int:
+    def num_observations(self, data: dict[str, Any]) -> int:
         return int(len(data["d"]))
 
-    def empty_stats(self, data, capacity: int) -> dict:
+    def empty_stats(self, data: dict[str, Any], capacity: int) -> dict[str, np.ndarray]:
         T = len(data["d"])
         return {"sum": np.zeros((capacity, T)), "sum_sq": np.zeros((capacity, T)), "n": np.zeros(capacity)}
 
-    def add(self, stats, data, place, t):
+    def add(self, stats: dict[str, np.ndarray], data: dict[str, Any], place: int, t: int) -> None:
         row = data["d"][t]  # e_{t m} for every m: symmetric, or the row of matches against t
         stats["sum"][place] += row
         stats["sum_sq"][place] += row * row
         stats["n"][place] += 1.0
 
-    def remove(self, stats, data, place, t):
+    def remove(self, stats: dict[str, np.ndarray], data: dict[str, Any], place: int, t: int) -> None:
         row = data["d"][t]
         stats["sum"][place] -= row
         stats["sum_sq"][place] -= row * row
@@ -411,7 +414,7 @@ class LaserSensor(Sensor):
     def _log_normal(self, e, s):
         return -_LOG_SQRT_2PI - math.log(s) - 0.5 * (e / s) ** 2
 
-    def log_predictive(self, stats, data, t) -> np.ndarray:
+    def log_predictive(self, stats: dict[str, np.ndarray], data: dict[str, Any], t: int) -> np.ndarray:
         s = data["s"]
         n = stats["n"]
         empty = self._log_normal(s, s)
@@ -420,7 +423,7 @@ class LaserSensor(Sensor):
             return np.where(n > 0.5, self._log_normal(avg, s), empty)
         return empty - 0.5 * (stats["sum_sq"][:, t] - n * s * s) / (s * s)
 
-    def log_marginal(self, data, indices) -> float:
+    def log_marginal(self, data: dict[str, Any], indices: Sequence[int]) -> float:
         """``"sum"``: the joint factor of a place (order-free). ``"mean"``: the product of the
         thesis' predictives with the scans added in the given order (order-dependent: the
         thesis' model has no marginal)."""
