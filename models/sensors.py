@@ -41,11 +41,15 @@ into what ``prepare`` accepts. A sensor without a generative form raises ``NotIm
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
 from scipy.special import betaln
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+    from pyro.distributions import TorchDistribution
 
 __all__ = ["Sensor", "ObstacleSensor", "OdometrySensor", "ProductSensor"]
 
@@ -65,60 +69,60 @@ class Sensor:
     name = "sensor"
 
     # --- collapsed inference -------------------------------------------------------------
-    def prepare(self, observations) -> Any:
+    def prepare(self, observations: Any) -> Any:
         raise NotImplementedError
 
-    def num_observations(self, data) -> int:
+    def num_observations(self, data: Any) -> int:
         return int(len(data))
 
-    def empty_stats(self, data, capacity: int) -> Any:
+    def empty_stats(self, data: Any, capacity: int) -> Any:
         raise NotImplementedError
 
-    def add(self, stats, data, place: int, t: int) -> None:
+    def add(self, stats: Any, data: Any, place: int, t: int) -> None:
         raise NotImplementedError
 
-    def remove(self, stats, data, place: int, t: int) -> None:
+    def remove(self, stats: Any, data: Any, place: int, t: int) -> None:
         raise NotImplementedError
 
-    def log_predictive(self, stats, data, t: int) -> np.ndarray:
+    def log_predictive(self, stats: Any, data: Any, t: int) -> np.ndarray:
         raise NotImplementedError
 
-    def log_marginal(self, data, indices: Sequence[int]) -> float:
+    def log_marginal(self, data: Any, indices: Sequence[int]) -> float:
         raise NotImplementedError
 
-    def conjugate_form(self, data):
+    def conjugate_form(self, data: Any) -> tuple[Any, ...] | None:
         """Optional fast path: ``(bern (T, Db), a (Db,), b (Db,), gauss (T, Dg), mu0 (Dg,),
         v0 (Dg,), v (Dg,))`` when the sensor is independent Beta-Bernoulli and known-variance
         Gaussian dimensions (the samplers then compile the whole sweep); ``None`` otherwise."""
         return None
 
     # --- generative form -----------------------------------------------------------------
-    def prior(self):
+    def prior(self) -> TorchDistribution:
         """H as a ``pyro.distributions`` object (event = one place's theta)."""
         raise NotImplementedError(f"{type(self).__name__} has no generative form")
 
-    def likelihood(self, theta):
+    def likelihood(self, theta: Any) -> TorchDistribution:
         """F(. | theta) as a ``pyro.distributions`` object (event = one observation)."""
         raise NotImplementedError(f"{type(self).__name__} has no generative form")
 
-    def sample_parameters(self, generator: torch.Generator):
+    def sample_parameters(self, generator: torch.Generator) -> Any:
         raise NotImplementedError(f"{type(self).__name__} has no generative form")
 
-    def sample_observation(self, theta, generator: torch.Generator):
+    def sample_observation(self, theta: Any, generator: torch.Generator) -> Any:
         raise NotImplementedError(f"{type(self).__name__} has no generative form")
 
-    def log_likelihood(self, theta, x) -> float:
+    def log_likelihood(self, theta: Any, x: Any) -> float:
         return float(self.likelihood(theta).log_prob(torch.as_tensor(x, dtype=torch.get_default_dtype())).sum())
 
-    def stack(self, xs: list):
+    def stack(self, xs: list) -> Any:
         return torch.stack([torch.as_tensor(x) for x in xs]) if xs else torch.zeros(0)
 
-    def pyro_parameters(self, name: str):
+    def pyro_parameters(self, name: str) -> Any:
         import pyro
 
         return pyro.sample(name, self.prior())
 
-    def pyro_observation(self, name: str, theta, obs=None):
+    def pyro_observation(self, name: str, theta: Any, obs: Any = None) -> Any:
         import pyro
 
         return pyro.sample(name, self.likelihood(theta), obs=obs)
@@ -136,7 +140,7 @@ class ObstacleSensor(Sensor):
 
     name = "obstacle"
 
-    def __init__(self, a=1.0, b=1.0, dims: int = 4):
+    def __init__(self, a: float | Sequence[float] = 1.0, b: float | Sequence[float] = 1.0, dims: int = 4):
         if not isinstance(dims, int) or dims < 1:
             raise ValueError(f"ObstacleSensor: dims must be a positive int, got {dims!r}")
         self.dims = dims
@@ -145,7 +149,7 @@ class ObstacleSensor(Sensor):
         if not (np.all(self.a > 0) and np.all(self.b > 0)):
             raise ValueError(f"ObstacleSensor: Beta parameters must be positive, got a={self.a}, b={self.b}")
 
-    def prepare(self, observations) -> np.ndarray:
+    def prepare(self, observations: ArrayLike) -> np.ndarray:
         x = np.asarray(torch.as_tensor(observations).cpu().numpy() if isinstance(observations, torch.Tensor) else observations,
                        dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != self.dims:
@@ -155,56 +159,56 @@ class ObstacleSensor(Sensor):
             raise ValueError(f"ObstacleSensor: observation {bad[0]} detector {bad[1]} is {x[tuple(bad)]}, expected 0 or 1")
         return x
 
-    def empty_stats(self, data, capacity: int) -> dict:
+    def empty_stats(self, data: np.ndarray, capacity: int) -> dict[str, np.ndarray]:
         return {"ones": np.zeros((capacity, self.dims)), "n": np.zeros(capacity)}
 
-    def conjugate_form(self, data):
+    def conjugate_form(self, data: np.ndarray) -> tuple[np.ndarray, ...]:
         e = np.zeros(0)
         return data, self.a, self.b, np.zeros((len(data), 0)), e, e, e
 
-    def add(self, stats, data, place, t):
+    def add(self, stats: dict[str, np.ndarray], data: np.ndarray, place: int, t: int) -> None:
         stats["ones"][place] += data[t]
         stats["n"][place] += 1.0
 
-    def remove(self, stats, data, place, t):
+    def remove(self, stats: dict[str, np.ndarray], data: np.ndarray, place: int, t: int) -> None:
         stats["ones"][place] -= data[t]
         stats["n"][place] -= 1.0
 
-    def log_predictive(self, stats, data, t) -> np.ndarray:
+    def log_predictive(self, stats: dict[str, np.ndarray], data: np.ndarray, t: int) -> np.ndarray:
         x = data[t]
         n = stats["n"][:, None]
         p1 = (self.a + stats["ones"]) / (self.a + self.b + n)  # (K, D)
         return np.log(np.where(x > 0.5, p1, 1.0 - p1)).sum(axis=1)
 
-    def log_marginal(self, data, indices) -> float:
+    def log_marginal(self, data: np.ndarray, indices: Sequence[int]) -> float:
         idx = np.asarray(list(indices), dtype=np.int64)
         ones = data[idx].sum(axis=0) if len(idx) else np.zeros(self.dims)
         zeros = len(idx) - ones
         return float((betaln(self.a + ones, self.b + zeros) - betaln(self.a, self.b)).sum())
 
-    def prior(self):
+    def prior(self) -> TorchDistribution:
         import pyro.distributions as dist
 
         return dist.Beta(torch.as_tensor(self.a), torch.as_tensor(self.b)).to_event(1)
 
-    def likelihood(self, theta):
+    def likelihood(self, theta: ArrayLike) -> TorchDistribution:
         import pyro.distributions as dist
 
         return dist.Bernoulli(probs=torch.as_tensor(theta)).to_event(1)
 
-    def sample_parameters(self, generator):
+    def sample_parameters(self, generator: torch.Generator) -> torch.Tensor:
         g = _as_generator(generator)
         # Beta via two Gammas, drawn with the explicit generator
         x = torch._standard_gamma(torch.as_tensor(self.a), generator=g)
         y = torch._standard_gamma(torch.as_tensor(self.b), generator=g)
         return x / (x + y)
 
-    def log_likelihood(self, theta, x) -> float:
+    def log_likelihood(self, theta: ArrayLike, x: ArrayLike) -> float:
         theta = np.asarray(theta, dtype=np.float64)
         x = np.asarray(x, dtype=np.float64)
         return float(np.log(np.where(x > 0.5, theta, 1.0 - theta)).sum())
 
-    def sample_observation(self, theta, generator):
+    def sample_observation(self, theta: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         g = _as_generator(generator)
         theta = torch.as_tensor(theta)
         return (torch.rand(theta.shape, generator=g, dtype=theta.dtype) < theta).to(theta.dtype)
@@ -225,7 +229,8 @@ class OdometrySensor(Sensor):
     name = "odometry"
     dims = 2
 
-    def __init__(self, prior_mean=(0.0, 0.0), prior_variance=10.0, variance=3.0):
+    def __init__(self, prior_mean: Sequence[float] = (0.0, 0.0),
+                 prior_variance: float | Sequence[float] = 10.0, variance: float | Sequence[float] = 3.0):
         self.prior_mean = np.broadcast_to(np.asarray(prior_mean, dtype=np.float64), (2,)).copy()
         self.prior_variance = np.broadcast_to(np.asarray(prior_variance, dtype=np.float64), (2,)).copy()
         self.variance = np.broadcast_to(np.asarray(variance, dtype=np.float64), (2,)).copy()
@@ -233,7 +238,7 @@ class OdometrySensor(Sensor):
             raise ValueError(f"OdometrySensor: variances must be positive, got prior_variance={self.prior_variance}, "
                              f"variance={self.variance}")
 
-    def prepare(self, observations) -> np.ndarray:
+    def prepare(self, observations: ArrayLike) -> np.ndarray:
         x = np.asarray(observations.cpu().numpy() if isinstance(observations, torch.Tensor) else observations,
                        dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != 2:
@@ -242,34 +247,34 @@ class OdometrySensor(Sensor):
             raise ValueError(f"OdometrySensor: observation {int(np.argwhere(~np.isfinite(x))[0, 0])} is not finite")
         return x
 
-    def empty_stats(self, data, capacity: int) -> dict:
+    def empty_stats(self, data: np.ndarray, capacity: int) -> dict[str, np.ndarray]:
         return {"sum": np.zeros((capacity, 2)), "n": np.zeros(capacity)}
 
-    def conjugate_form(self, data):
+    def conjugate_form(self, data: np.ndarray) -> tuple[np.ndarray, ...]:
         e = np.zeros(0)
         return np.zeros((len(data), 0)), e, e, data, self.prior_mean, self.prior_variance, self.variance
 
-    def add(self, stats, data, place, t):
+    def add(self, stats: dict[str, np.ndarray], data: np.ndarray, place: int, t: int) -> None:
         stats["sum"][place] += data[t]
         stats["n"][place] += 1.0
 
-    def remove(self, stats, data, place, t):
+    def remove(self, stats: dict[str, np.ndarray], data: np.ndarray, place: int, t: int) -> None:
         stats["sum"][place] -= data[t]
         stats["n"][place] -= 1.0
 
-    def posterior(self, stats) -> tuple[np.ndarray, np.ndarray]:
+    def posterior(self, stats: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance of theta at every place, shapes (K, 2) (thesis 7.3.1)."""
         precision = 1.0 / self.prior_variance + stats["n"][:, None] / self.variance
         mean = (self.prior_mean / self.prior_variance + stats["sum"] / self.variance) / precision
         return mean, 1.0 / precision
 
-    def log_predictive(self, stats, data, t) -> np.ndarray:
+    def log_predictive(self, stats: dict[str, np.ndarray], data: np.ndarray, t: int) -> np.ndarray:
         mean, var = self.posterior(stats)
         v = var + self.variance
         d = data[t] - mean
         return -0.5 * (_LOG_2PI * 2 + np.log(v).sum(axis=1) + (d * d / v).sum(axis=1))
 
-    def log_marginal(self, data, indices) -> float:
+    def log_marginal(self, data: np.ndarray, indices: Sequence[int]) -> float:
         # per axis the n readings are N(mu 1, s I + s0 1 1^T): Sherman-Morrison and the
         # matrix determinant lemma give the closed form
         idx = np.asarray(list(indices), dtype=np.int64)
@@ -283,26 +288,26 @@ class OdometrySensor(Sensor):
         logdet = (n - 1) * np.log(s) + np.log(s + n * s0)
         return float((-0.5 * (n * _LOG_2PI + logdet + quad)).sum())
 
-    def prior(self):
+    def prior(self) -> TorchDistribution:
         import pyro.distributions as dist
 
         return dist.Normal(torch.as_tensor(self.prior_mean), torch.as_tensor(self.prior_variance).sqrt()).to_event(1)
 
-    def likelihood(self, theta):
+    def likelihood(self, theta: ArrayLike) -> TorchDistribution:
         import pyro.distributions as dist
 
         return dist.Normal(torch.as_tensor(theta), torch.as_tensor(self.variance).sqrt()).to_event(1)
 
-    def log_likelihood(self, theta, x) -> float:
+    def log_likelihood(self, theta: ArrayLike, x: ArrayLike) -> float:
         d = np.asarray(x, dtype=np.float64) - np.asarray(theta, dtype=np.float64)
         return float(-0.5 * (2 * _LOG_2PI + np.log(self.variance).sum() + (d * d / self.variance).sum()))
 
-    def sample_parameters(self, generator):
+    def sample_parameters(self, generator: torch.Generator) -> torch.Tensor:
         g = _as_generator(generator)
         z = torch.randn(2, generator=g)
         return torch.as_tensor(self.prior_mean) + z * torch.as_tensor(self.prior_variance).sqrt()
 
-    def sample_observation(self, theta, generator):
+    def sample_observation(self, theta: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         g = _as_generator(generator)
         theta = torch.as_tensor(theta)
         return theta + torch.randn(2, generator=g, dtype=theta.dtype) * torch.as_tensor(self.variance).sqrt()
@@ -319,7 +324,7 @@ class ProductSensor(Sensor):
             raise TypeError("ProductSensor: give one or more Sensor objects")
         self.components = tuple(components)
 
-    def prepare(self, observations) -> tuple:
+    def prepare(self, observations: Sequence[Any]) -> tuple:
         if not isinstance(observations, (tuple, list)) or len(observations) != len(self.components):
             raise ValueError(f"ProductSensor: observations must be a tuple of {len(self.components)} per-sensor arrays "
                              f"({', '.join(c.name for c in self.components)})")
@@ -329,53 +334,53 @@ class ProductSensor(Sensor):
             raise ValueError(f"ProductSensor: the sensors' data sets have different lengths {sorted(lengths)}")
         return data
 
-    def num_observations(self, data) -> int:
+    def num_observations(self, data: tuple) -> int:
         return self.components[0].num_observations(data[0])
 
-    def conjugate_form(self, data):
+    def conjugate_form(self, data: tuple) -> tuple[np.ndarray, ...] | None:
         forms = [c.conjugate_form(d) for c, d in zip(self.components, data)]
         if any(f is None for f in forms):
             return None
         return tuple(np.concatenate([np.asarray(f[i], dtype=np.float64) for f in forms], axis=1 if i in (0, 3) else 0)
                      for i in range(7))
 
-    def empty_stats(self, data, capacity):
+    def empty_stats(self, data: tuple, capacity: int) -> tuple:
         return tuple(c.empty_stats(d, capacity) for c, d in zip(self.components, data))
 
-    def add(self, stats, data, place, t):
+    def add(self, stats: tuple, data: tuple, place: int, t: int) -> None:
         for c, s, d in zip(self.components, stats, data):
             c.add(s, d, place, t)
 
-    def remove(self, stats, data, place, t):
+    def remove(self, stats: tuple, data: tuple, place: int, t: int) -> None:
         for c, s, d in zip(self.components, stats, data):
             c.remove(s, d, place, t)
 
-    def log_predictive(self, stats, data, t):
+    def log_predictive(self, stats: tuple, data: tuple, t: int) -> np.ndarray:
         out = self.components[0].log_predictive(stats[0], data[0], t)
         for c, s, d in zip(self.components[1:], stats[1:], data[1:]):
             out = out + c.log_predictive(s, d, t)
         return out
 
-    def log_marginal(self, data, indices) -> float:
+    def log_marginal(self, data: tuple, indices: Sequence[int]) -> float:
         indices = list(indices)
         return float(sum(c.log_marginal(d, indices) for c, d in zip(self.components, data)))
 
-    def sample_parameters(self, generator):
+    def sample_parameters(self, generator: torch.Generator) -> tuple:
         return tuple(c.sample_parameters(generator) for c in self.components)
 
-    def sample_observation(self, theta, generator):
+    def sample_observation(self, theta: tuple, generator: torch.Generator) -> tuple:
         return tuple(c.sample_observation(th, generator) for c, th in zip(self.components, theta))
 
-    def log_likelihood(self, theta, x) -> float:
+    def log_likelihood(self, theta: tuple, x: tuple) -> float:
         return float(sum(c.log_likelihood(th, xi) for c, th, xi in zip(self.components, theta, x)))
 
-    def stack(self, xs):
+    def stack(self, xs: list) -> tuple:
         return tuple(c.stack([x[i] for x in xs]) for i, c in enumerate(self.components))
 
-    def pyro_parameters(self, name):
+    def pyro_parameters(self, name: str) -> tuple:
         return tuple(c.pyro_parameters(f"{name}_{c.name}{i}") for i, c in enumerate(self.components))
 
-    def pyro_observation(self, name, theta, obs=None):
+    def pyro_observation(self, name: str, theta: tuple, obs: tuple | None = None) -> tuple:
         obs = obs if obs is not None else (None,) * len(self.components)
         return tuple(c.pyro_observation(f"{name}_{c.name}{i}", th, o)
                      for i, (c, th, o) in enumerate(zip(self.components, theta, obs)))
