@@ -7,7 +7,7 @@ with the truth."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from matplotlib import colormaps
@@ -15,6 +15,12 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
 from .plotting import new_figure, save_figure
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from numpy.typing import ArrayLike
+
+    from ignota.models.sensors import Sensor
 
 __all__ = ["draw_map", "map_legend_handles", "save_map", "save_places_histogram", "save_traces"]
 
@@ -36,8 +42,10 @@ def _place_geometry(odometry: np.ndarray, places: Sequence[int], sensor=None):
     return canon, np.array(centres), np.array(radii)
 
 
-def draw_map(ax, odometry, places, edges=None, sensor=None, title: str = "", truth_positions=None,
-             legend: str | None = "inside"):
+def draw_map(ax: Axes, odometry: ArrayLike, places: Sequence[int] | np.ndarray,
+             edges: ArrayLike | None = None,
+             sensor: Sensor | None = None, title: str = "", truth_positions: ArrayLike | None = None,
+             legend: str | None = "inside") -> None:
     """Draw one map on ``ax``. ``odometry`` (T, 2); ``places`` (T,) labels; ``edges`` (P, P)
     connection intensities over the places in order of first appearance. ``legend``: ``"inside"``
     (the axes' emptiest corner), ``"outside"`` (right of the axes) or None."""
@@ -84,7 +92,9 @@ def map_legend_handles(edges: bool = True, truth: bool = False) -> list:
     return handles
 
 
-def save_map(path, odometry, places, edges=None, sensor=None, title: str = "", truth_positions=None) -> Path:
+def save_map(path: str | Path, odometry: ArrayLike, places: Sequence[int] | np.ndarray,
+             edges: ArrayLike | None = None,
+             sensor: Sensor | None = None, title: str = "", truth_positions: ArrayLike | None = None) -> Path:
     fig, ax = new_figure(figsize=(7.5, 4))
     draw_map(ax, odometry, places, edges, sensor, title, truth_positions, legend="outside")
     return save_figure(fig, path)
