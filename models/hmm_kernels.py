@@ -168,8 +168,11 @@ def _compile():
     return _KERNELS
 
 
-def forward_backward_kernel(initial, transition, likelihood, actions, lengths, weights=None, emission_rows=None,
-                            num_emission_rows=0, likelihood_rows=None, keep_posterior=True):
+def forward_backward_kernel(initial: np.ndarray, transition: np.ndarray, likelihood: np.ndarray, actions: np.ndarray,
+                            lengths: np.ndarray, weights: np.ndarray | None = None,
+                            emission_rows: np.ndarray | None = None, num_emission_rows: int = 0,
+                            likelihood_rows: np.ndarray | None = None,
+                            keep_posterior: bool = True) -> tuple[np.ndarray | None, ...]:
     """Run the compiled forward-backward; returns (log_lik (B,), gamma (B, T, S), xi (A, S, S),
     initial_counts (S,), status) with ``status = (b, t)`` of the first step of probability zero,
     or ``(-1, -1)``. ``weights`` (B,), default 1: the counts xi and initial_counts are
@@ -212,7 +215,8 @@ def forward_backward_kernel(initial, transition, likelihood, actions, lengths, w
     return log_lik, gamma, xi, init_counts, status, emission_counts
 
 
-def viterbi_kernel(log_initial, log_transition, log_likelihood, actions, lengths):
+def viterbi_kernel(log_initial: np.ndarray, log_transition: np.ndarray, log_likelihood: np.ndarray,
+                   actions: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Compiled max-product decoding; returns (paths (B, T) int64, best log joint (B,))."""
     k = _compile()["viterbi"]
     B, T, S = log_likelihood.shape

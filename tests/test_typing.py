@@ -25,8 +25,6 @@ PACKAGES = (ignota, ignota.models, ignota.inference, ignota.policies, ignota.exp
 # function and delete its line here. A new public function must be annotated (the test fails otherwise),
 # and a line here that is annotated now fails too, so the list cannot go stale.
 ALLOWLIST: set[str] = {
-    "ignota.models.hmm_kernels:forward_backward_kernel",
-    "ignota.models.hmm_kernels:viterbi_kernel",
     "ignota.models.limits:check_planner_memory",
 }
 
