@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import torch
 
+    from .pomdp import TabularPOMDP
+
 __all__ = ["DEFAULT_MAX_MEMORY", "MemoryLimitError", "belief_mdp_bytes", "belief_mdp_nonzeros", "check_memory",
            "check_planner_memory", "format_bytes", "max_memory", "memory_limit", "parse_size", "set_max_memory"]
 
@@ -153,7 +155,7 @@ def belief_mdp_nonzeros(transition: torch.Tensor, observation: torch.Tensor) -> 
     return int((_column_counts(transition) * _row_counts(observation)).sum())
 
 
-def check_planner_memory(pomdp, sparse: bool | None = None, limit: int | None = None) -> int:
+def check_planner_memory(pomdp: TabularPOMDP, sparse: bool | None = None, limit: int | None = None) -> int:
     """Refuse (:class:`MemoryLimitError`, one line naming the sizes and the estimate) a POMDP
     whose belief-state MDP (:func:`belief_mdp_bytes`) is over the limit; returns the estimate.
 

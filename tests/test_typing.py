@@ -23,10 +23,9 @@ PACKAGES = (ignota, ignota.models, ignota.inference, ignota.policies, ignota.exp
 
 # Public functions not yet annotated, as "module:qualname". This set should only ever shrink: annotate a
 # function and delete its line here. A new public function must be annotated (the test fails otherwise),
-# and a line here that is annotated now fails too, so the list cannot go stale.
-ALLOWLIST: set[str] = {
-    "ignota.models.limits:check_planner_memory",
-}
+# and a line here that is annotated now fails too, so the list cannot go stale. It started at 217 entries
+# (16:52 UTC, issue 17) and is empty now: keep it so. Add to it only with a reason in the commit message.
+ALLOWLIST: set[str] = set()
 
 
 def _modules() -> Iterator[str]:
