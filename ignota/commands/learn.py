@@ -13,6 +13,7 @@ import argparse
 import math
 import sys
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ignota.commands import CLIError, add_common, check_writable
@@ -64,8 +65,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--checkpoint", metavar="FILE.npz", default=None,
                    help="write the run after every iteration (atomically); a rerun with the same data and settings "
                         "continues from it to the result an uninterrupted run gives (a larger --iterations "
-                        "continues a run that stopped at its limit); needs --restarts 1 and, with more than one "
-                        "action, --observations shared or per-action")
+                        "continues a run that stopped at its limit); needs --restarts 1. With --observations auto "
+                        "and more than one action, the two observation models' runs go to FILE.shared.npz and "
+                        "FILE.per-action.npz beside it"),
     p.add_argument("--save-result", metavar="RESULT.npz", default=None,
                    help="also write the whole result losslessly (VBEM: the full Dirichlet posterior with the "
                         "first-observation row and reward model; Baum-Welch: the point model, trace and counts) "
@@ -129,13 +131,13 @@ def run(args: argparse.Namespace) -> int:
         if (iteration + 1) % 10 == 0:
             print(f"ignota learn: start {restart + 1}, iteration {iteration + 1}: {value:.9g}", file=sys.stderr, flush=True)
 
-    def fit(tied: bool, gen):
+    def fit(tied: bool, gen, checkpoint=args.checkpoint):
         """One observation model: (params, trace, iterations, converged, point, extra, reward, score, values)."""
         resume = {"seed": args.seed, "method": args.method}  # a checkpoint of another seed is refused
-        if args.method == "baum-welch" and args.checkpoint:
+        if args.method == "baum-welch" and checkpoint:
             from ignota.inference.resumable import resumable_baum_welch
 
-            res = resumable_baum_welch(batch, S, args.checkpoint, generator=gen, iterations=args.iterations,
+            res = resumable_baum_welch(batch, S, checkpoint, generator=gen, iterations=args.iterations,
                                        tolerance=args.tolerance, prior_count=0.0 if count is None else count,
                                        tied=tied, rewards=rewards, progress=lambda it, v: log(it, v), settings=resume)
         elif args.method == "baum-welch":
@@ -149,10 +151,10 @@ def run(args: argparse.Namespace) -> int:
                     res.reward_function, score, res.reward_values, res)
         K = 0 if rewards != "observation" else int(batch.reward_values().numel())
         prior = DirichletPrior.uniform(S, A, O, count=1.0 if count is None else count, tied=tied, num_rewards=K)
-        if args.checkpoint:
+        if checkpoint:
             from ignota.inference.resumable import resumable_vbem
 
-            res = resumable_vbem(batch, prior, args.checkpoint, generator=gen, iterations=args.iterations,
+            res = resumable_vbem(batch, prior, checkpoint, generator=gen, iterations=args.iterations,
                                  tolerance=args.tolerance, rewards=rewards, progress=lambda it, v: log(it, v),
                                  settings=resume)
         else:
@@ -167,11 +169,12 @@ def run(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     choice = None
-    if args.checkpoint and args.observations == "auto" and A > 1:
-        raise CLIError("--checkpoint needs --observations shared or per-action (auto fits two models)")
     if args.observations == "auto" and A > 1:
-        # both observation models from the same seed; the criterion is said in --help and in the JSON
-        fits = {name: fit(name == "shared", torch.Generator().manual_seed(args.seed)) for name in ("shared", "per-action")}
+        # both observation models from the same seed; the criterion is said in --help and in the JSON;
+        # with --checkpoint, each model's run has its own file beside the one named
+        fits = {name: fit(name == "shared", torch.Generator().manual_seed(args.seed),
+                          _model_checkpoint(args.checkpoint, name))
+                for name in ("shared", "per-action")}
         observation_model = max(fits, key=lambda name: fits[name][7])
         choice = {"criterion": "bic" if args.method == "baum-welch" else "lower_bound",
                   **{name: f[7] for name, f in fits.items()}}
@@ -294,3 +297,12 @@ def _note_unused_symbols(batch, args) -> None:
             if used < count:
                 print(f"ignota learn: note: {count} {what} inferred from the largest value in the data, "
                       f"{count - used} of them never occur; pass {flag} to state the count", file=sys.stderr)
+
+
+def _model_checkpoint(checkpoint: str | None, name: str) -> Path | None:
+    """The checkpoint of one observation model's run under ``--observations auto``: ``FILE.npz``
+    becomes ``FILE.shared.npz`` or ``FILE.per-action.npz`` in the same folder (None stays None)."""
+    if not checkpoint:
+        return None
+    path = Path(checkpoint)
+    return path.with_name(f"{path.stem}.{name}{path.suffix}")

@@ -37,7 +37,21 @@ def test_stopped_and_resumed_prints_the_uninterrupted_run(episodes, tmp_path):
 
 def test_user_errors(episodes, tmp_path, capsys):
     base = ("learn", episodes, "--states", 2, "--method", "baum-welch", "--checkpoint", tmp_path / "c.npz")
-    assert_user_error(in_process(capsys, *base), "--observations shared or per-action")
     assert_user_error(in_process(capsys, *base, "--observations", "shared", "--restarts", 2), "--restarts 1")
     assert in_process(capsys, *base, "--observations", "shared", "--iterations", 2).returncode == 0
     assert_user_error(in_process(capsys, *base, "--observations", "shared", "--seed", 4), "other data or settings")
+
+
+def test_auto_observations_resume_each_model_to_the_uninterrupted_run(episodes, tmp_path, capsys):
+    """--observations auto fits both observation models; with --checkpoint each model's run has its
+    own file (FILE.shared.npz, FILE.per-action.npz), and a run stopped at 4 iterations and run again
+    to 10 prints what one uninterrupted 10-iteration run prints, choice included."""
+    base = ("learn", episodes, "--states", 2, "--method", "baum-welch", "--json", "--tolerance", 0)
+    whole = json.loads(in_process(capsys, *base, "--iterations", 10).stdout)
+    ckpt = tmp_path / "c.npz"
+    first = json.loads(in_process(capsys, *base, "--iterations", 4, "--checkpoint", ckpt).stdout)
+    assert first["iterations"] == 4
+    assert (tmp_path / "c.shared.npz").exists() and (tmp_path / "c.per-action.npz").exists()
+    again = json.loads(in_process(capsys, *base, "--iterations", 10, "--checkpoint", ckpt).stdout)
+    keys = ("trace", "iterations", "log_likelihood", "observation_model", "observation_model_choice")
+    assert {k: again[k] for k in keys} == {k: whole[k] for k in keys}
