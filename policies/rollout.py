@@ -556,6 +556,21 @@ class RolloutResult:
         return sums / counts.clamp(min=1)
 
 
+
+def _checked_population(policy: FSC | FSCPopulation, sizes: tuple[int, int], where: str, episodes: int,
+                        max_steps: int) -> FSCPopulation:
+    """``policy`` as a population whose (A, O) equal ``sizes`` (of ``where``), with the rollout's
+    counts checked; each mismatch is a ``ValueError`` naming the values."""
+    pop = _as_population(policy)
+    if (pop.num_actions, pop.num_observations) != tuple(sizes):
+        raise ValueError(f"controllers have (A, O) = ({pop.num_actions}, {pop.num_observations}), {where} "
+                         f"({sizes[0]}, {sizes[1]})")
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if max_steps < 0:
+        raise ValueError(f"max_steps must be non-negative, got {max_steps}")
+    return pop
+
 def _as_population(policy) -> FSCPopulation:
     if isinstance(policy, FSCPopulation):
         return policy
@@ -589,14 +604,7 @@ def rollout(world: TabularPOMDP | WorldTables | gymnasium.Env | gymnasium.vector
     if _is_env(world):
         cap = _env_step_limit(world)
         max_steps = max_steps if cap is None else min(max_steps, cap)
-    pop = _as_population(policy)
-    if pop.num_actions != tables.num_actions or pop.num_observations != tables.num_observations:
-        raise ValueError(f"controllers have (A, O) = ({pop.num_actions}, {pop.num_observations}), the world "
-                         f"({tables.num_actions}, {tables.num_observations})")
-    if episodes < 1:
-        raise ValueError(f"episodes must be at least 1, got {episodes}")
-    if max_steps < 0:
-        raise ValueError(f"max_steps must be non-negative, got {max_steps}")
+    pop = _checked_population(policy, (tables.num_actions, tables.num_observations), "the world", episodes, max_steps)
     aw, tw, sizes, m0 = policy_arrays(pop)
     prob_a, cum_a = np.zeros_like(aw), np.ones_like(aw)
     prob_c, cum_c = np.zeros_like(tw), np.ones_like(tw)
@@ -660,14 +668,7 @@ def rollout_env(env: gymnasium.Env | gymnasium.vector.VectorEnv, policy: FSC | F
     from gymnasium.vector import AutoresetMode
 
     n_a, n_o = _check_discrete(env)
-    pop = _as_population(policy)
-    if (pop.num_actions, pop.num_observations) != (n_a, n_o):
-        raise ValueError(f"controllers have (A, O) = ({pop.num_actions}, {pop.num_observations}), the environment "
-                         f"({n_a}, {n_o})")
-    if episodes < 1:
-        raise ValueError(f"episodes must be at least 1, got {episodes}")
-    if max_steps < 0:
-        raise ValueError(f"max_steps must be non-negative, got {max_steps}")
+    pop = _checked_population(policy, (n_a, n_o), "the environment", episodes, max_steps)
     if discount is None:
         model = tabular_model(env)
         discount = float(model.discount) if model is not None else 1.0
