@@ -230,6 +230,18 @@ def cloning_weights(estimated_returns: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- the kernel
 @njit(cache=True)
+def _add_scaled(aw, tw, g_a, g_c, size, scale):
+    """The GAPS step (eq. 4.16-4.17) on the first ``size`` nodes: ``aw += scale g_a``,
+    ``tw[:, :, :size] += scale g_c``."""
+    for m in range(size):
+        for a in range(aw.shape[1]):
+            aw[m, a] += scale * g_a[m, a]
+        for o in range(tw.shape[1]):
+            for n in range(size):
+                tw[m, o, n] += scale * g_c[m, o, n]
+
+
+@njit(cache=True)
 def _estimate(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma, cum_a, cum_c, m0, episodes,
               max_steps, rng, ri):
     total = 0.0
@@ -318,22 +330,11 @@ def _iteration(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_
                                               rng, i, g_a, g_c, buf_m, buf_a, buf_o, buf_r)
                     steps += k
                     if per_episode:  # eq. 4.16-4.17 after this episode, then the next runs the new weights
-                        for m in range(cur_size):
-                            for a in range(n_a):
-                                prop_aw[m, a] += step_size * g_a[m, a]
-                            for o in range(n_o):
-                                for n in range(cur_size):
-                                    prop_tw[m, o, n] += step_size * g_c[m, o, n]
+                        _add_scaled(prop_aw, prop_tw, g_a, g_c, cur_size, step_size)
                         g_a[:, :] = 0.0
                         g_c[:, :, :] = 0.0
                         _policy_tables(prop_aw, prop_tw, cur_size, tau, prob_a, cum_a, prob_c, cum_c)
-                scale = 0.0 if per_episode else step_size / episodes
-                for m in range(cur_size):
-                    for a in range(n_a):
-                        prop_aw[m, a] += scale * g_a[m, a]
-                    for o in range(n_o):
-                        for n in range(cur_size):
-                            prop_tw[m, o, n] += scale * g_c[m, o, n]
+                _add_scaled(prop_aw, prop_tw, g_a, g_c, cur_size, 0.0 if per_episode else step_size / episodes)
             else:
                 op = 3
                 prop_aw[:, :] = cur_aw
