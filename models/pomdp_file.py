@@ -668,6 +668,24 @@ def _check_names(names, what: str) -> None:
                 f"pass names=False to write counts instead")
 
 
+
+def inexpressible_parts(pomdp: TabularPOMDP, format_name: str, allow_lossy: bool, by_name: bool = True) -> list[str]:
+    """What a Cassandra-style file (``.POMDP``, POMDPX) cannot hold of ``pomdp``: terminal states
+    (named, or by index with ``by_name=False``) and a non-uniform ``initial_observation``. With
+    ``allow_lossy`` False and something lost, a ``ValueError`` naming ``format_name``."""
+    S, O = pomdp.num_states, pomdp.num_observations
+    lost = []
+    if bool(pomdp.terminal.any()):
+        terminal = torch.nonzero(pomdp.terminal).flatten().tolist()
+        lost.append(f"terminal states {[pomdp.state_names[i] for i in terminal] if by_name else terminal}")
+    observation = pomdp.initial_observation.to("cpu", torch.float64)
+    if not torch.equal(observation, torch.full((S, O), 1.0 / O, dtype=torch.float64)):
+        lost.append("the initial observation distribution")
+    if lost and not allow_lossy:
+        raise ValueError(f"{format_name} cannot express {' and '.join(lost)} of {pomdp.name!r}; pass allow_lossy=True "
+                         f"to write the model without them")
+    return lost
+
 def format_pomdp(pomdp: TabularPOMDP, *, names: bool = True, allow_lossy: bool = False) -> str:
     """The text of a ``.POMDP`` file describing ``pomdp`` exactly (``repr``-exact numbers).
 
@@ -684,14 +702,7 @@ def format_pomdp(pomdp: TabularPOMDP, *, names: bool = True, allow_lossy: bool =
     """
     S, A, O = pomdp.num_states, pomdp.num_actions, pomdp.num_observations
     cpu = pomdp.to("cpu", torch.float64)
-    lost = []
-    if bool(cpu.terminal.any()):
-        lost.append(f"terminal states {[pomdp.state_names[i] for i in torch.nonzero(cpu.terminal).flatten().tolist()]}")
-    if not torch.equal(cpu.initial_observation, torch.full((S, O), 1.0 / O, dtype=torch.float64)):
-        lost.append("the initial observation distribution")
-    if lost and not allow_lossy:
-        raise ValueError(f"the .POMDP format cannot express {' and '.join(lost)} of {pomdp.name!r}; "
-                         f"pass allow_lossy=True to write the model without them")
+    lost = inexpressible_parts(cpu, "the .POMDP format", allow_lossy)
     if names:
         _check_names(pomdp.state_names, "state")
         _check_names(pomdp.action_names, "action")

@@ -36,6 +36,7 @@ import torch
 
 from ignota.models.atomic import write_text_atomic
 from ignota.models.pomdp import TabularPOMDP
+from ignota.models.pomdp_file import inexpressible_parts
 
 __all__ = ["format_pomdpx", "write_pomdpx", "pomdpx_names"]
 
@@ -65,14 +66,7 @@ def format_pomdpx(pomdp: TabularPOMDP, *, allow_lossy: bool = False, description
     """The text of a POMDPX file describing ``pomdp`` (see the module docstring)."""
     cpu = pomdp.to("cpu", torch.float64)
     S, A, O = pomdp.num_states, pomdp.num_actions, pomdp.num_observations
-    lost = []
-    if bool(cpu.terminal.any()):
-        lost.append(f"terminal states {torch.nonzero(cpu.terminal).flatten().tolist()}")
-    if not torch.equal(cpu.initial_observation, torch.full((S, O), 1.0 / O, dtype=torch.float64)):
-        lost.append("the initial observation distribution")
-    if lost and not allow_lossy:
-        raise ValueError(f"POMDPX cannot express {' and '.join(lost)} of {pomdp.name!r}; pass allow_lossy=True "
-                         f"to write the model without them")
+    lost = inexpressible_parts(cpu, "POMDPX", allow_lossy, by_name=False)
     states = pomdpx_names(pomdp.state_names, "s")
     actions = pomdpx_names(pomdp.action_names, "a")
     observations = pomdpx_names(pomdp.observation_names, "o")
