@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -90,8 +91,13 @@ m.fit(X, lengths)
 """
 
 
-def cli_run(args) -> None:
-    S, O, n_seq, length = 50, 10, 100, 1000
+@contextmanager
+def learn_cli_harness(S: int, O: int = 10, n_seq: int = 100, length: int = 1000):
+    """Fresh-process runs of ``ignota learn`` (Baum-Welch, shared observations, tolerance 0) and of
+    hmmlearn's scaling ``CategoricalHMM.fit`` on one random data set of ``n_seq`` x ``length``
+    symbols, one thread each. Yields ``(ours, hmmlearn)``: ``ours(k)`` is (wall time, the JSON's
+    ``seconds``) of a k-iteration run, ``hmmlearn(k)`` the wall time of k iterations. The numba
+    cache is warmed first."""
     rng = np.random.default_rng(0)
     X = rng.integers(O, size=(n_seq * length, 1))
     lengths = np.full(n_seq, length)
@@ -99,12 +105,10 @@ def cli_run(args) -> None:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        npz = tmp / "data.npz"
+        npz, episodes, script = tmp / "data.npz", tmp / "episodes.jsonl", tmp / "hl.py"
         np.savez(npz, X=X, lengths=lengths, pi=pi, T=T, Z=Z)
-        episodes = tmp / "episodes.jsonl"
         episodes.write_text("".join(json.dumps({"observations": X[i * length:(i + 1) * length, 0].tolist()}) + "\n"
                                     for i in range(n_seq)))
-        script = tmp / "hl.py"
         script.write_text(HMMLEARN_SCRIPT)
 
         def run(cmd):
@@ -114,16 +118,25 @@ def cli_run(args) -> None:
                 raise RuntimeError(out.stderr)
             return time.perf_counter() - t0, out.stdout
 
-        def ours(iterations):
-            sec, out = run([sys.executable, "-m", "ignota", "learn", str(episodes), "--states", str(S), "--method",
-                            "baum-welch", "--iterations", str(iterations), "--tolerance", "0", "--observations",
-                            "shared", "--json"])
-            return sec, json.loads(out)["seconds"]
+        def ours(k):
+            wall, out = run([sys.executable, "-m", "ignota", "learn", str(episodes), "--states", str(S), "--method",
+                             "baum-welch", "--iterations", str(k), "--tolerance", "0", "--observations", "shared",
+                             "--json"])
+            return wall, json.loads(out)["seconds"]
+
+        def hmmlearn(k):
+            return run([sys.executable, str(script), str(npz), str(k)])[0]
 
         run([sys.executable, "-m", "ignota", "learn", str(episodes), "--states", "2", "--method", "baum-welch",
              "--iterations", "1"])  # warm the numba cache and the page cache
-        hl20, _ = run([sys.executable, str(script), str(npz), "20"])
-        hl5, _ = run([sys.executable, str(script), str(npz), "5"])
+        yield ours, hmmlearn
+
+
+def cli_run(args) -> None:
+    S, O, n_seq, length = 50, 10, 100, 1000
+    with learn_cli_harness(S, O, n_seq, length) as (ours, hmmlearn):
+        hl20 = hmmlearn(20)
+        hl5 = hmmlearn(5)
         o20, in20 = ours(20)
         o5, in5 = ours(5)
     print(f"\nWhole runs in fresh processes, {S} states, {n_seq} x {length} symbols, {O} symbols, one thread")

@@ -162,47 +162,12 @@ def cli_per_iteration(S: int) -> None:
     """Per iteration through ``ignota learn`` as a difference of two fresh runs (their JSON
     ``seconds`` and their wall time) against hmmlearn's fit in fresh processes, same data and
     iteration counts (:data:`CLI_ITERATIONS`); the data of ``bench_bayes_pomdp.py --cli``."""
-    import json
-    import os
-    import subprocess
-    import sys
-    import tempfile
-    from pathlib import Path
-
-    from bench_bayes_pomdp import HMMLEARN_SCRIPT
+    from bench_bayes_pomdp import learn_cli_harness
 
     (lo, hi), (hlo, hhi) = CLI_ITERATIONS.get(S, ((3, 8), (1, 3)))
-    O, n_seq, length = 10, 100, 1000
-    rng = np.random.default_rng(0)
-    X = rng.integers(O, size=(n_seq * length, 1))
-    lengths = np.full(n_seq, length)
-    pi, T, Z = rng.dirichlet(np.ones(S)), rng.dirichlet(np.ones(S), size=S), rng.dirichlet(np.ones(O), size=S)
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        npz, episodes, script = tmp / "data.npz", tmp / "episodes.jsonl", tmp / "hl.py"
-        np.savez(npz, X=X, lengths=lengths, pi=pi, T=T, Z=Z)
-        episodes.write_text("".join(json.dumps({"observations": X[i * length:(i + 1) * length, 0].tolist()}) + "\n"
-                                    for i in range(n_seq)))
-        script.write_text(HMMLEARN_SCRIPT)
-
-        def run(cmd):
-            start = time.perf_counter()
-            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
-            if out.returncode != 0:
-                raise RuntimeError(out.stderr)
-            return time.perf_counter() - start, out.stdout
-
-        def ours(k):
-            wall, out = run([sys.executable, "-m", "ignota", "learn", str(episodes), "--states", str(S), "--method",
-                             "baum-welch", "--iterations", str(k), "--tolerance", "0", "--observations", "shared",
-                             "--json"])
-            return wall, json.loads(out)["seconds"]
-
-        run([sys.executable, "-m", "ignota", "learn", str(episodes), "--states", "2", "--method", "baum-welch",
-             "--iterations", "1"])  # warm the numba cache and the page cache
-        h_lo, _ = run([sys.executable, str(script), str(npz), str(hlo)])
-        h_hi, _ = run([sys.executable, str(script), str(npz), str(hhi)])
+    with learn_cli_harness(S) as (ours, hmmlearn):
+        h_lo = hmmlearn(hlo)
+        h_hi = hmmlearn(hhi)
         (w_lo, s_lo), (w_hi, s_hi) = ours(lo), ours(hi)
     hl, by_seconds, by_wall = (h_hi - h_lo) / (hhi - hlo), (s_hi - s_lo) / (hi - lo), (w_hi - w_lo) / (hi - lo)
     print(f"| {S} | {lo}, {hi} / {hlo}, {hhi} | {by_seconds:.4f} / {by_wall:.4f} | {hl:.4f} | "
