@@ -16,6 +16,14 @@ Index order, fixed everywhere in ignota (thesis 2.5.1, generalised as in Cassand
 - ``terminal[s]``               bool, shape ``(S,)``: entering such a state ends the episode
   (the goal-attainment tasks of chapter 5). Planners treat terminal states as absorbing with
   zero future value.
+
+Sparse models: ``transition`` and ``observation`` may each be a coalesced torch sparse COO
+tensor of the same shape (:meth:`TabularPOMDP.to_sparse`, or a reader given a large sparse
+file), holding only the non-zero entries; everything else stays dense (the reward in its
+compact broadcast shape). Validation, :attr:`~TabularPOMDP.expected_reward`, :func:`belief_update`
+and :func:`sample_episode` work on either form without forming the dense tables; the planners'
+belief-state MDP (``policies/belief_mdp.py``) keeps the sparse form. :func:`choose_sparse` is the
+rule readers use to pick the form.
 """
 
 from __future__ import annotations
@@ -42,6 +50,8 @@ __all__ = [
     "BeliefAgent",
     "sample_episode",
     "sample_episodes",
+    "choose_sparse",
+    "sparse_tensor",
 ]
 
 DEFAULT_TOLERANCE = 1e-6
@@ -89,6 +99,60 @@ def _check_stochastic(tensor: Tensor, name: str, index_names: Sequence[str], tol
         )
 
 
+def _check_stochastic_sparse(tensor: Tensor, name: str, index_names: Sequence[str], tolerance: float) -> None:
+    """:func:`_check_stochastic` for a coalesced sparse COO tensor (only its entries are read)."""
+    values, index = tensor.values(), tensor.indices()
+    if not torch.isfinite(values).all():
+        bad = index[:, torch.nonzero(~torch.isfinite(values))[0, 0]].tolist()
+        raise POMDPError(f"{name}[{_fmt_index(index_names, bad)}] is not finite")
+    if (values < 0).any():
+        k = int(torch.nonzero(values < 0)[0, 0])
+        bad = index[:, k].tolist()
+        raise POMDPError(f"{name}[{_fmt_index(index_names, bad)}] = {values[k].item():.6g} is negative")
+    shape = tensor.shape[:-1]
+    rows = torch.zeros(math.prod(shape), dtype=values.dtype, device=values.device)
+    flat = torch.zeros(index.shape[1], dtype=torch.long, device=values.device)
+    for axis, size in enumerate(shape):
+        flat = flat * size + index[axis]
+    rows.index_add_(0, flat, values)
+    wrong = (rows - 1).abs() > tolerance
+    if wrong.any():
+        k = int(torch.nonzero(wrong)[0, 0])
+        bad = list(torch.unravel_index(torch.tensor(k), shape)) if shape else []
+        bad = [int(i) for i in bad]
+        where = _fmt_index(index_names[:-1], bad)
+        raise POMDPError(f"{name}[{where}, :] sums to {rows[k].item():.9g}, expected 1 within {tolerance:g}")
+
+
+def sparse_tensor(tensor: Tensor) -> Tensor:
+    """``tensor`` (dense or sparse) as a coalesced sparse COO tensor without explicit zeros."""
+    if tensor.layout == torch.strided:
+        index = torch.nonzero(tensor).T
+        values = tensor[tuple(index)]
+    else:
+        coo = (tensor if tensor.layout == torch.sparse_coo else tensor.to_sparse_coo()).coalesce()
+        keep = coo.values() != 0
+        index, values = coo.indices()[:, keep], coo.values()[keep]
+    return torch.sparse_coo_tensor(index, values, tensor.shape, check_invariants=True).coalesce()
+
+
+#: :func:`choose_sparse`: sparse when the dense tables would hold more entries than this ...
+SPARSE_MIN_ENTRIES = 2_000_000
+#: ... and at most this fraction of them is non-zero
+SPARSE_MAX_DENSITY = 0.05
+
+
+def choose_sparse(num_entries: int, nonzeros: int) -> bool:
+    """Whether a table of ``num_entries`` entries with ``nonzeros`` non-zeros is kept sparse:
+    when it is large (over :data:`SPARSE_MIN_ENTRIES`) and sparse (density at most
+    :data:`SPARSE_MAX_DENSITY`). Small problems stay dense, where the dense products are fastest."""
+    return num_entries > SPARSE_MIN_ENTRIES and nonzeros <= SPARSE_MAX_DENSITY * num_entries
+
+
+def _is_sparse(t: Tensor) -> bool:
+    return t.layout != torch.strided
+
+
 def _fmt_index(index_names: Sequence[str], index: Sequence[int]) -> str:
     return ", ".join(f"{n}={i}" for n, i in zip(index_names, index))
 
@@ -125,6 +189,7 @@ class TabularPOMDP:
     observation_names: tuple[str, ...] | None = None
     name: str = "pomdp"
     tolerance: float = field(default=DEFAULT_TOLERANCE, repr=False)
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -133,8 +198,15 @@ class TabularPOMDP:
             t = t.to(DEFAULT_DTYPE)
         dtype, device = t.dtype, t.device
         conv = lambda x: torch.as_tensor(x, dtype=dtype, device=device)  # noqa: E731
+        if _is_sparse(t):
+            t = sparse_tensor(t)
         set_("transition", t)
-        set_("observation", conv(self.observation))
+        o = self.observation
+        if torch.is_tensor(o) and _is_sparse(o):
+            set_("observation", sparse_tensor(o.to(dtype=dtype, device=device)))
+        else:
+            set_("observation", conv(o))
+        set_("_cache", {})
         set_("reward", conv(self.reward))
         set_("initial_belief", conv(self.initial_belief))
         if t.dim() != 3:
@@ -176,6 +248,50 @@ class TabularPOMDP:
     def device(self) -> torch.device:
         return self.transition.device
 
+    @property
+    def is_sparse(self) -> bool:
+        """True when ``transition`` or ``observation`` is held as a sparse tensor."""
+        return _is_sparse(self.transition) or _is_sparse(self.observation)
+
+    def to_sparse(self) -> "TabularPOMDP":
+        """The same model with ``transition`` and ``observation`` as sparse COO tensors."""
+        return dataclasses.replace(self, transition=sparse_tensor(self.transition),
+                                   observation=sparse_tensor(self.observation))
+
+    def to_dense(self) -> "TabularPOMDP":
+        """The same model with dense ``transition`` and ``observation`` (allocates ``A S^2``)."""
+        dense = lambda x: x.to_dense() if _is_sparse(x) else x  # noqa: E731
+        return dataclasses.replace(self, transition=dense(self.transition), observation=dense(self.observation))
+
+    def transition_rows(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``transition`` as CSR arrays over the rows ``(a, s)``: ``(row_pointer (A S + 1,),
+        columns, values)`` (CPU tensors, cached): row ``a S + s`` holds ``T[a, s, :]``."""
+        if "rows" not in self._cache:
+            coo = sparse_tensor(self.transition).cpu()
+            index, values = coo.indices(), coo.values()
+            n_a, n_s = self.num_actions, self.num_states
+            flat = index[0] * n_s + index[1]  # sorted: coalesced COO is in row-major order
+            pointer = torch.zeros(n_a * n_s + 1, dtype=torch.long)
+            pointer[1:] = torch.cumsum(torch.bincount(flat, minlength=n_a * n_s), 0)
+            self._cache["rows"] = (pointer, index[2].contiguous(), values.contiguous())
+        return self._cache["rows"]
+
+    def transition_row(self, action: int, state: int) -> Tensor:
+        """``T[action, state, :]`` as a dense ``(S,)`` tensor (either form)."""
+        if not _is_sparse(self.transition):
+            return self.transition[action, state]
+        pointer, columns, values = self.transition_rows()
+        r = action * self.num_states + state
+        lo, hi = int(pointer[r]), int(pointer[r + 1])
+        row = torch.zeros(self.num_states, dtype=self.dtype)
+        row[columns[lo:hi]] = values[lo:hi]
+        return row.to(self.device)
+
+    def observation_matrix(self, action: int) -> Tensor:
+        """``O[action]`` as a dense ``(S, O)`` tensor (either form)."""
+        o = self.observation
+        return o.select(0, action).to_dense() if _is_sparse(o) else o[action]
+
     # ----------------------------------------------------------------- derived
     @property
     def full_reward(self) -> Tensor:
@@ -187,8 +303,16 @@ class TabularPOMDP:
         """R[a, s] = sum_{s', o} T[a, s, s'] O[a, s', o] R(a, s, s', o), shape ``(A, S)``."""
         r = self.reward
         if r.shape[-1] != 1:
-            r = (r * self.observation.unsqueeze(1)).sum(-1, keepdim=True)
-        if r.shape[-2] != 1:
+            obs = self.observation.to_dense() if _is_sparse(self.observation) else self.observation
+            r = (r * obs.unsqueeze(1)).sum(-1, keepdim=True)
+        if r.shape[-2] != 1 and _is_sparse(self.transition):
+            # sum over T's entries only: r[a, s, s'] at each (a, s, s') of T
+            index, values = self.transition.indices(), self.transition.values()
+            r3 = r.squeeze(-1).expand(self.num_actions, self.num_states, self.num_states)
+            out = torch.zeros(self.num_actions * self.num_states, dtype=self.dtype, device=self.device)
+            out.index_add_(0, index[0] * self.num_states + index[1], values * r3[index[0], index[1], index[2]])
+            r = out.reshape(self.num_actions, self.num_states)
+        elif r.shape[-2] != 1:
             r = (r.squeeze(-1) * self.transition).sum(-1)
         else:
             r = r.squeeze(-1).squeeze(-1)
@@ -258,7 +382,8 @@ class TabularPOMDP:
 
     def summary(self) -> dict:
         """A JSON-ready description (used by ``ignota info``)."""
-        nonzero = int((self.transition > 0).sum().item())
+        t = self.transition
+        nonzero = int((t.values() > 0).sum().item()) if _is_sparse(t) else int((t > 0).sum().item())
         return {
             "name": self.name,
             "states": self.num_states,
@@ -266,7 +391,8 @@ class TabularPOMDP:
             "observations": self.num_observations,
             "discount": self.discount,
             "terminal_states": int(self.terminal.sum().item()),
-            "transition_density": nonzero / float(self.transition.numel()),
+            "transition_density": nonzero / float(math.prod(t.shape)),
+            "sparse": self.is_sparse,
             "reward_range": [float(self.reward.min().item()), float(self.reward.max().item())],
             "reward_depends_on_outcome": self.reward_depends_on_outcome,
             "initial_support": int((self.initial_belief > 0).sum().item()),
@@ -315,8 +441,13 @@ def check_pomdp(pomdp: TabularPOMDP, tolerance: float | None = None) -> None:
     io = pomdp.initial_observation
     if io is None or io.shape != (n_s, n_o):
         raise POMDPError(f"initial_observation must have shape (S={n_s}, O={n_o}), got {None if io is None else tuple(io.shape)}")
-    _check_stochastic(t, "T", ["a", "s", "next_s"], tol)
-    _check_stochastic(o, "O", ["a", "next_s", "o"], tol)
+    for table, name, axes in ((t, "T", ["a", "s", "next_s"]), (o, "O", ["a", "next_s", "o"])):
+        if _is_sparse(table):
+            if table.layout != torch.sparse_coo or not table.is_coalesced():
+                raise POMDPError(f"a sparse {name} must be a coalesced COO tensor (use ignota.models.pomdp.sparse_tensor)")
+            _check_stochastic_sparse(table, name, axes, tol)
+        else:
+            _check_stochastic(table, name, axes, tol)
     _check_stochastic(b, "b0", ["s"], tol)
     _check_stochastic(io, "initial_observation", ["s", "o"], tol)
 
@@ -350,9 +481,8 @@ def belief_update(
     belief = belief.expand(batch + belief.shape[-1:])
     action = action.expand(batch)
     observation = observation.expand(batch)
-    predicted = torch.einsum("...s,...st->...t", belief, pomdp.transition[action])
-    likelihood = pomdp.observation[action, :, observation]  # batch + (S,)
-    joint = predicted * likelihood
+    joint = _predict_and_weigh(pomdp, belief.reshape(-1, belief.shape[-1]), action.reshape(-1),
+                               observation.reshape(-1)).reshape(belief.shape)
     prob = joint.sum(-1)
     if (prob <= 0).any():
         idx = torch.nonzero(prob <= 0)[0].tolist()
@@ -363,6 +493,23 @@ def belief_update(
             f"({pomdp.action_names[a]!r}) from this belief{where}: SE(b, a, o) is undefined"
         )
     return joint / prob.unsqueeze(-1), prob
+
+
+def _predict_and_weigh(pomdp: TabularPOMDP, belief: Tensor, action: Tensor, observation: Tensor) -> Tensor:
+    """``O[a_n, s', o_n] sum_s T[a_n, s, s'] b_n(s)`` for ``belief`` ``(N, S)``, one product per
+    action present (never an ``(N, S, S)`` gather of transition matrices); shape ``(N, S)``."""
+    out = torch.empty_like(belief)
+    sparse_t, sparse_o = _is_sparse(pomdp.transition), _is_sparse(pomdp.observation)
+    for a in torch.unique(action).tolist():
+        rows = torch.nonzero(action == a).flatten()
+        if sparse_t:
+            t_a = pomdp.transition.select(0, a)  # sparse (S, S)
+            predicted = torch.sparse.mm(t_a.t(), belief[rows].T).T
+        else:
+            predicted = belief[rows] @ pomdp.transition[a]
+        z = pomdp.observation_matrix(a) if sparse_o else pomdp.observation[a]  # (S, O)
+        out[rows] = predicted * z[:, observation[rows]].T
+    return out
 
 
 def initial_belief_given(pomdp: TabularPOMDP, observation: int) -> Tensor:
@@ -428,7 +575,13 @@ def sample_episode(
     if max_steps < 0:
         raise ValueError(f"max_steps must be non-negative, got {max_steps}")
     cpu = pomdp.to("cpu") if pomdp.device.type != "cpu" else pomdp
-    T, O, R = cpu.transition, cpu.observation, cpu.full_reward
+    O, R = cpu.observation, cpu.full_reward
+    if cpu.is_sparse:
+        row_of = cpu.transition_row
+        obs_of = lambda a, s: cpu.observation_matrix(a)[s]  # noqa: E731
+    else:
+        row_of = lambda a, s: cpu.transition[a, s]  # noqa: E731
+        obs_of = lambda a, s: O[a, s]  # noqa: E731
     state = _categorical(cpu.initial_belief, generator)
     obs = _categorical(cpu.initial_observation[state], generator)
     ep = Episode([obs], [], [], [state])
@@ -440,8 +593,8 @@ def sample_episode(
         action = int(agent.act(generator))
         if not 0 <= action < cpu.num_actions:
             raise ValueError(f"agent chose action {action}, expected 0..{cpu.num_actions - 1}")
-        nxt = _categorical(T[action, state], generator)
-        obs = _categorical(O[action, nxt], generator)
+        nxt = _categorical(row_of(action, state), generator)
+        obs = _categorical(obs_of(action, nxt), generator)
         reward = float(R[action, state, nxt, obs])
         ep.actions.append(action)
         ep.rewards.append(reward)
