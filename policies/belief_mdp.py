@@ -14,18 +14,42 @@ enters one is kept, but everything after it is zero. Here that is done by zeroin
 successor beliefs never carry terminal mass and ``tau.sum()`` is the probability of observing
 ``o`` *and* continuing. Value functions are then only ever evaluated on live states, and an
 alpha vector backed up here is zero on terminal states.
+
+Two forms, chosen by the model (:attr:`TabularPOMDP.is_sparse`):
+
+- **dense** (small problems): ``dynamics`` ``(A, O, S, S)`` is formed, and kept in two more
+  layouts (``successor_matrix``, ``backup_matrix``) so that the successors of a batch of
+  beliefs and the alpha backup are one matmul each;
+- **sparse**: ``dynamics`` is never formed. The live transition is kept as two scipy CSR
+  matrices (``T_a`` transposed and stacked, ``(A S, S)``, for the successors; ``T_a`` block
+  diagonal, ``(A S, A S)``, for backups) and the observation as a dense ``(A, O, S)`` factor:
+  ``tau[a, o] = O[a, :, o] * (T_a^T b)`` and ``sum_{o, s'} T[a, s, s'] O[a, s', o] x[a, o, s']
+  = T_a (sum_o O[a, :, o] x[a, o, :])``. Memory is ``nnz(T)`` plus ``A O S``; the work per
+  belief is ``nnz(T) + A O S`` instead of ``A O S^2``. The sparse form computes on the CPU
+  (scipy); tensors in and out are on the model's device.
+
+Both forms answer the same methods (:meth:`BeliefMDP.successors`, :meth:`~BeliefMDP.backup_chosen`,
+:meth:`~BeliefMDP.backup_vectors`, and their numpy twins :meth:`~BeliefMDP.successors_numpy`,
+:meth:`~BeliefMDP.backup_numpy` for the solvers' CPU working copies); planners call these
+rather than the dense attributes, which are ``None`` in the sparse form.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from ignota.models import TabularPOMDP
 
 __all__ = ["BeliefMDP", "live_belief"]
+
+
+def _numpy(t: Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy()
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,28 +60,45 @@ class BeliefMDP:
     ----------
     reward : Tensor, shape ``(A, S)``, zero on terminal states
     dynamics : Tensor, shape ``(A, O, S, S)``, ``T[a, s, s'] O[a, s', o]`` with terminal rows and
-        columns zeroed
+        columns zeroed (dense form; ``None`` when sparse)
     discount : float
     live : Tensor of bool, shape ``(S,)``, the non-terminal states
     live_transition : Tensor, shape ``(A, S, S)``, ``T`` with terminal rows and columns zeroed
-    successor_matrix : Tensor, shape ``(S, A O S)``, ``dynamics`` as one matrix (successors of
-        a batch of beliefs in one matmul)
+        (a sparse COO tensor in the sparse form)
+    successor_matrix : Tensor, shape ``(S, A O S)``, ``dynamics`` as one matrix (dense form only)
     backup_matrix : Tensor, shape ``(A, S, O S)``, ``dynamics`` arranged for the alpha backup
+        (dense form only)
+    observation_factor : Tensor, shape ``(A, O, S)``, ``O[a, s', o]`` transposed (sparse form
+        only; zero on terminal states)
+    sparse : bool, which form
     """
 
     reward: Tensor
-    dynamics: Tensor
+    dynamics: Tensor | None
     discount: float
     live: Tensor
     live_transition: Tensor
-    successor_matrix: Tensor
-    backup_matrix: Tensor
+    successor_matrix: Tensor | None
+    backup_matrix: Tensor | None
+    observation_factor: Tensor | None = None
+    sparse: bool = False
+    shape: tuple[int, int, int] = (0, 0, 0)
+    _work: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def from_pomdp(cls, pomdp: TabularPOMDP) -> "BeliefMDP":
+    def from_pomdp(cls, pomdp: TabularPOMDP, sparse: bool | None = None) -> "BeliefMDP":
+        """The backup tensors of ``pomdp``; ``sparse`` (default: the model's form,
+        :attr:`TabularPOMDP.is_sparse`) picks the form. The memory estimate of that form is
+        checked first (:func:`ignota.models.limits.check_planner_memory`)."""
         from ignota.models.limits import check_planner_memory
 
-        check_planner_memory(pomdp)  # one line naming the sizes, before the (A, O, S, S) tensors
+        if sparse is None:
+            sparse = bool(getattr(pomdp, "is_sparse", False))
+        check_planner_memory(pomdp, sparse=sparse)  # one line naming the sizes, before allocating
+        if sparse:
+            return cls._sparse(pomdp)
+        if pomdp.is_sparse:
+            pomdp = pomdp.to_dense()
         live = ~pomdp.terminal
         mask = live.to(pomdp.dtype)
         reward = pomdp.expected_reward * mask
@@ -67,28 +108,105 @@ class BeliefMDP:
         successor = dynamics.permute(2, 0, 1, 3).reshape(n_s, n_a * n_o * n_s).contiguous()
         backup = dynamics.permute(0, 2, 1, 3).reshape(n_a, n_s, n_o * n_s).contiguous()
         return cls(reward.contiguous(), dynamics.contiguous(), float(pomdp.discount), live,
-                   live_t.contiguous(), successor, backup)
+                   live_t.contiguous(), successor, backup, shape=(n_a, n_o, n_s))
+
+    @classmethod
+    def _sparse(cls, pomdp: TabularPOMDP) -> "BeliefMDP":
+        import scipy.sparse as sp
+
+        from ignota.models.pomdp import sparse_tensor
+
+        n_a, n_s, n_o = pomdp.num_actions, pomdp.num_states, pomdp.num_observations
+        live = ~pomdp.terminal
+        mask = live.to(pomdp.dtype)
+        reward = (pomdp.expected_reward * mask).contiguous()
+        t = sparse_tensor(pomdp.transition)
+        index, values = t.indices(), t.values()
+        keep = live[index[1]] & live[index[2]]
+        index, values = index[:, keep], values[keep]
+        live_t = torch.sparse_coo_tensor(index, values, (n_a, n_s, n_s), check_invariants=True).coalesce()
+        obs = pomdp.observation
+        obs = obs.to_dense() if obs.layout != torch.strided else obs
+        factor = (obs * mask[None, :, None]).permute(0, 2, 1).contiguous()  # (A, O, S)
+        a, s, s2 = (_numpy(x) for x in index)
+        v = _numpy(values)
+        # forward[(a, s'), s] = T[a, s, s']: successors T_a^T b of every action in one product
+        forward = sp.csr_matrix((v, (a * n_s + s2, s)), shape=(n_a * n_s, n_s))
+        # block[(a, s), (a, s')] = T[a, s, s']: T_a x_a of every action in one product
+        block = sp.csr_matrix((v, (a * n_s + s, a * n_s + s2)), shape=(n_a * n_s, n_a * n_s))
+        work = {"forward": forward, "block": block, "factor": _numpy(factor)}
+        return cls(reward, None, float(pomdp.discount), live, live_t, None, None, factor, True,
+                   (n_a, n_o, n_s), work)
 
     @property
     def num_actions(self) -> int:
-        return self.dynamics.shape[0]
+        return self.shape[0]
 
     @property
     def num_observations(self) -> int:
-        return self.dynamics.shape[1]
+        return self.shape[1]
 
     @property
     def num_states(self) -> int:
-        return self.dynamics.shape[2]
+        return self.shape[2]
 
     @property
     def dtype(self) -> torch.dtype:
-        return self.dynamics.dtype
+        return self.reward.dtype
 
     @property
     def device(self) -> torch.device:
-        return self.dynamics.device
+        return self.reward.device
 
+    def _np(self, name: str) -> Any:
+        """A cached CPU numpy copy (a view on CPU) of a dense attribute."""
+        if name not in self._work:
+            self._work[name] = _numpy(getattr(self, name))
+        return self._work[name]
+
+    def _torch(self, x: np.ndarray) -> Tensor:
+        return torch.from_numpy(np.ascontiguousarray(x)).to(self.device)
+
+    # ------------------------------------------------------------------ numpy (CPU) forms
+    def successors_numpy(self, beliefs: np.ndarray) -> np.ndarray:
+        """:meth:`successors` on a numpy array ``beliefs`` ``(S,)`` or ``(N, S)``; returns
+        ``(A, O, S)`` or ``(N, A, O, S)``."""
+        n_a, n_o, n_s = self.shape
+        if not self.sparse:
+            out = beliefs @ self._np("successor_matrix")
+            return out.reshape(beliefs.shape[:-1] + (n_a, n_o, n_s))
+        single = beliefs.ndim == 1
+        b = beliefs.reshape(-1, n_s)
+        predicted = (self._work["forward"] @ b.T).T.reshape(-1, n_a, 1, n_s)  # (N, A, 1, S)
+        out = predicted * self._work["factor"][None]
+        return out[0] if single else out
+
+    def backup_numpy(self, chosen: np.ndarray) -> np.ndarray:
+        """:meth:`backup_chosen` on a numpy array ``chosen`` ``(A, O, S)`` or ``(N, A, O, S)``
+        (batched over beliefs); returns ``(A, S)`` or ``(N, A, S)``."""
+        n_a, n_o, n_s = self.shape
+        if not self.sparse:
+            backup = self._np("backup_matrix")
+            if chosen.ndim == 3:
+                return np.matmul(backup, chosen.reshape(n_a, n_o * n_s, 1))[..., 0]
+            return np.matmul(backup[None], chosen.reshape(-1, n_a, n_o * n_s, 1))[..., 0]
+        single = chosen.ndim == 3
+        weighted = (chosen.reshape(-1, n_a, n_o, n_s) * self._work["factor"][None]).sum(2)  # (N, A, S)
+        out = (self._work["block"] @ weighted.reshape(-1, n_a * n_s).T).T.reshape(-1, n_a, n_s)
+        return out[0] if single else out
+
+    def backup_vectors_numpy(self, vectors: np.ndarray) -> np.ndarray:
+        """:meth:`backup_vectors` on a numpy array ``vectors`` ``(K, S)``; returns ``(A, O, K, S)``."""
+        n_a, n_o, n_s = self.shape
+        k = vectors.shape[0]
+        if not self.sparse:
+            return np.einsum("aost,kt->aoks", self._np("dynamics"), vectors)
+        # x[a, s', o, k] = O[a, s', o] alpha_k(s'), then T_a x_a for every action in one product
+        x = self._work["factor"].transpose(0, 2, 1)[..., None] * vectors.T[None, :, None, :]  # (A, S, O, K)
+        out = (self._work["block"] @ x.reshape(n_a * n_s, n_o * k)).reshape(n_a, n_s, n_o, k)
+        return out.transpose(0, 2, 3, 1)
+
+    # ------------------------------------------------------------------ torch forms
     def successors(self, beliefs: Tensor) -> Tensor:
         """Unnormalised successors ``tau[..., a, o, s'] = sum_s b(s) T[a, s, s'] O[a, s', o]``.
 
@@ -101,7 +219,10 @@ class BeliefMDP:
         Tensor, shape ``batch_shape + (A, O, S)``; ``tau.sum(-1)`` is ``P(o, continue | b, a)``.
         """
         shape = beliefs.shape[:-1]
-        out = beliefs.reshape(-1, self.num_states) @ self.successor_matrix
+        if not self.sparse:
+            out = beliefs.reshape(-1, self.num_states) @ self.successor_matrix
+        else:
+            out = self._torch(self.successors_numpy(_numpy(beliefs.to(self.dtype)).reshape(-1, self.num_states)))
         return out.reshape(*shape, self.num_actions, self.num_observations, self.num_states)
 
     def immediate_reward(self, beliefs: Tensor) -> Tensor:
@@ -111,13 +232,40 @@ class BeliefMDP:
     def backup_chosen(self, chosen: Tensor) -> Tensor:
         """``sum_{o, s'} T[a, s, s'] O[a, s', o] chosen[a, o, s']`` for ``chosen`` ``(A, O, S)``
         (one alpha vector per action and observation), shape ``(A, S)``."""
-        return torch.bmm(self.backup_matrix, chosen.reshape(self.num_actions, -1, 1)).squeeze(-1)
+        if not self.sparse:
+            return torch.bmm(self.backup_matrix, chosen.reshape(self.num_actions, -1, 1)).squeeze(-1)
+        return self._torch(self.backup_numpy(_numpy(chosen.to(self.dtype))))
 
     def backup_vectors(self, vectors: Tensor) -> Tensor:
         """``g[a, o, k, s] = sum_{s'} T[a, s, s'] O[a, s', o] alpha_k(s')`` for alpha vectors
         ``vectors`` of shape ``(K, S)``; returns shape ``(A, O, K, S)`` (the future part of
         eq. 2.35, before the discount and the reward)."""
-        return torch.einsum("aost,kt->aoks", self.dynamics, vectors)
+        if not self.sparse:
+            return torch.einsum("aost,kt->aoks", self.dynamics, vectors)
+        return self._torch(self.backup_vectors_numpy(_numpy(vectors.to(self.dtype))))
+
+    def continue_probability(self, beliefs: Tensor) -> Tensor:
+        """``sum_{s, s'} b(s) T[a, s, s']`` over live ``s'`` (the probability of not entering a
+        terminal state), shape ``batch_shape + (A,)``."""
+        if not self.sparse:
+            return torch.einsum("...s,ast->...a", beliefs, self.live_transition)
+        b = _numpy(beliefs.to(self.dtype)).reshape(-1, self.num_states)
+        pred = (self._work["forward"] @ b.T).T.reshape(-1, self.num_actions, self.num_states)
+        return self._torch(pred.sum(-1)).reshape(*beliefs.shape[:-1], self.num_actions)
+
+    def transition_solve(self, action: int, rhs: Tensor) -> Tensor:
+        """``x`` with ``(I - gamma T_a) x = rhs`` (``rhs`` ``(S,)``): the value of always taking
+        ``action``; a sparse LU solve in the sparse form."""
+        if not self.sparse:
+            eye = torch.eye(self.num_states, dtype=self.dtype, device=self.device)
+            return torch.linalg.solve(eye - self.discount * self.live_transition[action], rhs)
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import spsolve
+
+        n_s = self.num_states
+        t_a = self._work["block"][action * n_s:(action + 1) * n_s, action * n_s:(action + 1) * n_s]
+        system = (sp.identity(n_s, format="csc") - self.discount * t_a).tocsc()
+        return self._torch(spsolve(system, _numpy(rhs.to(self.dtype))))
 
 
 def live_belief(pomdp: TabularPOMDP, belief: Tensor) -> Tensor:

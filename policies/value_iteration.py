@@ -110,7 +110,11 @@ def one_value_iteration(
     -------
     (q_values ``(A, S)``, values ``(S,)``, policy ``(S,)`` long)
     """
-    q = reward + discount * torch.einsum("ast,t->as", transition, values)
+    if transition.layout != torch.strided:  # a sparse model (TabularPOMDP.to_sparse)
+        expanded = values.expand(transition.shape[0], -1).unsqueeze(-1)
+        q = reward + discount * torch.bmm(transition, expanded).squeeze(-1)
+    else:
+        q = reward + discount * torch.einsum("ast,t->as", transition, values)
     if terminal is not None:
         q = q.masked_fill(terminal.unsqueeze(0), 0.0)
     v, pi = q.max(dim=0)
@@ -271,6 +275,8 @@ def evaluate_policy(pomdp: TabularPOMDP, policy: Tensor, discount: float | None 
         raise ValueError(f"policy must have shape (S={pomdp.num_states},), got {tuple(policy.shape)}")
     if bool(((policy < 0) | (policy >= pomdp.num_actions)).any()):
         raise ValueError(f"policy actions must lie in 0..{pomdp.num_actions - 1}")
+    if T.layout != torch.strided:
+        return _evaluate_policy_sparse(T, R, terminal, gamma, policy)
     states = torch.arange(pomdp.num_states, device=pomdp.device)
     keep = ~terminal
     t_pi = T[policy, states][keep][:, keep]
@@ -288,6 +294,31 @@ def evaluate_policy(pomdp: TabularPOMDP, policy: Tensor, discount: float | None 
         raise ValueError("policy evaluation is singular (the policy never terminates from some state)")
     values[keep] = solved
     return values
+
+
+def _evaluate_policy_sparse(T: Tensor, R: Tensor, terminal: Tensor, gamma: float, policy: Tensor) -> Tensor:
+    """:func:`evaluate_policy` for a sparse COO ``T``: a sparse LU solve over the live states."""
+    import numpy as np
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    n_s = T.shape[1]
+    index, values = T.indices().cpu().numpy(), T.values().cpu().numpy()
+    pol, dead = policy.cpu().numpy(), terminal.cpu().numpy()
+    live = np.flatnonzero(~dead)
+    out = torch.zeros(n_s, dtype=R.dtype, device=R.device)
+    if live.size == 0:
+        return out
+    pick = (index[0] == pol[index[1]]) & ~dead[index[1]] & ~dead[index[2]]
+    where = np.full(n_s, -1)
+    where[live] = np.arange(live.size)
+    t_pi = sp.csc_matrix((values[pick], (where[index[1][pick]], where[index[2][pick]])), shape=(live.size,) * 2)
+    r_pi = R.cpu().numpy()[pol[live], live]
+    solved = spsolve((sp.identity(live.size, format="csc") - gamma * t_pi).tocsc(), r_pi)
+    if not np.all(np.isfinite(solved)):
+        raise ValueError("policy evaluation is singular (the policy never terminates from some state)")
+    out[torch.from_numpy(live).to(R.device)] = torch.from_numpy(np.atleast_1d(solved)).to(R)
+    return out
 
 
 def expected_return(values: Tensor | ValueIterationResult, initial_belief: Tensor) -> float:
