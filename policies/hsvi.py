@@ -80,6 +80,9 @@ def blind_lower_bound(model: BeliefMDP) -> AlphaVectors:
     exact value of always taking ``a``; shape ``(A, S)``. Needs ``gamma < 1``."""
     if model.discount >= 1.0:
         raise ValueError("HSVI's blind-policy lower bound needs a discount below 1")
+    if model.sparse:  # one sparse LU solve per action (BeliefMDP.transition_solve)
+        vectors = torch.stack([model.transition_solve(a, model.reward[a]) for a in range(model.num_actions)])
+        return AlphaVectors(vectors, torch.arange(model.num_actions, device=model.device))
     n_s = model.num_states
     eye = torch.eye(n_s, dtype=model.dtype, device=model.device)
     system = eye.unsqueeze(0) - model.discount * model.live_transition  # (A, S, S)
@@ -107,8 +110,8 @@ def fast_informed_bound(pomdp: TabularPOMDP, model: BeliefMDP, tolerance: float 
     for _ in range(max_iterations):
         if deadline is not None and time.perf_counter() > deadline:
             break
-        # future[a, o, s] = max_a' sum_s' dyn[a, o, s, s'] Q[a', s']
-        future = torch.einsum("aost,bt->aosb", model.dynamics, q).max(-1).values
+        # future[a, o, s] = max_a' sum_s' dyn[a, o, s, s'] Q[a', s'] (backup_vectors: (A, O, A', S))
+        future = model.backup_vectors(q).max(2).values
         new = model.reward + gamma * future.sum(1)
         change = float((q - new).abs().max())
         q = torch.minimum(q, new)
@@ -346,8 +349,9 @@ class HSVI:
         self._gamma = m.discount
         self._shape = (m.num_actions, m.num_observations, m.num_states)
         self._reward = _numpy(m.reward)  # (A, S)
-        self._succ = _numpy(m.successor_matrix)  # (S, A O S)
-        self._backup = _numpy(m.backup_matrix)  # (A, S, O S)
+        # successors and alpha backups go through the model (dense or sparse, BeliefMDP):
+        # successors_numpy(b (S,) or (N, S)) -> (A, O, S) or (N, A, O, S);
+        # backup_numpy(chosen (A, O, S) or (N, A, O, S)) -> (A, S) or (N, A, S)
         self._fib = _numpy(self.fib)  # (A, S)
         self._b0 = _numpy(self.b0)
         self._vec = _numpy(blind.vectors).copy()  # (capacity, S); the first _n_vec rows are the bound
@@ -436,8 +440,8 @@ class HSVI:
             k = np.where(better, k_new + n_old, k)
         up_tau = np.minimum(node["up"], self._sparse_upper(tau, node["live"], start=node["n_points"]))
         # lower bound: point-based alpha backup at b (eq. 2.35-2.37 at one belief)
-        chosen = self._vec[k].reshape(n_a, n_o * n_s, 1)  # (A, O S, 1)
-        cand = self._reward + self._gamma * np.matmul(self._backup, chosen)[..., 0]  # (A, S)
+        chosen = self._vec[k]  # (A, O, S)
+        cand = self._reward + self._gamma * self.model.backup_numpy(chosen)  # (A, S)
         vals = cand @ b
         a = int(vals.argmax())
         if vals[a] > float(self._lower(b[None])[0]) + 1e-12:
@@ -465,7 +469,7 @@ class HSVI:
                 break
             if deadline is not None and path and time.perf_counter() > deadline:
                 break
-            tau = (b @ self._succ).reshape(shape)  # (A, O, S) unnormalised successors
+            tau = self.model.successors_numpy(b)  # (A, O, S) unnormalised successors
             prob = tau.sum(-1)
             n_vec, n_pts = self._n_vec, self.upper.size
             vals = (tau.reshape(-1, shape[2]) @ self._vectors.T).reshape(shape[0], shape[1], -1)
@@ -512,29 +516,30 @@ class HSVI:
         if not self._n_visited:
             return 0
         pts_np = self._visited[max(0, self._n_visited - max_beliefs):self._n_visited]  # (N, S)
-        pts = torch.from_numpy(pts_np)
         n_a, n_o, n_s = self._shape
         vectors = torch.from_numpy(self._vectors)
-        tau = (pts_np @ self._succ).reshape(-1, n_a, n_o, n_s)  # (N, A, O, S)
         k_n = vectors.shape[0]
-        step = max(1, chunk // max(1, n_a * n_o * k_n))
-        best = []
-        for start in range(0, pts.shape[0], step):
-            part = tau[start:start + step]  # one (n A O, S) x (S, K) product, not n A small ones
-            best.append((part.reshape(-1, n_s) @ self._vectors.T).argmax(-1).reshape(part.shape[:3]))  # (n, A, O)
-        k = torch.from_numpy(np.concatenate(best))
-        chosen = vectors[k]  # (N, A, O, S)
-        future = torch.einsum("asx,nax->nas", torch.from_numpy(self._backup),
-                              chosen.reshape(pts.shape[0], n_a, n_o * n_s))
-        cand = torch.from_numpy(self._reward).unsqueeze(0) + self._gamma * future  # (N, A, S)
-        vals = (cand * pts.unsqueeze(1)).sum(-1)  # (N, A)
-        a = vals.argmax(1)
-        new = cand[torch.arange(pts.shape[0]), a]  # (N, S)
-        gain = vals.max(1).values - (pts @ vectors.T).max(-1).values
-        keep = gain > 1e-9
-        if bool(keep.any()):
-            self._append(new[keep].numpy(), a[keep].numpy())
-        return int(keep.sum())
+        # beliefs in groups, so that the (n, A, O, S) successors stay under ``chunk`` entries
+        # (RockSample[7,8]: 400 beliefs' successors would be 1 GB)
+        group = max(1, chunk // max(1, n_a * n_o * max(n_s, k_n)))
+        added = 0
+        for first in range(0, pts_np.shape[0], group):
+            part_np = pts_np[first:first + group]
+            pts = torch.from_numpy(part_np)
+            tau = self.model.successors_numpy(part_np)  # (n, A, O, S)
+            k = torch.from_numpy((tau.reshape(-1, n_s) @ self._vectors.T).argmax(-1).reshape(tau.shape[:3]))
+            chosen = vectors[k]  # (n, A, O, S)
+            future = torch.from_numpy(self.model.backup_numpy(chosen.numpy()))  # (n, A, S)
+            cand = torch.from_numpy(self._reward).unsqueeze(0) + self._gamma * future  # (n, A, S)
+            vals = (cand * pts.unsqueeze(1)).sum(-1)  # (n, A)
+            a = vals.argmax(1)
+            new = cand[torch.arange(pts.shape[0]), a]  # (n, S)
+            gain = vals.max(1).values - (pts @ vectors.T).max(-1).values
+            keep = gain > 1e-9
+            if bool(keep.any()):
+                self._append(new[keep].numpy(), a[keep].numpy())
+            added += int(keep.sum())
+        return added
 
     def prune(self) -> None:
         """Keep the lower-bound vectors that are best at some visited belief or at ``b0``
