@@ -691,20 +691,47 @@ class _TableStack:
         rows = torch.nn.functional.max_pool2d(padded, kernel_size=(K, 1), stride=1)
         coarse = torch.nn.functional.max_pool2d(rows, kernel_size=(1, K), stride=1)[:, 0]
         self.fine, self.coarse = fine.reshape(-1), coarse.reshape(-1)
+        self.count = R
         self.parking = R * self.H * self.W + min(b + 1, self.H // 2) * self.W + self.W // 2
 
-    def cells(self, points: torch.Tensor, ref: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def cells(self, points: torch.Tensor, ref: torch.Tensor, mask: torch.Tensor, group: tuple[int, int] | None = None
+              ) -> torch.Tensor:
         """Flat cells of points ``(P, ..., n, 2)`` in the tables of references ``ref (P,)``;
         points outside a table's interior (where every shift stays in the table), and masked
-        ones, go to the zero block."""
+        ones, go to the zero block. With ``group = (r0, r1)`` (every ``ref`` in it) the cells
+        index :meth:`rows`' tables of that group instead of the whole stack."""
         shape = (-1,) + (1,) * (points.dim() - 2)
         o = self.origin[ref].view(*shape, 2)
         c = torch.floor((points - o) / self.resolution).long()
         b = self.border
         cx, cy = c[..., 0], c[..., 1]
         inside = (cx >= b) & (cx < self.H - b) & (cy >= b) & (cy < self.W - b) & mask
-        flat = ref.view(shape) * (self.H * self.W) + cx * self.W + cy
-        return torch.where(inside, flat, torch.full_like(flat, self.parking))
+        r0, r1 = (0, self.count) if group is None else group
+        HW = self.H * self.W
+        flat = (ref - r0).view(shape) * HW + cx * self.W + cy
+        return torch.where(inside, flat, torch.full_like(flat, self.parking - (self.count - (r1 - r0)) * HW))
+
+    def rows(self, level: str, group: tuple[int, int], length: int, step: int) -> torch.Tensor:
+        """``rows[f, c] = table[f + c * step]`` for ``c < length``, shape ``(N, length)``, over the
+        tables of references ``r0 <= r < r1`` and the zero block (indexed as :meth:`cells` with
+        ``group`` gives): a row of look-ups that ``torch.nn.functional.embedding_bag`` sums over
+        a scan's points in one fused pass, instead of a gather of every (point, shift)."""
+        HW = self.H * self.W
+        flat = self.fine if level == "fine" else self.coarse
+        r0, r1 = group
+        part = torch.cat([flat[r0 * HW : r1 * HW], flat[self.count * HW :], flat.new_zeros((length - 1) * step)])
+        n = part.numel() - (length - 1) * step
+        return part.as_strided((n, length), (1, step)).contiguous()
+
+
+def _rotated_cells(stack: _TableStack, S: torch.Tensor, mask: torch.Tensor, init: torch.Tensor, angles: torch.Tensor,
+                   ref: torch.Tensor, group: tuple[int, int]) -> torch.Tensor:
+    """Cells of scans ``S (B, n, 2)`` rotated by ``angles (B, a)`` about their origin and moved by
+    ``init[:, :2]``, in the tables of ``ref (B,)``: ``(B, a, n)``."""
+    c, s = torch.cos(angles)[..., None], torch.sin(angles)[..., None]
+    x, y = S[:, None, :, 0], S[:, None, :, 1]
+    rot = torch.stack([c * x - s * y + init[:, 0, None, None], s * x + c * y + init[:, 1, None, None]], -1)
+    return stack.cells(rot, ref, mask[:, None, :].expand(-1, angles.shape[1], -1), group)
 
 
 def correlative_batch(
@@ -729,7 +756,9 @@ def correlative_batch(
     progress: Callable[[int], object] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Correlative scan matching (Olson 2009) of many pairs at once, every candidate transform of
-    a chunk of pairs scored in one gather; the same grid and optimum as :func:`correlative_match`.
+    a chunk of pairs scored in one tensor operation (a fused sum of table look-ups over each
+    scan's points, ``embedding_bag`` over rows of shifts); the same grid and optimum as
+    :func:`correlative_match`.
 
     For every pair ``(i, j)`` (scan ``j`` matched against reference ``i``) the score of
     ``(dtheta, dx, dy)`` on the grid (rotations ``initial[2] + rotation_step * k`` within
@@ -759,7 +788,8 @@ def correlative_batch(
     max_range : float
         Reference points farther than this from the laser are left out of the tables (0: none).
     budget : int
-        Largest number of gathered table entries per tensor operation (sets the chunk of pairs).
+        Sets the chunk of pairs per tensor operation (about ``budget`` block bounds' look-ups) and
+        the references whose row tables are held at once (about ``budget`` floats).
     device : torch device; ``progress`` : a callable given the number of pairs done.
 
     Returns
@@ -800,81 +830,106 @@ def correlative_batch(
     cx, cy = torch.meshgrid(corner, corner, indexing="ij")
     cx, cy = cx.reshape(-1), cy.reshape(-1)  # (C*C,) fine offset of each block's corner
     sub = torch.arange(K, device=dev)
-    sx, sy = torch.meshgrid(sub, sub, indexing="ij")
-    sx, sy = sx.reshape(-1), sy.reshape(-1)  # (K*K,) fine offsets within a block
     W = stack.W
+    row_starts = corner * W - n_t  # (C,) flat offset of the first block of each row of blocks
     n_max = max(len(p) for p in thin.values())
-    per_pair = Ac * n_max * C * C
-    chunk = max(1, budget // max(1, per_pair))
+    chunk = max(1, budget // max(1, Ac * n_max * C * C))
     rounds_cap = math.inf if max_rounds is None else int(max_rounds)
-    for s0 in range(0, P, chunk):
-        idx = np.arange(s0, min(P, s0 + chunk))
-        B = len(idx)
-        pts = [thin[int(j)] for j in pairs[idx, 1]]
-        n = max(len(p) for p in pts)
-        S = torch.zeros(B, n, 2, dtype=torch.float64, device=dev)
-        mask = torch.zeros(B, n, dtype=torch.bool, device=dev)
-        for b, p in enumerate(pts):
-            S[b, : len(p)] = torch.as_tensor(p, dtype=torch.float64, device=dev)
-            mask[b, : len(p)] = True
-        it = torch.as_tensor(init[idx], dtype=torch.float64, device=dev)
-        angles = it[:, 2:3] + rotation_step * steps[None]  # (B, A)
-        c, s = torch.cos(angles)[..., None], torch.sin(angles)[..., None]
-        x, y = S[:, None, :, 0], S[:, None, :, 1]
-        rot = torch.stack([c * x - s * y + it[:, 0, None, None], s * x + c * y + it[:, 1, None, None]], -1)
-        ref = torch.as_tensor([ref_index[int(r)] for r in pairs[idx, 0]], device=dev)
-        cells = stack.cells(rot, ref, mask[:, None, :].expand(-1, A, -1))  # (B, A, n)
-        # bounds of every (rotation, block): (B, A * C * C)
-        shifts = cx * W + cy
-        bounds = torch.empty(B, Ac, C * C, dtype=torch.float32, device=dev)
-        step_a = max(1, budget // max(1, B * n * C * C))
-        for a0 in range(0, Ac, step_a):
-            cl = cells[:, coarse_a[a0 : a0 + step_a]]
-            bounds[:, a0 : a0 + step_a] = stack.coarse[cl[..., None] + shifts].sum(-2)
-        bounds = bounds.reshape(B, -1)
-        order = torch.argsort(bounds, dim=1, descending=True)
-        sorted_b = torch.gather(bounds, 1, order)
-        best = torch.full((B,), -math.inf, dtype=torch.float32, device=dev)
-        arg = torch.zeros(B, 3, dtype=torch.long, device=dev)  # rotation, fine x, fine y
-        total = order.shape[1]
-        r = 0
-        while r < rounds_cap and r * candidates < total:
-            lo = r * candidates
-            rows = (sorted_b[:, lo] > best).nonzero().squeeze(-1)
-            if len(rows) == 0:
-                break
-            hi = min(total, lo + candidates)
-            o = order[rows, lo:hi]  # (L, k) flat (rotation, block)
-            ob = sorted_b[rows, lo:hi]
-            a_i, blk = o // (C * C), o % (C * C)
-            fx = cx[blk][..., None] + sx  # (L, k, K*K)
-            fy = cy[blk][..., None] + sy
-            a_f = coarse_a[a_i][..., None] + offs  # (L, k, R) fine rotations
-            a_f = a_f % A if full_circle else a_f.clamp(0, A - 1)
-            cl = cells[rows[:, None, None], a_f]  # (L, k, R, n)
-            sc = stack.fine[cl[..., None] + (fx * W + fy)[:, :, None, None, :]].sum(-2)  # (L, k, R, K*K)
-            bad = (fx > n_t) | (fy > n_t) | (ob[..., None] <= best[rows, None, None])
-            sc = sc.masked_fill(bad[:, :, None, :], -math.inf)
-            m, j = sc.reshape(len(rows), -1).max(1)
-            better = m > best[rows]
-            upd, jj = rows[better], j[better]
-            R_ = offs.numel()
-            kk, rr, tt = jj // (R_ * K * K), (jj // (K * K)) % R_, jj % (K * K)
-            best[upd] = m[better]
-            arg[upd, 0] = a_f[better, kk, rr]
-            arg[upd, 1] = fx[better, kk, tt]
-            arg[upd, 2] = fy[better, kk, tt]
-            r += 1
-        nxt = r * candidates
-        exact = (torch.ones(B, dtype=torch.bool, device=dev) if nxt >= total else sorted_b[:, nxt] <= best)
-        if ratio > 1:
-            exact = torch.zeros_like(exact)
-        a_best = torch.gather(angles, 1, arg[:, 0:1]).squeeze(1)
-        T = torch.stack([it[:, 0] + arg[:, 1].to(torch.float64) * resolution,
-                         it[:, 1] + arg[:, 2].to(torch.float64) * resolution, _wrap(a_best)], -1)
-        out_T[idx] = T.cpu().numpy()
-        out_s[idx] = best.double().cpu().numpy()
-        out_x[idx] = exact.cpu().numpy()
-        if progress is not None:
-            progress(B)
+    # references in groups whose row tables fit in about ``budget`` floats; pairs by reference
+    per_ref = stack.H * W * (C + K)
+    group_size = max(1, budget // max(1, per_ref))
+    ref_of = np.array([ref_index[int(r)] for r in pairs[:, 0]], dtype=np.int64)
+    order_p = np.argsort(ref_of, kind="stable")
+    for r0 in range(0, stack.count, group_size):
+        group = (r0, min(stack.count, r0 + group_size))
+        members = order_p[(ref_of[order_p] >= group[0]) & (ref_of[order_p] < group[1])]
+        if len(members) == 0:
+            continue
+        coarse_rows = stack.rows("coarse", group, C, K)  # (N, C): a row of block bounds per look-up
+        fine_rows = stack.rows("fine", group, K, 1)  # (N, K): a row of fine cells of a block
+        for s0 in range(0, len(members), chunk):
+            idx = members[s0 : s0 + chunk]
+            _match_chunk(stack, group, idx, pairs, ref_of, thin, init, steps, coarse_a, offs, full_circle, rotation_step,
+                         resolution, n_t, K, C, cx, cy, sub, row_starts, coarse_rows, fine_rows, candidates,
+                         rounds_cap, budget, ratio, dev, out_T, out_s, out_x)
+            if progress is not None:
+                progress(len(idx))
     return out_T, out_s, out_x
+
+
+def _match_chunk(stack, group, idx, pairs, ref_of, thin, init, steps, coarse_a, offs, full_circle, rotation_step,
+                 resolution, n_t, K, C, cx, cy, sub, row_starts, coarse_rows, fine_rows, candidates, rounds_cap,
+                 budget, ratio, dev, out_T, out_s, out_x) -> None:
+    """:func:`correlative_batch` for the pairs ``idx`` (references in ``group``), written into
+    ``out_T, out_s, out_x``. Scores are sums of table look-ups over a scan's points; each is one
+    ``embedding_bag`` over rows of look-ups (:meth:`_TableStack.rows`), so neither the index of
+    every (point, shift) nor the values gathered are ever held in memory."""
+    from torch.nn.functional import embedding_bag
+
+    B = len(idx)
+    A, Ac, R_ = steps.numel(), coarse_a.numel(), offs.numel()
+    pts = [thin[int(j)] for j in pairs[idx, 1]]
+    n = max(len(p) for p in pts)
+    S = torch.zeros(B, n, 2, dtype=torch.float64, device=dev)
+    mask = torch.zeros(B, n, dtype=torch.bool, device=dev)
+    for b, p in enumerate(pts):
+        S[b, : len(p)] = torch.as_tensor(p, dtype=torch.float64, device=dev)
+        mask[b, : len(p)] = True
+    it = torch.as_tensor(init[idx], dtype=torch.float64, device=dev)
+    angles = it[:, 2:3] + rotation_step * steps[None]  # (B, A)
+    ref = torch.as_tensor(ref_of[idx], device=dev)
+    # bounds of every (rotation, block): (B, Ac * C * C)
+    bounds = torch.empty(B, Ac, C * C, dtype=torch.float32, device=dev)
+    step_a = max(1, budget // max(1, B * n * C * C))
+    for a0 in range(0, Ac, step_a):
+        ca = coarse_a[a0 : a0 + step_a]
+        cl = _rotated_cells(stack, S, mask, it, angles[:, ca], ref, group)  # (B, a, n)
+        start = cl[:, :, None, :] + row_starts[:, None]  # (B, a, C, n)
+        bounds[:, a0 : a0 + step_a] = embedding_bag(start.reshape(-1, n), coarse_rows, mode="sum").view(B, -1, C * C)
+    bounds = bounds.reshape(B, -1)
+    order = torch.argsort(bounds, dim=1, descending=True)
+    sorted_b = torch.gather(bounds, 1, order)
+    best = torch.full((B,), -math.inf, dtype=torch.float32, device=dev)
+    arg = torch.zeros(B, 3, dtype=torch.long, device=dev)  # rotation, fine x, fine y
+    total = order.shape[1]
+    r = 0
+    while r < rounds_cap and r * candidates < total:
+        lo = r * candidates
+        rows = (sorted_b[:, lo] > best).nonzero().squeeze(-1)
+        if len(rows) == 0:
+            break
+        hi = min(total, lo + candidates)
+        o = order[rows, lo:hi]  # (L, k) flat (rotation, block)
+        ob = sorted_b[rows, lo:hi]
+        L, k = o.shape
+        a_i, blk = o // (C * C), o % (C * C)
+        a_f = coarse_a[a_i][..., None] + offs  # (L, k, R) fine rotations
+        a_f = a_f % A if full_circle else a_f.clamp(0, A - 1)
+        cl = _rotated_cells(stack, S[rows], mask[rows], it[rows], torch.gather(angles[rows], 1, a_f.reshape(L, -1)),
+                            ref[rows], group).view(L, k, R_, n)
+        fx = cx[blk][..., None] + sub  # (L, k, K) fine x of the block's rows
+        start = cl[:, :, :, None, :] + (fx * stack.W + cy[blk][..., None])[:, :, None, :, None]  # (L, k, R, K, n)
+        sc = embedding_bag(start.reshape(-1, n), fine_rows, mode="sum").view(L, k, R_, K * K)  # (x, y) row-major
+        fxx = (cx[blk][..., None, None] + sub[:, None]).expand(L, k, K, K).reshape(L, k, K * K)
+        fyy = (cy[blk][..., None, None] + sub[None, :]).expand(L, k, K, K).reshape(L, k, K * K)
+        bad = (fxx > n_t) | (fyy > n_t) | (ob[..., None] <= best[rows, None, None])
+        sc = sc.masked_fill(bad[:, :, None, :], -math.inf)
+        m, j = sc.reshape(L, -1).max(1)
+        better = m > best[rows]
+        upd, jj = rows[better], j[better]
+        kk, rr, tt = jj // (R_ * K * K), (jj // (K * K)) % R_, jj % (K * K)
+        best[upd] = m[better]
+        arg[upd, 0] = a_f[better, kk, rr]
+        arg[upd, 1] = fxx[better, kk, tt]
+        arg[upd, 2] = fyy[better, kk, tt]
+        r += 1
+    nxt = r * candidates
+    exact = (torch.ones(B, dtype=torch.bool, device=dev) if nxt >= total else sorted_b[:, nxt] <= best)
+    if ratio > 1:
+        exact = torch.zeros_like(exact)
+    a_best = torch.gather(angles, 1, arg[:, 0:1]).squeeze(1)
+    T = torch.stack([it[:, 0] + arg[:, 1].to(torch.float64) * resolution,
+                     it[:, 1] + arg[:, 2].to(torch.float64) * resolution, _wrap(a_best)], -1)
+    out_T[idx] = T.cpu().numpy()
+    out_s[idx] = best.double().cpu().numpy()
+    out_x[idx] = exact.cpu().numpy()
