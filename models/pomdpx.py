@@ -13,10 +13,14 @@ as in SARSOP.
 
 The flat state is the product of the state variables in the order declared (the first varies
 slowest), named by their values joined with ``_`` (one variable: its value names); the flat
-observation likewise. The flat model is dense (``A x S x S`` transitions): its size is checked
-against the memory limit (:mod:`ignota.models.limits`) before anything is allocated, so
-RockSample[7,8] (12,800 product states, 17 GB dense) is refused with one line until a sparse
-model type exists.
+observation likewise. Small models are built dense (the product of the tables over the whole
+frame). Where the dense ``A x S x S`` transition would be large (over
+:data:`ignota.models.pomdp.SPARSE_MIN_ENTRIES` entries) the product is formed sparsely, one
+child variable at a time over the non-zero entries so far (never the dense table), and kept
+sparse when it is sparse (:func:`ignota.models.pomdp.choose_sparse`); the observation likewise.
+RockSample[7,8] (12,800 product states, 17 GB dense) reads as a sparse model with 166,400
+transition non-zeros. Every allocation's size is checked against the memory limit
+(:mod:`ignota.models.limits`) before it is made.
 
 Hostile input: the XML is parsed with :mod:`xml.etree.ElementTree` only after the text has
 been checked to hold no ``<!DOCTYPE`` or ``<!ENTITY`` declaration (so no entity expansion, no
@@ -38,7 +42,7 @@ import numpy as np
 import torch
 
 from .limits import check_memory
-from .pomdp import TabularPOMDP
+from .pomdp import SPARSE_MIN_ENTRIES, TabularPOMDP
 
 __all__ = ["POMDPXError", "read_pomdpx", "parse_pomdpx"]
 
@@ -130,12 +134,16 @@ class _Reader:
         self.n_s = math.prod(self.dims)
         self.n_a = self.action.size
         self.n_o = math.prod(self.obs_dims)
-        item = torch.finfo(dtype).bits // 8
-        # the dense flat model: T (A, S, S) and O (A, S, O), and at most one (A, S, S) reward
-        # and the (A, S...) product temporaries, all before any allocation
-        estimate = item * (3 * self.n_a * self.n_s * self.n_s + 2 * self.n_a * self.n_s * self.n_o)
-        check_memory(estimate, f"{source}: states={self.n_s}, actions={self.n_a}, observations={self.n_o} "
-                               f"(a dense model in float{8 * item})")
+        self.item = torch.finfo(dtype).bits // 8
+        # the rows (action, state) the sparse products start from, before any allocation
+        check_memory(24 * self.n_a * self.n_s, f"{source}: states={self.n_s}, actions={self.n_a} "
+                                               f"(the rows of a sparse model)")
+
+    def check_dense(self, what: str, entries: int) -> None:
+        """Refuse (one line) a dense table of ``entries`` entries over the memory limit; the
+        product that builds it holds about three such arrays at once."""
+        check_memory(3 * self.item * entries, f"{self.source}: states={self.n_s}, actions={self.n_a}, "
+                                              f"observations={self.n_o} (a dense {what} in float{8 * self.item})")
 
     # ------------------------------------------------------------------ helpers
     def error(self, message: str) -> POMDPXError:
@@ -200,7 +208,8 @@ class _Reader:
         if not child and var not in self.rewards:
             raise self.error(f"{where}: {var!r} is not a declared <RewardVar>")
         shape = tuple(self.domain[v].size for v in axes)
-        check_memory(8 * math.prod(shape), f"{where}: a table over {', '.join(axes)}")
+        check_memory(8 * math.prod(shape), f"{where}: a table over {', '.join(axes)} (model: states={self.n_s}, "
+                                           f"actions={self.n_a}, observations={self.n_o})")
         table = np.zeros(shape)
         parameter = self.one(element, "Parameter")
         kind = parameter.get("type", "TBL").strip()
@@ -314,6 +323,71 @@ class _Reader:
             out = out * self.expand(axes, table, frame)
         return out
 
+    def sparse_product(self, section: str, children: list[str], parents_frame: list[str]) -> tuple[np.ndarray, ...]:
+        """The product of a section's CondProbs as COO arrays ``(rows, columns, values)``: rows
+        flat over ``parents_frame``, columns flat over ``children`` (first variable slowest), only
+        the non-zero entries. Built one child at a time over the entries so far, so the dense
+        product is never formed; every child's table may only have parents in ``parents_frame``."""
+        tables = self.tables(section, child=True)
+        by_child = {}
+        for axes, table in tables:
+            by_child.setdefault(axes[-1], []).append((axes, table))
+        for c in children:
+            if len(by_child.get(c, [])) != 1:
+                raise self.error(f"<{section}> must give one CondProb for {c!r}, found {len(by_child.get(c, []))}")
+        extra = [c for c in by_child if c not in children]
+        if extra:
+            raise self.error(f"<{section}> has a CondProb for {extra[0]!r}, expected only {', '.join(children)}")
+        sizes = [self.domain[v].size for v in parents_frame]
+        strides = [math.prod(sizes[k + 1:]) for k in range(len(sizes))]
+        n_rows = math.prod(sizes)
+        rows = np.arange(n_rows, dtype=np.int64)
+        cols = np.zeros(n_rows, dtype=np.int64)
+        vals = np.ones(n_rows)
+        for c in children:
+            (axes, table), = by_child[c]
+            parents = axes[:-1]
+            for v in parents:
+                if v not in parents_frame:
+                    raise self.error(f"<{section}> CondProb for {c!r}: parent {v!r} is not supported here "
+                                     f"(allowed: {', '.join(parents_frame)})")
+            k = table.shape[-1]
+            # the table row of each entry: the parents' values decoded from the entry's row
+            index = np.zeros(rows.shape[0], dtype=np.int64)
+            for v in parents:
+                j = parents_frame.index(v)
+                index = index * sizes[j] + (rows // strides[j]) % sizes[j]
+            check_memory(8 * 3 * rows.shape[0] * k, f"{self.source}: <{section}> product over "
+                                                   f"{rows.shape[0]} entries x {k} values of {c!r}")
+            probs = table.reshape(-1, k)[index]  # (E, k)
+            entry, value = np.nonzero(probs)
+            rows, cols = rows[entry], cols[entry] * k + value
+            vals = vals[entry] * probs[entry, value]
+        return rows, cols, vals
+
+    def conditional(self, section: str, children: list[str], n_children: int) -> torch.Tensor:
+        """``P(children | action, parents)`` as ``(A, S, n_children)``: dense when small, else by
+        :meth:`sparse_product`, kept sparse when sparse (:func:`choose_sparse`)."""
+        from .pomdp import choose_sparse
+
+        a_name = self.action.name
+        parents = [a_name] + (self.prev_names if section == "StateTransitionFunction" else self.curr_names)
+        shape = (self.n_a, self.n_s, n_children)
+        entries = math.prod(shape)
+        if entries <= SPARSE_MIN_ENTRIES:
+            self.check_dense("table", entries)
+            dense = self.product(section, children, parents).reshape(shape)
+            return torch.as_tensor(dense, dtype=self.dtype)
+        rows, cols, vals = self.sparse_product(section, children, parents)
+        if not choose_sparse(entries, rows.shape[0]):
+            self.check_dense("table", entries)
+            dense = torch.zeros(shape, dtype=self.dtype)
+            dense.view(-1, n_children)[torch.from_numpy(rows), torch.from_numpy(cols)] = torch.as_tensor(vals, dtype=self.dtype)
+            return dense
+        index = torch.from_numpy(np.stack([rows // self.n_s, rows % self.n_s, cols]))
+        return torch.sparse_coo_tensor(index, torch.as_tensor(vals, dtype=self.dtype), shape,
+                                       check_invariants=True).coalesce()
+
     def model(self) -> TabularPOMDP:
         a_name = self.action.name
         discount_text = self.root.findtext("Discount")
@@ -326,11 +400,11 @@ class _Reader:
         if not 0.0 <= discount <= 1.0:
             raise self.error(f"<Discount> must lie in [0, 1], got {discount}")
         n_a, n_s, n_o = self.n_a, self.n_s, self.n_o
+        self.check_dense("initial belief", n_s)
         b0 = self.product("InitialStateBelief", self.prev_names, []).reshape(n_s)
-        t = self.product("StateTransitionFunction", self.curr_names, [a_name] + self.prev_names)
-        t = t.reshape(n_a, n_s, n_s)
+        t = self.conditional("StateTransitionFunction", self.curr_names, n_s)
         obs_names = [o.name for o in self.observations]
-        z = self.product("ObsFunction", obs_names, [a_name] + self.curr_names).reshape(n_a, n_s, n_o)
+        z = self.conditional("ObsFunction", obs_names, n_o)
         funcs = self.tables("RewardFunction", child=False, required=False)
         frame = [a_name] + self.prev_names + self.curr_names + obs_names
         uses_next = any(v in self.curr_names for axes, _ in funcs for v in axes)
@@ -352,7 +426,7 @@ class _Reader:
         names = self.state_names()
         obs = self.flat_names(self.observations)
         try:
-            return TabularPOMDP(torch.as_tensor(t, dtype=self.dtype), torch.as_tensor(z, dtype=self.dtype),
+            return TabularPOMDP(t, z,
                                 torch.as_tensor(reward, dtype=self.dtype), torch.as_tensor(b0, dtype=self.dtype),
                                 discount, state_names=names, action_names=list(self.action.values),
                                 observation_names=obs, name=self.name)

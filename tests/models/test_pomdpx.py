@@ -117,11 +117,56 @@ def test_sizes_are_checked_before_allocating():
         parse_pomdpx(many)
 
 
-def test_rock_sample_is_refused_by_size_not_a_crash(pomdp_dir):
-    """12,800 product states: the dense model would need tens of GiB (a sparse model type is
-    issue 14, part 1, not done)."""
-    with pytest.raises(MemoryLimitError, match="states=12800, actions=13, observations=2"):
-        read_pomdpx(pomdp_dir / "RockSample_7_8.pomdpx")
+def _reachable(model):
+    """States reachable from the support of b0 (breadth-first over T's non-zeros)."""
+    pointer, columns, _ = model.transition_rows()
+    n_s = model.num_states
+    seen = set(torch.nonzero(model.initial_belief).flatten().tolist())
+    frontier = list(seen)
+    while frontier:
+        nxt = []
+        for s in frontier:
+            for a in range(model.num_actions):
+                r = a * n_s + s
+                for t in columns[pointer[r]:pointer[r + 1]].tolist():
+                    if t not in seen:
+                        seen.add(t)
+                        nxt.append(t)
+        frontier = nxt
+    return len(seen)
+
+
+def test_rock_sample_reads_as_a_sparse_model(pomdp_dir):
+    """12,800 product states: the dense transition would be 17 GB; the sparse product keeps
+    its 166,400 non-zeros (one successor per state and action). All 12,800 are reachable;
+    SARSOP's 12,545 = 49 * 256 + 1 counts the 256 exit states ``st_*`` as one."""
+    m = read_pomdpx(pomdp_dir / "RockSample_7_8.pomdpx")
+    assert (m.num_states, m.num_actions, m.num_observations) == (12800, 13, 2)
+    assert m.is_sparse and m.transition.layout == torch.sparse_coo
+    assert m.transition._nnz() == 13 * 12800
+    assert m.reward.shape == (13, 12800, 1, 1)
+    assert int((m.initial_belief > 0).sum()) == 256
+    assert _reachable(m) == 12800
+
+
+@pytest.mark.parametrize("text", ["tiger", "factored"])
+def test_sparse_product_equals_the_dense_product(text, monkeypatch, pomdp_dir):
+    """The sparse product (one child variable at a time over the non-zeros) against the dense
+    product over the whole frame, on files forced through the sparse path."""
+    import ignota.models.pomdp as pomdp_module
+    import ignota.models.pomdpx as pomdpx_module
+
+    data = (pomdp_dir / "Tiger.pomdpx").read_text() if text == "tiger" else FACTORED
+    dense = parse_pomdpx(data)
+    assert not dense.is_sparse
+    monkeypatch.setattr(pomdpx_module, "SPARSE_MIN_ENTRIES", 0)
+    monkeypatch.setattr(pomdp_module, "SPARSE_MIN_ENTRIES", 0)
+    monkeypatch.setattr(pomdp_module, "SPARSE_MAX_DENSITY", 1.0)
+    sparse = parse_pomdpx(data)
+    assert sparse.is_sparse
+    torch.testing.assert_close(sparse.transition.to_dense(), dense.transition)
+    torch.testing.assert_close(sparse.to_dense().observation, dense.observation)
+    torch.testing.assert_close(sparse.expected_reward, dense.expected_reward)
 
 
 # --------------------------------------------------------------------------- .POMDP forms
