@@ -23,8 +23,9 @@ per-run protocol with about a tenth of its runs, on the Load/Unload and M-Maze r
 from __future__ import annotations
 
 import math
+import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,10 @@ __all__ = [
     "TABLE_5_3",
     "TABLE_5_4",
     "TABLE_5_5",
+    "PAPER_STORES",
+    "stored_results",
+    "paper_tables",
+    "write_paper_tables",
 ]
 
 # (world, population, runs, best, worst, mean, sd, optimal) as printed in Table 5.3
@@ -363,7 +368,8 @@ def caption_summary(rows_in: list[dict]) -> dict:
             "pooled": _stats([q for r in rows_in for q in r["estimated_returns"]]), "exact": _stats(exact)}
 
 
-def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: PolicySearchConfig | None = None) -> Section:
+def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: PolicySearchConfig | None = None,
+                   table=TABLE_5_3) -> Section:
     cfg = config or PolicySearchConfig.for_scale(scale)
     lines = ["### Table 5.3: scalability (perturbation, jumping, cloning)", "",
              "Per run: the estimated return of the best member of the final population (our best, worst, "
@@ -374,7 +380,7 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
              "| pop. mean | pop. mean sd | within sd | pop. exact mean | Welch p vs thesis (caption) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     data, rows, labels, ours, thesis = {}, [], [], [], []
-    for world, pop, runs, best, worst, mean, sd, optimal in TABLE_5_3:
+    for world, pop, runs, best, worst, mean, sd, optimal in table:
         p = cfg.population(pop)
         got = _collect(results, "t53", world, "sharing", p)
         key = f"{world} pop {pop}: mean best estimated return"
@@ -404,9 +410,10 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
         labels.append(f"{world}\npop {p}")
         ours.append(est)
         thesis.append((mean, sd))
-    lines += ["", "Bounds quoted in 5.4 (random: mean over random 1-5-state controllers, 10 episodes each; "
-              "oracle: optimal policy of the underlying MDP, exact):", "",
-              "| world | random controllers | thesis | oracle | thesis |", "|---|---|---|---|---|"]
+    if any(f"bounds-{world}" in results for world in BOUNDS):
+        lines += ["", "Bounds quoted in 5.4 (random: mean over random 1-5-state controllers, 10 episodes each; "
+                  "oracle: optimal policy of the underlying MDP, exact):", "",
+                  "| world | random controllers | thesis | oracle | thesis |", "|---|---|---|---|---|"]
     for world, (rand_t, oracle_t) in BOUNDS.items():
         b = results.get(f"bounds-{world}")
         if b is None:
@@ -510,7 +517,7 @@ def _variant_table(title: str, table, prefix: str, scale: str, results: dict[str
         lines.append(f"| {world} | {VARIANT_NAMES[better]} > {VARIANT_NAMES[worse]} | {_f(t_e)} | {_f(p_e, 4)} "
                      f"| {_f(t_x)} | {_f(p_x, 4)} | {holds} | {_f(t_c)} | {_f(p_c, 4)} | {holds_cap} "
                      f"| {', '.join(agreeing) or 'neither'} |")
-        data[f"claim-{world}-{better}-vs-{worse}"] = {"t_estimated": t_e, "p_estimated": p_e, "t_exact": t_x,
+        data[f"claim-{world}-{better}-vs-{worse}"] = {"world": world, "better": better, "worse": worse, "t_estimated": t_e, "p_estimated": p_e, "t_exact": t_x,
                                                       "p_exact": p_x, "holds": holds, "t_caption": t_c,
                                                       "p_caption": p_c, "holds_caption": holds_cap}
         n = min(len(per_run[(world, better)][0]), len(per_run[(world, worse)][0]))
@@ -566,3 +573,147 @@ register(Experiment("table-5.4", "ch5", "Information sharing against none (Table
                     _units_5_4, _summarise_5_4, _estimate(_units_5_4)))
 register(Experiment("table-5.5", "ch5", "GAPS with population annealing (Table 5.5)",
                     _units_5_5, _summarise_5_5, _estimate(_units_5_5)))
+
+
+# --------------------------------------------------------------------------- paper tables
+#: the stores of docs/chapter5_paper_tables.md: folder name under the root, config overrides of
+#: the thesis protocol, the tables run with them
+PAPER_STORES = (
+    ("text", {}, ("table-5.4", "table-5.5")),
+    ("printed", {"acceptance": "printed"}, ("table-5.4", "table-5.5")),
+    ("metropolis", {"acceptance": "metropolis"}, ("table-5.4", "table-5.5")),
+    ("episode", {"gaps_update": "episode"}, ("table-5.5",)),
+)
+#: everything after this line of docs/chapter5_paper_tables.md is kept when it is regenerated
+KEEP_MARKER = "<!-- end of the generated tables; sections below this line are kept on regeneration -->"
+_UNITS = {"table-5.4": _units_5_4, "table-5.5": _units_5_5}
+
+
+def stored_results(root: Path | str, config: PolicySearchConfig, tables=("table-5.4", "table-5.5")) -> dict[str, dict]:
+    """``{experiment: {key: result}}`` of the paper-scale units of ``tables`` under ``config``
+    that are stored in ``root`` (an ``ignota reproduce --scale paper --out ROOT`` folder) and
+    current (same arguments, ignota version and revision, as the runner decides); missing units
+    are left out."""
+    from .registry import experiments
+    from .runner import ResultStore
+
+    store = ResultStore(Path(root), "paper", {n: getattr(e, "revision", 0) for n, e in experiments().items()})
+    out: dict[str, dict] = {}
+    for table in tables:
+        got = {u.key: store.load(table, u) for u in _UNITS[table]("paper", config)}
+        out[table] = {k: v["result"] for k, v in got.items() if v is not None}
+    return out
+
+
+def _rule_rows(label: str, sections: dict[str, Section]) -> tuple[list[str], list[str]]:
+    """One line per table row and one per claim, for the comparison of the stores."""
+    rows, claims = [], []
+    for name, table in (("table-5.4", TABLE_5_4), ("table-5.5", TABLE_5_5)):
+        if name not in sections:
+            continue
+        data = sections[name].data
+        for world, variant, _, runs, _, _, mean, sd in table:
+            d = data.get(f"{world}-{variant}")
+            if d is None:
+                rows.append(f"| {label} | {name[6:]} | {world} | {VARIANT_NAMES[variant]} | 0 [{runs}] | | | | | | | {mean} ({sd}) |")
+                continue
+            c, e = d["caption"], d["estimated"]
+            rows.append(f"| {label} | {name[6:]} | {world} | {VARIANT_NAMES[variant]} | {e['n']} [{runs}] "
+                        f"| {_f(c['per_run']['mean'])} ({_f(c['per_run']['sd'])}) | {_f(c['exact']['mean'])} "
+                        f"| {_f(d['welch_p_vs_thesis_caption'], 3)} | {_f(e['mean'])} ({_f(e['sd'])}) "
+                        f"| {_f(d['exact']['mean'])} | {_f(d['welch_p_vs_thesis'], 3)} | {mean} ({sd}) |")
+        for key, d in data.items():
+            if key.startswith("claim-"):
+                world, better, worse = d["world"], d["better"], d["worse"]
+                claims.append(f"| {label} | {world} | {VARIANT_NAMES[better]} > {VARIANT_NAMES[worse]} "
+                              f"| {_f(d['t_caption'])} | {_f(d['p_caption'], 4)} | {d['holds_caption']} "
+                              f"| {_f(d['t_estimated'])} | {_f(d['p_estimated'], 4)} | {d['holds']} |")
+    return rows, claims
+
+
+def paper_tables(root: Path | str) -> str:
+    """docs/chapter5_paper_tables.md from the stores under ``root`` (``root/<name>`` for each of
+    :data:`PAPER_STORES` that exists): the comparison of the stores, then each store's Tables
+    5.3 (the Load/Unload and M-Maze pop-10 rows, which are the same units as 5.4's sharing rows),
+    5.4 and 5.5 as the summaries of this module print them."""
+    root = Path(root)
+    body, rows, claims, counts = [], [], [], []
+    with tempfile.TemporaryDirectory() as figures:
+        for label, overrides, tables in PAPER_STORES:
+            if not (root / label).is_dir():
+                continue
+            cfg = replace(PolicySearchConfig.paper(), **overrides)
+            results = stored_results(root / label, cfg, tables)
+            if not any(results.values()):
+                continue
+            what = ", ".join(f"{k}={v!r}" for k, v in overrides.items()) or "the defaults"
+            body += ["", f"## Store `{label}`: {what}", ""]
+            sections = {}
+            if "table-5.4" in results:
+                t53 = {"t53-" + k[4:]: r for k, r in results["table-5.4"].items() if "-sharing-pop" in k
+                       and "-no-sharing-pop" not in k}
+                sec = _summarise_5_3("paper", t53, Path(figures), cfg,
+                                     [r for r in TABLE_5_3 if r[0] in QUICK_WORLDS and r[1] == 10])
+                body += [sec.markdown.replace("### Table 5.3: scalability (perturbation, jumping, cloning)",
+                                              "### Table 5.3: scalability (Load/Unload and M-Maze, pop 10: Table 5.4's "
+                                              "information-sharing units)"), ""]
+                sections["table-5.4"] = _summarise_5_4("paper", results["table-5.4"], Path(figures), cfg)
+            if "table-5.5" in results:
+                sections["table-5.5"] = _summarise_5_5("paper", results["table-5.5"], Path(figures), cfg)
+            for sec in sections.values():
+                body += [sec.markdown, ""]
+            r, c = _rule_rows(label, sections)
+            rows += r
+            claims += c
+            counts.append(f"`{label}` " + ", ".join(
+                f"{name[6:]} {len(res)} of {len(_UNITS[name]('paper', cfg))}" for name, res in results.items()))
+    head = ["# Chapter 5 at the thesis' protocol", "",
+            "Generated by `python -m ignota.experiments.policy_search tables ROOT --write "
+            "docs/chapter5_paper_tables.md` from the paper-scale units stored under ROOT (one `ignota reproduce "
+            "--scale paper` folder per acceptance rule / GAPS update, same unit keys, seeds and configs as "
+            "`ignota reproduce ch5 --scale paper`; thesis protocol: population 10, 1000 proposals, 10 episodes, "
+            "temperature 100 to 0.001 by 0.9, tau 1). Thesis figures in brackets. Two readings of the columns: "
+            "the caption's (each run's final-population mean of estimated returns, mean and sd over runs; "
+            "`within sd` is the sd inside a population) and the per-run best (each run's best final member); the "
+            "exact value (1000-step limit) beside each. Runs stored per store and table (of the thesis' count): "
+            + "; ".join(counts) + ". Rows with fewer runs than the thesis' say so in their `runs` column.", "",
+            "## The stores side by side", "",
+            "| store | table | world | variant | runs | caption: pop. mean (sd) | caption: exact | p vs thesis "
+            "(caption) | per-run best: mean (sd) | best: exact | p vs thesis (best) | thesis mean (sd) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|", *rows, "",
+            "Claims (Welch, two-sided, 0.05; the thesis reports each as significant):", "",
+            "| store | world | claim | t (caption) | p (caption) | holds (caption) | t (per-run best) "
+            "| p (per-run best) | holds (per-run best) |", "|---|---|---|---|---|---|---|---|---|", *claims]
+    return "\n".join(head + body).rstrip() + "\n"
+
+
+def write_paper_tables(root: Path | str, path: Path | str) -> None:
+    """Write :func:`paper_tables` to ``path``, keeping whatever follows :data:`KEEP_MARKER` there."""
+    path = Path(path)
+    tail = ""
+    if path.exists():
+        old = path.read_text(encoding="utf-8")
+        if KEEP_MARKER in old:
+            tail = old.split(KEEP_MARKER, 1)[1]
+    path.write_text(paper_tables(root) + "\n" + KEEP_MARKER + tail, encoding="utf-8")
+
+
+def _main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m ignota.experiments.policy_search",
+                                     description="Chapter 5 tables from stored paper-scale runs.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    tables = sub.add_parser("tables", help="print (or --write) docs/chapter5_paper_tables.md")
+    tables.add_argument("root", help="folder holding one ignota reproduce --out folder per store: "
+                        + ", ".join(name for name, *_ in PAPER_STORES))
+    tables.add_argument("--write", metavar="FILE", help="write FILE, keeping what follows its marker line")
+    args = parser.parse_args(argv)
+    if args.write:
+        write_paper_tables(args.root, args.write)
+    else:
+        print(paper_tables(args.root), end="")
+
+
+if __name__ == "__main__":
+    _main()

@@ -112,3 +112,39 @@ def test_new_config_fields_keep_stored_units_current():
     printed = ps._units_5_4("paper", ps.PolicySearchConfig(acceptance="printed", gaps_update="episode"))
     assert printed[0].kwargs["config"]["acceptance"] == "printed"
     assert printed[0].kwargs["config"]["gaps_update"] == "episode"
+
+
+def test_paper_tables_read_each_store_and_keep_the_tail(tmp_path):
+    # Runs stored through the runner's store under two acceptance rules: each store is read with
+    # its own config (a run stored under another rule's arguments is not current there), the
+    # run counts are stated, Table 5.3's pop-10 rows reuse 5.4's sharing units, and what follows
+    # the marker line of the written file survives a regeneration.
+    from ignota.experiments.runner import ResultStore
+
+    revisions = {n: getattr(e, "revision", 0) for n, e in experiments().items()}
+    for label, overrides, runs in (("text", {}, 3), ("printed", {"acceptance": "printed"}, 2)):
+        cfg = ps.PolicySearchConfig(**overrides)
+        store = ResultStore(tmp_path / "stores" / label, "paper", revisions)
+        for u in ps._units_5_4("paper", cfg):
+            r = int(u.key.rsplit("run", 1)[1])
+            if u.kwargs["world"] == "load-unload" and r < runs:
+                variant = "no-sharing" if "-no-sharing-" in u.key else "sharing"
+                store.save("table-5.4", u, _fake_run("load-unload", variant, r, -4.0 - 0.1 * r, [-5.0 - r] * 9), 1.0)
+    # a unit stored under the wrong rule's arguments is not read as current
+    wrong = ps._units_5_4("paper", ps.PolicySearchConfig(acceptance="metropolis"))[0]
+    ResultStore(tmp_path / "stores" / "printed", "paper", revisions).save(
+        "table-5.4", wrong, _fake_run("load-unload", "sharing", 9, 0.0, [0.0] * 9), 1.0)
+    got = ps.stored_results(tmp_path / "stores" / "printed", ps.PolicySearchConfig(acceptance="printed"))
+    assert len(got["table-5.4"]) == 2 * 2 - 1 and got["table-5.5"] == {}
+    text = ps.paper_tables(tmp_path / "stores")
+    assert "`text` 5.4 6 of 134, 5.5 0 of 74" in text and "`printed` 5.4 3 of 134" in text
+    assert "| text | 5.4 | load-unload | Information sharing | 3 [30] |" in text
+    assert "| printed | 5.4 | load-unload | No information sharing | 2 [35] |" in text
+    assert "| load-unload | 10 [10] | 3 [30] |" in text  # Table 5.3 from 5.4's sharing units
+    assert "| text | load-unload | Information sharing > No information sharing |" in text
+    doc = tmp_path / "tables.md"
+    doc.write_text("old\n" + ps.KEEP_MARKER + "\n## Kept section\n")
+    ps.write_paper_tables(tmp_path / "stores", doc)
+    written = doc.read_text()
+    assert written.startswith("# Chapter 5 at the thesis' protocol") and "old\n" not in written
+    assert written.endswith(ps.KEEP_MARKER + "\n## Kept section\n")
