@@ -589,7 +589,8 @@ KEEP_MARKER = "<!-- end of the generated tables; sections below this line are ke
 _UNITS = {"table-5.4": _units_5_4, "table-5.5": _units_5_5}
 
 
-def stored_results(root: Path | str, config: PolicySearchConfig, tables=("table-5.4", "table-5.5")) -> dict[str, dict]:
+def stored_results(root: Path | str, config: PolicySearchConfig,
+                   tables: tuple[str, ...] = ("table-5.4", "table-5.5")) -> dict[str, dict]:
     """``{experiment: {key: result}}`` of the paper-scale units of ``tables`` under ``config``
     that are stored in ``root`` (an ``ignota reproduce --scale paper --out ROOT`` folder) and
     current (same arguments, ignota version and revision, as the runner decides); missing units
