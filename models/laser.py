@@ -49,6 +49,7 @@ from .scan_matching import (
     correlative_match,
     idc_batch,
     match_error,
+    match_error_batch,
 )
 from .sensors import Sensor
 
@@ -267,13 +268,11 @@ def pairwise_match_errors(
                 S, Sm = _pad([sets[j] for _, j in chunk], device, torch.float64)
                 T0 = torch.as_tensor(out[s : s + batch], dtype=torch.float64, device=device)
                 out[s : s + batch] = idc_batch(R, Rm, S, Sm, T0, **_POLISH)[0].cpu().numpy()
-        for (i, j), tr in zip(search, out):
-            transforms[i, j] = tr
-            errors[i, j], frac[i, j] = match_error(sets[i], sets[j], tr, max_distance)
-            if symmetric_search:
-                inv = _inverse(tr)
-                transforms[j, i] = inv
-                errors[j, i], frac[j, i] = match_error(sets[j], sets[i], inv, max_distance)
+        directed = list(search) + ([(j, i) for i, j in search] if symmetric_search else [])
+        found = np.concatenate([out, np.array([_inverse(tr) for tr in out]).reshape(-1, 3)]) if symmetric_search else out
+        err, fr = match_error_batch(sets, sets, directed, found, max_distance, device=device)
+        for (i, j), tr, e, f in zip(directed, found, err, fr):
+            transforms[i, j], errors[i, j], frac[i, j] = tr, e, f
     elif method == "idc":
         for s in range(0, len(pairs), batch):
             chunk = pairs[s : s + batch]

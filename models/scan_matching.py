@@ -57,6 +57,7 @@ __all__ = [
     "idc",
     "idc_batch",
     "match_error",
+    "match_error_batch",
     "relative_pose",
     "transform_points",
 ]
@@ -349,6 +350,57 @@ def match_error(reference: ArrayLike, scan: ArrayLike, transform: ArrayLike, max
     d2 = _nearest_d2(ref, new)
     cap = max_distance * max_distance
     return float(np.minimum(d2, cap).mean()), float((d2 <= cap).mean())
+
+
+def match_error_batch(
+    references: list,
+    scans: list,
+    pairs: ArrayLike,
+    transforms: ArrayLike,
+    max_distance: float = 1.0,
+    *,
+    device: str | torch.device = "cpu",
+    budget: int = 4_000_000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`match_error` of many pairs at once (padded tensors, CPU or CUDA).
+
+    Parameters
+    ----------
+    references, scans : lists of arrays ``(n, 2)``
+        Point sets indexed by ``pairs``.
+    pairs : array_like of int, shape ``(P, 2)``
+        ``(reference index, scan index)``.
+    transforms : array_like, shape ``(P, 3)``
+        Each pair's transform, scan frame to reference frame.
+    budget : int
+        Largest number of point-to-point distances held at once (sets the chunk of pairs).
+
+    Returns
+    -------
+    errors, matched_fraction : numpy.ndarray, shape ``(P,)``
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    tr = np.asarray(transforms, dtype=np.float64).reshape(len(pairs), 3)
+    errors, frac = np.zeros(len(pairs)), np.zeros(len(pairs))
+    if len(pairs) == 0:
+        return errors, frac
+    refs = {i: _check_points(references[i], "reference") for i in sorted(set(pairs[:, 0].tolist()))}
+    news = {j: _check_points(scans[j], "scan") for j in sorted(set(pairs[:, 1].tolist()))}
+    per_pair = max(len(p) for p in refs.values()) * max(len(p) for p in news.values())
+    chunk = max(1, budget // per_pair)
+    cap = max_distance * max_distance
+    for s0 in range(0, len(pairs), chunk):
+        sl = slice(s0, s0 + chunk)
+        R, Rm = _pad([refs[int(i)] for i in pairs[sl, 0]], device, torch.float64)
+        S, Sm = _pad([news[int(j)] for j in pairs[sl, 1]], device, torch.float64)
+        q = _apply(torch.as_tensor(tr[sl], dtype=torch.float64, device=device), S)
+        dx = q[:, :, None, 0] - R[:, None, :, 0]
+        dy = q[:, :, None, 1] - R[:, None, :, 1]
+        d2 = torch.addcmul(dx * dx, dy, dy).masked_fill_(~Rm[:, None, :], math.inf).amin(-1)
+        n = Sm.sum(-1).to(torch.float64)
+        errors[sl] = (torch.where(Sm, d2.clamp_max(cap), 0.0).sum(-1) / n).cpu().numpy()
+        frac[sl] = ((Sm & (d2 <= cap)).sum(-1) / n).cpu().numpy()
+    return errors, frac
 
 
 def _nearest_d2(ref: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from ignota.models.scan_matching import (
     decimate,
     idc,
     match_error,
+    match_error_batch,
     relative_pose,
     transform_points,
 )
@@ -223,6 +224,22 @@ def test_batched_correlative_recovers_transforms_of_a_real_scan(aces_scan, T):
     assert not exact.any()  # a coarse rotation step proves nothing
     assert np.abs(out[0, :2] - T[:2]).max() <= 0.1 + 1e-9
     assert abs((out[0, 2] - T[2] + math.pi) % (2 * math.pi) - math.pi) <= math.radians(1.0) + 1e-9
+
+
+def test_batched_match_error_equals_match_error(aces_scan):
+    """match_error_batch on padded scans of different lengths (a short one near the laser, where
+    padding would sit) against the pair-by-pair match_error, in one chunk and one pair per chunk."""
+    rng = np.random.default_rng(5)
+    ring = 0.3 * np.stack([np.cos(np.linspace(0, 3, 12)), np.sin(np.linspace(0, 3, 12))], 1)
+    scans = [aces_scan, _moved_copy(aces_scan, (0.5, 0.2, 1.0), rng), ring + 0.4, ring]
+    pairs = [(0, 1), (1, 0), (2, 3), (3, 2), (0, 2), (1, 1)]
+    T = np.concatenate([rng.normal(0.0, 0.5, (2, 3)), np.zeros((2, 3)), rng.normal(0.0, 0.5, (2, 3))])
+    for budget in (1, 10**7):
+        err, frac = match_error_batch(scans, scans, pairs, T, max_distance=0.7, budget=budget)
+        for (i, j), t, e, f in zip(pairs, T, err, frac):
+            want = match_error(scans[i], scans[j], t, max_distance=0.7)
+            assert e == pytest.approx(want[0], abs=1e-12) and f == pytest.approx(want[1], abs=1e-12)
+        assert frac.min() < 1.0 and frac.max() > 0.0
 
 
 def test_decimate_keeps_points_apart():
