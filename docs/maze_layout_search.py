@@ -10,7 +10,23 @@ for reproducibility; the worlds load the text files, not this script.
     .venv/bin/python docs/maze_layout_search.py small --seed 2 --max-blocks 2 --steps 400000
     .venv/bin/python docs/maze_layout_search.py tunnels --seed 1 --max-blocks 0 --steps 400000
 
-print the shipped ``small_maze.txt`` and ``tunnels.txt`` (a few seconds each).
+printed the first reconstructions (a few seconds each). They met every count of Table 5.2 and the
+oracle figures but missed the thesis' random-controller figures (5.4: "1000 randomly initialised
+policies with between one and five internal states") by about 10 standard errors: stochastic
+Small Maze -599.2 +- 8.1 against -681.3, Tunnels -948.4 +- 3.0 against -917.8. ``--refine`` goes
+on from a layout meeting every count: a seeded local search over layouts that keep every count
+(swaps of a free square and a barrier, kept only when the free squares, the observation classes,
+the start-goal distances, connectivity and the 2x2-block limit still hold), scored by the
+random-controller mean of :func:`random_controller_mean` (the controllers of
+``experiments/policy_search.py``'s ``bounds_run``, the same seed for every candidate, so that
+candidates differ by the layout only), for a budget of ``--candidates`` scored layouts. The
+result is then checked on ``--check-controllers`` controllers from another seed:
+
+    .venv/bin/python docs/maze_layout_search.py small --seed 2 --max-blocks 2 --refine --candidates 300
+    .venv/bin/python docs/maze_layout_search.py tunnels --seed 1 --max-blocks 0 --refine --candidates 300
+
+(see ``docs/deviations.md``, issue 13, for the commands that printed the shipped layouts and the
+figures they give).
 """
 
 from __future__ import annotations
@@ -101,6 +117,68 @@ def search(height, width, target_free, target_obs, target_dist, dist_sum, fixed_
     return None, steps
 
 
+def random_controller_mean(free, goal, starts, success, seed, controllers, episodes=10, max_steps=1000):
+    """(mean, standard error) of the return of ``controllers`` random 1-5-state controllers,
+    ``episodes`` episodes each, on the layout ``free``: the draws of
+    ``experiments/policy_search.py``'s ``bounds_run`` (sizes uniform on 1..5, weights U[0.1, 2]),
+    so the shipped layout with ``bounds_run``'s seed gives the figure in the paper tables."""
+    import torch
+
+    from ignota.models.worlds.barrier_maze import barrier_maze, parse_layout
+    from ignota.policies.fsc import FSCPopulation
+    from ignota.policies.rollout import rollout, set_threads
+
+    torch.set_num_threads(1)
+    set_threads(1)
+    pomdp = barrier_maze(parse_layout(render(free, goal, starts)), success=success)
+    gen = torch.Generator().manual_seed(seed)
+    sizes = torch.randint(1, 6, (controllers,), generator=gen)
+    a, o = pomdp.num_actions, pomdp.num_observations
+    aw = 0.1 + 1.9 * torch.rand(controllers, 5, a, generator=gen, dtype=torch.float64)
+    tw = 0.1 + 1.9 * torch.rand(controllers, 5, o, 5, generator=gen, dtype=torch.float64)
+    mask = torch.arange(5)[None, :] < sizes[:, None]
+    aw = aw * mask[:, :, None]
+    tw = tw * (mask[:, :, None, None] & mask[:, None, None, :])
+    per = rollout(pomdp, FSCPopulation(aw, tw, sizes), episodes, gen, max_steps=max_steps).mean_returns(controllers)
+    return float(per.mean()), float(per.std() / math.sqrt(controllers))
+
+
+def refine(free, args, fixed_free, target, success, seed, candidates, controllers, score_seed, log=print):
+    """Seeded local search from ``free`` (a layout with cost 0) towards a random-controller mean of
+    ``target``: each candidate swaps one or two free squares with barriers (fixed squares stay
+    free), is drawn again until it keeps cost 0 (every count of Table 5.2, the distances, the
+    block limit), and is scored on the same ``controllers`` controllers (``score_seed``); it
+    replaces the incumbent when it is at least as close to ``target``. ``candidates`` scored
+    layouts in all. Returns the closest layout, its score, and the trajectory of scores."""
+    rng = np.random.default_rng(seed)
+    height, width = free.shape
+    interior = [(r, c) for r in range(1, height - 1) for c in range(1, width - 1)]
+    movable = [cell for cell in interior if cell not in fixed_free]
+    current = free.copy()
+    score, _ = random_controller_mean(current, *args[:2], success, score_seed, controllers)
+    trajectory = [score]
+    log(f"start: random-controller mean {score:.1f} (target {target})")
+    for k in range(candidates):
+        for _ in range(10_000):
+            proposal = current.copy()
+            for _ in range(1 + int(rng.random() < 0.5)):
+                on = [cell for cell in movable if proposal[cell]]
+                off = [cell for cell in movable if not proposal[cell]]
+                proposal[on[rng.integers(len(on))]] = False
+                proposal[off[rng.integers(len(off))]] = True
+            if cost(proposal, *args) == 0:
+                break
+        else:
+            raise RuntimeError("no valid neighbour in 10000 draws")
+        new, _ = random_controller_mean(proposal, *args[:2], success, score_seed, controllers)
+        if abs(new - target) <= abs(score - target):
+            current, score = proposal, new
+        trajectory.append(score)
+        if k % 10 == 9:
+            log(f"candidate {k + 1}: incumbent {score:.1f}")
+    return current, score, trajectory
+
+
 def render(free, goal, starts):
     rows = []
     for r in range(free.shape[0]):
@@ -124,20 +202,47 @@ def main():
     parser.add_argument("--size", type=int, default=None)
     parser.add_argument("--max-blocks", type=int, default=10_000,
                         help="at most this many 2x2 squares of free cells")
+    parser.add_argument("--refine", action="store_true",
+                        help="then search towards the thesis' random-controller mean (module docstring)")
+    parser.add_argument("--start", default=None, help="refine this layout file instead of the one found")
+    parser.add_argument("--refine-seed", type=int, default=0)
+    parser.add_argument("--candidates", type=int, default=300, help="budget: scored layouts")
+    parser.add_argument("--controllers", type=int, default=2000, help="controllers scoring each candidate")
+    parser.add_argument("--check-controllers", type=int, default=20_000)
     args = parser.parse_args()
     if args.maze == "small":
         size = args.size or 10
         fixed = {(r, 1) for r in range(1, size - 1)} | {(size - 2, size - 2)}
-        free, step = search(size, size, 44, 38, (7, 14), False, fixed, args.seed, args.steps, args.max_blocks)
+        spec = (44, 38, (7, 14), False)
+        target = -681.3
     else:
         size = args.size or 20
         fixed = {(1, 1), (size - 2, 1), (size - 2, size - 2)}
-        free, step = search(size, size, 165, 44, (30, 31), True, fixed, args.seed, args.steps, args.max_blocks)
-    if free is None:
-        print("no layout found")
+        spec = (165, 44, (30, 31), True)
+        target = -917.8
+    goal, starts = (1, 1), [(size - 2, 1), (size - 2, size - 2)]
+    if args.start:
+        rows = [line for line in open(args.start).read().splitlines() if line.strip()]
+        free = np.array([[ch != "#" for ch in line] for line in rows])
+    else:
+        free, step = search(size, size, *spec, fixed, args.seed, args.steps, args.max_blocks)
+        if free is None:
+            print("no layout found")
+            return
+        print(f"found after {step} steps; {open_blocks(free)} open 2x2 blocks")
+        print(render(free, goal, starts))
+    if not args.refine:
         return
-    print(f"found after {step} steps; {open_blocks(free)} open 2x2 blocks")
-    print(render(free, (1, 1), [(size - 2, 1), (size - 2, size - 2)]))
+    cost_args = (goal, starts, *spec, args.max_blocks)
+    if cost(free, *cost_args) != 0:
+        print("the start layout does not meet every count")
+        return
+    free, score, _ = refine(free, cost_args, fixed, target, 0.875, args.refine_seed, args.candidates,
+                            args.controllers, score_seed=args.refine_seed + 1000)
+    check, se = random_controller_mean(free, goal, starts, 0.875, args.refine_seed + 2000, args.check_controllers)
+    print(f"refined: {score:.1f} on the scoring controllers; check on {args.check_controllers} others: "
+          f"{check:.1f} +- {se:.1f} (target {target}, {100 * (check - target) / abs(target):+.1f}%)")
+    print(render(free, goal, starts))
 
 
 if __name__ == "__main__":

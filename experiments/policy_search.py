@@ -567,8 +567,10 @@ def _estimate(units_fn):
     return estimate
 
 
+# revision 1: the Small Maze and Tunnels layouts searched again for the random-controller figures
+# of 5.4 (issue 13; docs/deviations.md), so runs stored on the old layouts are recomputed
 register(Experiment("table-5.3", "ch5", "Population simulated annealing: scalability (Table 5.3) and the bounds of 5.4",
-                    _units_5_3, _summarise_5_3, _estimate(_units_5_3)))
+                    _units_5_3, _summarise_5_3, _estimate(_units_5_3), revision=1))
 register(Experiment("table-5.4", "ch5", "Information sharing against none (Table 5.4)",
                     _units_5_4, _summarise_5_4, _estimate(_units_5_4)))
 register(Experiment("table-5.5", "ch5", "GAPS with population annealing (Table 5.5)",
