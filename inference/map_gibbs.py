@@ -743,17 +743,197 @@ def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves:
     return accepted
 
 
+def _block_labels(z: np.ndarray, data: MapData, lo: int, hi: int, u_new: float, width: int) -> tuple[np.ndarray, int]:
+    """The states of a blocked proposal for ``z[lo:hi]``: the labels in use outside the block and
+    one new label (``-1`` when none is free): the ITM's drawn with probability ``q_l`` among
+    the free ones, the PTM's the lowest free one. A function of ``z`` outside the block only."""
+    rest = np.concatenate([z[:lo], z[hi:]])
+    sizes = np.bincount(rest, minlength=width)
+    used = np.flatnonzero(sizes)
+    free = np.flatnonzero(sizes == 0)
+    if len(free) == 0:
+        return used, -1
+    if isinstance(data.prior, ITMPrior):
+        w = np.cumsum(data.q[free])
+        new = int(free[min(int(np.searchsorted(w, u_new * w[-1], side="right")), len(free) - 1)])
+    else:
+        new = int(free[0])
+    return used, new
+
+
+def _block_network(z: np.ndarray, data: MapData, lo: int, hi: int, states: np.ndarray,
+                   sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The proposal's network, held fixed for the move: ``log A[i, j] = log((C_ij + pi_j) /
+    (C_i. + 1))`` over ``states``, ``C`` the transitions of ``z`` between observations outside
+    the block, ``pi`` the prior weight of a place (ITM: ``q_j``; PTM: the CRP's ``n_j`` and
+    ``alpha`` for the new place), normalised over the states. Returns ``(log A, log entry,
+    log exit)``: the rows into the block (from ``z[lo - 1]``, or ``pi`` at ``lo = 0``) and the
+    column out of it (into ``z[hi]``, zeros at ``hi = T``)."""
+    T = len(z)
+    n = len(states)
+    index = np.full(max(int(states.max()), int(z.max())) + 1, -1, dtype=np.int64)
+    index[states] = np.arange(n)
+    if isinstance(data.prior, ITMPrior):
+        pi = data.q[states].copy()
+    else:
+        pi = sizes[states].astype(np.float64)
+        pi[-1] = float(data.prior.alpha)
+    pi /= pi.sum()
+    counts = np.zeros((n, n))
+    t = np.arange(T - 1)
+    outside = (t < lo - 1) | (t >= hi)
+    np.add.at(counts, (index[z[t[outside]]], index[z[t[outside] + 1]]), 1.0)
+    log_a = np.log(counts + pi) - np.log(counts.sum(1, keepdims=True) + 1.0)
+    entry = log_a[index[z[lo - 1]]] if lo > 0 else np.log(pi)
+    exit_ = log_a[:, index[z[hi]]] if hi < T else np.zeros(n)
+    return log_a, entry, exit_
+
+
+def _ffbs(emission: np.ndarray, log_a: np.ndarray, entry: np.ndarray, exit_: np.ndarray, u: np.ndarray,
+          current: np.ndarray | None) -> tuple[np.ndarray, float, float]:
+    """Forward filtering, backward sampling of an HMM path over ``emission`` ((B, n) log
+    weights): returns the drawn path (state indices), its log proposal probability, and the log
+    proposal probability of ``current`` (``-inf`` when ``current`` is None: not a path)."""
+    B, n = emission.shape
+    alpha = np.empty((B, n))
+    alpha[0] = entry + emission[0]
+    for r in range(1, B):
+        alpha[r] = np.logaddexp.reduce(alpha[r - 1][:, None] + log_a, axis=0) + emission[r]
+    path = np.empty(B, dtype=np.int64)
+    log_q = 0.0
+    log_back = 0.0
+    after = exit_
+    after_cur = exit_
+    for r in range(B - 1, -1, -1):
+        w = alpha[r] + after
+        lse = np.logaddexp.reduce(w)
+        p = np.exp(w - lse)
+        cdf = np.cumsum(p)
+        j = min(int(np.searchsorted(cdf, u[r] * cdf[-1], side="right")), n - 1)
+        path[r] = j
+        log_q += w[j] - lse
+        after = log_a[:, j]
+        if current is not None:
+            wc = alpha[r] + after_cur
+            log_back += wc[current[r]] - np.logaddexp.reduce(wc)
+            after_cur = log_a[:, current[r]]
+    return path, log_q, (log_back if current is not None else -math.inf)
+
+
+def _chain_rule(stats: Any, data: MapData, labels: np.ndarray, lo: int) -> float:
+    """``log p(x_lo.. | x outside the block)`` of the block at ``labels``, by the sensor's
+    predictive with the block's observations added in time order (``stats`` holds the rest;
+    restored on return)."""
+    sensor, d = data.sensor, data.data
+    total = 0.0
+    for r, k in enumerate(labels):
+        total += float(sensor.log_predictive(stats, d, lo + r)[k])
+        sensor.add(stats, d, int(k), lo + r)
+    for r, k in enumerate(labels):
+        sensor.remove(stats, d, int(k), lo + r)
+    return total
+
+
+def _network_delta(z: np.ndarray, proposal: np.ndarray, data: MapData) -> float:
+    if isinstance(data.prior, ITMPrior):
+        exact = data.prior.edge_model == "exact"
+        return float(_itm_log_prior(proposal, data.q, data.log_q, data.log_start, data.pb, exact)
+                     - _itm_log_prior(z, data.q, data.log_q, data.log_start, data.pb, exact))
+    return crp_log_prob(proposal.tolist(), float(data.prior.alpha)) - crp_log_prob(z.tolist(), float(data.prior.alpha))
+
+
+def blocked_sweep(z: np.ndarray, data: MapData, generator: torch.Generator, length: int = 8) -> int:
+    """One blocked sweep: the observations cut into runs of ``length`` (at a random offset), each
+    run's places resampled jointly by a Metropolis-Hastings move, in place on ``z``; returns the
+    number of runs whose proposal was accepted.
+
+    The proposal for a run ``z[lo:hi]`` is an HMM path drawn by forward filtering, backward
+    sampling over the places in use outside the run plus one new place
+    (:func:`_block_labels`), with the network held fixed (:func:`_block_network`: transition
+    counts outside the run) and the sensor's predictive given the observations outside the run
+    as emissions. It depends on ``z`` outside the run only, so it is an independence proposal
+    for ``p(z_run | z_rest, x)`` and the move accepts with ``p(z') q(z) / (p(z) q(z'))``, where
+    ``p`` is the joint of :func:`log_joint_parts` (its sensor part by the predictive's chain
+    rule over the run, the part the single-site sweep also uses) and ``q`` the FFBS path
+    probability. A run whose current places are not among the proposal's states (a place only
+    inside the run with a label other than the new one) has ``q(z) = 0``: the move rejects.
+    The PTM's state is a partition, so there a place only inside the run is renamed to the new
+    label first. The new label and the cut are drawn independently of the run, so each move is
+    exact for the joint (a mixture of kernels each leaving it invariant)."""
+    T, K = data.num_observations, data.capacity
+    if T < 2:
+        return 0
+    B = max(1, min(int(length), T - 1))
+    is_itm = isinstance(data.prior, ITMPrior)
+    sensor, d = data.sensor, data.data
+    blocks = T // B + 2
+    u = torch.rand(1 + blocks * (B + 2), generator=generator, dtype=torch.float64).numpy()
+    offset = 1 + min(int(u[0] * B), B - 1)
+    cuts = [0] + list(range(offset, T, B)) + [T]
+    width = K if is_itm else min(K, int(z.max()) + 2)
+
+    def fresh(width_):
+        st = sensor.empty_stats(d, width_)
+        for s_ in range(T):
+            sensor.add(st, d, int(z[s_]), s_)
+        return st
+
+    stats = fresh(width)
+    accepted = 0
+    for b, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
+        ub = u[1 + b * (B + 2): 1 + (b + 1) * (B + 2)]
+        if not is_itm and (np.bincount(np.concatenate([z[:lo], z[hi:]]), minlength=width) > 0).all():
+            width = min(K, 2 * width)  # every working label is taken outside the run: grow
+            stats = fresh(width)
+        for r in range(lo, hi):
+            sensor.remove(stats, d, int(z[r]), r)
+        states, new = _block_labels(z, data, lo, hi, ub[0], width)
+        current = z[lo:hi].copy()
+        if new >= 0:
+            outside = ~np.isin(current, states)  # places only inside the run
+            if not is_itm and len(np.unique(current[outside])) == 1:
+                current[outside] = new  # the PTM: the same partition, the new place's name
+            states = np.append(states, new)
+        index = np.full(max(width, int(current.max()) + 1), -1, dtype=np.int64)
+        index[states] = np.arange(len(states))
+        cur_idx = index[current]
+        sizes = np.bincount(np.concatenate([z[:lo], z[hi:]]), minlength=width)
+        log_a, entry, exit_ = _block_network(z, data, lo, hi, states, sizes)
+        emission = np.stack([sensor.log_predictive(stats, d, t)[states] for t in range(lo, hi)])
+        path, log_q, log_back = _ffbs(emission, log_a, entry, exit_, ub[1:hi - lo + 1],
+                                      cur_idx if (cur_idx >= 0).all() else None)
+        proposal_labels = states[path]
+        if log_back > -math.inf and not np.array_equal(proposal_labels, current):
+            z_cur = z.copy()
+            z_cur[lo:hi] = current
+            z_new = z.copy()
+            z_new[lo:hi] = proposal_labels
+            log_r = (_chain_rule(stats, data, proposal_labels, lo) - _chain_rule(stats, data, current, lo)
+                     + _network_delta(z_cur, z_new, data) + log_back - log_q)
+            if math.log(max(ub[B + 1], 1e-300)) < log_r:
+                z[lo:hi] = proposal_labels
+                accepted += 1
+            else:
+                z[lo:hi] = current
+        for r in range(lo, hi):
+            sensor.add(stats, d, int(z[r]), r)
+    return accepted
+
+
 def step(state: MapState, data: MapData, generator: torch.Generator, compiled: bool = True,
-         split_merge_moves: int = 0, gibbs: bool = True) -> MapState:
+         split_merge_moves: int = 0, gibbs: bool = True, blocked_sweeps: int = 0, block_length: int = 8) -> MapState:
     """One Gibbs sweep over the observations in order ``0..T-1`` (for the ITM followed by label
-    swaps, :func:`_label_swaps`) and then ``split_merge_moves`` moves of :func:`split_merge`; a
+    swaps, :func:`_label_swaps`), then ``blocked_sweeps`` sweeps of :func:`blocked_sweep` (runs
+    of ``block_length`` observations), then ``split_merge_moves`` moves of :func:`split_merge`; a
     pure function of its inputs (randomness only from the generator). With a sensor that has a
     :meth:`conjugate_form` the whole sweep is compiled (``compiled=False`` forces the generic
     path through the sensor object's methods; both draw the same samples). ``gibbs=False``
-    skips the sweep (split-merge moves alone, for tests)."""
-    if not gibbs or split_merge_moves:
+    skips the sweep (the other moves alone, for tests)."""
+    if not gibbs or split_merge_moves or blocked_sweeps:
         new = step(state, data, generator, compiled) if gibbs else state
         z = new.assignment.cpu().numpy().astype(np.int64).copy()
+        for _ in range(int(blocked_sweeps)):
+            blocked_sweep(z, data, generator, block_length)
         split_merge(z, data, generator, split_merge_moves)
         if not isinstance(data.prior, ITMPrior):
             z = _first_appearance(z)
@@ -954,4 +1134,4 @@ def run_mcmc(kernel: MapGibbsKernel, num_samples: int, warmup_steps: int = 0, pr
     return (samples, mcmc) if return_mcmc else samples
 
 
-__all__ += ["MapGibbsKernel", "run_mcmc", "split_merge"]
+__all__ += ["MapGibbsKernel", "run_mcmc", "split_merge", "blocked_sweep"]

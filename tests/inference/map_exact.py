@@ -63,3 +63,21 @@ def sampled_within_bound(kernel, exact: dict, n: int) -> tuple[dict, float]:
     distance = tv(emp, exact)
     assert distance < bound, f"TV {distance:.4f} to the exact posterior is not below the bound {bound:.4f}"
     return emp, bound
+
+
+def move_samples(kernel, n: int, thin: int = 2, warmup: int = 60, seed: int = 12, **moves):
+    """``n`` thinned samples of a chain of ``ignota.inference.map_gibbs.step`` with no Gibbs sweep
+    (``gibbs=False``) and the moves named in ``moves`` (e.g. ``blocked_sweeps=1``), from the
+    kernel's initial state: for testing a move alone against :func:`exact_partition_posterior`."""
+    import torch
+
+    from ignota.inference.map_gibbs import step
+
+    g = torch.Generator().manual_seed(seed)
+    kernel.setup(0)
+    state, out = kernel.state, []
+    for i in range(n * thin + warmup):
+        state = step(state, kernel.data, g, gibbs=False, **moves)
+        if i >= warmup and (i - warmup) % thin == 0:
+            out.append([int(v) for v in state.assignment])
+    return torch.tensor(out)

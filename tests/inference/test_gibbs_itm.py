@@ -127,3 +127,63 @@ def test_split_merge_moves_alone_match_exact_itm_posterior():
             out.append([int(v) for v in state.assignment])
     emp = empirical(torch.tensor(out))
     assert tv(emp, exact) < tv_bound(exact, n)
+
+
+def test_ffbs_path_probabilities_are_the_hmm_path_probabilities():
+    """The blocked move's proposal (forward filtering, backward sampling): the log probability
+    it reports for the drawn path and for a given path equals the HMM's path probability by
+    brute force over all paths, which sum to one."""
+    import itertools
+
+    from ignota.inference.map_gibbs import _ffbs
+
+    rng = np.random.default_rng(3)
+    B, n = 4, 3
+    emission = rng.normal(size=(B, n))
+    log_a = np.log(rng.dirichlet(np.ones(n), size=n))
+    entry, exit_ = np.log(rng.dirichlet(np.ones(n))), rng.normal(size=n)
+
+    def score(path):
+        s = entry[path[0]] + emission[0, path[0]] + exit_[path[-1]]
+        return s + sum(log_a[a, b] + emission[r + 1, b] for r, (a, b) in enumerate(zip(path[:-1], path[1:])))
+
+    paths = list(itertools.product(range(n), repeat=B))
+    scores = np.array([score(p) for p in paths])
+    log_p = dict(zip(paths, scores - np.logaddexp.reduce(scores)))
+    for _ in range(5):
+        current = np.array(paths[rng.integers(len(paths))])
+        path, log_q, log_back = _ffbs(emission, log_a, entry, exit_, rng.random(B), current)
+        assert log_q == pytest.approx(log_p[tuple(path)], abs=1e-10)
+        assert log_back == pytest.approx(log_p[tuple(current)], abs=1e-10)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("edge_model", ["exact", "thesis"])
+@pytest.mark.parametrize("length", [2, 4])
+def test_blocked_moves_alone_match_exact_itm_posterior(edge_model, length):
+    """The blocked FFBS move alone (runs of ``length``, capacity 4, g = 0.8) against the exact
+    posterior over labelled assignments; for the exact network and runs of 4, a move that
+    drops the proposal ratio (accepts by the joint alone) is rejected by the same bound."""
+    import ignota.inference.map_gibbs as mg
+
+    from .map_exact import empirical, move_samples, tv_bound
+
+    kernel = ITMGibbs(_sensor(), OBS, g=0.8, capacity=4, edge_model=edge_model, seed=4)
+    exact = exact_partition_posterior(kernel.data, 4)
+    n = 4000
+    emp = empirical(move_samples(kernel, n, blocked_sweeps=1, block_length=length))
+    bound = tv_bound(exact, n)
+    assert tv(emp, exact) < bound, (tv(emp, exact), bound)
+    if edge_model == "exact" and length == 4:
+        real = mg._ffbs
+
+        def no_ratio(*args):
+            path, log_q, log_back = real(*args)
+            return path, log_q, log_q if log_back > -np.inf else log_back
+
+        mg._ffbs = no_ratio
+        try:
+            wrong = empirical(move_samples(kernel, n, blocked_sweeps=1, block_length=length))
+        finally:
+            mg._ffbs = real
+        assert tv(wrong, exact) > bound, (tv(wrong, exact), bound)

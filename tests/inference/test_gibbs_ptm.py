@@ -109,3 +109,17 @@ def test_split_merge_moves_alone_match_exact_posterior():
     finally:
         mg.math = math
     assert tv(wrong, exact) > bound
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("length", [2, 4])
+def test_blocked_moves_alone_match_exact_posterior(length):
+    """The blocked FFBS move alone (runs of ``length``; a place only inside the run renamed to
+    the proposal's new label) against the exact CRP posterior."""
+    from .map_exact import empirical, move_samples, tv_bound
+
+    kernel = PTMGibbs(_sensor(), OBS, alpha=1.5, seed=4)
+    exact = exact_partition_posterior(kernel.data, 5, labelled=False)
+    n = 4000
+    emp = empirical(move_samples(kernel, n, blocked_sweeps=1, block_length=length))
+    assert tv(emp, exact) < tv_bound(exact, n), (tv(emp, exact), tv_bound(exact, n))
