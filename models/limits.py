@@ -113,15 +113,19 @@ def belief_mdp_bytes(num_states: int, num_actions: int, num_observations: int, i
     Dense (``nonzeros`` None): the ``(A, O, S, S)`` tensor ``T[a, s, s'] O[a, s', o]`` is kept in
     three layouts (``dynamics``, ``successor_matrix``, ``backup_matrix``) and the einsum that
     forms it leaves one more copy while they are built, so the peak is ``4 A O S^2`` entries, plus
-    ``A S^2`` for the live transition. Sparse: each of the three layouts holds ``nonzeros``
-    entries (a value and an int64 index each) and a row pointer per row, and the live transition
-    ``transition_nonzeros`` entries (``A S^2`` when not given)."""
+    ``A S^2`` for the live transition. Sparse (``nonzeros`` or ``transition_nonzeros`` given):
+    ``T * O`` is never formed; the live transition's ``transition_nonzeros`` entries (``A S^2``
+    when not given) are held as a torch COO tensor (a value and three int64 indices each) and
+    two scipy CSR matrices (a value and an int32 index each, and a row pointer per row), with
+    about 40 bytes an entry of temporaries while they are built; the observation factor
+    ``(A, O, S)`` (and a dense copy of the observation while it is built) and the reward are
+    dense. ``nonzeros`` (of ``T * O``) only marks the sparse form."""
     s, a, o = int(num_states), int(num_actions), int(num_observations)
-    if nonzeros is None:
+    if nonzeros is None and transition_nonzeros is None:
         return itemsize * (4 * a * o * s * s + a * s * s)
-    entry = itemsize + 8
     t = a * s * s if transition_nonzeros is None else int(transition_nonzeros)
-    return 3 * int(nonzeros) * entry + 8 * (a * o * s + a * s + s + 3) + t * entry
+    return (t * (itemsize + 24) + 2 * t * (itemsize + 4) + 8 * (a * s + 1) + 40 * t
+            + itemsize * (2 * a * o * s + 2 * a * s + s))
 
 
 def _column_counts(t):
@@ -173,10 +177,10 @@ def check_planner_memory(pomdp: TabularPOMDP, sparse: bool | None = None, limit:
     dtype = str(pomdp.dtype).replace("torch.", "")
     sizes = f"{s} states, {a} actions, {o} observations"
     if sparse:
-        nnz = belief_mdp_nonzeros(pomdp.transition, pomdp.observation)
         nnz_t = int((_column_counts(pomdp.transition)).sum())
-        estimate = belief_mdp_bytes(s, a, o, itemsize, nonzeros=nnz, transition_nonzeros=nnz_t)
-        what = f"planning on {sizes} (the belief-state MDP, sparse: {nnz} non-zeros of T*O in {dtype})"
+        estimate = belief_mdp_bytes(s, a, o, itemsize, nonzeros=nnz_t, transition_nonzeros=nnz_t)
+        what = (f"planning on {sizes} (the belief-state MDP, sparse: {nnz_t} non-zeros of T and a dense "
+                f"(A, O, S) = ({a}, {o}, {s}) observation factor in {dtype})")
     else:
         estimate = belief_mdp_bytes(s, a, o, itemsize)
         what = (f"planning on {sizes} (the belief-state MDP: dense (A, O, S, S) = ({a}, {o}, {s}, {s}) "

@@ -191,7 +191,7 @@ class BeliefMDP:
                 return np.matmul(backup, chosen.reshape(n_a, n_o * n_s, 1))[..., 0]
             return np.matmul(backup[None], chosen.reshape(-1, n_a, n_o * n_s, 1))[..., 0]
         single = chosen.ndim == 3
-        weighted = (chosen.reshape(-1, n_a, n_o, n_s) * self._work["factor"][None]).sum(2)  # (N, A, S)
+        weighted = np.einsum("naos,aos->nas", chosen.reshape(-1, n_a, n_o, n_s), self._work["factor"])  # (N, A, S)
         out = (self._work["block"] @ weighted.reshape(-1, n_a * n_s).T).T.reshape(-1, n_a, n_s)
         return out[0] if single else out
 

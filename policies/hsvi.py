@@ -527,7 +527,7 @@ class HSVI:
             part_np = pts_np[first:first + group]
             pts = torch.from_numpy(part_np)
             tau = self.model.successors_numpy(part_np)  # (n, A, O, S)
-            k = torch.from_numpy((tau.reshape(-1, n_s) @ self._vectors.T).argmax(-1).reshape(tau.shape[:3]))
+            k = torch.from_numpy((tau.reshape(-1, n_s) @ vectors.numpy().T).argmax(-1).reshape(tau.shape[:3]))
             chosen = vectors[k]  # (n, A, O, S)
             future = torch.from_numpy(self.model.backup_numpy(chosen.numpy()))  # (n, A, S)
             cand = torch.from_numpy(self._reward).unsqueeze(0) + self._gamma * future  # (n, A, S)

@@ -90,12 +90,27 @@ def test_sparse_models_are_estimated_by_their_non_zeros():
     assert dense > 2**37  # 253 GiB dense
     fake = _unallocated(s, a, o, sparse=True)
     assert belief_mdp_nonzeros(fake.transition, fake.observation) == a * s
-    estimate = check_planner_memory(fake)  # not refused: about 10 MiB
-    assert estimate == belief_mdp_bytes(s, a, o, nonzeros=a * s, transition_nonzeros=a * s) < 2**24
+    estimate = check_planner_memory(fake)  # not refused: about 18 MiB
+    assert estimate == belief_mdp_bytes(s, a, o, nonzeros=a * s, transition_nonzeros=a * s) < 2**25
     with pytest.raises(MemoryLimitError, match=r"20000 states, 5 actions, 4 observations .*sparse: 100000 non-zeros"):
         check_planner_memory(fake, limit=2**20)
     with pytest.raises(MemoryLimitError, match="dense"):
         check_planner_memory(fake, sparse=False)
+
+
+def test_sparse_estimate_covers_what_belief_mdp_stores():
+    p = sparse_pomdp(2, s=40, a=3, o=5).to_sparse()
+    m = BeliefMDP.from_pomdp(p)
+    assert m.sparse and m.dynamics is None
+    lt = m.live_transition
+    stored = sum(t.untyped_storage().nbytes() for t in (m.reward, m.live, m.observation_factor,
+                                                         lt.indices(), lt.values()))
+    stored += sum(x.nbytes for name in ("forward", "block") for x in
+                  (m._work[name].data, m._work[name].indices, m._work[name].indptr))
+    estimate = check_planner_memory(p)
+    assert estimate == belief_mdp_bytes(40, 3, 5, nonzeros=lt._nnz(), transition_nonzeros=lt._nnz())
+    # what is kept, plus the temporaries of the build
+    assert stored <= estimate <= 3 * stored, (stored, estimate)
 
 
 def test_limit_is_the_command_lines(capsys):
