@@ -27,6 +27,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -48,6 +49,7 @@ __all__ = [
     "stored_results",
     "paper_tables",
     "write_paper_tables",
+    "run_paper_stores",
 ]
 
 # (world, population, runs, best, worst, mean, sd, optimal) as printed in Table 5.3
@@ -608,6 +610,53 @@ def stored_results(root: Path | str, config: PolicySearchConfig,
     return out
 
 
+def _paper_jobs(stores: tuple[str, ...] | None = None, tables: tuple[str, ...] | None = None,
+                worlds: tuple[str, ...] | None = None) -> list[tuple[str, str, Unit]]:
+    """``(store, table, unit)`` of the chosen paper stores, interleaved by run index: run r of every
+    store's every arm before run r + 1, so that a run stopped early leaves balanced counts."""
+    arms = []
+    for label, overrides, store_tables in PAPER_STORES:
+        if stores is not None and label not in stores:
+            continue
+        cfg = replace(PolicySearchConfig.paper(), **overrides)
+        for table in store_tables:
+            if tables is not None and table not in tables:
+                continue
+            for u in _UNITS[table]("paper", cfg):
+                if worlds is not None and u.kwargs["world"] not in worlds:
+                    continue
+                arm = (label, table, u.key.rsplit("-run", 1)[0])
+                if not arms or arms[-1][0] != arm:
+                    arms.append((arm, []))
+                arms[-1][1].append((label, table, u))
+    longest = max((len(units) for _, units in arms), default=0)
+    return [units[r] for r in range(longest) for _, units in arms if r < len(units)]
+
+
+def run_paper_stores(root: Path | str, stores: tuple[str, ...] | None = None, tables: tuple[str, ...] | None = None,
+                     worlds: tuple[str, ...] | None = None, log: Callable[[str], None] | None = None) -> int:
+    """Run, one unit at a time in this process, the paper-scale units of the chosen
+    :data:`PAPER_STORES` (all by default; ``tables``, ``worlds`` narrow them) that ``root/<store>``
+    does not hold yet, each stored as it finishes by the runner's store (as ``ignota reproduce
+    --scale paper --out root/<store> --workers 1`` would, under that store's protocol), interleaved
+    as :func:`_paper_jobs` orders them. ``log(line)`` hears of each finished unit. Returns how
+    many units ran."""
+    from .registry import experiments
+    from .runner import ResultStore, run_units
+
+    revisions = {n: getattr(e, "revision", 0) for n, e in experiments().items()}
+    ran = 0
+    for label, table, unit in _paper_jobs(stores, tables, worlds):
+        store = ResultStore(Path(root) / label, "paper", revisions)
+        if store.load(table, unit) is not None:
+            continue
+        run_units([(table, unit)], store, workers=1, progress=False)
+        ran += 1
+        if log is not None:
+            log(f"{time.strftime('%H:%M:%S')} {label} {unit.key}")
+    return ran
+
+
 def _rule_rows(label: str, sections: dict[str, Section]) -> tuple[list[str], list[str]]:
     """One line per table row and one per claim, for the comparison of the stores."""
     rows, claims = [], []
@@ -711,8 +760,17 @@ def _main(argv: list[str] | None = None) -> None:
     tables.add_argument("root", help="folder holding one ignota reproduce --out folder per store: "
                         + ", ".join(name for name, *_ in PAPER_STORES))
     tables.add_argument("--write", metavar="FILE", help="write FILE, keeping what follows its marker line")
+    run = sub.add_parser("run", help="run the paper-scale units missing from ROOT's stores, one at a time")
+    run.add_argument("root", help="folder of the stores (created)")
+    run.add_argument("--store", action="append", choices=[name for name, *_ in PAPER_STORES],
+                     help="only this store (repeatable; default all)")
+    run.add_argument("--table", action="append", choices=sorted(_UNITS), help="only this table (repeatable)")
+    run.add_argument("--world", action="append", choices=QUICK_WORLDS, help="only this world (repeatable)")
     args = parser.parse_args(argv)
-    if args.write:
+    if args.command == "run":
+        tup = lambda v: tuple(v) if v else None  # noqa: E731
+        run_paper_stores(args.root, tup(args.store), tup(args.table), tup(args.world), log=lambda line: print(line, flush=True))
+    elif args.write:
         write_paper_tables(args.root, args.write)
     else:
         print(paper_tables(args.root), end="")

@@ -148,3 +148,41 @@ def test_paper_tables_read_each_store_and_keep_the_tail(tmp_path):
     written = doc.read_text()
     assert written.startswith("# Chapter 5 at the thesis' protocol") and "old\n" not in written
     assert written.endswith(ps.KEEP_MARKER + "\n## Kept section\n")
+
+
+def test_run_paper_stores_runs_only_what_is_missing_interleaved(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_run(world, population, cloning, jumping, gaps, seed, config):
+        calls.append((config.get("acceptance", "text"), seed))
+        return _fake_run(world, "x", len(calls), -4.0, [-5.0] * 9)
+
+    monkeypatch.setattr(ps, "annealing_run", fake_run)
+    jobs = ps._paper_jobs(("text", "printed"), ("table-5.4",), ("load-unload",))
+    assert len(jobs) == 2 * (30 + 35)
+    # run 0 of every store and arm first, then run 1: a run stopped early is balanced
+    assert [(label, u.key.split("-pop")[0]) for label, _, u in jobs[:5]] == [
+        ("text", "t54-load-unload-sharing"), ("text", "t54-load-unload-no-sharing"),
+        ("printed", "t54-load-unload-sharing"), ("printed", "t54-load-unload-no-sharing"),
+        ("text", "t54-load-unload-sharing")]
+    assert jobs[4][2].key.endswith("-run1") and jobs[-1][2].key.endswith("-no-sharing-pop10-run34")
+    log = []
+    assert ps.run_paper_stores(tmp_path, ("text", "printed"), ("table-5.4",), ("load-unload",), log=log.append) == 130
+    assert len(calls) == 130 and {rule for rule, _ in calls} == {"text", "printed"} and len(log) == 130
+    # everything is stored: a second call runs nothing; a lost file is run again, alone
+    assert ps.run_paper_stores(tmp_path, ("text", "printed"), ("table-5.4",), ("load-unload",)) == 0
+    (tmp_path / "printed/results/paper/table-5.4/t54-load-unload-no-sharing-pop10-run7.json").unlink()
+    assert ps.run_paper_stores(tmp_path, ("text", "printed"), ("table-5.4",), ("load-unload",)) == 1
+    assert calls[-1][0] == "printed" and len(calls) == 131
+
+
+def test_policy_search_module_command_line(tmp_path):
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "ignota.experiments.policy_search", "tables", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.startswith("# Chapter 5 at the thesis' protocol")
+    bad = subprocess.run([sys.executable, "-m", "ignota.experiments.policy_search", "run", str(tmp_path),
+                          "--store", "nope"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "invalid choice: 'nope'" in bad.stderr and "Traceback" not in bad.stderr
