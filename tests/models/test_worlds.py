@@ -124,6 +124,20 @@ def test_maze_optimum_and_oracle(name, thesis, exact):
         assert abs(runs.mean_return() - thesis) < 0.6
 
 
+@pytest.mark.parametrize("name, thesis", [("small-maze-stochastic", -681.3), ("tunnels", -917.8)])
+def test_random_controllers_average_the_thesis_lower_bound(name, thesis):
+    """5.4: "1000 randomly initialised policies with between one and five internal states" average
+    -681.3 on the stochastic Small Maze and -917.8 on Tunnels; the layouts were searched for these
+    (docs/maze_layout_search.py --refine; 20000 controllers give -677.1 +- 1.9 and -918.1 +- 1.0).
+    Seeded, 3000 controllers of ``bounds_run``'s kind (s.e. about 4.8 and 2.6), held to 2% of the
+    thesis' figure (13.6 and 18.4). The first layouts gave -588 and -947 here."""
+    from ignota.experiments.policy_search import bounds_run
+
+    got = bounds_run(name, seed=13, controllers=3000)
+    assert abs(got["random_mean"] - thesis) < 0.02 * abs(thesis)
+    assert got["random_se"] < 0.4 * 0.02 * abs(thesis)
+
+
 def test_deterministic_small_maze_is_solved_in_the_pomdp(generator):
     """A known start and deterministic moves keep the belief a point mass: QMDP earns -12."""
     world = make_world("small-maze")
