@@ -25,7 +25,9 @@ def small_maze(discount: float = 1.0, dtype: torch.dtype | None = None) -> Tabul
 
     The layout was designed (``docs/maze_layout_search.py``) to give Table 5.2's counts and the
     thesis' optimum -12.0: a shortest path of 14 moves (13 x -1 + 1), the Manhattan distance
-    between the corners of the 8x8 inside, which is why the 10x10 grid includes its border.
+    between the corners of the 8x8 inside, which is why the 10x10 grid includes its border; and
+    then (``--refine``) for the stochastic variant's random-controller figure (thesis 5.4: -681.3;
+    here -677.1 +- 1.9 over 20000 random 1-5-state controllers).
     """
     layout = load_layout("small_maze")
     lower_right = max(layout.starts, key=lambda rc: rc[1])
