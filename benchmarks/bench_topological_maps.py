@@ -10,7 +10,9 @@ grows with the number of observations.
    those of the data, not of a poor start).
 
 Run: ``.venv/bin/python benchmarks/bench_topological_maps.py [--quick]``. CPU, one thread.
-``--mixing [SWEEPS]`` compares single-site sweeps with sweeps plus split-merge moves instead.
+``--mixing [SWEEPS]`` instead compares, on Two Squares and Austin, today's single-site sweeps with
+sweeps plus split-merge moves and with a blocked sweep plus split-merge moves (effective samples
+per CPU second, ratios in one run; sweeps from a single-place start to the mode's number of places).
 """
 
 from __future__ import annotations
@@ -80,48 +82,76 @@ def scaling(sizes, sweeps: int) -> None:
             print(f"{T:6d} {name:<11} {places:7d} {cpu:9.2e} {1e6 * cpu / (T * places):14.3f} {1e6 * cpu / (T * cap):9.4f}")
 
 
-def mixing(sweeps: int, moves: int) -> None:
-    """Effective samples per CPU second of the log joint and the number of places on Two
-    Squares, single-site sweeps (today's sampler) against the same sweeps plus ``moves``
-    split-merge moves, measured in one run, and the sweeps a chain started with every
-    observation at one place takes to first reach the mode's number of places (the mode of the
-    random-start chains); two chains of each kind per sampler."""
+SAMPLERS = {
+    "single-site": {},
+    "split-merge": {"split_merge": None},
+    "blocked+split-merge": {"split_merge": None, "blocked": 1},
+}
+"""The samplers of ``--mixing``: today's single-site sweeps (with the ITM's label swaps), plus
+split-merge moves, plus a blocked sweep (``None``: ``--moves``)."""
+
+
+def _mixing_problem(name: str):
+    """``(sensor, observations)`` of a data set for ``--mixing``: Two Squares, or Austin (the ACES
+    log, 31 observations, the laser sensor on correlative match errors as ``ignota map``; the
+    match matrix is read from the cache, or computed once, before any timing)."""
+    if name == "two-squares":
+        cfg = TwoSquaresConfig()
+        d = two_squares_data(cfg)
+        return two_squares_sensor(cfg), (d["obstacle"], d["odometry"])
+    from ignota.experiments.topological_maps import load_problem
+
+    problem = load_problem(name, matcher="correlative")
+    return problem.sensor, problem.observations
+
+
+def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_length: int = 8,
+           samplers=tuple(SAMPLERS)) -> None:
+    """Effective samples per CPU second of the log joint and the number of places, each sampler
+    of :data:`SAMPLERS` against today's single-site sweeps measured in the same run, and the
+    sweeps a chain started with every observation at one place takes to first reach the mode's
+    number of places (the mode over every random-start chain of the data set and model); per
+    sampler two random-start chains (ESS, split R-hat) and two single-place starts."""
     from ignota.inference.map_gibbs import run_mcmc
     from ignota.inference.map_summary import chain_diagnostics
 
     torch.set_default_dtype(torch.float64)
-    cfg = TwoSquaresConfig()
-    d = two_squares_data(cfg)
-    obs = (d["obstacle"], d["odometry"])
-    for model in ("itm", "ptm"):
-        rows = {}
-        for m in (0, moves):
-            make = (lambda **kw: ITMGibbs(two_squares_sensor(cfg), obs, **kw)) if model == "itm" else \
-                (lambda **kw: PTMGibbs(two_squares_sensor(cfg), obs, **kw))
-            lj, pl, cpu, reach = [], [], 0.0, []
-            for c in range(2):
-                for init in ("random", "one"):
-                    k = make(seed=c, init=init, split_merge=m)
-                    t = time.process_time()
-                    run_mcmc(k, sweeps)
-                    cpu += time.process_time() - t
-                    if init == "random":
-                        lj.append(k.history["log_joint"])
-                        pl.append(k.history["num_places"])
-                    else:
-                        reach.append(k.history["num_places"])
-            r_hat, ess = chain_diagnostics({"log_joint": lj, "num_places": pl})
-            rows[m] = (ess, cpu, reach, r_hat, pl)
-        # the mode of the random-start chains of both samplers
-        mode = np.bincount(np.concatenate([np.asarray(v[4]).ravel() for v in rows.values()])).argmax()
-        base = rows[0]
-        for m, (ess, cpu, reach, r_hat, _) in rows.items():
-            first = [next((i + 1 for i, v in enumerate(tr) if v == mode), None) for tr in reach]
-            per_s = {k: ess[k] / cpu for k in ess}
-            ratio = {k: per_s[k] / (base[0][k] / base[1]) for k in ess}
-            print(f"{model} split-merge {m}: ESS/CPU s log joint {per_s['log_joint']:.1f} ({ratio['log_joint']:.2f}x), "
-                  f"places {per_s['num_places']:.1f} ({ratio['num_places']:.2f}x); R-hat {r_hat['log_joint']:.3f}; "
-                  f"single-place start reaches {mode} places after {first} sweeps")
+    for name in datasets:
+        sensor, obs = _mixing_problem(name)
+        data = sensor.prepare(obs)
+        for model in ("itm", "ptm"):
+            rows = {}
+            for sampler in samplers:
+                kw = {k: (moves if v is None else v) for k, v in SAMPLERS[sampler].items()}
+                if "blocked" in kw:
+                    kw["block_length"] = block_length
+                make = ITMGibbs if model == "itm" else PTMGibbs
+                lj, pl, cpu, reach = [], [], 0.0, []
+                for c in range(2):
+                    for init in ("random", "one"):
+                        k = make(sensor, data, seed=c, init=init, prepared=True, **kw)
+                        t = time.process_time()
+                        run_mcmc(k, sweeps)
+                        cpu += time.process_time() - t
+                        if init == "random":
+                            lj.append(k.history["log_joint"])
+                            pl.append(k.history["num_places"])
+                        else:
+                            reach.append(k.history["num_places"])
+                r_hat, ess = chain_diagnostics({"log_joint": lj, "num_places": pl})
+                rows[sampler] = (ess, cpu, reach, r_hat, pl, lj)
+            mode = np.bincount(np.concatenate([np.asarray(v[4]).ravel() for v in rows.values()])).argmax()
+            base = rows[samplers[0]]
+            for sampler, (ess, cpu, reach, r_hat, _, lj) in rows.items():
+                first = [next((i + 1 for i, v in enumerate(tr) if v == mode), None) for tr in reach]
+                per_s = {k: ess[k] / cpu for k in ess}
+                ratio = {k: per_s[k] / (base[0][k] / base[1]) for k in ess}
+                print(f"{name} {model} {sampler}: {1e3 * cpu / (4 * sweeps):.2f} ms/sweep; ESS/CPU s log joint "
+                      f"{per_s['log_joint']:.1f} ({ratio['log_joint']:.2f}x), places {per_s['num_places']:.1f} "
+                      f"({ratio['num_places']:.2f}x); ESS per 1000 sweeps {1e3 * ess['log_joint'] / (2 * sweeps):.0f}"
+                      f"/{1e3 * ess['num_places'] / (2 * sweeps):.0f}; R-hat {r_hat['log_joint']:.3f}; best log joint "
+                      f"{max(max(c) for c in lj):.1f}; single-place start reaches {mode} places after {first} sweeps",
+                      flush=True)
 
 
 def main() -> None:
@@ -130,10 +160,14 @@ def main() -> None:
     p.add_argument("--mixing", type=int, nargs="?", const=1000, metavar="SWEEPS",
                    help="only the mixing comparison (single-site against split-merge), SWEEPS per chain")
     p.add_argument("--moves", type=int, default=10, help="split-merge moves per sweep in --mixing")
+    p.add_argument("--block-length", type=int, default=8, help="observations per run of a blocked sweep in --mixing")
+    p.add_argument("--datasets", nargs="+", default=["two-squares", "austin"], help="data sets of --mixing")
+    p.add_argument("--samplers", nargs="+", default=list(SAMPLERS), choices=list(SAMPLERS),
+                   help="samplers of --mixing, the first the baseline of the ratios")
     args = p.parse_args()
     if args.mixing:
         torch.set_num_threads(1)
-        mixing(args.mixing, args.moves)
+        mixing(args.mixing, args.moves, tuple(args.datasets), args.block_length, tuple(args.samplers))
         return
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)

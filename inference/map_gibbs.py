@@ -842,7 +842,251 @@ def _network_delta(z: np.ndarray, proposal: np.ndarray, data: MapData) -> float:
     return crp_log_prob(proposal.tolist(), float(data.prior.alpha)) - crp_log_prob(z.tolist(), float(data.prior.alpha))
 
 
-def blocked_sweep(z: np.ndarray, data: MapData, generator: torch.Generator, length: int = 8) -> int:
+@numba.njit(cache=True)
+def _conj_lp(t, k, ones, sums, n, bern, ba, bb, gauss, mu0, v0, v):
+    # log predictive of observation t at place k (the compiled sweep's formulas)
+    lp = 0.0
+    for d in range(bern.shape[1]):
+        p1 = (ba[d] + ones[k, d]) / (ba[d] + bb[d] + n[k])
+        lp += math.log(p1) if bern[t, d] > 0.5 else math.log(1.0 - p1)
+    for d in range(gauss.shape[1]):
+        prec = 1.0 / v0[d] + n[k] / v[d]
+        mean = (mu0[d] / v0[d] + sums[k, d] / v[d]) / prec
+        var = 1.0 / prec + v[d]
+        diff = gauss[t, d] - mean
+        lp -= 0.5 * math.log(2.0 * math.pi) + 0.5 * math.log(var) + 0.5 * diff * diff / var
+    return lp
+
+
+@numba.njit(cache=True)
+def _conj_move(t, k, sign, ones, sums, n, bern, gauss):
+    for d in range(bern.shape[1]):
+        ones[k, d] += sign * bern[t, d]
+    for d in range(gauss.shape[1]):
+        sums[k, d] += sign * gauss[t, d]
+    n[k] += sign
+
+
+@numba.njit(cache=True)
+def _lse(w):
+    best = -np.inf
+    for j in range(w.shape[0]):
+        if w[j] > best:
+            best = w[j]
+    if best == -np.inf:
+        return best
+    total = 0.0
+    for j in range(w.shape[0]):
+        total += math.exp(w[j] - best)
+    return best + math.log(total)
+
+
+@numba.njit(cache=True)
+def _blocked_conjugate(z, u, B, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, alpha, q, logq, log_start, pb):
+    # blocked_sweep with the conjugate sensor's statistics compiled; the same draws
+    T = z.shape[0]
+    Db, Dg = bern.shape[1], gauss.shape[1]
+    ones = np.zeros((K, Db))
+    sums = np.zeros((K, Dg))
+    n = np.zeros(K)
+    hi_label = 0
+    for t in range(T):
+        _conj_move(t, z[t], 1.0, ones, sums, n, bern, gauss)
+        if z[t] > hi_label:
+            hi_label = z[t]
+    offset = 1 + min(int(u[0] * B), B - 1)
+    nblocks = 1 + (T - 1 - offset) // B + 1
+    accepted = 0
+    index = np.full(K, -1, np.int64)
+    cur = np.empty(B, np.int64)
+    prop = np.empty(B, np.int64)
+    for b in range(nblocks):
+        lo = 0 if b == 0 else offset + (b - 1) * B
+        hi = offset if b == 0 else min(T, lo + B)
+        L = hi - lo
+        base = 1 + b * (B + 2)
+        W = K if is_itm else min(K, hi_label + 2)
+        for r in range(lo, hi):
+            _conj_move(r, z[r], -1.0, ones, sums, n, bern, gauss)
+        # states: labels in use outside the run (ascending), then the new one
+        ns = 0
+        nfree_w = 0.0
+        for k in range(W):
+            if n[k] > 0.0:
+                ns += 1
+            else:
+                nfree_w += q[k] if is_itm else 0.0
+        states = np.empty(ns + 1, np.int64)
+        i = 0
+        new = -1
+        acc = 0.0
+        target = u[base] * nfree_w
+        for k in range(W):
+            if n[k] > 0.0:
+                states[i] = k
+                i += 1
+            elif new < 0:
+                if is_itm:
+                    acc += q[k]
+                    if acc > target:
+                        new = k
+                else:
+                    new = k
+        if is_itm and new < 0 and nfree_w > 0.0:  # round-off at the top of the cumulative sum
+            for k in range(W - 1, -1, -1):
+                if n[k] == 0.0:
+                    new = k
+                    break
+        if new >= 0:
+            states[ns] = new
+            ns += 1
+        for j in range(ns):
+            index[states[j]] = j
+        # the current path; the PTM renames a single place only inside the run to the new label
+        valid = True
+        only = -1
+        for r in range(L):
+            c = z[lo + r]
+            cur[r] = c
+            if is_itm:
+                if n[c] == 0.0 and c != new:
+                    valid = False
+            elif n[c] == 0.0:
+                if only < 0 or only == c:
+                    only = c
+                else:
+                    valid = False
+        if not is_itm and only >= 0 and valid:
+            if new < 0:
+                valid = False
+            else:
+                for r in range(L):
+                    if cur[r] == only:
+                        cur[r] = new
+        # the network held fixed: transitions outside the run
+        pi = np.empty(ns)
+        tot = 0.0
+        for j in range(ns):
+            if is_itm:
+                pi[j] = q[states[j]]
+            else:
+                pi[j] = n[states[j]] if states[j] != new else alpha
+            tot += pi[j]
+        for j in range(ns):
+            pi[j] /= tot
+        C = np.zeros((ns, ns))
+        for t in range(T - 1):
+            if t < lo - 1 or t >= hi:
+                C[index[z[t]], index[z[t + 1]]] += 1.0
+        log_a = np.empty((ns, ns))
+        for a in range(ns):
+            rs = 0.0
+            for c in range(ns):
+                rs += C[a, c]
+            for c in range(ns):
+                log_a[a, c] = math.log(C[a, c] + pi[c]) - math.log(rs + 1.0)
+        alpha_f = np.empty((L, ns))
+        for j in range(ns):
+            e = _conj_lp(lo, states[j], ones, sums, n, bern, ba, bb, gauss, mu0, v0, v)
+            alpha_f[0, j] = (log_a[index[z[lo - 1]], j] if lo > 0 else math.log(pi[j])) + e
+        w = np.empty(ns)
+        for r in range(1, L):
+            for j in range(ns):
+                for a in range(ns):
+                    w[a] = alpha_f[r - 1, a] + log_a[a, j]
+                alpha_f[r, j] = _lse(w) + _conj_lp(lo + r, states[j], ones, sums, n, bern, ba, bb, gauss, mu0, v0, v)
+        log_q = 0.0
+        log_back = 0.0
+        nxt = -1
+        nxt_cur = -1
+        for r in range(L - 1, -1, -1):
+            for j in range(ns):
+                if nxt >= 0:
+                    w[j] = alpha_f[r, j] + log_a[j, nxt]
+                else:
+                    w[j] = alpha_f[r, j] + (log_a[j, index[z[hi]]] if hi < T else 0.0)
+            lse = _lse(w)
+            total = 0.0
+            for j in range(ns):
+                total += math.exp(w[j] - lse)
+            target = u[base + 1 + r] * total
+            acc = 0.0
+            pick = ns - 1
+            for j in range(ns):
+                acc += math.exp(w[j] - lse)
+                if acc > target:
+                    pick = j
+                    break
+            prop[r] = states[pick]
+            log_q += w[pick] - lse
+            nxt = pick
+            if valid:
+                for j in range(ns):
+                    if nxt_cur >= 0:
+                        w[j] = alpha_f[r, j] + log_a[j, nxt_cur]
+                    else:
+                        w[j] = alpha_f[r, j] + (log_a[j, index[z[hi]]] if hi < T else 0.0)
+                ci = index[cur[r]]
+                log_back += w[ci] - _lse(w)
+                nxt_cur = ci
+        same = True
+        for r in range(L):
+            if prop[r] != cur[r]:
+                same = False
+        if valid and not same:
+            # the joint's ratio: the sensor by the predictive's chain rule, then the network
+            sens = 0.0
+            for sign in (1.0, -1.0):
+                path = prop if sign > 0 else cur
+                for r in range(L):
+                    sens += sign * _conj_lp(lo + r, path[r], ones, sums, n, bern, ba, bb, gauss, mu0, v0, v)
+                    _conj_move(lo + r, path[r], 1.0, ones, sums, n, bern, gauss)
+                for r in range(L):
+                    _conj_move(lo + r, path[r], -1.0, ones, sums, n, bern, gauss)
+            z_cur = z.copy()
+            z_new = z.copy()
+            for r in range(L):
+                z_cur[lo + r] = cur[r]
+                z_new[lo + r] = prop[r]
+            if is_itm:
+                net = (_itm_log_prior(z_new, q, logq, log_start, pb, exact)
+                       - _itm_log_prior(z_cur, q, logq, log_start, pb, exact))
+            else:
+                net = _crp_sizes(z_new, n, lo, hi, alpha) - _crp_sizes(z_cur, n, lo, hi, alpha)
+            log_r = sens + net + log_back - log_q
+            if math.log(max(u[base + B + 1], 1e-300)) < log_r:
+                for r in range(L):
+                    z[lo + r] = prop[r]
+                accepted += 1
+            else:
+                for r in range(L):
+                    z[lo + r] = cur[r]
+        for j in range(ns):
+            index[states[j]] = -1
+        for r in range(lo, hi):
+            _conj_move(r, z[r], 1.0, ones, sums, n, bern, gauss)
+            if z[r] > hi_label:
+                hi_label = z[r]
+    return accepted
+
+
+@numba.njit(cache=True)
+def _crp_sizes(z, n_rest, lo, hi, alpha):
+    # the CRP's log partition probability up to a constant: sum over places of log alpha +
+    # lgamma(size), sizes from the rest's counts plus the run z[lo:hi]
+    extra = np.zeros(n_rest.shape[0])
+    for r in range(lo, hi):
+        extra[z[r]] += 1.0
+    total = 0.0
+    for k in range(n_rest.shape[0]):
+        s = n_rest[k] + extra[k]
+        if s > 0.0:
+            total += math.log(alpha) + math.lgamma(s)
+    return total
+
+
+def blocked_sweep(z: np.ndarray, data: MapData, generator: torch.Generator, length: int = 8,
+                  compiled: bool = True) -> int:
     """One blocked sweep: the observations cut into runs of ``length`` (at a random offset), each
     run's places resampled jointly by a Metropolis-Hastings move, in place on ``z``; returns the
     number of runs whose proposal was accepted.
@@ -859,7 +1103,9 @@ def blocked_sweep(z: np.ndarray, data: MapData, generator: torch.Generator, leng
     inside the run with a label other than the new one) has ``q(z) = 0``: the move rejects.
     The PTM's state is a partition, so there a place only inside the run is renamed to the new
     label first. The new label and the cut are drawn independently of the run, so each move is
-    exact for the joint (a mixture of kernels each leaving it invariant)."""
+    exact for the joint (a mixture of kernels each leaving it invariant). With a sensor that has a
+    :meth:`conjugate_form` the sweep is compiled (``compiled=False``: the generic path through
+    the sensor object; both draw the same samples)."""
     T, K = data.num_observations, data.capacity
     if T < 2:
         return 0
@@ -868,6 +1114,11 @@ def blocked_sweep(z: np.ndarray, data: MapData, generator: torch.Generator, leng
     sensor, d = data.sensor, data.data
     blocks = T // B + 2
     u = torch.rand(1 + blocks * (B + 2), generator=generator, dtype=torch.float64).numpy()
+    if compiled and data.conjugate is not None:
+        exact = is_itm and data.prior.edge_model == "exact"
+        alpha = 0.0 if is_itm else float(data.prior.alpha)
+        return int(_blocked_conjugate(z, u, B, K, *data.conjugate, is_itm, exact, alpha, data.q, data.log_q,
+                                      data.log_start, data.pb))
     offset = 1 + min(int(u[0] * B), B - 1)
     cuts = [0] + list(range(offset, T, B)) + [T]
     width = K if is_itm else min(K, int(z.max()) + 2)
@@ -933,7 +1184,7 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
         new = step(state, data, generator, compiled) if gibbs else state
         z = new.assignment.cpu().numpy().astype(np.int64).copy()
         for _ in range(int(blocked_sweeps)):
-            blocked_sweep(z, data, generator, block_length)
+            blocked_sweep(z, data, generator, block_length, compiled)
         split_merge(z, data, generator, split_merge_moves)
         if not isinstance(data.prior, ITMPrior):
             z = _first_appearance(z)
@@ -1056,16 +1307,23 @@ class MapGibbsKernel(MCMCKernel):
     seed : seed of the kernel's own ``torch.Generator`` (or pass ``generator``)
     init : initial assignment, see :func:`initial_state`
     split_merge : split-merge moves (:func:`split_merge`) after every sweep (default 0)
+    blocked : blocked sweeps (:func:`blocked_sweep`) after every sweep (default 0)
+    block_length : observations per run of a blocked sweep (default 8)
     """
 
     def __init__(self, data: MapData, seed: int = 0, generator: torch.Generator | None = None, init: str = "random",
-                 split_merge: int = 0):
+                 split_merge: int = 0, blocked: int = 0, block_length: int = 8):
         if not isinstance(data, MapData):
             raise TypeError(f"{type(self).__name__}: data must be a MapData (see make_data), got {type(data).__name__}")
         self.data = data
         self.generator = generator if generator is not None else torch.Generator().manual_seed(int(seed))
         self.init = init
         self.split_merge = int(split_merge)
+        self.blocked = int(blocked)
+        self.block_length = int(block_length)
+        if self.split_merge < 0 or self.blocked < 0 or self.block_length < 1:
+            raise ValueError(f"{type(self).__name__}: split_merge and blocked must be non-negative and block_length "
+                             f"positive, got {split_merge}, {blocked}, {block_length}")
         self.transforms = {}
         self.model = None
         self.state: MapState | None = None
@@ -1103,7 +1361,8 @@ class MapGibbsKernel(MCMCKernel):
         given = params["assignment"].long()
         if self.state is None or not torch.equal(given, self.state.assignment):
             self.state = _state(given.cpu().numpy().astype(np.int64), self.data, self.state.sweeps if self.state else 0)
-        self.state = step(self.state, self.data, self.generator, split_merge_moves=self.split_merge)
+        self.state = step(self.state, self.data, self.generator, split_merge_moves=self.split_merge,
+                          blocked_sweeps=self.blocked, block_length=self.block_length)
         if self.state.sweeps > self._warmup:
             self.history["log_likelihood"].append(self.state.log_likelihood)
             self.history["log_joint"].append(self.state.log_joint)

@@ -264,20 +264,22 @@ def chain_diagnostics(traces: dict[str, Sequence[Sequence[float]]]) -> tuple[dic
 
 
 def chain_kernel(sensor: Sensor, data: Any, model: str, seed: int, *, g: float = 0.5, alpha: float = 5.0,
-                 edge_model: str = "exact", capacity: int | None = None, split_merge: int = 0) -> MapGibbsKernel:
+                 edge_model: str = "exact", capacity: int | None = None, split_merge: int = 0, blocked: int = 0,
+                 block_length: int = 8) -> MapGibbsKernel:
     """The Gibbs kernel of one chain of :func:`fit_map`: the ITM's (``model="itm"``) or the PTM's
     (``"ptm"``) over prepared ``data``, seeded with ``seed``."""
     if model == "itm":
         return ITMGibbs(sensor, data, g=g, capacity=capacity, edge_model=edge_model, seed=seed, prepared=True,
-                        split_merge=split_merge)
-    return PTMGibbs(sensor, data, alpha=alpha, seed=seed, prepared=True, split_merge=split_merge)
+                        split_merge=split_merge, blocked=blocked, block_length=block_length)
+    return PTMGibbs(sensor, data, alpha=alpha, seed=seed, prepared=True, split_merge=split_merge, blocked=blocked,
+                    block_length=block_length)
 
 
 def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: int = 5000, seed: int = 0,
             truth: Sequence[int] | None = None,
             g: float = 0.5, alpha: float = 5.0, edge_model: str = "exact", capacity: int | None = None,
             warmup: int = 0, progress: bool = False, prepared: bool = False, chains: int = 1,
-            split_merge: int = 0) -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
+            split_merge: int = 0, blocked: int = 0, block_length: int = 8) -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
     """Run the ITM (``model="itm"``) or PTM (``"ptm"``) Gibbs kernel under ``pyro.infer.MCMC``
     for ``iterations`` recorded sweeps and summarise. Returns ``(summary, samples, kernel)``.
 
@@ -286,7 +288,9 @@ def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: i
     chain; ``kernel`` is the last chain's), and ``summary.extra`` holds ``chains`` and the split
     R-hat and effective sample size of the log joint and the number of places
     (:func:`chain_diagnostics`; with one chain, its two halves). ``split_merge`` adds that many
-    split-merge moves (:func:`ignota.inference.map_gibbs.split_merge`) to every sweep."""
+    split-merge moves (:func:`ignota.inference.map_gibbs.split_merge`) to every sweep, ``blocked``
+    that many blocked sweeps (:func:`ignota.inference.map_gibbs.blocked_sweep`, runs of
+    ``block_length`` observations)."""
     if model not in ("itm", "ptm"):
         raise ValueError(f"fit_map: model must be 'itm' or 'ptm', got {model!r}")
     if iterations < 1:
@@ -299,7 +303,7 @@ def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: i
     kernel: MapGibbsKernel
     for c in range(int(chains)):
         kernel = chain_kernel(sensor, data, model, seed + c, g=g, alpha=alpha, edge_model=edge_model,
-                              capacity=capacity, split_merge=split_merge)
+                              capacity=capacity, split_merge=split_merge, blocked=blocked, block_length=block_length)
         all_samples.append(run_mcmc(kernel, iterations, warmup_steps=warmup, progress=progress))
         ll.append(list(kernel.history["log_likelihood"]))
         lj.append(list(kernel.history["log_joint"]))

@@ -162,8 +162,9 @@ def test_ffbs_path_probabilities_are_the_hmm_path_probabilities():
 @pytest.mark.parametrize("length", [2, 4])
 def test_blocked_moves_alone_match_exact_itm_posterior(edge_model, length):
     """The blocked FFBS move alone (runs of ``length``, capacity 4, g = 0.8) against the exact
-    posterior over labelled assignments; for the exact network and runs of 4, a move that
-    drops the proposal ratio (accepts by the joint alone) is rejected by the same bound."""
+    posterior over labelled assignments (the compiled move; it draws what the generic one draws);
+    for the exact network and runs of 4, a generic move that drops the proposal ratio (accepts by
+    the joint alone) is rejected by the same bound."""
     import ignota.inference.map_gibbs as mg
 
     from .map_exact import empirical, move_samples, tv_bound
@@ -183,7 +184,29 @@ def test_blocked_moves_alone_match_exact_itm_posterior(edge_model, length):
 
         mg._ffbs = no_ratio
         try:
-            wrong = empirical(move_samples(kernel, n, blocked_sweeps=1, block_length=length))
+            wrong = empirical(move_samples(kernel, n, blocked_sweeps=1, block_length=length, compiled=False))
         finally:
             mg._ffbs = real
         assert tv(wrong, exact) > bound, (tv(wrong, exact), bound)
+
+
+@pytest.mark.parametrize("model", ["exact", "thesis", "ptm"])
+@pytest.mark.parametrize("init", ["random", "one", "all"])
+def test_compiled_blocked_sweep_draws_what_the_generic_one_draws(model, init):
+    from ignota.inference.gibbs_ptm import PTMGibbs
+    from ignota.inference.map_gibbs import blocked_sweep
+
+    gen = torch.Generator().manual_seed(2)
+    obs = ((torch.rand(30, 4, generator=gen) < 0.4).double(), torch.randn(30, 2, generator=gen) * 3)
+    sensor = ProductSensor(ObstacleSensor(), OdometrySensor((0.0, 0.0), 10.0, 3.0))
+    kernel = PTMGibbs(sensor, obs, alpha=2.0, init=init) if model == "ptm" else \
+        ITMGibbs(sensor, obs, g=0.85, edge_model=model, init=init)
+    kernel.setup(0)
+    a = kernel.state.assignment.numpy().copy()
+    b, moved = a.copy(), 0
+    for i in range(20):
+        na = blocked_sweep(a, kernel.data, torch.Generator().manual_seed(i), 5, compiled=True)
+        nb = blocked_sweep(b, kernel.data, torch.Generator().manual_seed(i), 5, compiled=False)
+        assert na == nb and np.array_equal(a, b), i
+        moved += na
+    assert moved > 0
