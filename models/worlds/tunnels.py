@@ -27,7 +27,7 @@ def tunnels(discount: float = 1.0, success: float = 0.875, dtype: torch.dtype | 
     shortest paths from the two starts sum to 61 moves, so the optimal expected total is
     2 - (8/7)(61/2) = -32.857. With two equally likely starts no integer path lengths give
     -33.0 exactly (that needs a sum of 61.25); the thesis' figure is a 1000-run average, whose
-    standard error here is about 0.4. The search then (``--refine``) kept every count and moved
+    standard error here is about 0.15 (a seeded 1000-run average gives -32.85). The search then (``--refine``) kept every count and moved
     the random-controller average to the thesis' lower bound (5.4: -917.8; here -918.1 +- 1.0 over
     20000 random 1-5-state controllers).
     """
