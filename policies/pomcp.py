@@ -72,8 +72,8 @@ class TabularGenerative:
         self.discount = float(pomdp.discount)
         self.num_actions = pomdp.num_actions
         self.num_observations = pomdp.num_observations
-        self._t = [[_sparse_row(row) for row in rows] for rows in cpu.transition.numpy()]  # [a][s]
-        self._o = [[_sparse_row(row) for row in rows] for rows in cpu.observation.numpy()]  # [a][s']
+        self._cpu = cpu
+        self._rows: tuple | None = None  # per-row Python lists, built on the first draw
         self._b0 = _sparse_row(cpu.initial_belief.numpy())
         joint = cpu.initial_belief.numpy()[:, None] * cpu.initial_observation.numpy()  # (S, O)
         self._b0_given = [_sparse_row(joint[:, o]) if joint[:, o].sum() > 0 else None for o in range(joint.shape[1])]
@@ -83,6 +83,20 @@ class TabularGenerative:
         self._terminal = cpu.terminal.numpy().tolist()
         self._rng: np.random.Generator | None = None
         self._buffer: list[float] = []
+
+    def _tables(self) -> tuple[list, list]:
+        """``T`` and ``O`` rows as ``[a][s] -> (cumulative, indices)`` lists (built once, lazily:
+        the compiled path never needs them)."""
+        if self._rows is None:
+            n_a, n_s = self.num_actions, self.pomdp.num_states
+
+            def rows(ptr, idx, cum, a):
+                return [(cum[ptr[a * n_s + s]:ptr[a * n_s + s + 1]].tolist(),
+                         idx[ptr[a * n_s + s]:ptr[a * n_s + s + 1]].tolist()) for s in range(n_s)]
+
+            t, o = _transition_csr(self._cpu), _observation_csr(self._cpu)
+            self._rows = ([rows(*t, a) for a in range(n_a)], [rows(*o, a) for a in range(n_a)])
+        return self._rows
 
     def _uniform(self, rng: np.random.Generator) -> float:
         if rng is not self._rng or not self._buffer:
@@ -103,9 +117,10 @@ class TabularGenerative:
         if rng is not self._rng or len(buffer) < 2:
             self._rng = rng
             self._buffer = buffer = rng.random(4096).tolist()
-        cum, idx = self._t[action][state]
+        t_rows, o_rows = self._rows if self._rows is not None else self._tables()
+        cum, idx = t_rows[action][state]
         nxt = idx[min(bisect_right(cum, buffer.pop() * cum[-1]), len(idx) - 1)]
-        cum, idx = self._o[action][nxt]
+        cum, idx = o_rows[action][nxt]
         obs = idx[min(bisect_right(cum, buffer.pop() * cum[-1]), len(idx) - 1)]
         if self._reward_as is not None:
             reward = self._reward_as[action][state]
@@ -120,6 +135,37 @@ def _sparse_row(row: np.ndarray) -> tuple[list[float], list[int]]:
     """A distribution as ``(cumulative probabilities, indices)`` over its non-zero entries."""
     idx = np.flatnonzero(row > 0)
     return np.cumsum(row[idx]).tolist(), idx.tolist()
+
+
+def _cumulative_rows(ptr: np.ndarray, idx: np.ndarray, vals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CSR rows ``(ptr, idx, vals)`` as ``(ptr, idx, cumulative)`` over their positive entries."""
+    keep = vals > 0
+    row = np.repeat(np.arange(ptr.shape[0] - 1), np.diff(ptr))[keep]
+    idx, vals = idx[keep].astype(np.int64), vals[keep]
+    new_ptr = np.zeros_like(ptr, dtype=np.int64)
+    new_ptr[1:] = np.cumsum(np.bincount(row, minlength=ptr.shape[0] - 1))
+    total = np.cumsum(vals)
+    start = np.concatenate(([0.0], total))[new_ptr[:-1]]  # running total before each row
+    cum = total - np.repeat(start, np.diff(new_ptr))
+    return new_ptr, idx, cum
+
+
+def _transition_csr(pomdp: TabularPOMDP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``T`` as CSR rows ``a S + s`` of cumulative probabilities (dense or sparse model)."""
+    ptr, idx, vals = (x.numpy() for x in pomdp.transition_rows())
+    return _cumulative_rows(ptr.astype(np.int64), idx, vals.astype(np.float64))
+
+
+def _observation_csr(pomdp: TabularPOMDP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``O`` as CSR rows ``a S + s'`` of cumulative probabilities (one action at a time)."""
+    parts = [_csr(pomdp.observation_matrix(a).to(torch.float64).numpy()) for a in range(pomdp.num_actions)]
+    ptr = [np.zeros(1, np.int64)]
+    offset = 0
+    for p, _, _ in parts:
+        ptr.append(p[1:] + offset)
+        offset += int(p[-1])
+    return (np.concatenate(ptr), np.concatenate([k for _, k, _ in parts]),
+            np.concatenate([c for _, _, c in parts]))
 
 
 def _draw(row: tuple[list[float], list[int]], u: float) -> int:
@@ -178,11 +224,14 @@ class POMCP:
     rollout : ``"random"`` (uniform actions, the default and the paper's domain-free choice) or
         ``"mdp"`` (the underlying MDP's optimal action at the simulated state, from policy
         iteration: no domain knowledge beyond the model; compiled path only)
+    rollout_steps : longest rollout in steps (default: up to the horizon); ``0`` values a new
+        history at 0, the paper's value at the depth cut-off
     """
 
     def __init__(self, model: GenerativeModel | TabularPOMDP, simulations: int = 1000, exploration: float | None = None,
                  max_depth: int = 100, epsilon: float = 0.01, min_particles: int = 100, num_particles: int = 1000,
-                 max_rejections: int = 20_000, compiled: bool | None = None, rollout: str = "random"):
+                 max_rejections: int = 20_000, compiled: bool | None = None, rollout: str = "random",
+                 rollout_steps: int | None = None):
         if isinstance(model, TabularPOMDP):
             model = TabularGenerative(model)
         if compiled is None:
@@ -219,6 +268,7 @@ class POMCP:
         self.min_particles = int(min_particles)
         self.num_particles = int(num_particles)
         self.max_rejections = int(max_rejections)
+        self.rollout_steps = None if rollout_steps is None else int(rollout_steps)
         self.rng = np.random.default_rng(0)
         self.root = _Node(model.num_actions)
         self.stats = POMCPStats()
@@ -294,7 +344,8 @@ class POMCP:
                 self._particles = np.array([self.model.initial_state(self.rng) for _ in range(self.num_particles)],
                                            np.int64)
             start = time.perf_counter()
-            self._fast.search(self._particles, n, self._horizon, self.exploration, self._rng_state)
+            self._fast.search(self._particles, n, self._horizon, self.exploration, self._rng_state,
+                              -1 if self.rollout_steps is None else self.rollout_steps)
             seconds = time.perf_counter() - start
             root.visits, root.counts, root.values = self._fast.root()
             self.stats = POMCPStats(n, seconds, root.visits, int(self._particles.shape[0]), self.stats.reinvigorated)
@@ -348,7 +399,8 @@ class POMCP:
         model, gamma = self.model, self.model.discount
         total, weight = 0.0, 1.0
         rng = self.rng
-        actions = rng.integers(model.num_actions, size=max(0, self._horizon - depth)).tolist()
+        stop = self._horizon if self.rollout_steps is None else min(self._horizon, depth + self.rollout_steps)
+        actions = rng.integers(model.num_actions, size=max(0, stop - depth)).tolist()
         for action in actions:
             state, _, reward, terminal = model.step(state, action, rng)
             total += weight * reward
@@ -402,7 +454,8 @@ def _step(s, a, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rn
 
 @njit(cache=True)
 def _search_kernel(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum,
-                   reward, terminal, gamma, horizon, c, rng, visits, counts, values, children, rollout_policy):
+                   reward, terminal, gamma, horizon, c, rng, visits, counts, values, children, rollout_policy,
+                   rollout_steps):
     visits[0] = 0
     counts[0, :] = 0
     values[0, :] = 0.0
@@ -460,7 +513,8 @@ def _search_kernel(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_c
                 # rollout of random actions from s2 up to the horizon
                 weight = 1.0
                 state = s2
-                for _k in range(depth, horizon):
+                stop = horizon if rollout_steps < 0 else min(horizon, depth + rollout_steps)
+                for _k in range(depth, stop):
                     if rollout_policy.shape[0] > 0:
                         a = rollout_policy[state]
                     else:
@@ -500,16 +554,10 @@ def _reinvigorate_kernel(old, action, observation, num_states, t_ptr, t_idx, t_c
 
 def _csr(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows ``(R, K)`` of distributions as CSR ``(ptr, indices, cumulative)`` over non-zeros."""
-    mask = rows > 0
+    r, k = np.nonzero(rows > 0)
     ptr = np.zeros(rows.shape[0] + 1, np.int64)
-    ptr[1:] = np.cumsum(mask.sum(1))
-    r, k = np.nonzero(mask)
-    vals = rows[r, k]
-    cum = np.empty_like(vals)
-    for i in range(rows.shape[0]):  # cumulative within each row
-        lo, hi = ptr[i], ptr[i + 1]
-        cum[lo:hi] = np.cumsum(vals[lo:hi])
-    return ptr, k.astype(np.int64), cum
+    ptr[1:] = np.cumsum(np.bincount(r, minlength=rows.shape[0]))
+    return _cumulative_rows(ptr, k, rows[r, k])
 
 
 class CompiledTabularSearch:
@@ -526,8 +574,8 @@ class CompiledTabularSearch:
             self.rollout_policy = policy_iteration(cpu).policy.numpy().astype(np.int64)
         elif rollout != "random":
             raise ValueError(f"rollout must be 'random' or 'mdp', got {rollout!r}")
-        self.t = _csr(cpu.transition.numpy().reshape(n_a * n_s, n_s))
-        self.o = _csr(cpu.observation.numpy().reshape(n_a * n_s, n_o))
+        self.t = _transition_csr(cpu)
+        self.o = _observation_csr(cpu)
         self.reward = np.ascontiguousarray(cpu.reward.numpy())
         self.terminal = cpu.terminal.numpy().astype(np.bool_)
         self.gamma = float(pomdp.discount)
@@ -544,12 +592,13 @@ class CompiledTabularSearch:
             self._capacity = cap
         return self._visits, self._counts, self._values, self._children
 
-    def search(self, particles: np.ndarray, n_sims: int, horizon: int, c: float, rng_state: np.ndarray) -> int:
+    def search(self, particles: np.ndarray, n_sims: int, horizon: int, c: float, rng_state: np.ndarray,
+               rollout_steps: int = -1) -> int:
         visits, counts, values, children = self._arrays(n_sims)
         n_a, n_s, _ = self.shape
         return _search_kernel(n_sims, particles, n_s, n_a, *self.t, *self.o, self.reward, self.terminal,
                               self.gamma, horizon, c, rng_state, visits, counts, values, children,
-                              self.rollout_policy)
+                              self.rollout_policy, rollout_steps)
 
     def reinvigorate(self, old: np.ndarray, action: int, observation: int, count: int, max_tries: int,
                      rng_state: np.ndarray) -> np.ndarray:

@@ -154,3 +154,18 @@ def test_cli_simulate_with_pomcp(capsys):
                       "--simulations applies to --policy pomcp")
     assert_user_error(in_process(capsys, "simulate", "tiger", "--policy", "pomcp", "--simulations", "0",
                                  "--episodes", "1", "--out", "-"), "--simulations must be at least 1")
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_sparse_model_searches_exactly_as_the_dense_one(compiled):
+    """The samplers read T and O row by row (CSR), so a sparse TabularPOMDP gives the very same
+    draws, hence the same root statistics, as its dense form under one seed."""
+    p = random_pomdp(4, s=5, a=3, o=2)
+    stats = []
+    for model in (p, p.to_sparse()):
+        agent = POMCP(model, simulations=300, max_depth=6, compiled=compiled)
+        agent.reset(0, torch.Generator().manual_seed(2))
+        agent.search()
+        stats.append((agent.root.counts, agent.root.values))
+    assert stats[0][0] == stats[1][0]
+    assert stats[0][1] == pytest.approx(stats[1][1], abs=1e-12)
