@@ -42,6 +42,7 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+from numba import njit
 from threadpoolctl import threadpool_limits
 from torch import Tensor
 
@@ -62,6 +63,40 @@ _TINY = 1e-300
 def _numpy(t: Tensor) -> np.ndarray:
     """A CPU numpy copy (or view, on CPU) of ``t``."""
     return t.detach().cpu().numpy()
+
+
+@njit(cache=True, nogil=True)
+def _sawtooth_kernel(b: np.ndarray, start: np.ndarray, length: np.ndarray, index: np.ndarray,
+                     inverse: np.ndarray, delta: np.ndarray, first: int, last: int,
+                     skip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``min(0, min_{first <= i < last} phi_i(b_m) delta_i)`` for each row of ``b`` ``(M, S)``, with
+    point ``i``'s support ``index[start[i]:start[i] + length[i]]`` and its inverse entries
+    ``inverse[...]``. The same products and minima as the dense sum of
+    :meth:`SawtoothUpperBound.evaluate`, in another order: a point is left as soon as its running
+    ``phi * delta`` is no lower than the best so far (``phi`` only falls along the support, and
+    ``delta <= 0``), and a zero entry of the query inside its support ends it at once. Row ``m``
+    leaves out point ``skip[m]`` (``-1``: none). Returns the values and the minimising points
+    (``-1`` where none is below 0)."""
+    out = np.zeros(b.shape[0], b.dtype)
+    arg = np.full(b.shape[0], -1, np.int64)
+    for m in range(b.shape[0]):
+        best = 0.0
+        for i in range(first, last):
+            d = delta[i]
+            if d >= 0.0 or i == skip[m]:
+                continue
+            phi = np.inf
+            for j in range(start[i], start[i] + length[i]):
+                v = b[m, index[j]] * inverse[j]
+                if v < phi:
+                    phi = v
+                    if phi * d >= best:
+                        break
+            if phi * d < best:
+                best = phi * d
+                arg[m] = i
+        out[m] = best
+    return out, arg
 
 
 def _with_room(array: np.ndarray, used: int, extra: int) -> np.ndarray:
@@ -129,10 +164,12 @@ class SawtoothUpperBound:
     per-node evaluations are on a handful of beliefs, where torch's per-operation overhead
     dominated; :meth:`__call__` takes and returns tensors on ``corners``' device (CUDA
     included), :meth:`evaluate` works on numpy arrays. Large batches go through torch on
-    zero-copy CPU views (the support-filtered path below).
+    zero-copy CPU views (the support-filtered path below). With ``compiled`` (the default)
+    :meth:`evaluate` runs :func:`_sawtooth_kernel` over each point's support instead (the same
+    values; it skips points early, see there); ``compiled=False`` is the plain numpy/torch path.
     """
 
-    def __init__(self, corners: Tensor, capacity: int = 256):
+    def __init__(self, corners: Tensor, capacity: int = 256, compiled: bool = True):
         self.corners = corners
         c = corners.detach().cpu().numpy()
         self._c = c
@@ -144,7 +181,22 @@ class SawtoothUpperBound:
         self._mask = np.zeros((n_s, capacity), c.dtype)  # 0 where b_i(s) > 0, else inf
         self._delta = np.zeros(capacity, c.dtype)  # v_i - c . b_i  (<= 0)
         self._support = np.zeros((capacity, n_s), c.dtype)  # 1 where b_i(s) > 0
+        # ids in order of addition, increasing along the stored points (``keep`` keeps the order):
+        # a cached bound over the points up to some id is brought up to date with the points
+        # from ``first_index(id)`` on (see HSVI's belief-node cache)
+        self._ids = np.zeros(capacity, np.int64)
+        self.next_id = 0
         self.size = 0
+        # the compiled path (:func:`_sawtooth_kernel`) reads each point's support as a list:
+        # point i's states are _list_index[_list_start[i]:_list_start[i] + _list_length[i]]
+        # (appended by add, rebuilt by keep or when the arrays were set from outside)
+        self.compiled = bool(compiled)
+        self._list_start = np.zeros(capacity, np.int64)
+        self._list_length = np.zeros(capacity, np.int64)
+        self._list_index = np.zeros(capacity * 8, np.int64)
+        self._list_inverse = np.zeros(capacity * 8, c.dtype)
+        self._list_used = 0  # entries of _list_index in use
+        self._listed = 0  # points with a list
 
     def _out(self, array: np.ndarray) -> Tensor:
         return torch.from_numpy(np.array(array)).to(self.corners.device)
@@ -172,6 +224,9 @@ class SawtoothUpperBound:
         n = self.size
         if n <= start:
             return base
+        if self.compiled:
+            skip = np.full(b.shape[0], -1, np.int64)
+            return base + _sawtooth_kernel(np.ascontiguousarray(b), *self._lists(), self._delta, start, n, skip)[0]
         inv, mask, delta = self._inv[:, start:n], self._mask[:, start:n], self._delta[start:n]
         if b.shape[0] * (n - start) * b.shape[1] <= 100_000:  # small: one dense pass is cheaper
             phi = (b.T[:, :, None] * inv[:, None, :] + mask[:, None, :]).min(0)  # (M, n)
@@ -199,7 +254,8 @@ class SawtoothUpperBound:
             belief = belief.detach().cpu().numpy()
         if self.size == self._points.shape[0]:
             grow = lambda t, axis=0: np.concatenate([t, np.zeros_like(t)], axis=axis)  # noqa: E731
-            self._points, self._delta, self._support = map(grow, (self._points, self._delta, self._support))
+            self._points, self._delta, self._support, self._ids = map(
+                grow, (self._points, self._delta, self._support, self._ids))
             self._inv, self._mask = grow(self._inv, 1), grow(self._mask, 1)
         i = self.size
         pos = belief > 0
@@ -213,19 +269,51 @@ class SawtoothUpperBound:
         self._mask[pos, i] = 0.0
         self._delta[i] = value - float(belief @ self._c)
         self._support[i] = pos
+        self._ids[i] = self.next_id
+        self.next_id += 1
         self.size += 1
+        if self._listed == i:
+            self._list_append(i)
+
+    def _list_append(self, i: int) -> None:
+        """Append point ``i``'s support list (see ``__init__``)."""
+        states = np.flatnonzero(self._support[i] > 0)
+        used, k = self._list_used, states.shape[0]
+        self._list_index = _with_room(self._list_index, used, k)
+        self._list_inverse = _with_room(self._list_inverse, used, k)
+        self._list_start = _with_room(self._list_start, i, 1)
+        self._list_length = _with_room(self._list_length, i, 1)
+        self._list_index[used:used + k] = states
+        self._list_inverse[used:used + k] = self._inv[states, i]
+        self._list_start[i], self._list_length[i] = used, k
+        self._list_used = used + k
+        self._listed = i + 1
+
+    def _lists(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The support lists of all points (rebuilt first where they are out of date)."""
+        if self._listed != self.size:
+            self._list_used = self._listed = 0
+            for i in range(self.size):
+                self._list_append(i)
+        return self._list_start, self._list_length, self._list_index, self._list_inverse
+
+    def first_index(self, point_id: int) -> int:
+        """The index of the first stored point whose id is at least ``point_id`` (``size`` if none):
+        the points added since ``point_id`` was :attr:`next_id`."""
+        return int(np.searchsorted(self._ids[: self.size], point_id))
 
     def keep(self, index: Tensor | np.ndarray) -> None:
-        """Keep only the points ``index`` (integer indices)."""
+        """Keep only the points ``index`` (increasing integer indices, so that ids stay in order)."""
         index = index.cpu().numpy() if isinstance(index, Tensor) else np.asarray(index)
         k = index.shape[0]
-        for name in ("_points", "_delta", "_support"):
+        for name in ("_points", "_delta", "_support", "_ids"):
             t = getattr(self, name)
             t[:k] = t[index]
         for name in ("_inv", "_mask"):
             t = getattr(self, name)
             t[:, :k] = t[:, index]
         self.size = k
+        self._listed = -1  # rebuilt on the next compiled evaluation
 
     def prune(self) -> int:
         """Drop points whose value the other points' interpolation already reaches; returns the
@@ -237,6 +325,10 @@ class SawtoothUpperBound:
         base = pts @ self._c
         vals = self._delta[:n] + base
         keep = np.ones(n, dtype=bool)
+        if self.compiled:  # each point's bound from the others, and the point reaching it
+            best, nearest = _sawtooth_kernel(np.ascontiguousarray(pts), *self._lists(), self._delta, 0, n,
+                                             np.arange(n, dtype=np.int64))
+            return self._drop_redundant(pts, keep, (base + best) <= vals + 1e-12, nearest)
         # (n, n): point j's bound at point i, chunked over i to bound the (rows, n, S) temporary
         others = np.empty((n, n), pts.dtype)
         rows = max(1, 4_000_000 // max(1, n * pts.shape[1]))
@@ -246,11 +338,14 @@ class SawtoothUpperBound:
         np.fill_diagonal(others, 0.0)
         # point i is redundant when some other point's sawtooth reaches its value
         redundant = (base + others.min(1)) <= vals + 1e-12
-        # of two mutually redundant (identical) points keep the first
-        nearest = others.argmin(1)
+        return self._drop_redundant(pts, keep, redundant, others.argmin(1))
+
+    def _drop_redundant(self, pts: np.ndarray, keep: np.ndarray, redundant: np.ndarray, nearest: np.ndarray) -> int:
+        """Drop the ``redundant`` points (``nearest[i]``: a point whose sawtooth reaches point
+        ``i``'s value); of two identical points, each redundant by the other, keep the first."""
         for i in np.flatnonzero(redundant).tolist():
             j = int(nearest[i])
-            if redundant[j] and keep[j] and j > i and bool(np.all(np.abs(pts[i] - pts[j]) <= 1e-8 + 1e-5 * np.abs(pts[j]))):
+            if j > i and redundant[j] and keep[j] and bool(np.all(np.abs(pts[i] - pts[j]) <= 1e-8 + 1e-5 * np.abs(pts[j]))):
                 continue
             keep[i] = False
         keep[~redundant] = True
@@ -303,6 +398,20 @@ class HSVIResult:
 
 
 # --------------------------------------------------------------------------- the solver
+class _Node:
+    """A belief that trials reached, with what its next visit can reuse: ``tau`` ``(A, O, S)``, its
+    unnormalised successors (kept while the cache has room), and ``up`` ``(A, O)``, the upper bound
+    at them (``P(o | b, a) U(SE(b, a, o))``) over the sawtooth points with ids below ``up_id``."""
+
+    __slots__ = ("b", "tau", "up", "up_id")
+
+    def __init__(self, b: np.ndarray):
+        self.b = b
+        self.tau: np.ndarray | None = None
+        self.up: np.ndarray | None = None
+        self.up_id = 0
+
+
 class HSVI:
     """An HSVI solver with anytime access (see the module docstring).
 
@@ -328,13 +437,17 @@ class HSVI:
     """
 
     def __init__(self, pomdp: TabularPOMDP, zeta: float = 0.5, max_depth: int = 500, prune_every: int = 50,
-                 sweeps: bool = True, deadline: float | None = None):
+                 sweeps: bool = True, deadline: float | None = None, cache: bool = True,
+                 cache_bytes: int = 256 * 2**20, compiled: bool = True):
         if not 0.0 < pomdp.discount < 1.0:
             raise ValueError(f"HSVI needs a discount in (0, 1), got {pomdp.discount}")
         if not 0.0 < zeta <= 1.0:
             raise ValueError(f"zeta must lie in (0, 1], got {zeta}")
         self.pomdp = pomdp
-        self.model = BeliefMDP.from_pomdp(pomdp)
+        # the factored form (sparse T, observation factor; BeliefMDP's sparse form) even for a
+        # dense file: successors and backups cost O(A S^2 + A O S), not O(A O S^2) (measured 2-100x
+        # faster per trial node on hallway2, tiger-grid and machine)
+        self.model = BeliefMDP.from_pomdp(pomdp if pomdp.is_sparse else pomdp.to_sparse())
         self.zeta = zeta
         self.max_depth = int(max_depth)
         self.prune_every = int(prune_every)
@@ -342,7 +455,7 @@ class HSVI:
         self.b0 = live_belief(pomdp, pomdp.initial_belief)
         blind = blind_lower_bound(self.model)
         self.fib = fast_informed_bound(pomdp, self.model, deadline=deadline)
-        self.upper = SawtoothUpperBound(self.fib.max(0).values)
+        self.upper = SawtoothUpperBound(self.fib.max(0).values, compiled=compiled)
         # CPU numpy working copies (see the class docstring)
         m = self.model
         self._device = m.device
@@ -363,6 +476,13 @@ class HSVI:
         self._visited = np.zeros((1024, m.num_states), self._b0.dtype)  # the first _n_visited rows
         self._n_visited = 0
         self._pruned_sizes = (0, 0)
+        # belief nodes reached by trials (see _node): rounded belief bytes -> _Node
+        self.cache = bool(cache)
+        self.cache_bytes = int(cache_bytes)
+        self._nodes: dict[bytes, _Node] = {}
+        self.cache_hits = 0  # trial nodes found in the cache
+        self._node_bytes = 0  # what decides when the cache is emptied (successors not counted:
+        self._tau_bytes = 0  # they change speed only, so that a resumed run clears it as the first did)
 
     # ---------------------------------------------------------------- bounds
     @property
@@ -425,20 +545,66 @@ class HSVI:
             out[live] = self.upper.evaluate(flat, start)
         return out.reshape(tau.shape[:2])
 
-    def _update(self, node: dict) -> None:
+    def _node(self, b: np.ndarray) -> _Node:
+        """The cached node of belief ``b`` ``(S,)`` (a new one the first time). Beliefs are matched
+        after rounding to 1e-10, and a match's own belief is used from then on (a trial through a
+        near-duplicate continues from the first copy; every bound there is computed for that copy,
+        so they stay exact). Without ``cache`` every call gives a new node. When the cache would
+        pass ``cache_bytes`` (beliefs and upper values; successors are kept in another
+        ``cache_bytes / 2``) it is emptied: it only holds what can be recomputed."""
+        if not self.cache:
+            return _Node(b)
+        key = np.round(b, 10).tobytes()
+        node = self._nodes.get(key)
+        self.cache_hits += node is not None
+        if node is None:
+            size = b.nbytes + 8 * self._shape[0] * self._shape[1] + 200
+            if self._node_bytes + size > self.cache_bytes:
+                self._nodes.clear()
+                self._node_bytes = self._tau_bytes = 0
+            node = self._nodes[key] = _Node(b)
+            self._node_bytes += size
+        return node
+
+    def _successors(self, node: _Node) -> np.ndarray:
+        """``tau`` ``(A, O, S)`` of ``node``'s belief, from the cache where it was kept."""
+        if node.tau is not None:
+            return node.tau
+        tau = self.model.successors_numpy(node.b)
+        if self.cache and self._tau_bytes + tau.nbytes <= self.cache_bytes // 2:
+            node.tau = tau
+            self._tau_bytes += tau.nbytes
+        return tau
+
+    def _children_upper(self, node: _Node, tau: np.ndarray, live: np.ndarray) -> np.ndarray:
+        """The upper bound at ``node``'s successors ``(A, O)`` (``P(o | b, a) U(SE(b, a, o))``, zero
+        where ``P = 0``): the cached value combined by ``min`` with the points added since it was
+        computed (exact, the sawtooth being a min over points; a point pruned since was
+        redundant, so dropping it changed nothing), or computed afresh."""
+        up = self.upper
+        if node.up is None:
+            value = self._sparse_upper(tau, live)
+        else:
+            first = up.first_index(node.up_id)
+            value = node.up if first >= up.size else np.minimum(node.up, self._sparse_upper(tau, live, first))
+        node.up, node.up_id = value, up.next_id
+        return value
+
+    def _update(self, entry: dict) -> None:
         """Back up both bounds at a trial node, reusing the child bounds computed on the way
         down and combining them with the vectors and points added since (exact: the lower
         bound is a max over vectors and the upper bound a min over points)."""
-        b, tau = node["b"], node["tau"]
+        node, tau = entry["node"], entry["tau"]
+        b = node.b
         n_a, n_o, n_s = self._shape
-        n_old = node["n_vectors"]
-        k, low = node["k"], node["low"]
+        n_old = entry["n_vectors"]
+        k, low = entry["k"], entry["low"]
         if self._n_vec > n_old:
             vals = (tau.reshape(-1, n_s) @ self._vec[n_old:self._n_vec].T).reshape(n_a, n_o, -1)  # (A, O, K_new)
             k_new = vals.argmax(-1)
             better = vals.max(-1) > low
             k = np.where(better, k_new + n_old, k)
-        up_tau = np.minimum(node["up"], self._sparse_upper(tau, node["live"], start=node["n_points"]))
+        up_tau = self._children_upper(node, tau, entry["live"])
         # lower bound: point-based alpha backup at b (eq. 2.35-2.37 at one belief)
         chosen = self._vec[k]  # (A, O, S)
         cand = self._reward + self._gamma * self.model.backup_numpy(chosen)  # (A, S)
@@ -448,7 +614,8 @@ class HSVI:
             self._append(cand[a:a + 1], np.array([a]))
         # upper bound: Bellman backup of the sawtooth at b
         value = float((self._reward @ b + self._gamma * up_tau.sum(-1)).max())
-        current = min(node["up_b"], float(self.upper.evaluate(b[None], node["n_points_b"])[0]))
+        since = self.upper.first_index(entry["up_b_id"])
+        current = min(entry["up_b"], float(self.upper.evaluate(b[None], since)[0]))
         if value < current - 1e-12:
             self.upper.add(b, value)
 
@@ -460,27 +627,28 @@ class HSVI:
         gamma = self._gamma
         shape = self._shape
         path = []
-        b = self._b0
+        node = self._node(self._b0)
         threshold = epsilon
         lo, up = self.bounds()
-        n_points_b = self.upper.size
+        up_b_id = self.upper.next_id
         for _ in range(self.max_depth):
             if up - lo <= threshold:
                 break
             if deadline is not None and path and time.perf_counter() > deadline:
                 break
-            tau = self.model.successors_numpy(b)  # (A, O, S) unnormalised successors
+            b = node.b
+            tau = self._successors(node)  # (A, O, S) unnormalised successors
             prob = tau.sum(-1)
-            n_vec, n_pts = self._n_vec, self.upper.size
+            n_vec = self._n_vec
             vals = (tau.reshape(-1, shape[2]) @ self._vectors.T).reshape(shape[0], shape[1], -1)
             k = vals.argmax(-1)  # (A, O)
             low = vals.max(-1)
             live = np.flatnonzero(prob.reshape(-1) > 0)  # children that can occur
-            up_tau = self._sparse_upper(tau, live)  # (A, O), zero where P(o | b, a) = 0
+            up_tau = self._children_upper(node, tau, live)  # (A, O), zero where P(o | b, a) = 0
             q = self._reward @ b + gamma * up_tau.sum(-1)
             a = int(q.argmax())
-            path.append({"b": b, "tau": tau, "live": live, "k": k, "low": low, "up": up_tau, "n_vectors": n_vec,
-                         "n_points": n_pts, "up_b": up, "n_points_b": n_points_b})
+            path.append({"node": node, "tau": tau, "live": live, "k": k, "low": low, "n_vectors": n_vec,
+                         "up_b": up, "up_b_id": up_b_id})
             threshold /= gamma
             pa = prob[a]
             score = (up_tau[a] - low[a]) - pa * threshold  # unnormalised: P(o) * excess
@@ -489,14 +657,14 @@ class HSVI:
             if not score[o] > 0:
                 break
             p = float(pa[o])
-            b = tau[a, o] / p
+            node = self._node(tau[a, o] / p)
             lo, up = float(low[a, o]) / p, float(up_tau[a, o]) / p
-            n_points_b = n_pts
-        for node in reversed(path):
-            if deadline is not None and node is not path[0] and time.perf_counter() > deadline:
+            up_b_id = self.upper.next_id
+        for entry in reversed(path):
+            if deadline is not None and entry is not path[0] and time.perf_counter() > deadline:
                 continue  # keep b0's backup (the root) so the trial still counts
-            self._update(node)
-        self._remember([node["b"] for node in path])
+            self._update(entry)
+        self._remember([entry["node"].b for entry in path])
         return len(path)
 
     def _remember(self, beliefs: list[np.ndarray]) -> None:

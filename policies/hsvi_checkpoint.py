@@ -32,7 +32,7 @@ from .hsvi import HSVI, HSVIResult
 __all__ = ["resumable_hsvi", "hsvi_state", "load_hsvi_state"]
 
 _KIND = "hsvi-checkpoint"
-_SAWTOOTH = ("_points", "_delta", "_support")  # row-major (size, ...)
+_SAWTOOTH = ("_points", "_delta", "_support", "_ids")  # row-major (size, ...)
 _SAWTOOTH_T = ("_inv", "_mask")  # state-major (S, size)
 
 
@@ -44,7 +44,7 @@ def hsvi_state(solver: HSVI) -> dict[str, Any]:
     state: dict[str, Any] = {
         "vectors": solver._vec[: solver._n_vec].copy(), "actions": solver._act[: solver._n_vec].copy(),
         "visited": solver._visited[: solver._n_visited].copy(), "pruned_sizes": list(solver._pruned_sizes),
-        "fib": solver._fib.copy(), "corners": up._c.copy(), "upper_size": n,
+        "fib": solver._fib.copy(), "corners": up._c.copy(), "upper_size": n, "upper_next_id": int(up.next_id),
         "trials": int(solver.trials), "seconds": float(solver.seconds), "trace": [dict(t) for t in solver.trace],
     }
     for name in _SAWTOOTH:
@@ -72,13 +72,18 @@ def load_hsvi_state(solver: HSVI, state: dict[str, Any]) -> None:
     up._c = np.asarray(state["corners"]).copy()
     up.corners = torch.from_numpy(up._c.copy()).to(solver._device)
     n = int(state["upper_size"])
+    if "upper_ids" not in state:  # a checkpoint from before point ids: number the points in order
+        state = {**state, "upper_ids": np.arange(n, dtype=np.int64), "upper_next_id": n}
     for name in _SAWTOOTH:
         setattr(up, name, np.asarray(state["upper" + name]).copy())
+    up._ids = up._ids.astype(np.int64)
+    up.next_id = int(state["upper_next_id"])
     for name in _SAWTOOTH_T:
         setattr(up, name, np.ascontiguousarray(state["upper" + name]))
     if n == 0:  # empty buffers: give them room to grow (SawtoothUpperBound.add doubles them)
         s = solver._shape[2]
         up._points, up._delta, up._support = np.zeros((1, s)), np.zeros(1), np.zeros((1, s))
+        up._ids = np.zeros(1, np.int64)
         up._inv, up._mask = np.zeros((s, 1)), np.zeros((s, 1))
     up.size = n
     solver.trials = int(state["trials"])

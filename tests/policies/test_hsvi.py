@@ -175,13 +175,15 @@ def test_cuda_runs_the_same_trials():
     assert gpu.lower == pytest.approx(cpu.lower, abs=1e-8) and gpu.upper == pytest.approx(cpu.upper, abs=1e-8)
 
 
-def test_sawtooth_dense_and_support_filtered_paths_match_brute_force():
-    """Both evaluation paths of the sawtooth (dense for small batches, support-filtered torch
-    pairs for large ones) against the formula evaluated point by point, on sparse beliefs."""
+@pytest.mark.parametrize("compiled", [False, True])
+def test_sawtooth_dense_and_support_filtered_paths_match_brute_force(compiled):
+    """Every evaluation path of the sawtooth (plain: dense for small batches, support-filtered
+    torch pairs for large ones; compiled: the kernel over support lists) against the formula
+    evaluated point by point, on sparse beliefs."""
     rng = np.random.default_rng(3)
     n_s = 12
     corners = torch.from_numpy(rng.uniform(5.0, 10.0, n_s))
-    ub = SawtoothUpperBound(corners, capacity=4)  # also exercises the doubling
+    ub = SawtoothUpperBound(corners, capacity=4, compiled=compiled)  # also exercises the doubling
 
     def sparse_beliefs(n):
         b = rng.exponential(size=(n, n_s)) * (rng.uniform(size=(n, n_s)) < 0.4)
@@ -281,3 +283,66 @@ def test_discount_near_one_runs_and_brackets():
     assert math.isfinite(result.lower) and math.isfinite(result.upper)
     assert result.lower <= result.upper
     assert result.lower >= -1.0 / (1 - 0.99999) - 1e-6  # at least "listen forever"
+
+
+def _random_points(rng, n, n_s, density):
+    b = rng.exponential(size=(n, n_s)) * (rng.uniform(size=(n, n_s)) < density)
+    b[np.arange(n), rng.integers(0, n_s, n)] += 0.3
+    return b / b.sum(1, keepdims=True)
+
+
+@pytest.mark.parametrize("density", [0.2, 0.6, 1.0])
+def test_compiled_sawtooth_is_the_plain_path_exactly(density):
+    """The compiled sawtooth (early exits over support lists) gives the plain path's values bit
+    for bit, from any start index, and after pruning keeps the same points; its ids stay in
+    order so that first_index finds the points added since an id."""
+    rng = np.random.default_rng(int(10 * density))
+    n_s = 9
+    corners = torch.from_numpy(rng.uniform(5.0, 10.0, n_s))
+    plain, fast = SawtoothUpperBound(corners, compiled=False), SawtoothUpperBound(corners, capacity=2)
+    pts = _random_points(rng, 150, n_s, density)
+    pts[100:110] = pts[:10]  # duplicates, some of them redundant
+    for k, p in enumerate(pts):
+        value = float(p @ corners.numpy()) - rng.uniform(0.0, 3.0) + (0.5 if k >= 100 else 0.0)
+        plain.add(p, value)
+        fast.add(p, value)
+    queries = np.concatenate([_random_points(rng, 60, n_s, density), pts[:20], 0.3 * pts[20:30]])
+    for start in (0, 1, 77, 149, 150):
+        assert np.array_equal(plain.evaluate(queries, start), fast.evaluate(queries, start)), start
+    assert plain.prune() == fast.prune() > 0
+    assert np.array_equal(plain._ids[: plain.size], fast._ids[: fast.size])
+    assert np.array_equal(plain.evaluate(queries), fast.evaluate(queries))
+    ids = fast._ids[: fast.size]
+    assert (np.diff(ids) > 0).all()
+    assert fast.first_index(int(ids[5])) == 5 and fast.first_index(fast.next_id) == fast.size
+    fast.add(pts[0], float(pts[0] @ corners.numpy()) - 4.0)  # the lists are rebuilt after keep
+    plain.add(pts[0], float(pts[0] @ corners.numpy()) - 4.0)
+    assert np.array_equal(plain.evaluate(queries), fast.evaluate(queries))
+
+
+def _check_cached_nodes(solver):
+    """Every cached node's successor bound equals the bound computed afresh."""
+    assert solver._nodes
+    for node in solver._nodes.values():
+        if node.up is None:
+            continue
+        tau = solver.model.successors_numpy(node.b)
+        live = np.flatnonzero(tau.sum(-1).reshape(-1) > 0)
+        fresh = solver._children_upper(type(node)(node.b), tau, live)
+        assert np.allclose(solver._children_upper(node, tau, live), fresh, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_node_cache_and_compiled_sawtooth_give_the_plain_bounds(seed):
+    """The belief-node cache (upper bounds at a node's successors kept and brought up to date
+    with the points added since) and the compiled sawtooth give the bounds of the plain path
+    (every node from scratch, numpy sawtooth) trial by trial, and the cached values equal
+    fresh ones after many trials with pruning in between."""
+    p = random_pomdp(seed, s=5, a=3, o=3, discount=0.95)
+    fast, plain = HSVI(p, prune_every=7), HSVI(p, prune_every=7, cache=False, compiled=False)
+    for _ in range(30):
+        fast.run(gap=1e-6, max_trials=fast.trials + 1)
+        plain.run(gap=1e-6, max_trials=plain.trials + 1)
+        assert np.allclose(fast.bounds(), plain.bounds(), rtol=0, atol=1e-9)
+    _check_cached_nodes(fast)
+    assert fast.cache_hits >= 20  # the cache was used
