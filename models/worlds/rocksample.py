@@ -1,0 +1,142 @@
+"""RockSample[n, k] (Smith and Simmons 2004) as a user's simulator: a generative model written
+by hand, not a table, in the variant SARSOP ships as ``RockSample_7_8.pomdpx``.
+
+This is the example of the generative-model protocol of :mod:`ignota.policies.pomcp`
+(``discount``, ``num_actions``, ``initial_state(rng, observation=None)`` and
+``step(state, action, rng) -> (next_state, observation, reward, terminal)``): POMCP plans in it
+without ever building the 12,800 x 12,800 transition table.
+
+- States: the robot's cell ``(x, y)`` of an ``n x n`` grid, or the exit, and whether each of the
+  ``k`` rocks is good. A state is the int ``robot * 2**k + sum_i good_i * 2**(k - 1 - i)`` with
+  ``robot = x * n + y`` and the exit ``n * n``: the POMDPX file's flattening (first variable
+  slowest, cells in the file's order ``s00 s01 ... s06 s10 ...``, ``bad`` = 0), so a state here
+  is the same index as in ``read_pomdpx(...)``.
+- Actions: ``north`` (y + 1), ``east`` (x + 1), ``south`` (y - 1), ``west`` (x - 1), ``check-i``
+  for each rock, ``sample`` (the file's ``amn ame ams amw ac0 .. ac7 as``).
+- Observations: ``good`` (0), ``bad`` (1). A check of rock ``i`` reports its true value with
+  probability ``(1 + 2**(-d / d0)) / 2``, ``d`` the Euclidean distance from the robot to the
+  rock and ``d0`` the half-efficiency distance (20 in the file); every other action observes
+  ``good``.
+- Rewards: leaving the grid to the east +10; sampling a good rock +10 (the rock becomes bad),
+  a bad rock -10. In this variant leaving the grid by any other side, and sampling where there
+  is no rock, cost -100 and end the episode (the original paper forbids those actions instead).
+- Termination: at the exit (absorbing, reward 0). The robot starts at ``start``, each rock good
+  with probability 1/2 independently.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["RockSample", "ROCKSAMPLE_7_8"]
+
+#: the rocks of ``RockSample_7_8.pomdpx`` ((x, y), in the file's order)
+ROCKSAMPLE_7_8 = ((2, 0), (0, 1), (3, 1), (6, 3), (2, 4), (3, 4), (5, 5), (1, 6))
+
+_MOVES = ((0, 1), (1, 0), (0, -1), (-1, 0))  # north, east, south, west
+
+
+class RockSample:
+    """RockSample as a generative model (see the module docstring).
+
+    Parameters
+    ----------
+    size : the grid is ``size x size``
+    rocks : the rocks' cells ``(x, y)``
+    start : the robot's first cell
+    half_efficiency_distance : ``d0`` of the check sensor
+    discount : the discount factor
+    """
+
+    def __init__(self, size: int = 7, rocks: tuple[tuple[int, int], ...] = ROCKSAMPLE_7_8,
+                 start: tuple[int, int] = (0, 3), half_efficiency_distance: float = 20.0, discount: float = 0.95):
+        if size < 1:
+            raise ValueError(f"size must be at least 1, got {size}")
+        for x, y in (*rocks, start):
+            if not (0 <= x < size and 0 <= y < size):
+                raise ValueError(f"cell ({x}, {y}) lies outside the {size} x {size} grid")
+        if len(set(rocks)) != len(rocks):
+            raise ValueError(f"two rocks share a cell: {rocks}")
+        self.size = size
+        self.rocks = tuple(rocks)
+        self.start = start
+        self.half_efficiency_distance = float(half_efficiency_distance)
+        self.discount = float(discount)
+        k = len(rocks)
+        self.num_actions = 5 + k
+        self.num_observations = 2
+        self.num_states = (size * size + 1) * 2**k
+        self.exit = size * size
+        self.action_names = ("north", "east", "south", "west", *(f"check-{i}" for i in range(k)), "sample")
+        self._rock_at = {cell: i for i, cell in enumerate(rocks)}
+        # P(observation = good | check i, robot cell, rock i good) and (... rock i bad)
+        self._accuracy = [[self.check_accuracy(i, (c // size, c % size)) for c in range(size * size)]
+                          for i in range(k)]
+
+    # ---------------------------------------------------------------- encoding
+    def encode(self, cell: tuple[int, int] | None, good: tuple[bool, ...]) -> int:
+        """The state index of the robot at ``cell`` (``None``: the exit) with rocks ``good``."""
+        robot = self.exit if cell is None else cell[0] * self.size + cell[1]
+        bits = 0
+        for g in good:
+            bits = 2 * bits + int(bool(g))
+        return robot * 2 ** len(self.rocks) + bits
+
+    def decode(self, state: int) -> tuple[tuple[int, int] | None, tuple[bool, ...]]:
+        """``(cell or None at the exit, good per rock)`` of a state index."""
+        k = len(self.rocks)
+        robot, bits = divmod(int(state), 2**k)
+        cell = None if robot == self.exit else (robot // self.size, robot % self.size)
+        return cell, tuple(bool(bits >> (k - 1 - i) & 1) for i in range(k))
+
+    def check_accuracy(self, rock: int, cell: tuple[int, int]) -> float:
+        """Probability that checking ``rock`` from ``cell`` reports its true value."""
+        rx, ry = self.rocks[rock]
+        d = math.hypot(cell[0] - rx, cell[1] - ry)
+        return 0.5 * (1.0 + 2.0 ** (-d / self.half_efficiency_distance))
+
+    # ---------------------------------------------------------------- generative model
+    def initial_state(self, rng: np.random.Generator, observation: int | None = None) -> int:
+        """The robot at ``start``, each rock good with probability 1/2."""
+        k = len(self.rocks)
+        return (self.start[0] * self.size + self.start[1]) * 2**k + int(rng.integers(2**k))
+
+    def step(self, state: int, action: int, rng: np.random.Generator) -> tuple[int, int, float, bool]:
+        """``(next_state, observation, reward, terminal)`` after ``action`` in ``state``."""
+        k = len(self.rocks)
+        robot, bits = divmod(int(state), 2**k)
+        if robot == self.exit:
+            return state, 0, 0.0, True
+        n = self.size
+        x, y = divmod(robot, n)
+        if action < 4:  # a move; off the grid is the exit: +10 to the east, -100 elsewhere
+            dx, dy = _MOVES[action]
+            nx, ny = x + dx, y + dy
+            if 0 <= nx < n and 0 <= ny < n:
+                return (nx * n + ny) * 2**k + bits, 0, 0.0, False
+            return self.exit * 2**k + bits, 0, 10.0 if action == 1 else -100.0, True
+        if action == 4 + k:  # sample
+            rock = self._rock_at.get((x, y))
+            if rock is None:
+                return self.exit * 2**k + bits, 0, -100.0, True
+            mask = 1 << (k - 1 - rock)
+            reward = 10.0 if bits & mask else -10.0
+            return robot * 2**k + (bits & ~mask), 0, reward, False
+        if not 4 <= action < 4 + k:
+            raise ValueError(f"action must lie in 0..{4 + k}, got {action}")
+        rock = action - 4
+        good = bits >> (k - 1 - rock) & 1
+        correct = rng.random() < self._accuracy[rock][robot]
+        return state, (0 if good else 1) if correct else (1 if good else 0), 0.0, False
+
+    def observation_probability(self, action: int, next_state: int) -> float:
+        """``P(observation = good | action, next_state)`` (what :meth:`step` draws from)."""
+        k = len(self.rocks)
+        robot, bits = divmod(int(next_state), 2**k)
+        if robot == self.exit or not 4 <= action < 4 + k:
+            return 1.0
+        rock = action - 4
+        accuracy = self._accuracy[rock][robot]
+        return accuracy if bits >> (k - 1 - rock) & 1 else 1.0 - accuracy

@@ -1,0 +1,70 @@
+"""The hand-written RockSample simulator (models/worlds/rocksample.py) against SARSOP's
+RockSample_7_8.pomdpx read as a table: same next state, reward and observation law for every
+action at sampled states, and its draws follow that law."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ignota.models.pomdpx import read_pomdpx
+from ignota.models.worlds.rocksample import RockSample
+from ignota.policies.pomcp import GenerativeModel
+from tests.conftest import POMDP_DIR, require_shared
+
+
+@pytest.fixture(scope="module")
+def table():
+    return read_pomdpx(require_shared(POMDP_DIR / "RockSample_7_8.pomdpx"))
+
+
+@pytest.mark.slow  # reading the 12,800-state file takes ~7 s
+def test_simulator_equals_the_pomdpx_file_at_sampled_states(table):
+    sim = RockSample()
+    assert isinstance(sim, GenerativeModel)
+    assert (sim.num_states, sim.num_actions, sim.num_observations) == (table.num_states, table.num_actions, 2)
+    assert sim.discount == pytest.approx(table.discount)
+    ptr, cols, vals = (x.numpy() for x in table.transition_rows())
+    reward = table.expected_reward.numpy()  # (A, S); rewards here depend on (a, s) only
+    rng = np.random.default_rng(0)
+    k = len(sim.rocks)
+    rock_cells = [c[0] * 7 + c[1] for c in sim.rocks]  # states on a rock, at the border, at the exit
+    robots = np.concatenate([rng.integers(50, size=150), rock_cells, [0, 6, 42, 48, 49]])
+    states = robots * 2**k + rng.integers(2**k, size=robots.size)
+    checked = 0
+    for s in states.tolist():
+        for a in range(sim.num_actions):
+            row = slice(ptr[a * table.num_states + s], ptr[a * table.num_states + s + 1])
+            nxt, p = cols[row][vals[row] > 0], vals[row][vals[row] > 0]
+            assert nxt.size == 1 and p[0] == pytest.approx(1.0), (s, a)  # deterministic moves
+            s2, o, r, terminal = sim.step(s, a, rng)
+            assert s2 == int(nxt[0]), (sim.decode(s), sim.action_names[a], sim.decode(int(nxt[0])))
+            assert r == pytest.approx(float(reward[a, s])), (sim.decode(s), sim.action_names[a])
+            assert sim.observation_probability(a, s2) == pytest.approx(float(table.observation[a, s2, 0]), abs=1e-6)
+            assert terminal == (s2 // 2**k == sim.exit)
+            checked += 1
+    assert checked == states.size * 13
+    assert float(table.initial_belief[sim.initial_state(rng)]) == pytest.approx(1 / 256)
+
+
+def test_check_draws_follow_the_sensor_law():
+    sim = RockSample()
+    rng = np.random.default_rng(1)
+    s = sim.encode((0, 3), (True,) * 8)
+    p_good = sim.observation_probability(4 + 3, s)  # rock 3 at (6, 3), distance 6
+    assert p_good == pytest.approx(0.5 * (1 + 2 ** (-6 / 20)))
+    draws = np.array([sim.step(s, 4 + 3, rng)[1] for _ in range(20000)])
+    assert abs(np.mean(draws == 0) - p_good) < 4 * np.sqrt(0.25 / 20000)
+    assert sim.decode(sim.encode((2, 5), (False, True) * 4)) == ((2, 5), (False, True) * 4)
+    with pytest.raises(ValueError, match="outside"):
+        RockSample(rocks=((7, 0),))
+
+
+def test_pomcp_plans_in_the_simulator():
+    from ignota.policies.pomcp import POMCP
+
+    agent = POMCP(RockSample(), simulations=200, max_depth=20, exploration=110.0)
+    agent.reset(None, torch.Generator().manual_seed(0))
+    action = agent.act()
+    assert 0 <= action < 13 and agent.stats.simulations == 200
