@@ -126,6 +126,7 @@ def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_le
                 if "blocked" in kw:
                     kw["block_length"] = block_length
                 make = ITMGibbs if model == "itm" else PTMGibbs
+                run_mcmc(make(sensor, data, seed=99, prepared=True, **kw), 3)  # compile before timing
                 lj, pl, cpu, reach = [], [], 0.0, []
                 for c in range(2):
                     for init in ("random", "one"):

@@ -35,7 +35,8 @@ def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathL
                       iterations: int = 5000, seed: int = 0, truth: Any = None, g: float = 0.5, alpha: float = 5.0,
                       edge_model: str = "exact", capacity: int | None = None, warmup: int = 0, prepared: bool = False,
                       chains: int = 1, split_merge: int = 0, every: int = 100,
-                      settings: dict | None = None) -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
+                      settings: dict | None = None, blocked: int = 0,
+                      block_length: int = 8) -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
     """:func:`~ignota.inference.map_summary.fit_map` (same arguments and returns), checkpointed to
     ``checkpoint`` every ``every`` sweeps and resumed from it. ``settings`` names the data (e.g.
     the data set and its options); a checkpoint of other data or arguments is refused
@@ -47,6 +48,8 @@ def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathL
     keyed = {"model": model, "iterations": int(iterations), "seed": int(seed), "g": float(g), "alpha": float(alpha),
              "edge_model": edge_model, "capacity": capacity, "warmup": int(warmup), "chains": int(chains),
              "split_merge": int(split_merge), "extra": settings or {}}
+    if blocked:  # keyed only when used, so that checkpoints written before the blocked move still resume
+        keyed.update(blocked=int(blocked), block_length=int(block_length))
     path = Path(checkpoint)
     done: list[dict] = []
     current = None
@@ -60,7 +63,7 @@ def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathL
     kernel = None
     for c in range(int(chains)):
         kernel = chain_kernel(sensor, data, model, seed + c, g=g, alpha=alpha, edge_model=edge_model,
-                              capacity=capacity, split_merge=split_merge)
+                              capacity=capacity, split_merge=split_merge, blocked=blocked, block_length=block_length)
         if c < len(done):
             continue
         kernel.setup(warmup)

@@ -62,6 +62,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "effective sample size of the log joint and the number of places (default 1)")
     p.add_argument("--split-merge", type=int, default=0, metavar="M",
                    help="split-merge Metropolis-Hastings moves (Jain and Neal 2004) after every sweep (default 0)")
+    p.add_argument("--blocked", type=int, default=0, metavar="B",
+                   help="blocked sweeps after every sweep: runs of observations' places resampled jointly by forward "
+                        "filtering, backward sampling, Metropolis-Hastings corrected (default 0)")
+    p.add_argument("--block-length", type=int, default=8, metavar="L",
+                   help="observations per run of a blocked sweep (default 8)")
     add_common(p)
     p.set_defaults(func=run)
 
@@ -80,6 +85,10 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--alpha must be positive, got {args.alpha}")
     if args.split_merge < 0:
         raise CLIError(f"--split-merge must be non-negative, got {args.split_merge}")
+    if args.blocked < 0:
+        raise CLIError(f"--blocked must be non-negative, got {args.blocked}")
+    if args.block_length < 1:
+        raise CLIError(f"--block-length must be positive, got {args.block_length}")
     if args.chains < 1:
         raise CLIError(f"--chains must be positive, got {args.chains}")
     if args.places is not None and args.places < 1:
@@ -116,17 +125,20 @@ def run(args: argparse.Namespace) -> int:
         from ignota.inference.map_resumable import resumable_fit_map
 
         same = {k: v for k, v in sorted(vars(args).items())  # what the data and the run depend on
-                if k not in ("func", "checkpoint", "out", "json", "progress", "device", "max_memory")}
+                if k not in ("func", "checkpoint", "out", "json", "progress", "device", "max_memory", "blocked",
+                             "block_length")}
         summary, samples, kernel = resumable_fit_map(problem.sensor, problem.observations, args.checkpoint,
                                                      model=args.model, iterations=args.iterations, seed=args.seed,
                                                      truth=problem.truth, g=args.g, alpha=args.alpha,
                                                      edge_model=args.edge_model, chains=args.chains,
-                                                     split_merge=args.split_merge, settings=same)
+                                                     split_merge=args.split_merge, settings=same,
+                                                     blocked=args.blocked, block_length=args.block_length)
     else:
         summary, samples, kernel = fit_map(problem.sensor, problem.observations, model=args.model,
                                            iterations=args.iterations, seed=args.seed, truth=problem.truth, g=args.g,
                                            alpha=args.alpha, edge_model=args.edge_model, progress=args.progress,
-                                           chains=args.chains, split_merge=args.split_merge)
+                                           chains=args.chains, split_merge=args.split_merge, blocked=args.blocked,
+                                           block_length=args.block_length)
     result = summary.to_json(traces=False)
     result.pop("extra", None)
     for key in ("chains", "r_hat", "effective_samples"):

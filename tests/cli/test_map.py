@@ -116,3 +116,19 @@ def test_knob_errors(capsys):
     assert_user_error(in_process(capsys, *base, "--laser-scale", "-0.5"), "--laser-scale")
     assert_user_error(in_process(capsys, *base, "--device", "nonsense"), "--device")
     assert_user_error(in_process(capsys, *base, "--odometry-gate", "0"), "--odometry-gate")
+
+
+def test_blocked_move_on_the_command_line(capsys):
+    """``--blocked`` / ``--block-length``: listed in --help, a run with them keeps every key,
+    and bad values are one-line errors."""
+    assert "--blocked" in ignota("map", "--help").stdout
+    r = ignota("map", "two-squares", "--model", "itm", "--iterations", "20", "--blocked", "1", "--block-length", "5",
+               "--split-merge", "2", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    for key in KEYS + ("chains", "r_hat", "effective_samples"):
+        assert key in out
+    assert sum(out["places_histogram"].values()) == 20
+    base = ("map", "two-squares", "--model", "ptm")
+    assert_user_error(in_process(capsys, *base, "--blocked", "-1"), "--blocked")
+    assert_user_error(in_process(capsys, *base, "--block-length", "0"), "--block-length")
