@@ -35,6 +35,7 @@ is what makes it cheap on the sparse beliefs of navigation problems.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -427,7 +428,11 @@ class HSVI:
     ----------
     pomdp : TabularPOMDP (discount below 1)
     zeta : trial precision factor (HSVI2): ``eps = max(gap, zeta * width(b0))``
-    max_depth : cap on the trial depth
+    max_depth : cap on the trial depth; ``None`` (the default): adaptive, the depth at which the
+        trial must end anyway, ``log(W / eps) / log(1 / gamma)`` with ``W`` the widest the bounds
+        can be at any belief (corner values minus the best blind vector), and, under a time
+        limit, the descent ends once it has used a quarter of the time left (so that the
+        backups along it fit); see docs/deviations.md
     prune_every : prune both bounds every this many trials (and whenever they grew by 30 %)
     sweeps : before each pruning, back the lower bound up at the last 400 visited beliefs in one
         batch (:meth:`sweep`)
@@ -436,7 +441,7 @@ class HSVI:
         the setup too (:func:`hsvi` passes it)
     """
 
-    def __init__(self, pomdp: TabularPOMDP, zeta: float = 0.5, max_depth: int = 500, prune_every: int = 50,
+    def __init__(self, pomdp: TabularPOMDP, zeta: float = 0.5, max_depth: int | None = None, prune_every: int = 50,
                  sweeps: bool = True, deadline: float | None = None, cache: bool = True,
                  cache_bytes: int = 256 * 2**20, compiled: bool = True):
         if not 0.0 < pomdp.discount < 1.0:
@@ -449,7 +454,7 @@ class HSVI:
         # faster per trial node on hallway2, tiger-grid and machine)
         self.model = BeliefMDP.from_pomdp(pomdp if pomdp.is_sparse else pomdp.to_sparse())
         self.zeta = zeta
-        self.max_depth = int(max_depth)
+        self.max_depth = None if max_depth is None else int(max_depth)
         self.prune_every = int(prune_every)
         self.sweeps = bool(sweeps)
         self.b0 = live_belief(pomdp, pomdp.initial_belief)
@@ -481,6 +486,8 @@ class HSVI:
         self.cache_bytes = int(cache_bytes)
         self._nodes: dict[bytes, _Node] = {}
         self.cache_hits = 0  # trial nodes found in the cache
+        # U(b) - L(b) <= b . (c - alpha_a) <= max_s (c(s) - alpha_a(s)) for every blind vector a
+        self._width = float((self.upper._c[None] - self._vec[: self._n_vec]).max(1).min())
         self._node_bytes = 0  # what decides when the cache is emptied (successors not counted:
         self._tau_bytes = 0  # they change speed only, so that a resumed run clears it as the first did)
 
@@ -619,6 +626,16 @@ class HSVI:
         if value < current - 1e-12:
             self.upper.add(b, value)
 
+    def depth_limit(self, epsilon: float) -> int:
+        """The most nodes a trial of precision ``epsilon`` descends: ``max_depth``, or (``None``)
+        the depth past which ``eps gamma^-t`` exceeds the widest possible gap ``W``, where every
+        trial stops anyway (HSVI's termination argument, Smith and Simmons 2004)."""
+        if self.max_depth is not None:
+            return self.max_depth
+        if self._width <= epsilon:
+            return 1
+        return int(math.ceil(math.log(self._width / epsilon) / -math.log(self._gamma))) + 1
+
     def trial(self, epsilon: float, deadline: float | None = None) -> int:
         """One trial from ``b0`` with precision ``epsilon``; returns its depth. With ``deadline``
         (a :func:`time.perf_counter` value) the descent stops at the first node past it and the
@@ -627,15 +644,18 @@ class HSVI:
         gamma = self._gamma
         shape = self._shape
         path = []
+        started = time.perf_counter()
         node = self._node(self._b0)
         threshold = epsilon
         lo, up = self.bounds()
         up_b_id = self.upper.next_id
-        for _ in range(self.max_depth):
+        for _ in range(self.depth_limit(epsilon)):
             if up - lo <= threshold:
                 break
-            if deadline is not None and path and time.perf_counter() > deadline:
-                break
+            if deadline is not None and path:
+                now = time.perf_counter()
+                if now > deadline or (self.max_depth is None and now - started > (deadline - started) / 4):
+                    break
             b = node.b
             tau = self._successors(node)  # (A, O, S) unnormalised successors
             prob = tau.sum(-1)

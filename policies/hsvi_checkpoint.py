@@ -102,9 +102,9 @@ def resumable_hsvi(pomdp: TabularPOMDP, checkpoint: str | os.PathLike, *, gap: f
     if every < 1:
         raise ValueError(f"every must be positive, got {every}")
     path = Path(checkpoint)
-    solver_options = {"zeta": 0.5, "max_depth": 500, "prune_every": 50, "sweeps": True, **options}
+    solver_options = {"zeta": 0.5, "max_depth": None, "prune_every": 50, "sweeps": True, **options}
     settings = {"model": model_fingerprint(pomdp), "gap": float(gap),
-                "zeta": float(solver_options["zeta"]), "max_depth": int(solver_options["max_depth"]),
+                "zeta": float(solver_options["zeta"]), "max_depth": None if solver_options["max_depth"] is None else int(solver_options["max_depth"]),
                 "prune_every": int(solver_options["prune_every"]), "sweeps": bool(solver_options["sweeps"])}
     start = time.perf_counter()
     state = None

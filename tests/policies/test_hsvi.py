@@ -346,3 +346,23 @@ def test_node_cache_and_compiled_sawtooth_give_the_plain_bounds(seed):
         assert np.allclose(fast.bounds(), plain.bounds(), rtol=0, atol=1e-9)
     _check_cached_nodes(fast)
     assert fast.cache_hits >= 20  # the cache was used
+
+
+def test_adaptive_depth_limit_is_where_trials_must_stop():
+    """With ``max_depth=None`` a trial of precision eps descends at most to the first depth t
+    where eps gamma^-t reaches the widest possible gap W (no belief's gap is wider), and no
+    shallower; a fixed ``max_depth`` is used as given."""
+    p = random_pomdp(4, s=4, a=2, o=3, discount=0.95)
+    solver = HSVI(p)
+    gamma, width = p.discount, solver._width
+    beliefs = _beliefs(4, 200, 1)
+    gaps = solver.upper_bound(beliefs) - solver.lower_bound(beliefs)
+    assert float(gaps.max()) <= width + 1e-9
+    for eps in (1e-3, 0.1, 0.5 * width):
+        limit = solver.depth_limit(eps)
+        assert eps * gamma ** -(limit - 1) >= width > eps * gamma ** -(limit - 2)
+    assert solver.depth_limit(2 * width) == 1
+    assert HSVI(p, max_depth=7).depth_limit(1e-3) == 7
+    solver.run(gap=1e-3, max_trials=20)
+    lo, up = solver.bounds()
+    assert lo <= up
