@@ -189,7 +189,9 @@ class BeliefMDP:
             backup = self._np("backup_matrix")
             if chosen.ndim == 3:
                 return np.matmul(backup, chosen.reshape(n_a, n_o * n_s, 1))[..., 0]
-            return np.matmul(backup[None], chosen.reshape(-1, n_a, n_o * n_s, 1))[..., 0]
+            # torch's einsum is one batched product here; numpy's matmul loops over (N, A) gemvs
+            return torch.einsum("asx,nax->nas", torch.from_numpy(backup),
+                                torch.from_numpy(np.ascontiguousarray(chosen)).reshape(-1, n_a, n_o * n_s)).numpy()
         single = chosen.ndim == 3
         weighted = np.einsum("naos,aos->nas", chosen.reshape(-1, n_a, n_o, n_s), self._work["factor"])  # (N, A, S)
         out = (self._work["block"] @ weighted.reshape(-1, n_a * n_s).T).T.reshape(-1, n_a, n_s)
