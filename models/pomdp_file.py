@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from .atomic import write_text_atomic
-from .pomdp import POMDPError, TabularPOMDP
+from .pomdp import POMDPError, TabularPOMDP, choose_sparse, sparse_tensor
 
 __all__ = ["POMDPParseError", "parse_pomdp", "read_pomdp", "format_pomdp", "write_pomdp"]
 
@@ -572,9 +572,16 @@ def parse_pomdp(text: str, filename: str = "<string>", *, dtype: torch.dtype = t
         base = os.path.basename(filename)
         name = base.rsplit(".", 1)[0] if "." in base.lstrip(".") else base
     as_tensor = lambda x: torch.as_tensor(x, dtype=dtype, device=device)  # noqa: E731
+
+    def table(x: np.ndarray) -> torch.Tensor:
+        # large and sparse tables are kept sparse (TabularPOMDP's sparse form; the planners then
+        # never form the (A, O, S, S) belief-MDP tensors); the parse itself fills a dense table
+        t = as_tensor(x)
+        return sparse_tensor(t) if choose_sparse(x.size, int(np.count_nonzero(x))) else t
+
     kwargs = dict(
-        transition=as_tensor(parser.T),
-        observation=as_tensor(parser.Z),
+        transition=table(parser.T),
+        observation=table(parser.Z),
         reward=as_tensor(reward),
         initial_belief=as_tensor(b0),
         discount=fields["discount"],
