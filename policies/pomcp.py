@@ -219,11 +219,13 @@ class POMCP:
         that matched are kept; with none at all the belief restarts from the prior, which is
         logged in :attr:`stats`)
     compiled : run the search in the numba kernel (:class:`CompiledTabularSearch`); default:
-        whenever the model is tabular. The compiled path rebuilds the tree at every step and
+        whenever the model is tabular. The compiled path keeps the tree as flat arrays and
         carries the belief as ``num_particles`` particles updated by rejection.
     rollout : ``"random"`` (uniform actions, the default and the paper's domain-free choice) or
         ``"mdp"`` (the underlying MDP's optimal action at the simulated state, from policy
         iteration: no domain knowledge beyond the model; compiled path only)
+    reuse_tree : after the real step keep the subtree of ``h a o`` as the new root's tree (the
+        paper's choice, default) rather than a fresh root
     rollout_steps : longest rollout in steps (default: up to the horizon); ``0`` values a new
         history at 0, the paper's value at the depth cut-off
     """
@@ -231,7 +233,7 @@ class POMCP:
     def __init__(self, model: GenerativeModel | TabularPOMDP, simulations: int = 1000, exploration: float | None = None,
                  max_depth: int = 100, epsilon: float = 0.01, min_particles: int = 100, num_particles: int = 1000,
                  max_rejections: int = 20_000, compiled: bool | None = None, rollout: str = "random",
-                 rollout_steps: int | None = None):
+                 rollout_steps: int | None = None, reuse_tree: bool = True):
         if isinstance(model, TabularPOMDP):
             model = TabularGenerative(model)
         if compiled is None:
@@ -269,6 +271,7 @@ class POMCP:
         self.num_particles = int(num_particles)
         self.max_rejections = int(max_rejections)
         self.rollout_steps = None if rollout_steps is None else int(rollout_steps)
+        self.reuse_tree = bool(reuse_tree)
         self.rng = np.random.default_rng(0)
         self.root = _Node(model.num_actions)
         self.stats = POMCPStats()
@@ -285,7 +288,9 @@ class POMCP:
         self._rng_state[0] = np.uint64(int(self.rng.integers(1, 2**63)))
         self.root = _Node(self.model.num_actions)
         self.root.particles = [self.model.initial_state(self.rng, observation) for _ in range(self.num_particles)]
-        self._particles = np.array(self.root.particles, np.int64) if self._fast is not None else self._particles
+        if self._fast is not None:
+            self._particles = np.array(self.root.particles, np.int64)
+            self._fast.reset_tree()
 
     def act(self, generator: torch.Generator | None = None) -> int:
         """Search from the current root and return the best action."""
@@ -302,11 +307,15 @@ class POMCP:
                 new = np.array([self.model.initial_state(self.rng) for _ in range(self.num_particles)], np.int64)
             self.stats.reinvigorated = int(new.shape[0])
             self._particles = new
+            if self.reuse_tree:
+                self._fast.advance(action, observation)
+            else:
+                self._fast.reset_tree()
             self.root = _Node(self.model.num_actions)
             self.root.particles = new.tolist()
             return
         old = self.root
-        child = old.children.get((action, observation))
+        child = old.children.get((action, observation)) if self.reuse_tree else None
         new = child if child is not None else _Node(self.model.num_actions)
         added = 0
         need = self.min_particles - len(new.particles)
@@ -414,9 +423,10 @@ class POMCP:
 # For a TabularPOMDP the whole search runs in one numba kernel: the tree as flat arrays (node
 # visits, per-action counts and means, children[node, a, o]), the model as CSR rows of
 # cumulative probabilities, and an explicit xorshift64* generator whose state is passed in (no
-# global random state). It is the same algorithm as the Python path above except that the tree
-# is rebuilt at every real step (no reuse) and the belief is carried by particles updated by
-# rejection; tests hold the two to the same root values on Tiger.
+# global random state). It is the same algorithm as the Python path above; after a real step
+# the subtree under the new root is copied to the front of the arrays (tree reuse), and the
+# belief is carried by ``num_particles`` particles updated by rejection rather than by the
+# particles the simulations left in the tree; tests hold the two paths to the same root values.
 import numba  # noqa: E402
 from numba import njit  # noqa: E402
 
@@ -455,12 +465,13 @@ def _step(s, a, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rn
 @njit(cache=True)
 def _search_kernel(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum,
                    reward, terminal, gamma, horizon, c, rng, visits, counts, values, children, rollout_policy,
-                   rollout_steps):
-    visits[0] = 0
-    counts[0, :] = 0
-    values[0, :] = 0.0
-    children[0, :, :] = -1
-    n_nodes = 1
+                   rollout_steps, n_nodes):
+    if n_nodes == 0:  # a fresh tree (otherwise node 0 is the root kept from the last step)
+        visits[0] = 0
+        counts[0, :] = 0
+        values[0, :] = 0.0
+        children[0, :, :] = -1
+        n_nodes = 1
     path_node = np.empty(horizon, np.int64)
     path_action = np.empty(horizon, np.int64)
     path_reward = np.empty(horizon, np.float64)
@@ -552,6 +563,32 @@ def _reinvigorate_kernel(old, action, observation, num_states, t_ptr, t_idx, t_c
     return n
 
 
+@njit(cache=True)
+def _subtree_kernel(root, visits, counts, values, children, new_visits, new_counts, new_values, new_children):
+    """Copy the subtree under ``root`` into the ``new_*`` arrays, ``root`` becoming node 0
+    (breadth first); returns its number of nodes."""
+    queue = np.empty(visits.shape[0], np.int64)
+    queue[0] = root
+    head, tail = 0, 1
+    num_actions, num_obs = children.shape[1], children.shape[2]
+    while head < tail:
+        old = queue[head]
+        new_visits[head] = visits[old]
+        new_counts[head, :] = counts[old, :]
+        new_values[head, :] = values[old, :]
+        for a in range(num_actions):
+            for o in range(num_obs):
+                child = children[old, a, o]
+                if child >= 0:
+                    queue[tail] = child
+                    new_children[head, a, o] = tail
+                    tail += 1
+                else:
+                    new_children[head, a, o] = -1
+        head += 1
+    return tail
+
+
 def _csr(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows ``(R, K)`` of distributions as CSR ``(ptr, indices, cumulative)`` over non-zeros."""
     r, k = np.nonzero(rows > 0)
@@ -580,25 +617,47 @@ class CompiledTabularSearch:
         self.terminal = cpu.terminal.numpy().astype(np.bool_)
         self.gamma = float(pomdp.discount)
         self._capacity = 0
+        self._n_nodes = 0
 
-    def _arrays(self, n_sims: int):
+    def _allocate(self, capacity: int):
         n_a, _, n_o = self.shape
-        if self._capacity < n_sims + 1:
-            cap = n_sims + 1
-            self._visits = np.zeros(cap, np.int64)
-            self._counts = np.zeros((cap, n_a), np.int64)
-            self._values = np.zeros((cap, n_a), np.float64)
-            self._children = np.full((cap, n_a, n_o), -1, np.int64)
-            self._capacity = cap
-        return self._visits, self._counts, self._values, self._children
+        return (np.zeros(capacity, np.int64), np.zeros((capacity, n_a), np.int64),
+                np.zeros((capacity, n_a), np.float64), np.full((capacity, n_a, n_o), -1, np.int64))
+
+    def reset_tree(self) -> None:
+        """Forget the tree: the next search starts from a fresh root."""
+        self._n_nodes = 0
+
+    def advance(self, action: int, observation: int) -> int:
+        """Make the child ``(action, observation)`` of the root the new root, keeping its
+        subtree (tree reuse; a fresh root when that child was never simulated); returns the
+        number of nodes kept."""
+        if self._n_nodes == 0 or self._children[0, action, observation] < 0:
+            self._n_nodes = 0
+            return 0
+        fresh = self._allocate(self._capacity)
+        self._n_nodes = int(_subtree_kernel(int(self._children[0, action, observation]), self._visits, self._counts,
+                                            self._values, self._children, *fresh))
+        self._visits, self._counts, self._values, self._children = fresh
+        return self._n_nodes
 
     def search(self, particles: np.ndarray, n_sims: int, horizon: int, c: float, rng_state: np.ndarray,
                rollout_steps: int = -1) -> int:
-        visits, counts, values, children = self._arrays(n_sims)
+        need = self._n_nodes + n_sims + 1  # each simulation adds at most one node
+        if self._capacity < need:
+            cap = max(need, 2 * self._capacity)
+            fresh = self._allocate(cap)
+            if self._n_nodes:
+                for new, old in zip(fresh, (self._visits, self._counts, self._values, self._children)):
+                    new[:self._n_nodes] = old[:self._n_nodes]
+            self._visits, self._counts, self._values, self._children = fresh
+            self._capacity = cap
         n_a, n_s, _ = self.shape
-        return _search_kernel(n_sims, particles, n_s, n_a, *self.t, *self.o, self.reward, self.terminal,
-                              self.gamma, horizon, c, rng_state, visits, counts, values, children,
-                              self.rollout_policy, rollout_steps)
+        self._n_nodes = int(_search_kernel(n_sims, particles, n_s, n_a, *self.t, *self.o, self.reward, self.terminal,
+                                           self.gamma, horizon, c, rng_state, self._visits, self._counts,
+                                           self._values, self._children, self.rollout_policy, rollout_steps,
+                                           self._n_nodes))
+        return self._n_nodes
 
     def reinvigorate(self, old: np.ndarray, action: int, observation: int, count: int, max_tries: int,
                      rng_state: np.ndarray) -> np.ndarray:
