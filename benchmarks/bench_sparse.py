@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"cpu {o['cpu']:.1f} s, peak {o['peak_mb']:.0f} MB")
         if s:
             line += (f" | SARSOP [{s['lower']:.4f}, {s['upper']:.4f}] wall {s['wall']:.1f} s, cpu {s['cpu']:.1f} s, "
-                     f"peak {s['peak_mb']:.0f} MB | our lower vs SARSOP {100 * (o['lower'] / s['lower'] - 1):+.1f}%")
+                     f"peak {s['peak_mb']:.0f} MB | our lower vs SARSOP {100 * (o['lower'] - s['lower']) / abs(s['lower']):+.1f}%")
         print(line, file=sys.stderr, flush=True)
 
 

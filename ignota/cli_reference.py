@@ -40,6 +40,7 @@ JSON_KEYS: dict[str, dict[str, str]] = {
         "discount": "discount factor",
         "terminal_states": "number of terminal states (episodes end on entering one)",
         "transition_density": "fraction of nonzero entries of transition[a, s, s']",
+        "sparse": "true when the model's transition or observation is held sparse (large sparse files; planners then never form the dense (A, O, S, S) tensors)",
         "reward_range": "[min, max] of the reward tensor",
         "reward_depends_on_outcome": "true when the reward depends on the next state or the observation",
         "initial_support": "number of states with nonzero initial belief",

@@ -27,6 +27,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{summary['name']}: {summary['states']} states, {summary['actions']} actions, "
               f"{summary['observations']} observations, discount {summary['discount']:g}")
         print(f"  terminal states: {summary['terminal_states']}, initial support: {summary['initial_support']} states")
+        if summary.get("sparse"):
+            print(f"  sparse model: transition density {summary['transition_density']:.3g}")
         print(f"  rewards in [{summary['reward_range'][0]:g}, {summary['reward_range'][1]:g}]"
               + (" (depend on next state or observation)" if summary["reward_depends_on_outcome"] else ""))
         print(f"  actions: {', '.join(summary['action_names'])}")

@@ -50,5 +50,14 @@ def test_info_and_solve_read_pomdpx(pomdp_dir, capsys):
     solved = json.loads(in_process(capsys, "solve", pomdp_dir / "Tiger.pomdpx", "--method", "exact",
                                    "--epsilon", "1e-4", "--json").stdout)
     assert solved["lower"] <= 19.371368 <= solved["upper"]
-    assert_user_error(ignota("info", pomdp_dir / "RockSample_7_8.pomdpx"),
+    assert_user_error(ignota("info", pomdp_dir / "RockSample_7_8.pomdpx", "--max-memory", "1M"),
                       "ignota info: error:", "states=12800, actions=13", "over the memory limit")
+
+
+def test_info_on_rock_sample_reads_the_sparse_model(pomdp_dir):
+    """RockSample[7,8]: 12,800 states, read sparse (its dense transition would be 17 GB)."""
+    result = ignota("info", pomdp_dir / "RockSample_7_8.pomdpx", "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert (summary["states"], summary["actions"], summary["observations"]) == (12800, 13, 2)
+    assert summary["sparse"] is True and summary["transition_density"] == 1 / 12800

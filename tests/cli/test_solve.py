@@ -120,3 +120,15 @@ def test_hsvi_trial_budget_is_reproducible_without_a_clock(capsys):
     assert runs[0]["trials"] == 7 and runs[0]["max_trials"] == 7 and runs[0]["time_limit"] is None
     assert not runs[0]["converged"] and runs[0]["lower"] < runs[0]["upper"]
     assert (runs[0]["lower"], runs[0]["upper"]) == (runs[1]["lower"], runs[1]["upper"])
+
+
+@pytest.mark.slow
+def test_hsvi_on_rock_sample_within_the_time_limit(pomdp_dir):
+    """RockSample[7,8] through the sparse model: a bracket around V*(b0) (SARSOP's bounds,
+    ../shared/reference/values.md: [21.0954, 24.7093]) within the limit, setup included."""
+    result = ignota("solve", pomdp_dir / "RockSample_7_8.pomdpx", "--method", "hsvi", "--time-limit", "4",
+                    "--json", "--quiet")
+    assert result.returncode == 0, result.stderr
+    data = json.loads(result.stdout)
+    assert data["lower"] <= 24.7093 and data["upper"] >= 21.0954  # V* is inside both brackets
+    assert data["lower"] < data["upper"] and data["seconds"] < 4 * 1.1 + 2
