@@ -701,7 +701,7 @@ def paper_tables(root: Path | str) -> str:
             what = ", ".join(f"{k}={v!r}" for k, v in overrides.items()) or "the defaults"
             body += ["", f"## Store `{label}`: {what}", ""]
             sections = {}
-            if "table-5.4" in results:
+            if results.get("table-5.4"):
                 t53 = {"t53-" + k[4:]: r for k, r in results["table-5.4"].items() if "-sharing-pop" in k
                        and "-no-sharing-pop" not in k}
                 sec = _summarise_5_3("paper", t53, Path(figures), cfg,
@@ -710,7 +710,7 @@ def paper_tables(root: Path | str) -> str:
                                               "### Table 5.3: scalability (Load/Unload and M-Maze, pop 10: Table 5.4's "
                                               "information-sharing units)"), ""]
                 sections["table-5.4"] = _summarise_5_4("paper", results["table-5.4"], Path(figures), cfg)
-            if "table-5.5" in results:
+            if results.get("table-5.5"):
                 sections["table-5.5"] = _summarise_5_5("paper", results["table-5.5"], Path(figures), cfg)
             for sec in sections.values():
                 body += [sec.markdown, ""]
