@@ -303,10 +303,15 @@ def _upper_envelope_2(vectors: Tensor, tolerance: float = 1e-9) -> tuple[np.ndar
         h.pop(worst)
 
 
+#: above this many states the simplex corners are left out of the sample points (an (S, S)
+#: identity is 1.3 GB at S = 12,800); the points only seed the pruning, the LPs decide
+MAX_CORNER_STATES = 2048
+
+
 def _sample_beliefs(num_states: int, dtype, device, count: int = 256) -> Tensor:
-    """Corners, centre and ``count`` fixed Dirichlet(1) points of the simplex (seeded: the same
-    points every call)."""
-    corners = torch.eye(num_states, dtype=dtype)
+    """Corners (up to :data:`MAX_CORNER_STATES` states), centre and ``count`` fixed Dirichlet(1)
+    points of the simplex (seeded: the same points every call)."""
+    corners = torch.eye(num_states if num_states <= MAX_CORNER_STATES else 0, num_states, dtype=dtype)
     centre = torch.full((1, num_states), 1.0 / num_states, dtype=dtype)
     g = torch.Generator().manual_seed(num_states)
     e = -torch.log(torch.rand(count, num_states, generator=g, dtype=dtype))

@@ -47,7 +47,7 @@ def _last_q(model: BeliefMDP, beliefs: Tensor, leaf: Leaf) -> Tensor:
     if isinstance(leaf, (int, float)):
         if float(leaf) == 0.0:
             return q
-        cont = torch.einsum("ns,ast->na", beliefs, model.live_transition)
+        cont = model.continue_probability(beliefs)  # (N, A), dense or sparse model
         return q + model.discount * float(leaf) * cont
     tau = model.successors(beliefs)  # (N, A, O, S)
     if isinstance(leaf, AlphaVectors):
