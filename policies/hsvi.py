@@ -293,9 +293,19 @@ class SawtoothUpperBound:
     def _lists(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The support lists of all points (rebuilt first where they are out of date)."""
         if self._listed != self.size:
-            self._list_used = self._listed = 0
-            for i in range(self.size):
-                self._list_append(i)
+            n = self.size
+            rows, states = np.nonzero(self._support[:n] > 0)  # row-major: point by point
+            k = rows.shape[0]
+            self._list_index = _with_room(self._list_index, 0, k)
+            self._list_inverse = _with_room(self._list_inverse, 0, k)
+            self._list_start = _with_room(self._list_start, 0, n)
+            self._list_length = _with_room(self._list_length, 0, n)
+            self._list_index[:k] = states
+            self._list_inverse[:k] = self._inv[states, rows]
+            length = np.bincount(rows, minlength=n)
+            self._list_length[:n] = length
+            self._list_start[:n] = np.cumsum(length) - length
+            self._list_used, self._listed = k, n
         return self._list_start, self._list_length, self._list_index, self._list_inverse
 
     def first_index(self, point_id: int) -> int:
@@ -486,6 +496,9 @@ class HSVI:
         self.cache_bytes = int(cache_bytes)
         self._nodes: dict[bytes, _Node] = {}
         self.cache_hits = 0  # trial nodes found in the cache
+        # prune (and sweep the last 100 visited beliefs first) when a bound doubled in size since
+        # the last pruning (30 % and 400 beliefs before: 4x3.95 to gap 0.001 took 5.8 s, not 3.4 s)
+        self._growth, self._sweep_beliefs = 2.0, 100
         # U(b) - L(b) <= b . (c - alpha_a) <= max_s (c(s) - alpha_a(s)) for every blind vector a
         self._width = float((self.upper._c[None] - self._vec[: self._n_vec]).max(1).min())
         self._node_bytes = 0  # what decides when the cache is emptied (successors not counted:
@@ -776,10 +789,10 @@ class HSVI:
                 self.trials += 1
                 late = deadline is not None and time.perf_counter() > deadline
                 if not late and (self.prune_every and self.trials % self.prune_every == 0) or \
-                        self.upper.size > 1.3 * self._pruned_sizes[0] + 20 or \
-                        self._n_vec > 1.3 * self._pruned_sizes[1] + 20:
+                        self.upper.size > self._growth * self._pruned_sizes[0] + 20 or \
+                        self._n_vec > self._growth * self._pruned_sizes[1] + 20:
                     if self.sweeps:
-                        self.sweep()
+                        self.sweep(self._sweep_beliefs)
                     self.prune()
                     self._pruned_sizes = (self.upper.size, self._vectors.shape[0])
                 lo, up = self.bounds()
