@@ -84,3 +84,30 @@ def test_worlds_are_float64_whatever_the_global_default():
         assert m32.dtype == torch.float32  # a float32 tensor keeps its type
     finally:
         torch.set_default_dtype(old)
+
+
+# --------------------------------------------------------------------------- sparse form
+def test_sparse_validator_names_the_same_indices_as_the_dense_one():
+    T = torch.full((2, 3, 3), 1 / 3, dtype=torch.float64)
+    T[1, 2] = torch.tensor([0.5, 0.4, 0.03])
+    with pytest.raises(POMDPError, match=r"T\[a=1, s=2, :\] sums to 0.93"):
+        TabularPOMDP.from_arrays(T.to_sparse(), torch.full((3, 2), 0.5), torch.zeros(2, 3))
+    O = torch.full((2, 3, 2), 0.5, dtype=torch.float64)
+    O[0, 1] = torch.tensor([1.5, -0.5])
+    with pytest.raises(POMDPError, match=r"O\[a=0, next_s=1, o=1\] = -0.5 is negative"):
+        TabularPOMDP(torch.full((2, 3, 3), 1 / 3), O.to_sparse(), torch.zeros(2, 3, 1, 1), torch.full((3,), 1 / 3), 0.9)
+
+
+def test_sparse_form_round_trips_and_keeps_the_expected_reward():
+    T = torch.tensor([[[0.25, 0.75], [1.0, 0.0]]], dtype=torch.float64)
+    O = torch.tensor([[[0.5, 0.5], [0.1, 0.9]]], dtype=torch.float64)
+    R = torch.arange(8.0, dtype=torch.float64).reshape(1, 2, 2, 2)
+    m = TabularPOMDP(T, O, R, torch.tensor([1.0, 0.0]), 0.9)
+    s = m.to_sparse()
+    assert s.is_sparse and not m.is_sparse and s.transition._nnz() == 3
+    torch.testing.assert_close(s.expected_reward, m.expected_reward)
+    torch.testing.assert_close(s.to_dense().transition, T)
+    torch.testing.assert_close(s.transition_row(0, 0), T[0, 0])
+    torch.testing.assert_close(s.observation_matrix(0), O[0])
+    assert s.summary()["transition_density"] == m.summary()["transition_density"] == 0.75
+    assert s.summary()["sparse"] is True
