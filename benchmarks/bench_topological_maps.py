@@ -106,12 +106,13 @@ def _mixing_problem(name: str):
 
 
 def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_length: int = 8,
-           samplers=tuple(SAMPLERS)) -> None:
+           samplers=tuple(SAMPLERS), chains: int = 4, models=("itm", "ptm")) -> None:
     """Effective samples per CPU second of the log joint and the number of places, each sampler
     of :data:`SAMPLERS` against today's single-site sweeps measured in the same run, and the
     sweeps a chain started with every observation at one place takes to first reach the mode's
     number of places (the mode over every random-start chain of the data set and model); per
-    sampler two random-start chains (ESS, split R-hat) and two single-place starts."""
+    sampler ``chains`` random-start chains (ESS, split R-hat) and as many single-place starts,
+    all timed."""
     from ignota.inference.map_gibbs import run_mcmc
     from ignota.inference.map_summary import chain_diagnostics
 
@@ -119,7 +120,7 @@ def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_le
     for name in datasets:
         sensor, obs = _mixing_problem(name)
         data = sensor.prepare(obs)
-        for model in ("itm", "ptm"):
+        for model in models:
             rows = {}
             for sampler in samplers:
                 kw = {k: (moves if v is None else v) for k, v in SAMPLERS[sampler].items()}
@@ -128,7 +129,7 @@ def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_le
                 make = ITMGibbs if model == "itm" else PTMGibbs
                 run_mcmc(make(sensor, data, seed=99, prepared=True, **kw), 3)  # compile before timing
                 lj, pl, cpu, reach = [], [], 0.0, []
-                for c in range(2):
+                for c in range(chains):
                     for init in ("random", "one"):
                         k = make(sensor, data, seed=c, init=init, prepared=True, **kw)
                         t = time.process_time()
@@ -147,10 +148,10 @@ def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_le
                 first = [next((i + 1 for i, v in enumerate(tr) if v == mode), None) for tr in reach]
                 per_s = {k: ess[k] / cpu for k in ess}
                 ratio = {k: per_s[k] / (base[0][k] / base[1]) for k in ess}
-                print(f"{name} {model} {sampler}: {1e3 * cpu / (4 * sweeps):.2f} ms/sweep; ESS/CPU s log joint "
+                print(f"{name} {model} {sampler}: {1e3 * cpu / (2 * chains * sweeps):.2f} ms/sweep; ESS/CPU s log joint "
                       f"{per_s['log_joint']:.1f} ({ratio['log_joint']:.2f}x), places {per_s['num_places']:.1f} "
-                      f"({ratio['num_places']:.2f}x); ESS per 1000 sweeps {1e3 * ess['log_joint'] / (2 * sweeps):.0f}"
-                      f"/{1e3 * ess['num_places'] / (2 * sweeps):.0f}; R-hat {r_hat['log_joint']:.3f}; best log joint "
+                      f"({ratio['num_places']:.2f}x); ESS per 1000 sweeps {1e3 * ess['log_joint'] / (chains * sweeps):.0f}"
+                      f"/{1e3 * ess['num_places'] / (chains * sweeps):.0f}; R-hat {r_hat['log_joint']:.3f}; best log joint "
                       f"{max(max(c) for c in lj):.1f}; single-place start reaches {mode} places after {first} sweeps",
                       flush=True)
 
@@ -163,12 +164,15 @@ def main() -> None:
     p.add_argument("--moves", type=int, default=10, help="split-merge moves per sweep in --mixing")
     p.add_argument("--block-length", type=int, default=8, help="observations per run of a blocked sweep in --mixing")
     p.add_argument("--datasets", nargs="+", default=["two-squares", "austin"], help="data sets of --mixing")
+    p.add_argument("--models", nargs="+", default=["itm", "ptm"], choices=["itm", "ptm"], help="models of --mixing")
+    p.add_argument("--chains", type=int, default=4, help="random-start (and single-place) chains per sampler")
     p.add_argument("--samplers", nargs="+", default=list(SAMPLERS), choices=list(SAMPLERS),
                    help="samplers of --mixing, the first the baseline of the ratios")
     args = p.parse_args()
     if args.mixing:
         torch.set_num_threads(1)
-        mixing(args.mixing, args.moves, tuple(args.datasets), args.block_length, tuple(args.samplers))
+        mixing(args.mixing, args.moves, tuple(args.datasets), args.block_length, tuple(args.samplers), args.chains,
+               tuple(args.models))
         return
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)

@@ -88,6 +88,8 @@ _EXPORTS = {
     "itm_log_conditional": "map_gibbs",
     "MapGibbsKernel": "map_gibbs",
     "run_mcmc": "map_gibbs",
+    "blocked_sweep": "map_gibbs",
+    "grown_data": "map_gibbs",
     "split_merge": "map_gibbs",
     # map_resumable
     "resumable_fit_map": "map_resumable",

@@ -21,8 +21,10 @@ __all__ = ["ITMGibbs"]
 class ITMGibbs(MapGibbsKernel):
     """``ITMGibbs(sensor, observations, g=0.5, capacity=None, edge_model="exact", seed=0)``.
 
-    ``capacity`` is the model's truncation (labels ``0..K-1``), by default
-    :func:`ignota.models.itm.default_capacity` ``(g, T)``. Use under ``pyro.infer.MCMC`` or with
+    ``capacity`` is the model's truncation (labels ``0..K-1``); by default it starts at
+    :func:`ignota.models.itm.default_capacity` ``(g, T)`` and grows with the labels in use
+    (:func:`ignota.inference.map_gibbs.grown_data`: the chain then targets the model truncated
+    at ``T`` labels); a given ``capacity`` stays fixed. Use under ``pyro.infer.MCMC`` or with
     :func:`ignota.inference.map_gibbs.run_mcmc`.
     """
 
@@ -34,4 +36,4 @@ class ITMGibbs(MapGibbsKernel):
         K = default_capacity(g, T) if capacity is None else int(capacity)
         prior = ITMPrior(g=float(g), capacity=K, edge_model=edge_model)
         super().__init__(make_data(sensor, data0, prior, prepared=True), seed=seed, generator=generator, init=init,
-                         split_merge=split_merge, blocked=blocked, block_length=block_length)
+                         split_merge=split_merge, blocked=blocked, block_length=block_length, grow=capacity is None)

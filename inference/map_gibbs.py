@@ -35,7 +35,7 @@ import numba
 import numpy as np
 import torch
 
-from ignota.models.itm import ITMPrior, pb_support, poisson_binomial
+from ignota.models.itm import ITMPrior, default_capacity, pb_support, poisson_binomial
 from ignota.models.ptm import PTMPrior, crp_log_prob
 
 if TYPE_CHECKING:
@@ -728,19 +728,30 @@ def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves:
             proposal[others[side]] = new
             proposal[j] = new
             log_q = (len(members) - 2) * math.log(2.0) + math.log(n_new)
+            touched = (int(z[i]), new)
         else:
+            touched = (int(z[i]), int(z[j]))
             proposal[z == z[j]] = z[i]
             merged = int((proposal == z[i]).sum())
             unused_after = int(K - (used.sum() - 1)) if labelled else 1
             log_q = -(merged - 2) * math.log(2.0) - math.log(unused_after)
-        pll, plp = log_joint_parts(proposal, data)
+        if data.conjugate is None:  # a user-written sensor: only the two places involved change
+            pll = ll + sum(_place_log_marginal(proposal, data, k) - _place_log_marginal(z, data, k) for k in touched)
+            plp = _network_log_prior(proposal, data)
+        else:
+            pll, plp = log_joint_parts(proposal, data)
         if plp + pll == -math.inf:
             continue
         if math.log(max(u[4 * r + 3], 1e-300)) < pll + plp - current + log_q:
             z[:] = proposal
-            current = pll + plp
+            ll, current = pll, pll + plp
             accepted += 1
     return accepted
+
+
+def _place_log_marginal(z: np.ndarray, data: MapData, k: int) -> float:
+    members = np.flatnonzero(z == k)
+    return float(data.sensor.log_marginal(data.data, members.tolist())) if len(members) else 0.0
 
 
 def _block_labels(z: np.ndarray, data: MapData, lo: int, hi: int, u_new: float, width: int) -> tuple[np.ndarray, int]:
@@ -1278,6 +1289,31 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
     return _state(z, data, state.sweeps + 1)
 
 
+def grown_data(assignment: np.ndarray, data: MapData) -> MapData:
+    """The ITM's capacity grown for ``assignment`` (a (T,) int array of labels): ``data`` itself
+    when its capacity already exceeds the highest label in use by the margin
+    ``default_capacity(g)`` (54 labels for ``g = 0.5``) or reaches ``T``, otherwise ``data`` with
+    the capacity ``min(T, max(2 K, highest + 1 + margin))`` (at least ``highest + 1``).
+
+    Every label past the capacity is then unused and has weight ``g^j`` below 1e-16 of that of a
+    free label in range (the label above the highest in use is free), so at the start of a sweep
+    a conditional of the truncated joint equals that of the joint truncated at ``T`` labels to
+    double precision (within a sweep the margin shrinks by as far as a new place's label jumps
+    past the highest, each label further having probability ``g`` times less): the
+    chain targets the model truncated at ``T`` (the most places ``T`` observations can use; for
+    ``T`` up to the margin the capacity is ``T`` from the start, as before) while a sweep costs
+    O(T x (highest label + margin)), not O(T^2). The PTM (capacity ``T``) is returned as is."""
+    if not isinstance(data.prior, ITMPrior):
+        return data
+    T, K = data.num_observations, data.capacity
+    top = int(np.max(assignment)) + 1
+    margin = default_capacity(data.prior.g)
+    if top <= K and (K >= T or K >= top + margin):
+        return data
+    new = max(top, min(T, max(2 * K, top + margin)))
+    return make_data(data.sensor, data.data, replace(data.prior, capacity=int(new)), prepared=True)
+
+
 def _first_appearance(z: np.ndarray) -> np.ndarray:
     """PTM labels renumbered in order of first appearance (the CRP joint is a function of the
     partition, so this changes nothing the sampler targets; it keeps the labels in use at
@@ -1309,10 +1345,12 @@ class MapGibbsKernel(MCMCKernel):
     split_merge : split-merge moves (:func:`split_merge`) after every sweep (default 0)
     blocked : blocked sweeps (:func:`blocked_sweep`) after every sweep (default 0)
     block_length : observations per run of a blocked sweep (default 8)
+    grow : ITM only: let the capacity grow with the labels in use (:func:`grown_data`); ``data``
+        is then replaced as the chain needs more labels (default False: the capacity is fixed)
     """
 
     def __init__(self, data: MapData, seed: int = 0, generator: torch.Generator | None = None, init: str = "random",
-                 split_merge: int = 0, blocked: int = 0, block_length: int = 8):
+                 split_merge: int = 0, blocked: int = 0, block_length: int = 8, grow: bool = False):
         if not isinstance(data, MapData):
             raise TypeError(f"{type(self).__name__}: data must be a MapData (see make_data), got {type(data).__name__}")
         self.data = data
@@ -1321,6 +1359,7 @@ class MapGibbsKernel(MCMCKernel):
         self.split_merge = int(split_merge)
         self.blocked = int(blocked)
         self.block_length = int(block_length)
+        self.grow = bool(grow) and isinstance(data.prior, ITMPrior)
         if self.split_merge < 0 or self.blocked < 0 or self.block_length < 1:
             raise ValueError(f"{type(self).__name__}: split_merge and blocked must be non-negative and block_length "
                              f"positive, got {split_merge}, {blocked}, {block_length}")
@@ -1335,8 +1374,13 @@ class MapGibbsKernel(MCMCKernel):
         self._warmup = int(warmup_steps)
         self.history = {"log_likelihood": [], "log_joint": [], "num_places": []}
         if self._given is not None:
-            self.state = _state(self._given.cpu().numpy().astype(np.int64), self.data, 0)
+            z = self._given.cpu().numpy().astype(np.int64)
+            if self.grow:
+                self.data = grown_data(z, self.data)
+            self.state = _state(z, self.data, 0)
         else:
+            if self.grow and self.init == "all":
+                self.data = grown_data(np.arange(self.data.num_observations), self.data)
             self.state = initial_state(self.data, self.generator, self.init)
 
     def _params(self):
@@ -1353,16 +1397,26 @@ class MapGibbsKernel(MCMCKernel):
     @initial_params.setter
     def initial_params(self, params):
         z = torch.as_tensor(params["assignment"]).long()
-        if z.shape != (self.data.num_observations,) or int(z.min()) < 0 or int(z.max()) >= self.data.capacity:
-            raise ValueError(f"initial assignment must be {self.data.num_observations} labels in 0..{self.data.capacity - 1}")
+        top = self.data.num_observations if self.grow else self.data.capacity
+        if z.shape != (self.data.num_observations,) or int(z.min()) < 0 or int(z.max()) >= top:
+            raise ValueError(f"initial assignment must be {self.data.num_observations} labels in 0..{top - 1}")
         self._given = z
 
     def sample(self, params: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         given = params["assignment"].long()
-        if self.state is None or not torch.equal(given, self.state.assignment):
+        if self.grow:
+            self.data = grown_data(given.cpu().numpy().astype(np.int64), self.data)
+        if self.state is None or not torch.equal(given, self.state.assignment) or \
+                self.state.active.shape[0] != self.data.capacity:
             self.state = _state(given.cpu().numpy().astype(np.int64), self.data, self.state.sweeps if self.state else 0)
         self.state = step(self.state, self.data, self.generator, split_merge_moves=self.split_merge,
                           blocked_sweeps=self.blocked, block_length=self.block_length)
+        if self.grow:
+            z = self.state.assignment.numpy()
+            data = grown_data(z, self.data)
+            if data is not self.data:
+                self.data = data
+                self.state = _state(z.astype(np.int64), data, self.state.sweeps)
         if self.state.sweeps > self._warmup:
             self.history["log_likelihood"].append(self.state.log_likelihood)
             self.history["log_joint"].append(self.state.log_joint)
@@ -1393,4 +1447,4 @@ def run_mcmc(kernel: MapGibbsKernel, num_samples: int, warmup_steps: int = 0, pr
     return (samples, mcmc) if return_mcmc else samples
 
 
-__all__ += ["MapGibbsKernel", "run_mcmc", "split_merge", "blocked_sweep"]
+__all__ += ["MapGibbsKernel", "run_mcmc", "split_merge", "blocked_sweep", "grown_data"]

@@ -210,3 +210,68 @@ def test_compiled_blocked_sweep_draws_what_the_generic_one_draws(model, init):
         assert na == nb and np.array_equal(a, b), i
         moved += na
     assert moved > 0
+
+
+def test_capacity_grows_when_the_chain_needs_more_labels():
+    """80 observations, each far from every other (each its own place under the posterior): a
+    chain with the default capacity (54 labels for g = 0.5 at the start) grows it and reaches 80
+    places from a single-place start; a fixed capacity of 54 cannot. Then 400 observations of 30
+    places: the capacity stays under T but at least 54 past the highest label in use, and the
+    labels past it carry under 1e-15 of an observation's network conditional computed with
+    capacity T. A grown chain's state is scored under the grown data."""
+    from ignota.inference.map_gibbs import grown_data, itm_log_conditional, run_mcmc
+    from ignota.models.sensors import OdometrySensor
+
+    sensor = OdometrySensor((0.0, 0.0), 1e7, 1.0)
+    T = 80
+    x = np.stack([np.arange(T) * 100.0, np.zeros(T)], 1)
+    grown = ITMGibbs(sensor, x, g=0.5, init="one", seed=0)
+    assert grown.data.capacity == 54
+    run_mcmc(grown, 6)
+    assert grown.history["num_places"][-1] == T and grown.data.capacity == T
+    ll, lp = log_joint_parts(grown.state.assignment, grown.data)
+    assert grown.state.log_joint == pytest.approx(ll + lp)
+    fixed = ITMGibbs(sensor, x, g=0.5, capacity=54, init="one", seed=0)
+    run_mcmc(fixed, 6)
+    assert max(fixed.history["num_places"]) <= 54
+
+    T = 400
+    x = np.stack([(np.arange(T) % 30) * 100.0, np.zeros(T)], 1)
+    kernel = ITMGibbs(sensor, x, g=0.5, init="one", seed=1)
+    full = make_data(sensor, x, ITMPrior(0.5, T))
+    kernel.setup(0)
+    params = kernel.initial_params
+    for _ in range(8):
+        params = kernel.sample(params)
+        z = kernel.state.assignment.numpy().astype(np.int64)
+        K = kernel.data.capacity
+        assert z.max() + 1 + 54 <= K < T
+        for t in (0, T // 2, T - 1):
+            zt = z.copy()
+            zt[t] = -1
+            cond = itm_log_conditional(zt, t, full)
+            assert np.exp(np.logaddexp.reduce(cond[K:]) - np.logaddexp.reduce(cond)) < 1e-15
+    assert grown_data(z, kernel.data) is kernel.data
+
+
+@pytest.mark.parametrize("model", ["exact", "ptm"])
+def test_generic_split_merge_draws_what_the_full_joint_draws(model):
+    """With a user-written sensor a split-merge move scores only the two places it touches;
+    it accepts what the move scored by the whole joint (the conjugate sensor's) accepts."""
+    from ignota.inference.gibbs_ptm import PTMGibbs
+    from ignota.inference.map_gibbs import MapData, split_merge
+
+    gen = torch.Generator().manual_seed(4)
+    obs = ((torch.rand(30, 4, generator=gen) < 0.4).double(), torch.randn(30, 2, generator=gen) * 3)
+    sensor = ProductSensor(ObstacleSensor(), OdometrySensor((0.0, 0.0), 10.0, 3.0))
+    kernel = PTMGibbs(sensor, obs, alpha=2.0) if model == "ptm" else ITMGibbs(sensor, obs, g=0.85)
+    generic = MapData(**{**kernel.data.__dict__, "conjugate": None})
+    kernel.setup(0)
+    a = kernel.state.assignment.numpy().astype(np.int64).copy()
+    b, moved = a.copy(), 0
+    for i in range(10):
+        na = split_merge(a, kernel.data, torch.Generator().manual_seed(i), 20)
+        nb = split_merge(b, generic, torch.Generator().manual_seed(i), 20)
+        assert na == nb and np.array_equal(a, b), i
+        moved += na
+    assert moved > 0
