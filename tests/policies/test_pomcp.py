@@ -124,20 +124,43 @@ def test_compiled_path_matches_the_python_path_on_tiger():
     assert float(np.mean(agent._particles == 0)) > 0.9  # exact: 0.85^2 / (0.85^2 + 0.15^2) = 0.97
 
 
-@pytest.mark.slow
-def test_tiger_mean_discounted_return_against_the_exact_optimum():
-    """Mean discounted return over 100-step episodes (gamma^100 = 0.006). With plain random
-    rollouts POMCP does NOT reach V*(b0) = 19.371 within three standard errors at the settings
-    tried (best: 12.0 +- 2.3 at depth 3, 10,000 simulations; see docs/deviations.md and the
-    issue-14 note): this test holds what it does reach, well above listening forever (-19.88)
-    and far above random play, and records the gap."""
+def expected_discounted_return(p: TabularPOMDP, episode, discount: float) -> float:
+    """``sum_t discount^t E[r_t | h_t, a_t]``, the exact belief ``b_t`` of the history weighting
+    ``R[a_t, s]``: the same expectation as the episode's discounted return (the agent's choice
+    depends on the history only), without the noise of which door hid the tiger."""
+    b = p.initial_belief.numpy().copy()
+    t_, o_, r_ = p.transition.numpy(), p.observation.numpy(), p.expected_reward.numpy()
+    total = 0.0
+    for t, (a, o) in enumerate(zip(episode.actions, episode.observations[1:])):
+        total += discount**t * float(b @ r_[a])
+        b = (b @ t_[a]) * o_[a, :, o]
+        b /= b.sum()
+    return total
+
+
+@pytest.mark.slow  # ~10-20 s
+def test_tiger_discounted_return_reaches_the_exact_optimum():
+    """Mean over 60 episodes of 100 steps (seed 11) within three standard errors of
+    V*(b0) = 19.371 less the tail beyond step 100 (gamma^100 V* = 0.11), with 3 SE below the gap
+    to the next best policy (open after a margin of three, 16.259), so that policy would fail.
+    Settings: depth 1, 2000 simulations, 10,000 particles: the greedy one-step choice (listen
+    until the belief puts 97% on one side, then open the other door) is the optimal policy of
+    Tiger, so this holds the particle belief (re-initialised by rejection after each door, and
+    enough particles that resampling drift does not open a door at 85%) and the agent loop;
+    deeper searches are measured in docs/deviations.md ("POMCP"). Statistical failure rate if
+    POMCP plays the optimal policy: P(|z| > 3) = 0.3%; with the fixed seed the run is
+    deterministic."""
     p = tiger(discount=0.95)
-    agent = POMCP(p, simulations=10000, max_depth=3)
+    agent = POMCP(p, simulations=2000, max_depth=1, num_particles=10_000)
     g = torch.Generator().manual_seed(11)
-    returns = np.array([sample_episode(p, agent, g, max_steps=100).discounted_return(0.95) for _ in range(30)])
-    se = returns.std(ddof=1) / math.sqrt(returns.size)
-    assert returns.mean() - 3 * se > -19.88 + 5.0, (returns.mean(), se)
-    assert returns.mean() < TIGER_95 + 3 * se + 0.12  # never above the optimum
+    episodes = [sample_episode(p, agent, g, max_steps=100) for _ in range(60)]
+    values = np.array([expected_discounted_return(p, e, 0.95) for e in episodes])
+    mean, se = values.mean(), values.std(ddof=1) / math.sqrt(values.size)
+    target = TIGER_95 - 0.95**100 * TIGER_95
+    assert abs(mean - target) < 3 * se, (mean, se)
+    assert 3 * se < target - 16.259, se
+    plain = np.array([e.discounted_return(0.95) for e in episodes])  # same mean, noisier
+    assert abs(plain.mean() - target) < 3 * plain.std(ddof=1) / math.sqrt(plain.size)
 
 
 def test_cli_simulate_with_pomcp(capsys):
