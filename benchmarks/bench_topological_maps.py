@@ -144,7 +144,7 @@ def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_le
                 rows[sampler] = (ess, cpu, reach, r_hat, pl, lj)
             mode = np.bincount(np.concatenate([np.asarray(v[4]).ravel() for v in rows.values()])).argmax()
             base = rows[samplers[0]]
-            for sampler, (ess, cpu, reach, r_hat, _, lj) in rows.items():
+            for sampler, (ess, cpu, reach, r_hat, pl, lj) in rows.items():
                 first = [next((i + 1 for i, v in enumerate(tr) if v == mode), None) for tr in reach]
                 per_s = {k: ess[k] / cpu for k in ess}
                 ratio = {k: per_s[k] / (base[0][k] / base[1]) for k in ess}
@@ -152,8 +152,14 @@ def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_le
                       f"{per_s['log_joint']:.1f} ({ratio['log_joint']:.2f}x), places {per_s['num_places']:.1f} "
                       f"({ratio['num_places']:.2f}x); ESS per 1000 sweeps {1e3 * ess['log_joint'] / (chains * sweeps):.0f}"
                       f"/{1e3 * ess['num_places'] / (chains * sweeps):.0f}; R-hat {r_hat['log_joint']:.3f}; best log joint "
-                      f"{max(max(c) for c in lj):.1f}; single-place start reaches {mode} places after {first} sweeps",
-                      flush=True)
+                      f"{max(max(c) for c in lj):.1f}; single-place start reaches {mode} places after {first} sweeps; "
+                      f"places (random starts, pooled) {_histogram(pl)}", flush=True)
+
+
+def _histogram(chains) -> dict:
+    counts = np.bincount(np.asarray(chains).ravel())
+    total = counts.sum()
+    return {int(k): round(float(c / total), 3) for k, c in enumerate(counts) if c}
 
 
 def main() -> None:
