@@ -87,13 +87,21 @@ class BeliefMDP:
 
     @classmethod
     def from_pomdp(cls, pomdp: TabularPOMDP, sparse: bool | None = None) -> "BeliefMDP":
-        """The backup tensors of ``pomdp``; ``sparse`` (default: the model's form,
-        :attr:`TabularPOMDP.is_sparse`) picks the form. The memory estimate of that form is
-        checked first (:func:`ignota.models.limits.check_planner_memory`)."""
+        """The backup tensors of ``pomdp``; ``sparse`` picks the form (default: sparse for a
+        sparse model, and for a dense one whose ``(A, O, S, S)`` tensor would be large and
+        sparse, by :func:`ignota.models.pomdp.choose_sparse` on ``A O S^2`` entries and at most
+        ``O nnz(T)`` non-zeros). The memory estimate of that form is checked first
+        (:func:`ignota.models.limits.check_planner_memory`)."""
         from ignota.models.limits import check_planner_memory
+        from ignota.models.pomdp import choose_sparse
 
         if sparse is None:
-            sparse = bool(getattr(pomdp, "is_sparse", False))
+            t = pomdp.transition
+            sparse = any(x.layout != torch.strided for x in (t, pomdp.observation))
+            n_a, n_s, n_o = pomdp.num_actions, pomdp.num_states, pomdp.num_observations
+            entries = n_a * n_o * n_s * n_s
+            if not sparse and entries > 0 and t.numel() == n_a * n_s * n_s:  # (stand-ins have no tables)
+                sparse = choose_sparse(entries, n_o * int(torch.count_nonzero(t)))
         check_planner_memory(pomdp, sparse=sparse)  # one line naming the sizes, before allocating
         if sparse:
             return cls._sparse(pomdp)
