@@ -589,6 +589,20 @@ def _subtree_kernel(root, visits, counts, values, children, new_visits, new_coun
     return tail
 
 
+def _absorbing_zero_reward(t: tuple[np.ndarray, np.ndarray, np.ndarray], reward: np.ndarray, n_a: int,
+                           n_s: int) -> np.ndarray:
+    """States that every action keeps with probability 1 at reward 0 (whatever the
+    observation), from ``T`` as CSR rows of cumulative probabilities and ``R (A|1, S|1, S|1, O|1)``."""
+    ptr, idx, cum = t
+    single = (np.diff(ptr) == 1).reshape(n_a, n_s)
+    stays = single & (idx[np.minimum(ptr[:-1], idx.shape[0] - 1)].reshape(n_a, n_s) == np.arange(n_s))
+    out = stays.all(0)
+    for s in np.flatnonzero(out):
+        r = reward[:, s if reward.shape[1] > 1 else 0, s if reward.shape[2] > 1 else 0, :]
+        out[s] = bool(np.all(r == 0))
+    return out
+
+
 def _csr(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows ``(R, K)`` of distributions as CSR ``(ptr, indices, cumulative)`` over non-zeros."""
     r, k = np.nonzero(rows > 0)
@@ -615,6 +629,10 @@ class CompiledTabularSearch:
         self.o = _observation_csr(cpu)
         self.reward = np.ascontiguousarray(cpu.reward.numpy())
         self.terminal = cpu.terminal.numpy().astype(np.bool_)
+        # simulations stop at terminal states and at absorbing states of zero reward (every
+        # action stays, with reward 0: the return from there is exactly 0), e.g. RockSample's
+        # exit in the POMDPX file, which marks no terminal state
+        self.stop = self.terminal | _absorbing_zero_reward(self.t, self.reward, n_a, n_s)
         self.gamma = float(pomdp.discount)
         self._capacity = 0
         self._n_nodes = 0
@@ -653,7 +671,7 @@ class CompiledTabularSearch:
             self._visits, self._counts, self._values, self._children = fresh
             self._capacity = cap
         n_a, n_s, _ = self.shape
-        self._n_nodes = int(_search_kernel(n_sims, particles, n_s, n_a, *self.t, *self.o, self.reward, self.terminal,
+        self._n_nodes = int(_search_kernel(n_sims, particles, n_s, n_a, *self.t, *self.o, self.reward, self.stop,
                                            self.gamma, horizon, c, rng_state, self._visits, self._counts,
                                            self._values, self._children, self.rollout_policy, rollout_steps,
                                            self._n_nodes))
