@@ -192,3 +192,20 @@ def test_sparse_model_searches_exactly_as_the_dense_one(compiled):
         stats.append((agent.root.counts, agent.root.values))
     assert stats[0][0] == stats[1][0]
     assert stats[0][1] == pytest.approx(stats[1][1], abs=1e-12)
+
+
+@pytest.mark.slow  # reading the 12,800-state file takes ~7 s
+def test_cli_simulate_with_pomcp_on_rocksample():
+    """``ignota simulate RockSample_7_8.pomdpx --policy pomcp``: the sparse model from the
+    POMDPX reader, the compiled search, a subprocess (tests/cli/_run.py)."""
+    import json
+
+    from tests.cli._run import ignota
+    from tests.conftest import POMDP_DIR, require_shared
+
+    source = require_shared(POMDP_DIR / "RockSample_7_8.pomdpx")
+    result = ignota("simulate", str(source), "--policy", "pomcp", "--simulations", "200", "--episodes", "1",
+                     "--max-steps", "8", "--out", "-")
+    assert result.returncode == 0, result.stderr
+    episode = json.loads(result.stdout.splitlines()[0])
+    assert len(episode["actions"]) == 8 and all(0 <= a < 13 for a in episode["actions"])
