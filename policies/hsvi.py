@@ -716,7 +716,11 @@ class HSVI:
         many were added. Runs in torch on CPU views of the working arrays."""
         if not self._n_visited:
             return 0
-        pts_np = self._visited[max(0, self._n_visited - max_beliefs):self._n_visited]  # (N, S)
+        # the last max_beliefs distinct beliefs among the last 4 max_beliefs visited (trials at
+        # discount 0.999 cycle through a few hundred beliefs: repeats would be backed up twice)
+        recent = self._visited[max(0, self._n_visited - 4 * max_beliefs):self._n_visited]
+        _, first = np.unique(recent[::-1], axis=0, return_index=True)  # each belief's last visit
+        pts_np = recent[np.sort(recent.shape[0] - 1 - first)[-max_beliefs:]]  # (N, S), a fresh array
         n_a, n_o, n_s = self._shape
         vectors = torch.from_numpy(self._vectors)
         k_n = vectors.shape[0]
@@ -821,15 +825,17 @@ def hsvi(pomdp: TabularPOMDP, gap: float = 0.01, time_limit: float | None = None
     """Solve ``pomdp`` by HSVI to ``gap`` at ``b0`` or the time limit (see :class:`HSVI`).
 
     ``time_limit`` counts the setup (the belief-MDP tensors, the blind and fast informed
-    bounds) as well as the trials: the fast informed bound's iterations stop at a third of the
-    limit (near discount 1 they converge slowly; every iterate is an upper bound), and the
+    bounds) as well as the trials: the fast informed bound's iterations stop at a tenth of the
+    limit (near discount 1 they converge slowly; every iterate is an upper bound; a third before:
+    on machine, discount 0.999, the lower bound at 20 s rose from about 220 to about 350 when
+    the trials got those seconds instead, the upper bound loosened by 0.3 %), and the
     trials get what is left (at least one trial's root backup is always done).
     ``seconds`` in the result is the whole time. Returns :class:`HSVIResult` (``lower``,
     ``upper``, ``alpha``, ``converged``, ``trace``, ``policy()``); ``trace`` holds the bounds every
     ``log_every`` seconds."""
     start = time.perf_counter()
-    # the fast informed bound gets at most a third of the limit (trials tighten the upper bound too)
-    deadline = None if time_limit is None else start + time_limit / 3
+    # the fast informed bound gets at most a tenth of the limit (trials tighten the upper bound too)
+    deadline = None if time_limit is None else start + time_limit / 10
     solver = HSVI(pomdp, deadline=deadline, **options)
     setup = time.perf_counter() - start
     solver.seconds = setup

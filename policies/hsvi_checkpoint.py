@@ -114,8 +114,8 @@ def resumable_hsvi(pomdp: TabularPOMDP, checkpoint: str | os.PathLike, *, gap: f
             raise ValueError(f"{path}: a checkpoint of another model or other settings (gap, zeta, max depth, "
                              f"pruning); remove it or give another file")
         state = tree["state"]
-    # as hsvi(): the fast informed bound gets at most a third of the limit (a resumed run loads its own)
-    fib_deadline = None if time_limit is None or state is not None else start + time_limit / 3
+    # as hsvi(): the fast informed bound gets at most a tenth of the limit (a resumed run loads its own)
+    fib_deadline = None if time_limit is None or state is not None else start + time_limit / 10
     solver = HSVI(pomdp, deadline=fib_deadline, **solver_options)
     if state is not None:
         load_hsvi_state(solver, state)

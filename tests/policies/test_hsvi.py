@@ -366,3 +366,23 @@ def test_adaptive_depth_limit_is_where_trials_must_stop():
     solver.run(gap=1e-3, max_trials=20)
     lo, up = solver.bounds()
     assert lo <= up
+
+
+def test_sweep_backs_up_each_recent_belief_once():
+    """A sweep over visited beliefs with repeats (trials cycle at discount 0.999) adds the same
+    vectors as one over the distinct beliefs in order of their last visit, each once."""
+    p = tiger(discount=0.95)
+    beliefs = np.array([[x, 1.0 - x] for x in (0.5, 0.15, 0.85, 0.3, 0.97, 0.6)])
+    order = [0, 1, 2, 1, 0, 3, 4, 3, 5, 2]  # last visits: 1, 0, 4, 3, 5, 2
+    with_repeats, distinct = HSVI(p), HSVI(p)
+    with_repeats._remember([beliefs[i] for i in order])
+    distinct._remember([beliefs[i] for i in (1, 0, 4, 3, 5, 2)])
+    added = with_repeats.sweep(max_beliefs=6)
+    assert added == distinct.sweep(max_beliefs=6) > 0
+    assert np.array_equal(with_repeats._vectors, distinct._vectors)
+    limited, last = HSVI(p), HSVI(p)
+    limited._remember([beliefs[i] for i in order])
+    last._remember([beliefs[i] for i in (3, 5, 2)])
+    limited.sweep(max_beliefs=3)
+    last.sweep(max_beliefs=3)
+    assert np.array_equal(limited._vectors, last._vectors)
