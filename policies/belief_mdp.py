@@ -189,6 +189,40 @@ class BeliefMDP:
         out = predicted * self._work["factor"][None]
         return out[0] if single else out
 
+    def successors_sparse(self, index: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`successors_numpy` of a sparse belief, in sparse form: the belief is ``values``
+        at the states ``index``; returns ``(pointer, states, probabilities)`` with the non-zero
+        entries of ``tau[a, o]`` in ``states[pointer[a O + o]:pointer[a O + o + 1]]`` (sorted)
+        and ``probabilities`` likewise. The work is proportional to the non-zeros reached, not
+        to ``A O S`` (RockSample[7,8]: a belief has at most 256 of 12,800 states)."""
+        n_a, n_o, n_s = self.shape
+        index = np.asarray(index, dtype=np.int64)
+        values = np.asarray(values, dtype=self._work["factor"].dtype if self.sparse else np.float64)
+        if not self.sparse:
+            b = np.zeros(n_s)
+            b[index] = values
+            tau = self.successors_numpy(b).reshape(n_a * n_o, n_s)
+            rows, states = np.nonzero(tau)
+            pointer = np.zeros(n_a * n_o + 1, dtype=np.int64)
+            pointer[1:] = np.cumsum(np.bincount(rows, minlength=n_a * n_o))
+            return pointer, states, tau[rows, states]
+        if "rows" not in self._work:  # rows[s, (a, s')] = T[a, s, s']
+            self._work["rows"] = self._work["forward"].T.tocsr()
+        sub = self._work["rows"][index]  # (k, A S)
+        weights = sub.data * np.repeat(values, np.diff(sub.indptr))
+        cols, where = np.unique(sub.indices, return_inverse=True)  # (a, s') reached
+        pred = np.bincount(where, weights=weights, minlength=cols.shape[0])
+        a, s2 = np.divmod(cols, n_s)
+        joint = pred[:, None] * self._work["factor"][a, :, s2]  # (n, O)
+        entry, o = np.nonzero(joint)
+        key = (a[entry] * n_o + o) * n_s + s2[entry]
+        order = np.argsort(key, kind="stable")
+        key, probabilities = key[order], joint[entry, o][order]
+        rows, states = np.divmod(key, n_s)
+        pointer = np.zeros(n_a * n_o + 1, dtype=np.int64)
+        pointer[1:] = np.cumsum(np.bincount(rows, minlength=n_a * n_o))
+        return pointer, states, probabilities
+
     def backup_numpy(self, chosen: np.ndarray) -> np.ndarray:
         """:meth:`backup_chosen` on a numpy array ``chosen`` ``(A, O, S)`` or ``(N, A, O, S)``
         (batched over beliefs); returns ``(A, S)`` or ``(N, A, S)``."""

@@ -144,3 +144,21 @@ def test_form_is_chosen_by_size_and_density():
     # the dense form of a sparse model is available on request
     q = sparse_world(8).to_sparse()
     assert not BeliefMDP.from_pomdp(q, sparse=False).sparse
+
+
+@pytest.mark.parametrize("form", ["dense", "sparse"])
+def test_sparse_successors_of_a_sparse_belief(form):
+    p = sparse_world(9)
+    m = BeliefMDP.from_pomdp(p, sparse=form == "sparse")
+    n_a, n_o, n_s = m.shape
+    b = np.zeros(n_s)
+    b[[0, 3, 4]] = [0.2, 0.5, 0.3]
+    dense = m.successors_numpy(b).reshape(n_a * n_o, n_s)
+    pointer, states, probs = m.successors_sparse(np.array([0, 3, 4]), np.array([0.2, 0.5, 0.3]))
+    rebuilt = np.zeros_like(dense)
+    for row in range(n_a * n_o):
+        part = slice(pointer[row], pointer[row + 1])
+        assert np.all(np.diff(states[part]) > 0)
+        rebuilt[row, states[part]] = probs[part]
+    np.testing.assert_allclose(rebuilt, dense, atol=1e-15)
+    assert pointer[-1] == np.count_nonzero(dense)
