@@ -2,6 +2,16 @@
 solvers of ../shared/reference/values.md.
 
     .venv/bin/python benchmarks/bench_planning.py [--quick] [--exact-limit SECONDS]
+    .venv/bin/python benchmarks/bench_planning.py --side-by-side [--limit 20] [--small-limit 10]
+        [--problems a.pomdp,b.POMDP] [--sarsop PATH] [--zmdp PATH] [--json FILE]
+
+``--side-by-side``: per problem, ``ignota solve --method hsvi --gap 0.001 --time-limit T`` started
+together with SARSOP's ``pomdpsol --timeout T --precision 0.001`` (one per core, the same load),
+then again together with ZMDP's ``zmdp solve -s hsvi -p 0.001 -t T``; T is ``--limit`` on
+hallway, hallway2, tiger-grid and machine and ``--small-limit`` on the small problems (where the
+question is which solver reaches gap 0.001 within T). Peers built outside the tree; each is
+skipped when its binary is absent. Our ``seconds`` are ignota's own (setup included, the
+process start and imports not).
 
 Prints, per problem, our figures beside SARSOP's and ZMDP's (C++; measured on this kind of
 machine, not in this run) as ratios:
@@ -136,11 +146,119 @@ def bench_lookahead(results: dict, repeats: int) -> None:
         results[f"lookahead {label}"] = {"depth3": times[3], "depth7": times[7]}
 
 
+# --------------------------------------------------------------------------- side by side
+SIDE_LARGE = ["hallway.pomdp", "hallway2.pomdp", "tiger-grid.pomdp", "machine.pomdp"]
+SIDE_SMALL = ["tiger.95.POMDP", "4x3.95.POMDP", "cheese.95.POMDP", "4x4.95.pomdp", "shuttle.95.POMDP",
+              "parr95.95.POMDP", "stand-tiger.95.pomdp", "tiger.aaai.POMDP", "1d.POMDP", "1d.noisy.pomdp",
+              "aloha-10max.POMDP", "uav-search.raissa-bravo.orig.POMDP"]
+
+
+def _ours_command(path: Path, limit: float, gap: float) -> list[str]:
+    return [sys.executable, "-m", "ignota", "solve", str(path), "--method", "hsvi", "--time-limit", f"{limit:g}",
+            "--gap", f"{gap:g}", "--json", "--quiet"]
+
+
+def _parse_ours(text: str) -> dict:
+    r = json.loads(text)
+    return {"lower": r["lower"], "upper": r["upper"], "seconds": r["seconds"], "converged": r["converged"],
+            "trials": r["trials"]}
+
+
+def _parse_sarsop(text: str) -> dict:
+    """The last row of pomdpsol's progress table (time, trials, backups, lower, upper, ...)."""
+    rows = [line.split() for line in text.splitlines() if line.strip()[:1].isdigit()]
+    rows = [r for r in rows if len(r) >= 5]
+    t, _, _, lo, up = rows[-1][:5]
+    return {"lower": float(lo), "upper": float(up), "seconds": float(t),
+            "converged": "precision reached" in text.lower() or float(up) - float(lo) <= 1.0001e-3}
+
+
+def _parse_zmdp(text: str) -> dict:
+    """The last ``bounds [L .. U]`` line of ``zmdp solve`` (its first column is seconds)."""
+    import re
+
+    hits = re.findall(r"^(\d+)\s.*bounds \[\s*(\S+)\s*\.\.\s*(\S+)\]", text, re.M)
+    t, lo, up = hits[-1]
+    return {"lower": float(lo), "upper": float(up), "seconds": float(t), "converged": float(up) - float(lo) <= 1.0001e-3}
+
+
+def _pair(ours: list[str], peer: list[str], cwd: str) -> tuple[str, str]:
+    """Run our command and the peer's at the same time (one per core, so that both see the same
+    load); returns their standard outputs (stderr appended for the peer)."""
+    import subprocess
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+    a = subprocess.Popen(ours, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env, cwd=ROOT)
+    b = subprocess.Popen(peer, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd)
+    out_b, _ = b.communicate()
+    out_a, _ = a.communicate()
+    return out_a, out_b
+
+
+def bench_side_by_side(results: dict, names: list[str], limit: float, gap: float, sarsop: str | None,
+                       zmdp: str | None) -> None:
+    """Ours beside SARSOP and ZMDP HSVI2, each pair started together, one problem at a time.
+    Our figures come twice (once beside each peer), each from its own process (setup and the
+    first call's compilation included in ``seconds``)."""
+    import tempfile
+
+    work = tempfile.mkdtemp(prefix="bench_planning_")
+    print(f"\nside by side, {limit:g} s, gap {gap:g} (ours | SARSOP | ZMDP HSVI2; lower, upper, seconds)")
+    for name in names:
+        path = DATA / name
+        row: dict = {}
+        for label, exe in (("sarsop", sarsop), ("zmdp", zmdp)):
+            if not exe or not Path(exe).exists():
+                continue
+            if label == "sarsop":
+                peer = [exe, "--timeout", f"{limit:g}", "--precision", f"{gap:g}", "-o", f"{work}/out.policy", str(path)]
+            else:  # zmdp infers the format from a lower-case ".pomdp" ending
+                link = Path(work) / (path.stem + ".pomdp")
+                if not link.exists():
+                    link.symlink_to(path)
+                peer = [exe, "solve", "-s", "hsvi", "-p", f"{gap:g}", "-t", f"{limit:g}", "-o", f"{work}/out.zpolicy",
+                        str(link)]
+            out_ours, out_peer = _pair(_ours_command(path, limit, gap), peer, work)
+            try:
+                row[f"ours_{label}"] = _parse_ours(out_ours)
+            except (ValueError, KeyError):
+                row[f"ours_{label}"] = {"error": out_ours.strip()[-200:]}
+            try:
+                row[label] = (_parse_sarsop if label == "sarsop" else _parse_zmdp)(out_peer)
+            except (ValueError, IndexError):
+                row[label] = {"error": out_peer.strip()[-200:]}
+        results[f"side {name}"] = row
+
+        def cell(r: dict | None) -> str:
+            if not r:
+                return "-"
+            if "error" in r:
+                return "error"
+            mark = " *" if r["converged"] else ""
+            return f"[{r['lower']:.4f}, {r['upper']:.4f}] {r['seconds']:.1f} s{mark}"
+
+        ours = [row.get(k) for k in ("ours_sarsop", "ours_zmdp")]
+        ratio = ""
+        if row.get("sarsop") and "error" not in row["sarsop"] and ours[0] and "error" not in ours[0]:
+            s_lo = row["sarsop"]["lower"]
+            ratio = f"  lower vs SARSOP {100 * (ours[0]['lower'] - s_lo) / abs(s_lo):+.1f} %" if s_lo else ""
+        print(f"{name:36s} ours {cell(ours[0])} / {cell(ours[1])} | SARSOP {cell(row.get('sarsop'))} | "
+              f"ZMDP {cell(row.get('zmdp'))}{ratio}", flush=True)
+    print("(* converged to the gap)")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="10 s HSVI runs, exact VI for 30 s")
     parser.add_argument("--exact-limit", type=float, default=1200.0, help="time limit of exact VI (s)")
     parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--side-by-side", action="store_true",
+                        help="only the side-by-side runs: ours beside SARSOP and ZMDP, started together, per problem")
+    parser.add_argument("--limit", type=float, default=20.0, help="side by side: seconds per run (large problems)")
+    parser.add_argument("--small-limit", type=float, default=10.0, help="side by side: seconds per run (small problems)")
+    parser.add_argument("--problems", default=None, help="side by side: comma-separated file names (default: all)")
+    parser.add_argument("--sarsop", default="/tmp/peers/sarsop/src/pomdpsol", help="SARSOP's pomdpsol (skipped when absent)")
+    parser.add_argument("--zmdp", default="/tmp/peers/zmdp/bin/linux6/zmdp", help="ZMDP's zmdp (skipped when absent)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
@@ -149,16 +267,27 @@ def main(argv=None) -> int:
         return 1
     print(f"one torch thread; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at start")
     results: dict = {}
+    if args.side_by_side:
+        chosen = args.problems.split(",") if args.problems else SIDE_LARGE + SIDE_SMALL
+        for name in chosen:
+            limit = args.limit if name in SIDE_LARGE else args.small_limit
+            bench_side_by_side(results, [name], limit, 1e-3, args.sarsop, args.zmdp)
+        _write_json(args.json, results)
+        return 0
     bench_lookahead(results, 3 if args.quick else 7)
     bench_small(results)
     bench_large(results, 10.0 if args.quick else 60.0)
     bench_exact(results, 30.0 if args.quick else args.exact_limit)
     print(f"\nload average {os.getloadavg()[0]:.1f} at the end")
-    if args.json:
-        tmp = Path(args.json).with_suffix(".tmp")
-        tmp.write_text(json.dumps(results, indent=1))
-        os.replace(tmp, args.json)
+    _write_json(args.json, results)
     return 0
+
+
+def _write_json(name: str | None, results: dict) -> None:
+    if name:
+        tmp = Path(name).with_suffix(".tmp")
+        tmp.write_text(json.dumps(results, indent=1))
+        os.replace(tmp, name)
 
 
 if __name__ == "__main__":

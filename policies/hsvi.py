@@ -709,6 +709,14 @@ class HSVI:
         self._visited[n:n + k] = beliefs
         self._n_visited = n + k
 
+    def _recent_beliefs(self, max_beliefs: int) -> np.ndarray:
+        """The last ``max_beliefs`` distinct beliefs among the last ``4 max_beliefs`` visited, in
+        order of their last visit ``(N, S)`` (trials at discount 0.999 cycle through a few hundred
+        beliefs: a sweep would back repeats up twice)."""
+        recent = self._visited[max(0, self._n_visited - 4 * max_beliefs):self._n_visited]
+        _, first = np.unique(recent[::-1], axis=0, return_index=True)  # each belief's last visit
+        return recent[np.sort(recent.shape[0] - 1 - first)[-max_beliefs:]]  # a fresh array
+
     def sweep(self, max_beliefs: int = 400, chunk: int = 4_000_000) -> int:
         """Point-based backups of the lower bound at the most recently visited beliefs, all at
         once (vectorised over beliefs, actions and observations: thesis eq. 2.35-2.37 restricted
@@ -716,11 +724,7 @@ class HSVI:
         many were added. Runs in torch on CPU views of the working arrays."""
         if not self._n_visited:
             return 0
-        # the last max_beliefs distinct beliefs among the last 4 max_beliefs visited (trials at
-        # discount 0.999 cycle through a few hundred beliefs: repeats would be backed up twice)
-        recent = self._visited[max(0, self._n_visited - 4 * max_beliefs):self._n_visited]
-        _, first = np.unique(recent[::-1], axis=0, return_index=True)  # each belief's last visit
-        pts_np = recent[np.sort(recent.shape[0] - 1 - first)[-max_beliefs:]]  # (N, S), a fresh array
+        pts_np = self._recent_beliefs(max_beliefs)  # (N, S)
         n_a, n_o, n_s = self._shape
         vectors = torch.from_numpy(self._vectors)
         k_n = vectors.shape[0]

@@ -380,6 +380,8 @@ def test_sweep_backs_up_each_recent_belief_once():
     added = with_repeats.sweep(max_beliefs=6)
     assert added == distinct.sweep(max_beliefs=6) > 0
     assert np.array_equal(with_repeats._vectors, distinct._vectors)
+    assert np.array_equal(with_repeats._recent_beliefs(6), beliefs[[1, 0, 4, 3, 5, 2]])
+    assert np.array_equal(with_repeats._recent_beliefs(3), beliefs[[3, 5, 2]])
     limited, last = HSVI(p), HSVI(p)
     limited._remember([beliefs[i] for i in order])
     last._remember([beliefs[i] for i in (3, 5, 2)])
