@@ -11,7 +11,8 @@ the full matrices.
     .venv/bin/python benchmarks/bench_scan_matching.py --front-end austin csail   # cold-cache front end
     .venv/bin/python benchmarks/bench_scan_matching.py --ari austin csail          # laser scale by ARI
 
-``--front-end`` and ``--ari`` need an empty ``$IGNOTA_CACHE`` for cold-cache numbers.
+``--front-end``'s library calls and ``--ari`` need an empty ``$IGNOTA_CACHE`` for cold-cache numbers (its
+command-line runs each get a fresh one).
 """
 
 from __future__ import annotations
@@ -56,12 +57,44 @@ def _since(start):
     return time.perf_counter() - w, time.process_time() - c
 
 
-def front_end(names, baseline_scans: int, iterations: int, device: str) -> None:
-    """The front end of ``ignota map LOG`` from a cold cache, today's against the batched one,
-    in one run: the full pairwise matrix with the batched correlative matcher (the default),
-    pairs per second of the IDC matcher (today's command line) and of the pair-by-pair
-    correlative loop on the matrix of the first ``baseline_scans`` scans (the full IDC matrix of
-    a 345-point log is many CPU minutes), and 1000 sweeps of the ITM on the result."""
+def _cli_map(name: str, iterations: int, device: str, matcher: str | None) -> dict:
+    """``ignota map NAME --model itm --iterations N --json`` as a subprocess from a cold cache (a fresh
+    ``$IGNOTA_CACHE``): wall and CPU seconds (the child's user + system time) and its JSON."""
+    import json
+    import os
+    import resource
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    exe = Path(sys.executable).with_name("ignota")
+    cmd = [str(exe), "map", name, "--model", "itm", "--iterations", str(iterations), "--json", "--device", device]
+    if matcher is not None:
+        cmd += ["--matcher", matcher]
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, IGNOTA_CACHE=cache)
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t = time.perf_counter()
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+        wall = time.perf_counter() - t
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"wall": wall, "cpu": cpu, "json": json.loads(out.stdout)}
+
+
+def front_end(names, baseline_scans: int, iterations: int, device: str, full_baseline=("austin",)) -> None:
+    """The front end of ``ignota map LOG`` from a cold cache, the previous one (IDC, as the command
+    line used before) against the batched correlative one, in one run:
+
+    - library calls: the full pairwise matrix with the batched correlative matcher (the default)
+      and with IDC (on the logs in ``full_baseline``; elsewhere IDC and the pair-by-pair
+      correlative loop are timed on the matrix of the first ``baseline_scans`` scans and
+      extrapolated), pairs matched per CPU second of each; 1000 ITM sweeps on the result;
+    - the command line end to end as a subprocess, ``ignota map LOG --model itm --iterations N``
+      from a cold cache, with the default matcher and with ``--matcher idc`` (the latter only on
+      the logs in ``full_baseline``; elsewhere estimated as the default run with its matching
+      time replaced by IDC's extrapolated one). Ratios in CPU and wall seconds."""
     from ignota.inference.map_summary import fit_map
     from ignota.models.laser import LaserSensor
     from ignota.models.robot_data import csail_dataset
@@ -75,15 +108,19 @@ def front_end(names, baseline_scans: int, iterations: int, device: str) -> None:
         n = T * (T - 1)
         sub = pts[:baseline_scans]
         m = len(sub) * (len(sub) - 1)
+        full = name in full_baseline
         print(f"{name}: {T} observations, {np.mean([len(p) for p in pts]):.0f} points per scan, {n} ordered pairs")
         rates = {}
-        for key, label, kw in (("idc", "IDC (today's CLI)", dict(method="idc")),
-                               ("loop", "correlative, pair by pair", dict(method="correlative", batched=False))):
+        runs = [("idc", "IDC (previous CLI)", dict(method="idc"), pts if full else sub),
+                ("loop", "correlative, pair by pair", dict(method="correlative", batched=False), sub)]
+        for key, label, kw, scans in runs:
+            k = len(scans) * (len(scans) - 1)
             t = _clock()
-            pairwise_match_errors(sub, device=device, **kw)
+            pairwise_match_errors(scans, device=device, **kw)
             wall, cpu = _since(t)
-            rates[key] = m / cpu
-            print(f"  {label:28s}: {m / cpu:7.1f} pairs per CPU second ({m} pairs; full matrix ~{n / (m / cpu):6.0f} CPU s)")
+            rates[key] = k / cpu
+            how = "full matrix" if k == n else f"{k} pairs; full matrix ~{n / (k / cpu):6.0f} CPU s"
+            print(f"  {label:28s}: {k / cpu:7.1f} pairs per CPU second ({cpu:.1f} CPU s, {wall:.1f} s wall; {how})")
         t = _clock()
         errors = pairwise_match_errors(pts, "correlative", device=device)
         wall, cpu = _since(t)
@@ -97,7 +134,21 @@ def front_end(names, baseline_scans: int, iterations: int, device: str) -> None:
         swall, scpu = _since(t)
         idc_total = n / rates["idc"] + scpu
         print(f"  {iterations} ITM sweeps: {scpu:.1f} CPU s; best ARI {summary.best_adjusted_rand_index:.3f}")
-        print(f"  end to end (CPU): batched {cpu + scpu:.1f} s against IDC ~{idc_total:.0f} s -> {idc_total / (cpu + scpu):.1f}x")
+        print(f"  library, matching + sampling (CPU): batched {cpu + scpu:.1f} s against IDC {idc_total:.0f} s"
+              f"{'' if full else ' (extrapolated)'} -> {idc_total / (cpu + scpu):.1f}x")
+        cli = _cli_map(name, iterations, device, None)
+        print(f"  CLI, cold cache, default matcher: {cli['cpu']:.1f} CPU s, {cli['wall']:.1f} s wall; best ARI "
+              f"{cli['json']['best_adjusted_rand_index']:.3f}")
+        if full:
+            old = _cli_map(name, iterations, device, "idc")
+            print(f"  CLI, cold cache, --matcher idc : {old['cpu']:.1f} CPU s, {old['wall']:.1f} s wall; best ARI "
+                  f"{old['json']['best_adjusted_rand_index']:.3f}")
+            print(f"  CLI end to end: {old['cpu'] / cli['cpu']:.1f}x faster in CPU time, {old['wall'] / cli['wall']:.1f}x "
+                  f"in wall time")
+        else:
+            est = cli["cpu"] - cpu + n / rates["idc"]
+            print(f"  CLI end to end: ~{est / cli['cpu']:.1f}x faster in CPU time (IDC run estimated at {est:.0f} CPU s:"
+                  f" the default run with IDC's extrapolated matching time)")
 
 
 def laser_scale_ari(names, seeds, iterations: int) -> None:
@@ -131,13 +182,16 @@ def main() -> None:
     ap.add_argument("--front-end", nargs="*", metavar="LOG", choices=("austin", "csail"),
                     help="time the map front end on these shared logs (cold cache) and stop")
     ap.add_argument("--baseline-scans", type=int, default=8, help="scans whose matrix times the baselines")
+    ap.add_argument("--full-baseline", nargs="*", default=["austin"], metavar="LOG", choices=("austin", "csail"),
+                    help="logs whose baseline (IDC) runs on the full matrix and through the CLI (default austin)")
     ap.add_argument("--ari", nargs="*", metavar="LOG", choices=("austin", "csail"),
                     help="best-map ARI per laser scale on these logs (seeds 0-2) and stop")
     ap.add_argument("--iterations", type=int, default=1000)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.front_end is not None:
-        front_end(args.front_end or ["austin", "csail"], args.baseline_scans, args.iterations, args.device)
+        front_end(args.front_end or ["austin", "csail"], args.baseline_scans, args.iterations, args.device,
+                  args.full_baseline)
         return
     if args.ari is not None:
         laser_scale_ari(args.ari or ["austin", "csail"], [0, 1, 2], args.iterations)
