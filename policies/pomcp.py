@@ -18,7 +18,14 @@ the real action ``a`` and observation ``o`` the root moves to ``hao`` and keeps 
 (tree reuse); when it has fewer than ``min_particles``, new ones are made by rejection: a
 particle of the old root stepped with ``a`` and kept when it emits ``o`` (particle
 reinvigoration by rejection, as in the paper's domain-free variant). The action played is the
-root's ``argmax_a Q(ha)``.
+root's ``argmax_a Q(ha)``. The compiled path for tabular models (sparse or dense) keeps the same
+tree as flat arrays and reuses it the same way, but carries the belief as ``num_particles``
+particles resampled by rejection at every step (enough particles matter: resampling drift with
+1000 made Tiger open a door at 85%), and ends simulations at absorbing zero-reward states.
+
+On Tiger the search reaches the optimal value only at depth 1 (whose greedy choice is Tiger's
+optimal policy); deeper searches fall short, and pomdp-py's POMCP does the same: see
+``docs/deviations.md`` ("POMCP") for why.
 
 :class:`POMCP` is an :class:`~ignota.models.Agent` (``reset``/``act``/``observe``), so it runs
 in :func:`~ignota.models.sample_episode` and :func:`~ignota.models.gym_env.run_episode`. Its
