@@ -182,17 +182,49 @@ def _parse_zmdp(text: str) -> dict:
     return {"lower": float(lo), "upper": float(up), "seconds": float(t), "converged": float(up) - float(lo) <= 1.0001e-3}
 
 
-def _pair(ours: list[str], peer: list[str], cwd: str) -> tuple[str, str]:
+def _pair(ours: list[str], peer: list[str], cwd: str, wall: float) -> tuple[str, str, dict]:
     """Run our command and the peer's at the same time (one per core, so that both see the same
-    load); returns their standard outputs (stderr appended for the peer)."""
+    load); returns their standard outputs (stderr appended for the peer) and each one's wall and
+    CPU seconds. SARSOP's ``--timeout`` counts CPU time, which on a loaded machine runs past the
+    wall clock: the peer is stopped at ``wall`` seconds (SIGINT, then SIGKILL 2 s later) and its
+    last progress row read (line-buffered through ``stdbuf``, so nothing is lost)."""
+    import shutil
+    import signal
     import subprocess
+    import threading
 
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
-    a = subprocess.Popen(ours, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env, cwd=ROOT)
-    b = subprocess.Popen(peer, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd)
-    out_b, _ = b.communicate()
-    out_a, _ = a.communicate()
-    return out_a, out_b
+    if shutil.which("stdbuf"):
+        peer = ["stdbuf", "-oL", "-eL", *peer]
+    times: dict = {}
+    outputs: dict = {}
+
+    def run(label: str, command: list[str], workdir, limit: float | None) -> None:
+        start = time.perf_counter()
+        proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT if label == "peer"
+                                else subprocess.DEVNULL, text=True, env=env, cwd=workdir)
+        timer = None
+        if limit is not None:
+            def stop() -> None:
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGINT)
+                    threading.Timer(2.0, lambda: proc.poll() is None and proc.kill()).start()
+            timer = threading.Timer(limit, stop)
+            timer.start()
+        outputs[label] = proc.stdout.read()
+        _, _, usage = os.wait4(proc.pid, 0)
+        proc.returncode = 0
+        if timer is not None:
+            timer.cancel()
+        times[label] = {"wall": time.perf_counter() - start, "cpu": usage.ru_utime + usage.ru_stime}
+
+    threads = [threading.Thread(target=run, args=("ours", ours, ROOT, None)),
+               threading.Thread(target=run, args=("peer", peer, cwd, wall))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return outputs["ours"], outputs["peer"], times
 
 
 def bench_side_by_side(results: dict, names: list[str], limit: float, gap: float, sarsop: str | None,
@@ -218,13 +250,13 @@ def bench_side_by_side(results: dict, names: list[str], limit: float, gap: float
                     link.symlink_to(path)
                 peer = [exe, "solve", "-s", "hsvi", "-p", f"{gap:g}", "-t", f"{limit:g}", "-o", f"{work}/out.zpolicy",
                         str(link)]
-            out_ours, out_peer = _pair(_ours_command(path, limit, gap), peer, work)
+            out_ours, out_peer, times = _pair(_ours_command(path, limit, gap), peer, work, limit + 1.0)
             try:
-                row[f"ours_{label}"] = _parse_ours(out_ours)
+                row[f"ours_{label}"] = {**_parse_ours(out_ours), "process": times["ours"]}
             except (ValueError, KeyError):
                 row[f"ours_{label}"] = {"error": out_ours.strip()[-200:]}
             try:
-                row[label] = (_parse_sarsop if label == "sarsop" else _parse_zmdp)(out_peer)
+                row[label] = {**(_parse_sarsop if label == "sarsop" else _parse_zmdp)(out_peer), "process": times["peer"]}
             except (ValueError, IndexError):
                 row[label] = {"error": out_peer.strip()[-200:]}
         results[f"side {name}"] = row
@@ -235,7 +267,7 @@ def bench_side_by_side(results: dict, names: list[str], limit: float, gap: float
             if "error" in r:
                 return "error"
             mark = " *" if r["converged"] else ""
-            return f"[{r['lower']:.4f}, {r['upper']:.4f}] {r['seconds']:.1f} s{mark}"
+            return f"[{r['lower']:.4f}, {r['upper']:.4f}] {r['seconds']:.1f} s (cpu {r['process']['cpu']:.0f}){mark}"
 
         ours = [row.get(k) for k in ("ours_sarsop", "ours_zmdp")]
         ratio = ""

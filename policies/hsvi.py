@@ -796,9 +796,10 @@ class HSVI:
                 self.trial(eps, deadline)
                 self.trials += 1
                 late = deadline is not None and time.perf_counter() > deadline
-                if not late and (self.prune_every and self.trials % self.prune_every == 0) or \
-                        self.upper.size > self._growth * self._pruned_sizes[0] + 20 or \
-                        self._n_vec > self._growth * self._pruned_sizes[1] + 20:
+                # (past the deadline no pruning: "not late and" bound only the first test before)
+                if not late and ((self.prune_every and self.trials % self.prune_every == 0) or
+                                 self.upper.size > self._growth * self._pruned_sizes[0] + 20 or
+                                 self._n_vec > self._growth * self._pruned_sizes[1] + 20):
                     if self.sweeps:
                         self.sweep(self._sweep_beliefs)
                     self.prune()
