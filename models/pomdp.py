@@ -498,8 +498,11 @@ def belief_update(
 def _predict_and_weigh(pomdp: TabularPOMDP, belief: Tensor, action: Tensor, observation: Tensor) -> Tensor:
     """``O[a_n, s', o_n] sum_s T[a_n, s, s'] b_n(s)`` for ``belief`` ``(N, S)``, one product per
     action present (never an ``(N, S, S)`` gather of transition matrices); shape ``(N, S)``."""
-    out = torch.empty_like(belief)
     sparse_t, sparse_o = _is_sparse(pomdp.transition), _is_sparse(pomdp.observation)
+    if belief.shape[0] == 1 and not (sparse_t or sparse_o):  # one belief: no grouping
+        a = int(action[0])
+        return (belief @ pomdp.transition[a]) * pomdp.observation[a, :, observation].T
+    out = torch.empty_like(belief)
     for a in torch.unique(action).tolist():
         rows = torch.nonzero(action == a).flatten()
         if sparse_t:
