@@ -52,6 +52,65 @@ def _numpy(t: Tensor) -> np.ndarray:
     return t.detach().cpu().numpy()
 
 
+def _successors_sparse_kernel(indptr, indices, data, factor, index, values, acc):  # pragma: no cover (compiled)
+    """The body of :meth:`BeliefMDP.successors_sparse` (compiled by numba on first use): ``acc``
+    is a zeroed scratch of ``A S`` entries, left zeroed."""
+    n_a, n_o, n_s = factor.shape
+    count = 0
+    for k in range(index.shape[0]):
+        count += indptr[index[k] + 1] - indptr[index[k]]
+    touched = np.empty(count, np.int64)
+    m = 0
+    for k in range(index.shape[0]):
+        s, v = index[k], values[k]
+        if not v > 0.0:  # (entries are positive: a zero sum marks an untouched column)
+            continue
+        for j in range(indptr[s], indptr[s + 1]):
+            col = indices[j]
+            if not data[j] > 0.0:
+                continue
+            if acc[col] == 0.0:
+                touched[m] = col
+                m += 1
+            acc[col] += v * data[j]
+    touched = np.sort(touched[:m])
+    counts = np.zeros(n_a * n_o, np.int64)
+    for t in range(m):
+        a, s2 = touched[t] // n_s, touched[t] % n_s
+        for o in range(n_o):
+            if acc[touched[t]] * factor[a, o, s2] != 0.0:
+                counts[a * n_o + o] += 1
+    pointer = np.zeros(n_a * n_o + 1, np.int64)
+    for r in range(n_a * n_o):
+        pointer[r + 1] = pointer[r] + counts[r]
+    states = np.empty(pointer[-1], np.int64)
+    probs = np.empty(pointer[-1], factor.dtype)
+    fill = pointer[:-1].copy()
+    for t in range(m):  # sorted by (a, s'): each (a, o) row is filled in increasing s'
+        col = touched[t]
+        a, s2 = col // n_s, col % n_s
+        for o in range(n_o):
+            p = acc[col] * factor[a, o, s2]
+            if p != 0.0:
+                r = a * n_o + o
+                states[fill[r]] = s2
+                probs[fill[r]] = p
+                fill[r] += 1
+        acc[col] = 0.0
+    return pointer, states, probs
+
+
+_compiled: dict = {}
+
+
+def _kernel():
+    if "successors_sparse" not in _compiled:
+        from numba import njit
+
+        _compiled["successors_sparse"] = njit(cache=True)(_successors_sparse_kernel)
+    return _compiled["successors_sparse"]
+
+
 @dataclass(frozen=True, eq=False)
 class BeliefMDP:
     """Backup tensors of a POMDP (see the module docstring).
@@ -189,12 +248,14 @@ class BeliefMDP:
         out = predicted * self._work["factor"][None]
         return out[0] if single else out
 
-    def successors_sparse(self, index: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def successors_sparse(self, index: np.ndarray, values: np.ndarray,
+                          compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`successors_numpy` of a sparse belief, in sparse form: the belief is ``values``
         at the states ``index``; returns ``(pointer, states, probabilities)`` with the non-zero
         entries of ``tau[a, o]`` in ``states[pointer[a O + o]:pointer[a O + o + 1]]`` (sorted)
         and ``probabilities`` likewise. The work is proportional to the non-zeros reached, not
-        to ``A O S`` (RockSample[7,8]: a belief has at most 256 of 12,800 states)."""
+        to ``A O S`` (RockSample[7,8]: a belief has at most 256 of 12,800 states). ``compiled``
+        (sparse form): a numba kernel (the plain numpy path otherwise; tested equal)."""
         n_a, n_o, n_s = self.shape
         index = np.asarray(index, dtype=np.int64)
         values = np.asarray(values, dtype=self._work["factor"].dtype if self.sparse else np.float64)
@@ -207,8 +268,16 @@ class BeliefMDP:
             pointer[1:] = np.cumsum(np.bincount(rows, minlength=n_a * n_o))
             return pointer, states, tau[rows, states]
         if "rows" not in self._work:  # rows[s, (a, s')] = T[a, s, s']
-            self._work["rows"] = self._work["forward"].T.tocsr()
-        sub = self._work["rows"][index]  # (k, A S)
+            rows = self._work["forward"].T.tocsr()
+            rows.sort_indices()
+            self._work["rows"] = rows
+            self._work["rows64"] = (rows.indptr.astype(np.int64), rows.indices.astype(np.int64))
+            self._work["acc"] = np.zeros(n_a * n_s, values.dtype)
+        rows = self._work["rows"]
+        if compiled:
+            indptr, indices = self._work["rows64"]
+            return _kernel()(indptr, indices, rows.data, self._work["factor"], index, values, self._work["acc"])
+        sub = rows[index]  # (k, A S)
         weights = sub.data * np.repeat(values, np.diff(sub.indptr))
         cols, where = np.unique(sub.indices, return_inverse=True)  # (a, s') reached
         pred = np.bincount(where, weights=weights, minlength=cols.shape[0])

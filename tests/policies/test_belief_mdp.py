@@ -146,15 +146,16 @@ def test_form_is_chosen_by_size_and_density():
     assert not BeliefMDP.from_pomdp(q, sparse=False).sparse
 
 
-@pytest.mark.parametrize("form", ["dense", "sparse"])
+@pytest.mark.parametrize("form", ["dense", "sparse", "sparse-compiled"])
 def test_sparse_successors_of_a_sparse_belief(form):
     p = sparse_world(9)
-    m = BeliefMDP.from_pomdp(p, sparse=form == "sparse")
+    m = BeliefMDP.from_pomdp(p, sparse=form != "dense")
+    compiled = form == "sparse-compiled"
     n_a, n_o, n_s = m.shape
     b = np.zeros(n_s)
     b[[0, 3, 4]] = [0.2, 0.5, 0.3]
     dense = m.successors_numpy(b).reshape(n_a * n_o, n_s)
-    pointer, states, probs = m.successors_sparse(np.array([0, 3, 4]), np.array([0.2, 0.5, 0.3]))
+    pointer, states, probs = m.successors_sparse(np.array([0, 3, 4]), np.array([0.2, 0.5, 0.3]), compiled=compiled)
     rebuilt = np.zeros_like(dense)
     for row in range(n_a * n_o):
         part = slice(pointer[row], pointer[row + 1])
@@ -162,3 +163,5 @@ def test_sparse_successors_of_a_sparse_belief(form):
         rebuilt[row, states[part]] = probs[part]
     np.testing.assert_allclose(rebuilt, dense, atol=1e-15)
     assert pointer[-1] == np.count_nonzero(dense)
+    again = m.successors_sparse(np.array([0, 3, 4]), np.array([0.2, 0.5, 0.3]), compiled=compiled)
+    assert all(np.array_equal(x, y) for x, y in zip(again, (pointer, states, probs)))  # scratch left clean
