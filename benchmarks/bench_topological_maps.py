@@ -86,9 +86,11 @@ SAMPLERS = {
     "single-site": {},
     "split-merge": {"split_merge": None},
     "blocked+split-merge": {"split_merge": None, "blocked": 1},
+    "sequential split-merge": {"split_merge": None, "allocation": "sequential"},
+    "blocked+sequential split-merge": {"split_merge": None, "blocked": 1, "allocation": "sequential"},
 }
 """The samplers of ``--mixing``: today's single-site sweeps (with the ITM's label swaps), plus
-split-merge moves, plus a blocked sweep (``None``: ``--moves``)."""
+split-merge moves (random or sequential allocation), plus a blocked sweep (``None``: ``--moves``)."""
 
 
 def _mixing_problem(name: str):
@@ -151,7 +153,7 @@ def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_le
                 print(f"{name} {model} {sampler}: {1e3 * cpu / (2 * chains * sweeps):.2f} ms/sweep; ESS/CPU s log joint "
                       f"{per_s['log_joint']:.1f} ({ratio['log_joint']:.2f}x), places {per_s['num_places']:.1f} "
                       f"({ratio['num_places']:.2f}x); ESS per 1000 sweeps {1e3 * ess['log_joint'] / (chains * sweeps):.0f}"
-                      f"/{1e3 * ess['num_places'] / (chains * sweeps):.0f}; R-hat {r_hat['log_joint']:.3f}; best log joint "
+                      f"/{1e3 * ess['num_places'] / (chains * sweeps):.0f}; R-hat {r_hat['log_joint']:.3f}/{r_hat['num_places']:.3f}; best log joint "
                       f"{max(max(c) for c in lj):.1f}; single-place start reaches {mode} places after {first} sweeps; "
                       f"places (random starts, pooled) {_histogram(pl)}", flush=True)
 

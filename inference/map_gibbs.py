@@ -685,7 +685,8 @@ def _label_swaps(z: np.ndarray, data: MapData, generator: torch.Generator) -> No
             current = new
 
 
-def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves: int = 1) -> int:
+def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves: int = 1,
+                allocation: str = "random") -> int:
     """Random-launch split-merge Metropolis-Hastings moves (Jain and Neal 2004 with no
     intermediate restricted scans), exact for the joint of :func:`log_joint_parts`, in place on
     ``z``; returns the number accepted.
@@ -701,7 +702,15 @@ def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves:
     The PTM's state is a partition (its labels are renumbered after every move), so there the
     new place takes the lowest unused label and ``U = U' = 1``.
     Moves whole places at once, which single-site Gibbs does only through unlikely intermediate
-    states. Cost: two evaluations of the joint per move."""
+    states. Cost: two evaluations of the joint per move.
+
+    ``allocation="sequential"`` (Dahl 2003's sequentially allocated split): the other members,
+    in a uniformly random order, join the side whose sensor predictive given the members placed
+    so far is likelier, with that probability; the split's proposal probability is the product
+    of those choices, and a merge computes it for the split that would undo it (same order
+    distribution), replacing ``2^-(|S|-2)`` in both ratios."""
+    if allocation not in ("random", "sequential"):
+        raise ValueError(f"split_merge: allocation must be 'random' or 'sequential', got {allocation!r}")
     T, K = data.num_observations, data.capacity
     if T < 2:
         return 0
@@ -724,17 +733,29 @@ def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves:
             n_new = len(unused) if labelled else 1
             new = int(unused[min(int(u[4 * r + 2] * n_new), n_new - 1)])
             others = members[(members != i) & (members != j)]
-            side = torch.rand(len(others), generator=generator, dtype=torch.float64).numpy() < 0.5
+            if allocation == "sequential":
+                others = others[torch.randperm(len(others), generator=generator).numpy()]
+                side, log_alloc = _allocate(data, i, j, others, None, generator)
+            else:
+                side = torch.rand(len(others), generator=generator, dtype=torch.float64).numpy() < 0.5
+                log_alloc = -(len(members) - 2) * math.log(2.0)
             proposal[others[side]] = new
             proposal[j] = new
-            log_q = (len(members) - 2) * math.log(2.0) + math.log(n_new)
+            log_q = -log_alloc + math.log(n_new)
             touched = (int(z[i]), new)
         else:
             touched = (int(z[i]), int(z[j]))
             proposal[z == z[j]] = z[i]
             merged = int((proposal == z[i]).sum())
             unused_after = int(K - (used.sum() - 1)) if labelled else 1
-            log_q = -(merged - 2) * math.log(2.0) - math.log(unused_after)
+            if allocation == "sequential":
+                members = np.flatnonzero(proposal == z[i])
+                others = members[(members != i) & (members != j)]
+                others = others[torch.randperm(len(others), generator=generator).numpy()]
+                _, log_alloc = _allocate(data, i, j, others, z[others] == z[j], generator)
+            else:
+                log_alloc = -(merged - 2) * math.log(2.0)
+            log_q = log_alloc - math.log(unused_after)
         if data.conjugate is None:  # a user-written sensor: only the two places involved change
             pll = ll + sum(_place_log_marginal(proposal, data, k) - _place_log_marginal(z, data, k) for k in touched)
             plp = _network_log_prior(proposal, data)
@@ -747,6 +768,29 @@ def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves:
             ll, current = pll, pll + plp
             accepted += 1
     return accepted
+
+
+def _allocate(data: MapData, i: int, j: int, others: np.ndarray, sides: np.ndarray | None,
+              generator: torch.Generator) -> tuple[np.ndarray, float]:
+    """Sequential allocation of ``others`` (in that order) to ``i``'s side (False) or ``j``'s
+    (True), each with the probability of its sensor predictive given the members placed so far;
+    draws the sides (``sides=None``) or scores the given ones. Returns ``(sides, log
+    probability)``."""
+    sensor, d = data.sensor, data.data
+    stats = sensor.empty_stats(d, 2)
+    sensor.add(stats, d, 0, int(i))
+    sensor.add(stats, d, 1, int(j))
+    u = torch.rand(len(others), generator=generator, dtype=torch.float64).numpy() if sides is None else None
+    out = np.zeros(len(others), dtype=bool) if sides is None else np.asarray(sides, dtype=bool)
+    total = 0.0
+    for r, k in enumerate(others):
+        lp = sensor.log_predictive(stats, d, int(k))[:2]
+        log_p = lp - np.logaddexp(lp[0], lp[1])
+        if sides is None:
+            out[r] = u[r] < math.exp(log_p[1])
+        total += float(log_p[int(out[r])])
+        sensor.add(stats, d, int(out[r]), int(k))
+    return out, total
 
 
 def _place_log_marginal(z: np.ndarray, data: MapData, k: int) -> float:
@@ -1183,10 +1227,12 @@ def blocked_sweep(z: np.ndarray, data: MapData, generator: torch.Generator, leng
 
 
 def step(state: MapState, data: MapData, generator: torch.Generator, compiled: bool = True,
-         split_merge_moves: int = 0, gibbs: bool = True, blocked_sweeps: int = 0, block_length: int = 8) -> MapState:
+         split_merge_moves: int = 0, gibbs: bool = True, blocked_sweeps: int = 0, block_length: int = 8,
+         allocation: str = "random") -> MapState:
     """One Gibbs sweep over the observations in order ``0..T-1`` (for the ITM followed by label
     swaps, :func:`_label_swaps`), then ``blocked_sweeps`` sweeps of :func:`blocked_sweep` (runs
-    of ``block_length`` observations), then ``split_merge_moves`` moves of :func:`split_merge`; a
+    of ``block_length`` observations), then ``split_merge_moves`` moves of :func:`split_merge`
+    (its ``allocation``); a
     pure function of its inputs (randomness only from the generator). With a sensor that has a
     :meth:`conjugate_form` the whole sweep is compiled (``compiled=False`` forces the generic
     path through the sensor object's methods; both draw the same samples). ``gibbs=False``
@@ -1196,7 +1242,7 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
         z = new.assignment.cpu().numpy().astype(np.int64).copy()
         for _ in range(int(blocked_sweeps)):
             blocked_sweep(z, data, generator, block_length, compiled)
-        split_merge(z, data, generator, split_merge_moves)
+        split_merge(z, data, generator, split_merge_moves, allocation)
         if not isinstance(data.prior, ITMPrior):
             z = _first_appearance(z)
         return _state(z, data, state.sweeps + 1)
@@ -1345,12 +1391,14 @@ class MapGibbsKernel(MCMCKernel):
     split_merge : split-merge moves (:func:`split_merge`) after every sweep (default 0)
     blocked : blocked sweeps (:func:`blocked_sweep`) after every sweep (default 0)
     block_length : observations per run of a blocked sweep (default 8)
+    allocation : the split-merge moves' allocation, ``"random"`` or ``"sequential"`` (:func:`split_merge`)
     grow : ITM only: let the capacity grow with the labels in use (:func:`grown_data`); ``data``
         is then replaced as the chain needs more labels (default False: the capacity is fixed)
     """
 
     def __init__(self, data: MapData, seed: int = 0, generator: torch.Generator | None = None, init: str = "random",
-                 split_merge: int = 0, blocked: int = 0, block_length: int = 8, grow: bool = False):
+                 split_merge: int = 0, blocked: int = 0, block_length: int = 8, grow: bool = False,
+                 allocation: str = "random"):
         if not isinstance(data, MapData):
             raise TypeError(f"{type(self).__name__}: data must be a MapData (see make_data), got {type(data).__name__}")
         self.data = data
@@ -1360,6 +1408,9 @@ class MapGibbsKernel(MCMCKernel):
         self.blocked = int(blocked)
         self.block_length = int(block_length)
         self.grow = bool(grow) and isinstance(data.prior, ITMPrior)
+        if allocation not in ("random", "sequential"):
+            raise ValueError(f"{type(self).__name__}: allocation must be 'random' or 'sequential', got {allocation!r}")
+        self.allocation = allocation
         if self.split_merge < 0 or self.blocked < 0 or self.block_length < 1:
             raise ValueError(f"{type(self).__name__}: split_merge and blocked must be non-negative and block_length "
                              f"positive, got {split_merge}, {blocked}, {block_length}")
@@ -1410,7 +1461,7 @@ class MapGibbsKernel(MCMCKernel):
                 self.state.active.shape[0] != self.data.capacity:
             self.state = _state(given.cpu().numpy().astype(np.int64), self.data, self.state.sweeps if self.state else 0)
         self.state = step(self.state, self.data, self.generator, split_merge_moves=self.split_merge,
-                          blocked_sweeps=self.blocked, block_length=self.block_length)
+                          blocked_sweeps=self.blocked, block_length=self.block_length, allocation=self.allocation)
         if self.grow:
             z = self.state.assignment.numpy()
             data = grown_data(z, self.data)

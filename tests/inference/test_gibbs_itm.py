@@ -275,3 +275,19 @@ def test_generic_split_merge_draws_what_the_full_joint_draws(model):
         assert na == nb and np.array_equal(a, b), i
         moved += na
     assert moved > 0
+
+
+@pytest.mark.slow
+def test_sequential_split_merge_moves_alone_match_exact_posteriors():
+    """Split-merge moves with sequential allocation (Dahl 2003) alone, for the ITM (capacity
+    5, g = 0.8, labelled) and the PTM, against the exact posteriors."""
+    from ignota.inference.gibbs_ptm import PTMGibbs
+
+    from .map_exact import empirical, move_samples, tv_bound
+
+    n = 6000
+    for kernel, labels, labelled in ((ITMGibbs(_sensor(), OBS, g=0.8, capacity=5, seed=4), 5, True),
+                                     (PTMGibbs(_sensor(), OBS, alpha=1.5, seed=4), 5, False)):
+        exact = exact_partition_posterior(kernel.data, labels, labelled=labelled)
+        emp = empirical(move_samples(kernel, n, thin=3, split_merge_moves=2, allocation="sequential"))
+        assert tv(emp, exact) < tv_bound(exact, n), (type(kernel).__name__, tv(emp, exact))
