@@ -228,9 +228,12 @@ class POMCP:
     compiled : run the search in the numba kernel (:class:`CompiledTabularSearch`); default:
         whenever the model is tabular. The compiled path keeps the tree as flat arrays and
         carries the belief as ``num_particles`` particles updated by rejection.
-    rollout : ``"random"`` (uniform actions, the default and the paper's domain-free choice) or
+    rollout : ``"random"`` (uniform actions, the default and the paper's domain-free choice),
         ``"mdp"`` (the underlying MDP's optimal action at the simulated state, from policy
-        iteration: no domain knowledge beyond the model; compiled path only)
+        iteration: no domain knowledge beyond the model), or an int array ``(S,)``: a rollout
+        policy of the user's acting on the simulated state (domain knowledge, e.g.
+        :meth:`ignota.models.worlds.rocksample.RockSample.greedy_rollout_policy`); the last two
+        on the compiled tabular path only
     reuse_tree : after the real step keep the subtree of ``h a o`` as the new root's tree (the
         paper's choice, default) rather than a fresh root
     rollout_steps : longest rollout in steps (default: up to the horizon); ``0`` values a new
@@ -239,7 +242,7 @@ class POMCP:
 
     def __init__(self, model: GenerativeModel | TabularPOMDP, simulations: int = 1000, exploration: float | None = None,
                  max_depth: int = 100, epsilon: float = 0.01, min_particles: int = 100, num_particles: int = 1000,
-                 max_rejections: int = 20_000, compiled: bool | None = None, rollout: str = "random",
+                 max_rejections: int = 20_000, compiled: bool | None = None, rollout: str | np.ndarray = "random",
                  rollout_steps: int | None = None, reuse_tree: bool = True):
         if isinstance(model, TabularPOMDP):
             model = TabularGenerative(model)
@@ -247,8 +250,8 @@ class POMCP:
             compiled = isinstance(model, TabularGenerative)
         if compiled and not isinstance(model, TabularGenerative):
             raise ValueError("compiled=True needs a tabular model (a TabularPOMDP)")
-        if rollout != "random" and not compiled:
-            raise ValueError("rollout='mdp' is available on the compiled tabular path only")
+        if not (isinstance(rollout, str) and rollout == "random") and not compiled:
+            raise ValueError("rollout='mdp' or a rollout policy array is available on the compiled tabular path only")
         self._fast = CompiledTabularSearch(model.pomdp, rollout) if compiled else None
         self._particles = np.zeros(0, np.int64)
         self._rng_state = np.array([0x9E3779B97F4A7C15], np.uint64)
@@ -621,12 +624,20 @@ def _csr(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 class CompiledTabularSearch:
     """The numba kernel's inputs for one :class:`TabularPOMDP` (built once per model)."""
 
-    def __init__(self, pomdp: TabularPOMDP, rollout: str = "random"):
+    def __init__(self, pomdp: TabularPOMDP, rollout: str | np.ndarray = "random"):
         cpu = pomdp.to("cpu", dtype=torch.float64)
         n_a, n_s, n_o = pomdp.num_actions, pomdp.num_states, pomdp.num_observations
         self.shape = (n_a, n_s, n_o)
         self.rollout_policy = np.zeros(0, np.int64)
-        if rollout == "mdp":  # the underlying MDP's optimal policy, acting on the simulated state
+        if not isinstance(rollout, str):  # a state-based rollout policy given by the user
+            policy = np.asarray(rollout)
+            if policy.shape != (n_s,) or not np.issubdtype(policy.dtype, np.integer):
+                raise ValueError(f"a rollout policy must be an int array of shape ({n_s},), "
+                                 f"got {policy.dtype} {policy.shape}")
+            if policy.min() < 0 or policy.max() >= n_a:
+                raise ValueError(f"rollout policy actions must lie in 0..{n_a - 1}")
+            self.rollout_policy = np.ascontiguousarray(policy, dtype=np.int64)
+        elif rollout == "mdp":  # the underlying MDP's optimal policy, acting on the simulated state
             from .value_iteration import policy_iteration
 
             self.rollout_policy = policy_iteration(cpu).policy.numpy().astype(np.int64)

@@ -131,6 +131,32 @@ class RockSample:
         correct = rng.random() < self._accuracy[rock][robot]
         return state, (0 if good else 1) if correct else (1 if good else 0), 0.0, False
 
+    def greedy_rollout_policy(self) -> np.ndarray:
+        """A rollout policy from domain knowledge, one action per state ``(num_states,)``: on a
+        good rock sample it; otherwise move toward the nearest good rock (Manhattan distance,
+        x first, ties to the lower rock index); with none left move east to the exit. It reads
+        the simulated state's rock values, so as a value estimate it is optimistic (as the
+        MDP's policy is); it never leaves the grid except by the exit."""
+        k = len(self.rocks)
+        policy = np.zeros(self.num_states, np.int64)
+        for state in range(self.num_states):
+            cell, good = self.decode(state)
+            if cell is None:
+                continue
+            if cell in self._rock_at and good[self._rock_at[cell]]:
+                policy[state] = 4 + k
+                continue
+            targets = [(abs(rx - cell[0]) + abs(ry - cell[1]), i) for i, (rx, ry) in enumerate(self.rocks) if good[i]]
+            if not targets:
+                policy[state] = 1
+                continue
+            rx, ry = self.rocks[min(targets)[1]]
+            if rx != cell[0]:
+                policy[state] = 1 if rx > cell[0] else 3
+            else:
+                policy[state] = 0 if ry > cell[1] else 2
+        return policy
+
     def observation_probability(self, action: int, next_state: int) -> float:
         """``P(observation = good | action, next_state)`` (what :meth:`step` draws from)."""
         k = len(self.rocks)

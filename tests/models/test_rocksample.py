@@ -68,3 +68,33 @@ def test_pomcp_plans_in_the_simulator():
     agent.reset(None, torch.Generator().manual_seed(0))
     action = agent.act()
     assert 0 <= action < 13 and agent.stats.simulations == 200
+
+
+def test_greedy_rollout_policy_walks_to_good_rocks_then_exits():
+    sim = RockSample()
+    policy = sim.greedy_rollout_policy()
+    assert policy.shape == (sim.num_states,)
+    assert policy[sim.encode((0, 3), (False,) * 8)] == 1  # nothing good: east, to the exit
+    assert policy[sim.encode((0, 1), (False, True) + (False,) * 6)] == 12  # on good rock 1: sample
+    assert policy[sim.encode((0, 3), (False, True) + (False,) * 6)] == 2  # rock 1 at (0, 1): south
+    rng = np.random.default_rng(0)
+    s, total = sim.encode((0, 3), (True,) * 8), 0.0
+    for _ in range(200):  # following it samples all eight good rocks and leaves by the east
+        s, _, r, terminal = sim.step(s, int(policy[s]), rng)
+        total += r
+        if terminal:
+            break
+    assert terminal and total == 90.0
+
+
+def test_pomcp_takes_the_greedy_rollout_policy_on_the_compiled_path():
+    from ignota.policies.pomcp import POMCP
+
+    p = __import__("ignota.models.worlds", fromlist=["tiger"]).tiger()
+    with pytest.raises(ValueError, match="rollout policy"):
+        POMCP(p, rollout=np.zeros(5, np.int64))
+    with pytest.raises(ValueError, match="compiled"):
+        POMCP(RockSample(), rollout=RockSample().greedy_rollout_policy())
+    agent = POMCP(p, simulations=100, max_depth=5, rollout=np.zeros(2, np.int64))  # listen for ever
+    agent.reset(0, torch.Generator().manual_seed(0))
+    assert agent.act() == 0
