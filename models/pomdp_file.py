@@ -693,6 +693,19 @@ def inexpressible_parts(pomdp: TabularPOMDP, format_name: str, allow_lossy: bool
                          f"to write the model without them")
     return lost
 
+def dense_for_writing(pomdp: TabularPOMDP) -> TabularPOMDP:
+    """``pomdp`` with dense tables (the writers print every entry of a row or matrix): a sparse
+    model is densified after a size check (:func:`ignota.models.limits.check_memory`)."""
+    if not pomdp.is_sparse:
+        return pomdp
+    from .limits import check_memory
+
+    a, s, o = pomdp.num_actions, pomdp.num_states, pomdp.num_observations
+    check_memory(8 * (a * s * s + a * s * o), f"writing {pomdp.name!r} ({s} states, {a} actions, {o} observations) "
+                                               f"as dense tables")
+    return pomdp.to_dense()
+
+
 def format_pomdp(pomdp: TabularPOMDP, *, names: bool = True, allow_lossy: bool = False) -> str:
     """The text of a ``.POMDP`` file describing ``pomdp`` exactly (``repr``-exact numbers).
 
@@ -708,7 +721,7 @@ def format_pomdp(pomdp: TabularPOMDP, *, names: bool = True, allow_lossy: bool =
         comment says so); without it such a model raises ``ValueError``.
     """
     S, A, O = pomdp.num_states, pomdp.num_actions, pomdp.num_observations
-    cpu = pomdp.to("cpu", torch.float64)
+    cpu = dense_for_writing(pomdp.to("cpu", torch.float64))
     lost = inexpressible_parts(cpu, "the .POMDP format", allow_lossy)
     if names:
         _check_names(pomdp.state_names, "state")

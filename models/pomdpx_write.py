@@ -36,7 +36,7 @@ import torch
 
 from ignota.models.atomic import write_text_atomic
 from ignota.models.pomdp import TabularPOMDP
-from ignota.models.pomdp_file import inexpressible_parts
+from ignota.models.pomdp_file import dense_for_writing, inexpressible_parts
 
 __all__ = ["format_pomdpx", "write_pomdpx", "pomdpx_names"]
 
@@ -64,7 +64,7 @@ def _table(values: np.ndarray) -> str:
 
 def format_pomdpx(pomdp: TabularPOMDP, *, allow_lossy: bool = False, description: str | None = None) -> str:
     """The text of a POMDPX file describing ``pomdp`` (see the module docstring)."""
-    cpu = pomdp.to("cpu", torch.float64)
+    cpu = dense_for_writing(pomdp.to("cpu", torch.float64))  # (a sparse model: dense tables)
     S, A, O = pomdp.num_states, pomdp.num_actions, pomdp.num_observations
     lost = inexpressible_parts(cpu, "POMDPX", allow_lossy, by_name=False)
     states = pomdpx_names(pomdp.state_names, "s")

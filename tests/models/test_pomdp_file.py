@@ -420,3 +420,14 @@ def test_parsing_three_megabytes_takes_seconds_at_most():
     elapsed = time.perf_counter() - start
     assert_same_model(model, back)
     assert elapsed < 5.0, f"parsing {len(text) / 1e6:.1f} MB took {elapsed:.2f} s"
+
+
+def test_a_sparse_model_is_written_as_its_dense_tables(pomdp_dir):
+    from ignota.models.pomdpx import parse_pomdpx
+    from ignota.models.pomdpx_write import format_pomdpx
+
+    p = read_pomdp(pomdp_dir / "tiger.95.POMDP")
+    q = p.to_sparse()
+    assert format_pomdp(q) == format_pomdp(p)
+    back = parse_pomdpx(format_pomdpx(q))
+    torch.testing.assert_close(back.transition, p.transition)
