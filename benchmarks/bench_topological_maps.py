@@ -85,6 +85,7 @@ def scaling(sizes, sweeps: int) -> None:
 SAMPLERS = {
     "single-site": {},
     "split-merge": {"split_merge": None},
+    "blocked": {"blocked": 1},
     "blocked+split-merge": {"split_merge": None, "blocked": 1},
     "sequential split-merge": {"split_merge": None, "allocation": "sequential"},
     "blocked+sequential split-merge": {"split_merge": None, "blocked": 1, "allocation": "sequential"},
@@ -108,7 +109,8 @@ def _mixing_problem(name: str):
 
 
 def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_length: int = 8,
-           samplers=tuple(SAMPLERS), chains: int = 4, models=("itm", "ptm")) -> None:
+           samplers=("single-site", "split-merge", "blocked+split-merge"), chains: int = 4,
+           models=("itm", "ptm")) -> None:
     """Effective samples per CPU second of the log joint and the number of places, each sampler
     of :data:`SAMPLERS` against today's single-site sweeps measured in the same run, and the
     sweeps a chain started with every observation at one place takes to first reach the mode's
@@ -174,7 +176,8 @@ def main() -> None:
     p.add_argument("--datasets", nargs="+", default=["two-squares", "austin"], help="data sets of --mixing")
     p.add_argument("--models", nargs="+", default=["itm", "ptm"], choices=["itm", "ptm"], help="models of --mixing")
     p.add_argument("--chains", type=int, default=4, help="random-start (and single-place) chains per sampler")
-    p.add_argument("--samplers", nargs="+", default=list(SAMPLERS), choices=list(SAMPLERS),
+    p.add_argument("--samplers", nargs="+", default=["single-site", "split-merge", "blocked+split-merge"],
+                   choices=list(SAMPLERS),
                    help="samplers of --mixing, the first the baseline of the ratios")
     args = p.parse_args()
     if args.mixing:
