@@ -88,9 +88,10 @@ def test_greedy_rollout_policy_walks_to_good_rocks_then_exits():
 
 
 def test_pomcp_takes_the_greedy_rollout_policy_on_the_compiled_path():
+    from ignota.models.worlds import tiger
     from ignota.policies.pomcp import POMCP
 
-    p = __import__("ignota.models.worlds", fromlist=["tiger"]).tiger()
+    p = tiger()
     with pytest.raises(ValueError, match="rollout policy"):
         POMCP(p, rollout=np.zeros(5, np.int64))
     with pytest.raises(ValueError, match="compiled"):
