@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from .atomic import write_text_atomic
-from .pomdp import POMDPError, TabularPOMDP, choose_sparse, sparse_tensor
+from .pomdp import SPARSE_MIN_ENTRIES, POMDPError, TabularPOMDP, choose_sparse, sparse_tensor
 
 __all__ = ["POMDPParseError", "parse_pomdp", "read_pomdp", "format_pomdp", "write_pomdp"]
 
@@ -79,6 +79,106 @@ class POMDPParseError(ValueError):
     def __str__(self) -> str:
         where = self.filename if self.line is None else f"{self.filename}:{self.line}:{self.column}"
         return f"{where}: {self.message}"
+
+
+class _SparseTable:
+    """A ``(A, S, N)`` probability table filled entry by entry as the parser does with a numpy
+    array (``t[a] = matrix``, ``t[a, s] = row``, ``t[a, s, j] = p``, any index ``*``; later
+    assignments override), holding only non-zero entries: one dict per written row. Used for
+    large tables (:func:`ignota.models.pomdp.choose_sparse`'s size), so a file of a large sparse
+    model never allocates the dense table; a bulk assignment's size is checked against the
+    memory limit before it is made (``T: * uniform`` on many states is refused, not expanded)."""
+
+    #: bytes an entry is counted at (a Python dict entry of an int and a float)
+    ENTRY_BYTES = 100
+
+    def __init__(self, shape: tuple[int, int, int], what: str):
+        self.shape, self.what = shape, what
+        self.rows: dict[tuple[int, int], dict[int, float]] = {}
+        self.entries = 0
+
+    def _indices(self, key, axis: int) -> range | list[int]:
+        if isinstance(key, slice):
+            return range(self.shape[axis])
+        return [int(key)]
+
+    def set_identity(self, action) -> None:
+        """``t[action] = I`` without forming the ``(S, S)`` identity."""
+        for a in self._indices(action, 0):
+            for i in range(self.shape[1]):
+                old = self.rows.get((a, i))
+                self.entries += 1 - (len(old) if old else 0)
+                self.rows[(a, i)] = {i: 1.0}
+
+    def _grow(self, new: int) -> None:
+        from .limits import check_memory
+
+        if new <= 1 and self.entries % 65536:
+            return
+        check_memory(self.ENTRY_BYTES * (self.entries + new),
+                     f"the {self.what} table {self.shape} held sparse ({self.entries + new} entries)")
+
+    def __setitem__(self, key, value) -> None:
+        key = key if isinstance(key, tuple) else (key,)
+        key = key + (slice(None),) * (3 - len(key))
+        actions, states = self._indices(key[0], 0), self._indices(key[1], 1)
+        n = self.shape[2]
+        value = np.asarray(value, dtype=float)
+        if isinstance(key[2], slice):  # whole rows: value broadcast to (|actions|, |states|, N)
+            if value.ndim == 2:  # a matrix per action (already read from the text)
+                block = value
+                per_row = lambda i: block[i]  # noqa: E731
+                new = int(np.count_nonzero(block[list(states)]))
+            else:  # one row for all (uniform): counted before anything is expanded
+                row = np.broadcast_to(value, (n,))
+                per_row = lambda i: row  # noqa: E731
+                new = len(states) * int(np.count_nonzero(row))
+            self._grow(len(actions) * new)
+            for a in actions:
+                for i in states:
+                    old = self.rows.get((a, i))
+                    self.entries -= len(old) if old else 0
+                    r = per_row(i)
+                    nz = np.flatnonzero(r)
+                    self.rows[(a, i)] = dict(zip(nz.tolist(), r[nz].tolist()))
+                    self.entries += len(nz)
+            return
+        j, p = int(key[2]), float(value)
+        self._grow(len(actions) * len(states))
+        for a in actions:
+            for i in states:
+                row = self.rows.setdefault((a, i), {})
+                had = j in row
+                if p != 0.0 or p != p:
+                    row[j] = p
+                    self.entries += 0 if had else 1
+                elif had:
+                    del row[j]
+                    self.entries -= 1
+
+    def coo(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(index (3, nnz), values)`` in row-major order."""
+        keys = sorted(self.rows)
+        idx, vals = [], []
+        for a, i in keys:
+            row = self.rows[(a, i)]
+            for j in sorted(row):
+                idx.append((a, i, j))
+                vals.append(row[j])
+        index = np.array(idx, dtype=np.int64).T.reshape(3, -1)
+        return index, np.array(vals, dtype=float)
+
+    def first_bad_row(self, tolerance: float) -> tuple[int, ...] | None:
+        """:func:`_first_bad_row` over the rows held (rows never written sum to zero)."""
+        for test in (lambda v: not np.isfinite(v), lambda v: v < 0):
+            for (a, i) in sorted(self.rows):
+                if any(test(v) for v in self.rows[(a, i)].values()):
+                    return (a, i)
+        for a in range(self.shape[0]):
+            for i in range(self.shape[1]):
+                if abs(sum(self.rows.get((a, i), {}).values()) - 1) > tolerance:
+                    return (a, i)
+        return None
 
 
 class _Parser:
@@ -315,7 +415,8 @@ class _Parser:
 
     def check_size(self, field: str, count: int) -> None:
         """Refuse, before allocating, sizes whose tables would be over the memory limit
-        (:mod:`ignota.models.limits`): the dense float64 T (A*S*S), O (A*S*O), R (A*S), the
+        (:mod:`ignota.models.limits`): the dense float64 T (A*S*S) and O (A*S*O) unless they
+        are held sparse (over ``SPARSE_MIN_ENTRIES``: :class:`_SparseTable`), R (A*S), the
         initial observation (S*O) and belief, and about 100 bytes per state, action and
         observation name. Sizes not yet declared count as one."""
         from .limits import check_memory
@@ -324,7 +425,11 @@ class _Parser:
                  "observations": getattr(self, "O", 1)}
         sizes[field] = count
         S, A, O = sizes["states"], sizes["actions"], sizes["observations"]
-        estimate = 8 * (A * S * S + A * S * O + A * S + S * O + S) + 100 * (S + A + O)
+        # tables over SPARSE_MIN_ENTRIES are held sparse while parsing (_SparseTable checks
+        # its own growth); the (A, S) entry sources are dense
+        t_entries = A * S * S if A * S * S <= SPARSE_MIN_ENTRIES else 0
+        o_entries = A * S * O if A * S * O <= SPARSE_MIN_ENTRIES else 0
+        estimate = 8 * (t_entries + o_entries + 3 * A * S + S * O + S) + 100 * (S + A + O)
         known = {"states": hasattr(self, "S") or field == "states", "actions": hasattr(self, "A") or field == "actions",
                  "observations": hasattr(self, "O") or field == "observations"}
         sizes_text = ", ".join(f"{sizes[k]} {k}" for k in sizes if known[k])
@@ -344,8 +449,9 @@ class _Parser:
         fields.setdefault("values", "reward")
         S, A, O = self.S, self.A, self.O
         self.check_size("states", S)  # named lists were not checked as they were read
-        self.T = np.zeros((A, S, S))
-        self.Z = np.zeros((A, S, O))
+        # large tables are held sparse while parsing (never the dense table)
+        self.T = _SparseTable((A, S, S), "T") if A * S * S > SPARSE_MIN_ENTRIES else np.zeros((A, S, S))
+        self.Z = _SparseTable((A, S, O), "O") if A * S * O > SPARSE_MIN_ENTRIES else np.zeros((A, S, O))
         self.R = np.zeros((A, S, 1, 1))
         self.t_source = np.full((A, S), -1, dtype=np.int64)
         self.o_source = np.full((A, S), -1, dtype=np.int64)
@@ -404,7 +510,10 @@ class _Parser:
             tok = self.peek()
             if tok == "identity":
                 self.pos += 1
-                self.T[a] = np.eye(S)
+                if isinstance(self.T, _SparseTable):
+                    self.T.set_identity(a)
+                else:
+                    self.T[a] = np.eye(S)
             elif tok == "uniform":
                 self.pos += 1
                 self.T[a] = 1.0 / S
@@ -442,7 +551,10 @@ class _Parser:
                 if S != O:
                     raise self.error(f"O: identity needs as many observations as states, got S={S}, O={O}")
                 self.pos += 1
-                self.Z[a] = np.eye(S)
+                if isinstance(self.Z, _SparseTable):
+                    self.Z.set_identity(a)
+                else:
+                    self.Z[a] = np.eye(S)
             else:
                 self.Z[a] = self.numbers(S * O, what).reshape(S, O)
             self.o_source[a] = here
@@ -573,9 +685,20 @@ def parse_pomdp(text: str, filename: str = "<string>", *, dtype: torch.dtype = t
         name = base.rsplit(".", 1)[0] if "." in base.lstrip(".") else base
     as_tensor = lambda x: torch.as_tensor(x, dtype=dtype, device=device)  # noqa: E731
 
-    def table(x: np.ndarray) -> torch.Tensor:
+    def table(x: np.ndarray | _SparseTable) -> torch.Tensor:
         # large and sparse tables are kept sparse (TabularPOMDP's sparse form; the planners then
-        # never form the (A, O, S, S) belief-MDP tensors); the parse itself fills a dense table
+        # never form the (A, O, S, S) belief-MDP tensors)
+        if isinstance(x, _SparseTable):
+            index, values = x.coo()
+            if not choose_sparse(math.prod(x.shape), values.shape[0]):
+                from .limits import check_memory
+
+                check_memory(8 * math.prod(x.shape), f"the dense {x.what} table {x.shape}")
+                dense = np.zeros(x.shape)
+                dense[tuple(index)] = values
+                return as_tensor(dense)
+            return torch.sparse_coo_tensor(torch.from_numpy(index), as_tensor(values), x.shape,
+                                           check_invariants=True).coalesce()
         t = as_tensor(x)
         return sparse_tensor(t) if choose_sparse(x.size, int(np.count_nonzero(x))) else t
 
@@ -597,8 +720,10 @@ def parse_pomdp(text: str, filename: str = "<string>", *, dtype: torch.dtype = t
         raise _locate_invalid(parser, error, tolerance) from None
 
 
-def _first_bad_row(table: np.ndarray, tolerance: float) -> tuple[int, ...] | None:
+def _first_bad_row(table: np.ndarray | _SparseTable, tolerance: float) -> tuple[int, ...] | None:
     """The row the validator names first: non-finite, then negative, then a wrong sum."""
+    if isinstance(table, _SparseTable):
+        return table.first_bad_row(tolerance)
     for bad in (~np.isfinite(table), table < 0):
         if bad.any():
             return tuple(int(i) for i in np.argwhere(bad)[0][:-1])

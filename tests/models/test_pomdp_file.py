@@ -431,3 +431,50 @@ def test_a_sparse_model_is_written_as_its_dense_tables(pomdp_dir):
     assert format_pomdp(q) == format_pomdp(p)
     back = parse_pomdpx(format_pomdpx(q))
     torch.testing.assert_close(back.transition, p.transition)
+
+
+SPARSE_FILES = ["tiger.95.POMDP", "4x3.95.POMDP", "hallway.pomdp", "cheese.95.POMDP", "shuttle.95.POMDP",
+                "1d.noisy.pomdp", "aloha-10max.POMDP"]
+
+
+@pytest.mark.parametrize("name", SPARSE_FILES)
+def test_sparse_parse_equals_the_dense_parse(name, pomdp_dir, monkeypatch):
+    """Large tables are parsed into a sparse table (entries and overrides as the dense array):
+    forced here on small files of the collection, the model is the dense parse's."""
+    import ignota.models.pomdp as pomdp_module
+    import ignota.models.pomdp_file as pomdp_file
+
+    dense = read_pomdp(pomdp_dir / name)
+    monkeypatch.setattr(pomdp_file, "SPARSE_MIN_ENTRIES", 0)
+    monkeypatch.setattr(pomdp_module, "SPARSE_MIN_ENTRIES", 0)
+    monkeypatch.setattr(pomdp_module, "SPARSE_MAX_DENSITY", 1.0)
+    sparse = read_pomdp(pomdp_dir / name)
+    assert sparse.is_sparse
+    torch.testing.assert_close(sparse.transition.to_dense(), dense.transition, rtol=0, atol=0)
+    torch.testing.assert_close(sparse.to_dense().observation, dense.observation, rtol=0, atol=0)
+    torch.testing.assert_close(sparse.reward, dense.reward)
+
+
+@pytest.mark.parametrize("body, message", [
+    ("T: 0 : a : b 0.5\nT: 0 : b uniform\nO: * uniform\n", r"T\[a=0, s=0, :\] sums to 0.5"),
+    ("T: * identity\nT: 0 : b : a 0.5\nO: * uniform\n", r"T\[a=0, s=1, :\] sums to 1.5"),
+    ("T: * uniform\nO: 0 : a : x -0.5\nO: 0 : a : y 1.5\nO: 0 : b uniform\n", r"O\[a=0, next_s=0, o=0\] = -0.5"),
+])
+def test_sparse_parse_locates_invalid_rows_as_the_dense_one(body, message, monkeypatch):
+    import ignota.models.pomdp_file as pomdp_file
+
+    text = "discount: 0.9\nvalues: reward\nstates: a b\nactions: 1\nobservations: x y\n" + body
+    with pytest.raises(POMDPParseError) as dense:
+        parse_pomdp(text)
+    monkeypatch.setattr(pomdp_file, "SPARSE_MIN_ENTRIES", 0)
+    with pytest.raises(POMDPParseError, match=message) as sparse:
+        parse_pomdp(text)
+    assert str(sparse.value) == str(dense.value)
+
+
+def test_uniform_on_a_huge_sparse_table_is_refused_before_expanding():
+    from ignota.models.limits import MemoryLimitError
+
+    text = "discount: 0.9\nvalues: reward\nstates: 200000\nactions: 2\nobservations: 2\nT: * uniform\n"
+    with pytest.raises((MemoryLimitError, POMDPParseError), match="memory limit"):
+        parse_pomdp(text)
