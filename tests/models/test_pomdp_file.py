@@ -478,3 +478,23 @@ def test_uniform_on_a_huge_sparse_table_is_refused_before_expanding():
     text = "discount: 0.9\nvalues: reward\nstates: 200000\nactions: 2\nobservations: 2\nT: * uniform\n"
     with pytest.raises((MemoryLimitError, POMDPParseError), match="memory limit"):
         parse_pomdp(text)
+
+
+def test_sparse_parse_overrides_as_the_dense_array(monkeypatch):
+    """Later entries replace earlier ones, a row entry replacing the whole row and a point
+    entry one value (also when it writes 0), with wildcards."""
+    import ignota.models.pomdp as pomdp_module
+    import ignota.models.pomdp_file as pomdp_file
+
+    text = ("discount: 0.9\nvalues: reward\nstates: a b c\nactions: 2\nobservations: x y\n"
+            "T: * : * : b 1.0\nT: 0 : a 1 0 0\nT: 1 identity\nT: 1 : c : a 0.5\nT: 1 : c : c 0.5\n"
+            "T: 1 : b : b 0\nT: 1 : b : a 1\nT: 0 : c uniform\n"
+            "O: * uniform\nO: 0 : b : x 1\nO: 0 : b : y 0\n")
+    dense = parse_pomdp(text)
+    monkeypatch.setattr(pomdp_file, "SPARSE_MIN_ENTRIES", 0)
+    monkeypatch.setattr(pomdp_module, "SPARSE_MIN_ENTRIES", 0)
+    monkeypatch.setattr(pomdp_module, "SPARSE_MAX_DENSITY", 1.0)
+    sparse = parse_pomdp(text)
+    assert sparse.is_sparse
+    torch.testing.assert_close(sparse.transition.to_dense(), dense.transition, rtol=0, atol=0)
+    torch.testing.assert_close(sparse.to_dense().observation, dense.observation, rtol=0, atol=0)
