@@ -438,23 +438,44 @@ def _positive(value, path, name: str, count: int, expected: str):
 DEFAULT_LASER_SCALE = "std"
 #: the command line's matcher (the batched correlative front end; the thesis used IDC)
 DEFAULT_MATCHER = "correlative"
+#: the command line's odometry prior for robot logs (:func:`odometry_sensor`): the thesis', kept
+#: after measuring "extent" against it on the shared logs (docs/deviations.md, issue 15: the odometry prior)
+DEFAULT_ODOMETRY_PRIOR = "thesis"
+#: ``odometry_sensor(prior="extent")``'s reading variance as a fraction of the odometry's variance
+ODOMETRY_NOISE_FRACTION = 0.03
+
+
+def odometry_sensor(odometry: np.ndarray, prior: str = "thesis") -> OdometrySensor:
+    """The odometry sensor of a robot log: prior mean the odometry's mean (thesis 7.5.2) and
+    ``prior="thesis"``: prior variance 10 m^2, reading variance 3 m^2 (the thesis' Austin values);
+    ``prior="extent"``: prior variance the odometry's own per-axis variance and reading variance
+    :data:`ODOMETRY_NOISE_FRACTION` of it, so that both scale with the building
+    (docs/deviations.md, issue 15: the odometry prior). ``odometry (T, 2)``."""
+    odo = np.asarray(odometry, dtype=np.float64)[:, :2]
+    if prior == "thesis":
+        return OdometrySensor(odo.mean(0).tolist(), 10.0, 3.0)
+    if prior != "extent":
+        raise ValueError(f"odometry prior must be 'thesis' or 'extent', got {prior!r}")
+    spread = np.maximum(odo.var(0), 1e-6)
+    return OdometrySensor(odo.mean(0).tolist(), spread.tolist(), (ODOMETRY_NOISE_FRACTION * spread).tolist())
 
 
 def robot_problem(dataset: RobotDataset, matcher: str = "idc", combine: str = "mean",
                   cache_dir: str | os.PathLike | None = None, *,
                   laser_scale: str | float = "std", device: str = "cpu", progress: bool = False,
-                  odometry_gate: float | None = None) -> MapProblem:
+                  odometry_gate: float | None = None, odometry_prior: str = "thesis") -> MapProblem:
     """A :class:`ignota.models.robot_data.RobotDataset` with the laser sensor on pairwise
     ``matcher`` errors and the odometry sensor (prior mean the odometry's mean, thesis 7.5.2).
     ``laser_scale`` is :class:`~ignota.models.laser.LaserSensor`'s ``scale``; ``device`` and
     ``progress`` go to the matcher (a progress bar on stderr). ``odometry_gate`` (m) matches only
-    pairs whose odometry lies that close (:func:`ignota.models.laser.odometry_candidates`)."""
+    pairs whose odometry lies that close (:func:`ignota.models.laser.odometry_candidates`);
+    ``odometry_prior`` is :func:`odometry_sensor`'s ``prior``."""
     from ignota.models.laser import LaserSensor, odometry_candidates
 
     extra = {} if odometry_gate is None else {"candidates": odometry_candidates(dataset.odometry, odometry_gate)}
     errors = dataset.match_errors(matcher, cache_dir=cache_dir, device=device, progress=progress, **extra)
     odo = np.asarray(dataset.odometry)[:, :2]
-    sensor = ProductSensor(LaserSensor(combine=combine, scale=laser_scale), OdometrySensor(odo.mean(0).tolist(), 10.0, 3.0))
+    sensor = ProductSensor(LaserSensor(combine=combine, scale=laser_scale), odometry_sensor(odo, odometry_prior))
     return MapProblem(dataset.name, sensor, (errors, odo), odo, np.asarray(dataset.labels).tolist(),
                       np.asarray(dataset.place_positions), dict(dataset.metadata))
 
@@ -462,14 +483,16 @@ def robot_problem(dataset: RobotDataset, matcher: str = "idc", combine: str = "m
 def load_problem(dataset: str, seed: int = 0, cache_dir: str | os.PathLike | None = None, *, matcher: str = "idc", laser_scale: str | float = "std",
                  places: int | None = None, place_radius: float = 1.5, place_separation: float = 8.0,
                  walk: str = "simulated", device: str = "cpu", progress: bool = False,
-                 odometry_gate: float | None = None) -> MapProblem:
+                 odometry_gate: float | None = None, odometry_prior: str = "thesis") -> MapProblem:
     """``two-squares``, ``austin``, ``csail``, a CARMEN log (``.log``, ``.log.gz``, ``.clf``,
     ``.gfs``) or a JSON data set. For the robot logs: the matcher and laser scale of the laser
     sensor, and the place selection of :func:`ignota.models.robot_data.carmen_dataset`
     (``places``: how many, default all that qualify, nine for Austin; ``place_radius``,
-    ``place_separation`` in m; ``walk``: ``"simulated"`` or ``"log"``)."""
+    ``place_separation`` in m; ``walk``: ``"simulated"`` or ``"log"``; ``odometry_prior``:
+    :func:`odometry_sensor`'s ``prior``, the thesis' constants by default, the command line's
+    :data:`DEFAULT_ODOMETRY_PRIOR` otherwise)."""
     robot = dict(matcher=matcher, laser_scale=laser_scale, device=device, progress=progress,
-                 cache_dir=cache_dir or default_cache_dir(), odometry_gate=odometry_gate)
+                 cache_dir=cache_dir or default_cache_dir(), odometry_gate=odometry_gate, odometry_prior=odometry_prior)
     select = dict(radius=place_radius, min_separation=place_separation, walk=walk, seed=seed)
     if dataset == "two-squares":
         config = TwoSquaresConfig(data_seed=seed)

@@ -55,6 +55,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     robot.add_argument("--odometry-gate", type=float, default=None, metavar="M",
                        help="candidate filter: match only scans whose odometry lies within M m (others count as "
                             "no match); default off")
+    robot.add_argument("--odometry-prior", choices=("thesis", "extent"), default=None,
+                       help="odometry model: thesis (default: place prior variance 10 m^2, reading variance 3 m^2) or "
+                            "extent (prior variance the odometry's own, reading variance 0.03 of it: scales with the "
+                            "building)")
     robot.add_argument("--device", default="cpu", metavar="DEV",
                        help="torch device for scan matching, e.g. cuda (default cpu; sampling runs on the CPU)")
     p.add_argument("--chains", type=int, default=1, metavar="C",
@@ -113,14 +117,14 @@ def run(args: argparse.Namespace) -> int:
         check_writable(args.checkpoint)
     import torch
 
-    from ignota.experiments.topological_maps import DEFAULT_MATCHER, load_problem
+    from ignota.experiments.topological_maps import DEFAULT_MATCHER, DEFAULT_ODOMETRY_PRIOR, load_problem
     from ignota.inference.map_summary import fit_map
 
     torch.set_default_dtype(torch.float64)
     problem = load_problem(args.dataset, seed=args.seed, matcher=args.matcher or DEFAULT_MATCHER, laser_scale=scale,
                            places=args.places, place_radius=args.place_radius, place_separation=args.place_separation,
                            walk=args.walk, device=args.device, progress=args.progress,
-                           odometry_gate=args.odometry_gate)
+                           odometry_gate=args.odometry_gate, odometry_prior=args.odometry_prior or DEFAULT_ODOMETRY_PRIOR)
     if args.checkpoint:
         from ignota.inference.map_resumable import resumable_fit_map
 

@@ -53,7 +53,7 @@ def test_user_errors(tmp_path):
 
 
 KNOBS = ("--laser-scale", "--matcher", "--places", "--place-radius", "--place-separation", "--walk", "--chains",
-         "--device", "--progress", "--split-merge", "--odometry-gate")
+         "--device", "--progress", "--split-merge", "--odometry-gate", "--odometry-prior")
 
 
 def test_help_lists_every_knob():
@@ -97,6 +97,9 @@ def test_robot_log_knobs_and_one_cache(tmp_path, monkeypatch):
     again = ignota(*args)
     assert again.returncode == 0 and "matches" not in again.stderr
     assert json.loads(again.stdout)["best_places"] == out["best_places"]
+    assert list((tmp_path / "scan_matching").glob("*.npz")) == cached
+    extent = ignota(*args, "--odometry-prior", "extent")  # another odometry model, the same matrix
+    assert extent.returncode == 0, extent.stderr
     assert list((tmp_path / "scan_matching").glob("*.npz")) == cached
     gated = ignota(*args, "--odometry-gate", "3")  # the candidate filter: its own cache entry
     assert gated.returncode == 0, gated.stderr

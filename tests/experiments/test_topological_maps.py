@@ -65,3 +65,30 @@ def test_austin_quick_scale(robot_dir, tmp_path, monkeypatch):
     summary, problem = run_austin(AustinConfig(iterations=10, num_observations=12), "itm", robot_dir)
     assert len(problem.truth) == 12 and summary.iterations == 10
     assert summary.best_adjusted_rand_index is not None and len(summary.best_places) == 12
+
+
+def test_odometry_prior_scales_with_the_building():
+    """prior="extent": prior variance the odometry's own, reading variance a fixed fraction of it,
+    so stretching the odometry by a factor c stretches every variance by c^2 and leaves the
+    sampler's odometry conditionals unchanged; "thesis" keeps 10 and 3 m^2."""
+    from ignota.experiments.topological_maps import ODOMETRY_NOISE_FRACTION, odometry_sensor
+
+    rng = np.random.default_rng(0)
+    odo = rng.normal(0.0, [20.0, 5.0], (30, 2))
+    ext = odometry_sensor(odo, "extent")
+    np.testing.assert_allclose(ext.prior_variance, odo.var(0))
+    np.testing.assert_allclose(ext.variance, ODOMETRY_NOISE_FRACTION * odo.var(0))
+    np.testing.assert_allclose(ext.prior_mean, odo.mean(0))
+    big = odometry_sensor(3.0 * odo, "extent")
+    np.testing.assert_allclose(big.variance, 9.0 * ext.variance)
+    data, data_big = ext.prepare(odo), big.prepare(3.0 * odo)
+    stats, stats_big = ext.empty_stats(data, 3), big.empty_stats(data_big, 3)
+    for t, place in ((0, 0), (1, 0), (2, 1)):
+        ext.add(stats, data, place, t)
+        big.add(stats_big, data_big, place, t)
+    # densities of points in 2-D scale by 1/c^2: log-predictives differ by -2 log 3 everywhere
+    np.testing.assert_allclose(big.log_predictive(stats_big, data_big, 5), ext.log_predictive(stats, data, 5) - 2 * np.log(3.0))
+    thesis = odometry_sensor(odo, "thesis")
+    np.testing.assert_allclose(thesis.prior_variance, 10.0) and np.testing.assert_allclose(thesis.variance, 3.0)
+    with pytest.raises(ValueError, match="odometry prior"):
+        odometry_sensor(odo, "wide")
