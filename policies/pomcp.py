@@ -230,10 +230,12 @@ class POMCP:
         carries the belief as ``num_particles`` particles updated by rejection.
     rollout : ``"random"`` (uniform actions, the default and the paper's domain-free choice),
         ``"mdp"`` (the underlying MDP's optimal action at the simulated state, from policy
-        iteration: no domain knowledge beyond the model), or an int array ``(S,)``: a rollout
+        iteration: no domain knowledge beyond the model), an int array ``(S,)``: a rollout
         policy of the user's acting on the simulated state (domain knowledge, e.g.
-        :meth:`ignota.models.worlds.rocksample.RockSample.greedy_rollout_policy`); the last two
-        on the compiled tabular path only
+        :meth:`ignota.models.worlds.rocksample.RockSample.greedy_rollout_policy`), or a bool
+        array ``(S, A)``: uniformly random rollouts over the actions it allows in each state
+        (the paper's "legal actions", e.g. ``RockSample.legal_actions``); all but the first on
+        the compiled tabular path only
     reuse_tree : after the real step keep the subtree of ``h a o`` as the new root's tree (the
         paper's choice, default) rather than a fresh root
     rollout_steps : longest rollout in steps (default: up to the horizon); ``0`` values a new
@@ -475,7 +477,7 @@ def _step(s, a, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rn
 @njit(cache=True)
 def _search_kernel(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum,
                    reward, terminal, gamma, horizon, c, rng, visits, counts, values, children, rollout_policy,
-                   rollout_steps, n_nodes):
+                   rollout_allowed, rollout_steps, n_nodes):
     if n_nodes == 0:  # a fresh tree (otherwise node 0 is the root kept from the last step)
         visits[0] = 0
         counts[0, :] = 0
@@ -538,6 +540,19 @@ def _search_kernel(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_c
                 for _k in range(depth, stop):
                     if rollout_policy.shape[0] > 0:
                         a = rollout_policy[state]
+                    elif rollout_allowed.shape[0] > 0:  # uniform over the actions allowed here
+                        n_ok = 0
+                        for b in range(num_actions):
+                            if rollout_allowed[state, b]:
+                                n_ok += 1
+                        pick = min(int(_uniform01(rng) * n_ok), n_ok - 1)
+                        a = 0
+                        for b in range(num_actions):
+                            if rollout_allowed[state, b]:
+                                if pick == 0:
+                                    a = b
+                                    break
+                                pick -= 1
                     else:
                         a = min(int(_uniform01(rng) * num_actions), num_actions - 1)
                     state, _o, rr = _step(state, a, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rng)
@@ -629,7 +644,15 @@ class CompiledTabularSearch:
         n_a, n_s, n_o = pomdp.num_actions, pomdp.num_states, pomdp.num_observations
         self.shape = (n_a, n_s, n_o)
         self.rollout_policy = np.zeros(0, np.int64)
-        if not isinstance(rollout, str):  # a state-based rollout policy given by the user
+        self.rollout_allowed = np.zeros((0, n_a), np.bool_)
+        if not isinstance(rollout, str) and np.asarray(rollout).dtype == np.bool_:  # allowed actions
+            allowed = np.asarray(rollout)
+            if allowed.shape != (n_s, n_a):
+                raise ValueError(f"a rollout action mask must have shape ({n_s}, {n_a}), got {allowed.shape}")
+            if not allowed.any(1).all():
+                raise ValueError(f"the rollout action mask allows no action in state {int(np.flatnonzero(~allowed.any(1))[0])}")
+            self.rollout_allowed = np.ascontiguousarray(allowed)
+        elif not isinstance(rollout, str):  # a state-based rollout policy given by the user
             policy = np.asarray(rollout)
             if policy.shape != (n_s,) or not np.issubdtype(policy.dtype, np.integer):
                 raise ValueError(f"a rollout policy must be an int array of shape ({n_s},), "
@@ -691,7 +714,8 @@ class CompiledTabularSearch:
         n_a, n_s, _ = self.shape
         self._n_nodes = int(_search_kernel(n_sims, particles, n_s, n_a, *self.t, *self.o, self.reward, self.stop,
                                            self.gamma, horizon, c, rng_state, self._visits, self._counts,
-                                           self._values, self._children, self.rollout_policy, rollout_steps,
+                                           self._values, self._children, self.rollout_policy,
+                                           self.rollout_allowed, rollout_steps,
                                            self._n_nodes))
         return self._n_nodes
 

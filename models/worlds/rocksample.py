@@ -131,6 +131,23 @@ class RockSample:
         correct = rng.random() < self._accuracy[rock][robot]
         return state, (0 if good else 1) if correct else (1 if good else 0), 0.0, False
 
+    def legal_actions(self) -> np.ndarray:
+        """Actions of the original RockSample per state, a bool mask ``(num_states,
+        num_actions)``: moves that stay on the grid or leave it to the east, every check, and
+        sampling only on a rock (what this variant punishes with -100 is left out). At the
+        exit every action is allowed (nothing happens there)."""
+        n, k = self.size, len(self.rocks)
+        mask = np.ones((self.num_states, self.num_actions), np.bool_)
+        for robot in range(n * n):
+            x, y = divmod(robot, n)
+            rows = slice(robot * 2**k, (robot + 1) * 2**k)
+            for action, (dx, dy) in enumerate(_MOVES):
+                if not (0 <= x + dx < n and 0 <= y + dy < n) and action != 1:
+                    mask[rows, action] = False
+            if (x, y) not in self._rock_at:
+                mask[rows, 4 + k] = False
+        return mask
+
     def greedy_rollout_policy(self) -> np.ndarray:
         """A rollout policy from domain knowledge, one action per state ``(num_states,)``: on a
         good rock sample it; otherwise move toward the nearest good rock (Manhattan distance,

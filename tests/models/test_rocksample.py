@@ -99,3 +99,27 @@ def test_pomcp_takes_the_greedy_rollout_policy_on_the_compiled_path():
     agent = POMCP(p, simulations=100, max_depth=5, rollout=np.zeros(2, np.int64))  # listen for ever
     agent.reset(0, torch.Generator().manual_seed(0))
     assert agent.act() == 0
+
+
+def test_legal_actions_are_those_without_the_variant_penalty():
+    """Legal = every action whose reward is not -100 (the variant's punishment), checked on
+    every state against the simulator itself; POMCP's rollouts take the mask."""
+    sim = RockSample()
+    legal = sim.legal_actions()
+    rng = np.random.default_rng(0)
+    for s in range(0, sim.num_states, 37):
+        for a in range(sim.num_actions):
+            if sim.decode(s)[0] is not None:
+                assert legal[s, a] == (sim.step(s, a, rng)[2] != -100.0), (sim.decode(s), a)
+    from ignota.models.worlds import tiger
+    from ignota.policies.pomcp import POMCP
+
+    with pytest.raises(ValueError, match="allows no action"):
+        POMCP(tiger(), rollout=np.zeros((2, 3), np.bool_))
+    only_listen = np.zeros((2, 3), np.bool_)
+    only_listen[:, 0] = True
+    agent = POMCP(tiger(), simulations=3, max_depth=2, rollout=only_listen)
+    for seed in range(10):  # each action once, then one rollout step: always listening, -1
+        agent.reset(0, torch.Generator().manual_seed(seed))
+        agent.search()
+        assert agent.root.counts == [1, 1, 1] and agent.root.values[0] == pytest.approx(-1.95)
