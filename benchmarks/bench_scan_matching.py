@@ -10,6 +10,7 @@ the full matrices.
     .venv/bin/python benchmarks/bench_scan_matching.py [--quick] [--device cuda]
     .venv/bin/python benchmarks/bench_scan_matching.py --front-end austin csail   # cold-cache front end
     .venv/bin/python benchmarks/bench_scan_matching.py --ari austin csail          # laser scale by ARI
+    .venv/bin/python benchmarks/bench_scan_matching.py --odometry-ari austin csail # odometry prior by ARI
 
 ``--front-end``'s library calls and ``--ari`` need an empty ``$IGNOTA_CACHE`` for cold-cache numbers (its
 command-line runs each get a fresh one).
@@ -174,6 +175,35 @@ def laser_scale_ari(names, seeds, iterations: int) -> None:
             print(f"{name} scale={scale:4s}: best ARI {' '.join(f'{a:.3f}' for a in v)}  mean {np.mean(v):.3f}")
 
 
+def odometry_prior_ari(names, seeds, sampler_seeds, iterations: int) -> None:
+    """Best-map ARI of the ITM with the command line's defaults and each odometry prior
+    (``load_problem(odometry_prior=...)``, as ``ignota map`` calls it), per data seed and sampler
+    seed, with the best map's splits and merges of true places (docs/deviations.md, issue 15)."""
+    from ignota.experiments.topological_maps import DEFAULT_LASER_SCALE, DEFAULT_MATCHER, load_problem
+    from ignota.inference.map_summary import fit_map
+
+    torch.set_default_dtype(torch.float64)
+    for name in names:
+        table = {}
+        for seed in seeds:
+            for prior in ("thesis", "extent"):
+                p = load_problem(name, seed=seed, matcher=DEFAULT_MATCHER, laser_scale=DEFAULT_LASER_SCALE,
+                                 odometry_prior=prior)
+                truth = np.asarray(p.truth)
+                for chain_seed in sampler_seeds:
+                    s, _, _ = fit_map(p.sensor, p.observations, model="itm", iterations=iterations, seed=chain_seed,
+                                      truth=p.truth)
+                    best = np.asarray(s.best_places)
+                    splits = sum(len(set(best[truth == k])) - 1 for k in set(truth))
+                    merges = sum(len(set(truth[best == k])) - 1 for k in set(best))
+                    table.setdefault(prior, []).append(s.best_adjusted_rand_index)
+                    print(f"{name} data seed {seed} {prior:6s} sampler seed {chain_seed}: best ARI "
+                          f"{s.best_adjusted_rand_index:.3f}, {s.best_num_places} places for {len(set(truth))} "
+                          f"({splits} splits, {merges} merges)", flush=True)
+        for prior, v in table.items():
+            print(f"{name} odometry prior {prior:6s}: mean best ARI {np.mean(v):.3f}, lowest {np.min(v):.3f} ({len(v)} runs)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -186,12 +216,18 @@ def main() -> None:
                     help="logs whose baseline (IDC) runs on the full matrix and through the CLI (default austin)")
     ap.add_argument("--ari", nargs="*", metavar="LOG", choices=("austin", "csail"),
                     help="best-map ARI per laser scale on these logs (seeds 0-2) and stop")
+    ap.add_argument("--odometry-ari", nargs="*", metavar="LOG",
+                    help="best-map ARI per odometry prior on these logs (austin, csail or CARMEN files; data seeds "
+                         "0-5, sampler seeds 0-1) and stop")
     ap.add_argument("--iterations", type=int, default=1000)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.front_end is not None:
         front_end(args.front_end or ["austin", "csail"], args.baseline_scans, args.iterations, args.device,
                   args.full_baseline)
+        return
+    if args.odometry_ari is not None:
+        odometry_prior_ari(args.odometry_ari or ["austin", "csail"], range(6), (0, 1), args.iterations)
         return
     if args.ari is not None:
         laser_scale_ari(args.ari or ["austin", "csail"], [0, 1, 2], args.iterations)
