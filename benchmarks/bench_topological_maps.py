@@ -11,7 +11,7 @@ grows with the number of observations.
 
 Run: ``.venv/bin/python benchmarks/bench_topological_maps.py [--quick]``. CPU, one thread.
 ``--mixing [SWEEPS]`` instead compares, on Two Squares and Austin, today's single-site sweeps with
-sweeps plus split-merge moves and with a blocked sweep plus split-merge moves (effective samples
+sweeps plus split-merge moves, plus a blocked sweep, and plus both (effective samples
 per CPU second, ratios in one run; sweeps from a single-place start to the mode's number of places).
 """
 
@@ -109,7 +109,7 @@ def _mixing_problem(name: str):
 
 
 def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_length: int = 8,
-           samplers=("single-site", "split-merge", "blocked+split-merge"), chains: int = 4,
+           samplers=("single-site", "split-merge", "blocked", "blocked+split-merge"), chains: int = 4,
            models=("itm", "ptm")) -> None:
     """Effective samples per CPU second of the log joint and the number of places, each sampler
     of :data:`SAMPLERS` against today's single-site sweeps measured in the same run, and the
@@ -176,7 +176,7 @@ def main() -> None:
     p.add_argument("--datasets", nargs="+", default=["two-squares", "austin"], help="data sets of --mixing")
     p.add_argument("--models", nargs="+", default=["itm", "ptm"], choices=["itm", "ptm"], help="models of --mixing")
     p.add_argument("--chains", type=int, default=4, help="random-start (and single-place) chains per sampler")
-    p.add_argument("--samplers", nargs="+", default=["single-site", "split-merge", "blocked+split-merge"],
+    p.add_argument("--samplers", nargs="+", default=["single-site", "split-merge", "blocked", "blocked+split-merge"],
                    choices=list(SAMPLERS),
                    help="samplers of --mixing, the first the baseline of the ratios")
     args = p.parse_args()
