@@ -16,8 +16,9 @@ candidate; unused labels are the "new places".
 PTM: ``p(z, x) = CRP_alpha(partition of z) prod_places p(x at place)``; the usual conditional
 (existing place ``k``: ``n_k``; the first unused label: ``alpha``).
 
-Besides the sweep, :func:`split_merge` moves whole places (Jain and Neal 2004), exact for the
-same joints. The PTM's labels are renumbered by first appearance after every sweep (its joint
+Besides the sweep, :func:`split_merge` moves whole places (Jain and Neal 2004) and
+:func:`blocked_sweep` resamples runs of observations jointly (FFBS proposal, Metropolis-Hastings
+corrected), both exact for the same joints; :func:`grown_data` lets the ITM's capacity grow. The PTM's labels are renumbered by first appearance after every sweep (its joint
 is a function of the partition), which keeps a sweep's work O(T x places).
 
 The network part of an ITM conditional is compiled with numba; the sensor part calls the sensor
