@@ -11,6 +11,11 @@ return of the best member of its final population, and report the maximum, minim
 sample standard deviation over runs (for Small Maze with 3 runs, -12.5, -12.6, -12.6 reproduce the
 printed -12.57 and 0.06 exactly). The exact values of the same controllers are reported beside
 them, since a 10-episode estimate kept as the quality of the incumbent is biased upward.
+Beside it the caption's reading ("the mean and standard deviation of the estimated return in the
+final population"): each run's final-population mean, its mean and sd over runs
+(:func:`caption_summary`); on Table 5.4's Load/Unload rows at the thesis' run counts this reading
+matches the thesis' no-cloning level (-10.88 against -10.09) where the per-run best does not
+(-4.31), and only it reproduces "cloning helps" (docs/chapter5_paper_tables.md).
 
 Significance: Welch's t-test at 0.05 on the per-run numbers for the claims of 5.4 (cloning
 helps) and 5.5 (GAPS with cloning beats GAPS without; the GAPS/perturbation hybrid beats GAPS),
