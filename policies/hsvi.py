@@ -29,7 +29,10 @@ before each pruning the lower bound is backed up at the last 400 visited beliefs
 numpy on CPU copies of the model (a trial node is a few tiny products, where torch's
 per-operation overhead dominated: see :class:`HSVI`); on large batches the sawtooth only
 visits the points whose support lies inside the query's (the others contribute nothing), which
-is what makes it cheap on the sparse beliefs of navigation problems.
+is what makes it cheap on the sparse beliefs of navigation problems. By default the sawtooth
+runs in a compiled kernel over each point's support instead (the same values), trial beliefs
+are cached with the upper bound at their successors, and trials have no fixed depth cap (see
+:class:`HSVI`'s ``cache``, ``compiled`` and ``max_depth``, and docs/deviations.md).
 """
 
 from __future__ import annotations
@@ -449,6 +452,13 @@ class HSVI:
     deadline : a :func:`time.perf_counter` value by which setup must end: the fast informed
         bound's iterations stop there (every iterate is an upper bound), so a time limit counts
         the setup too (:func:`hsvi` passes it)
+    cache : keep trial beliefs as nodes with their successors and the upper bound there, and
+        bring it up to date with the points added since on a later visit (:meth:`_node`); the
+        same bounds as ``cache=False`` (tested), much less sawtooth work where trials revisit
+        beliefs
+    cache_bytes : the node cache's budget (emptied when full; successors in another half)
+    compiled : the sawtooth's compiled kernel (:func:`_sawtooth_kernel`); ``False``: the plain
+        numpy/torch path (the same values)
     """
 
     def __init__(self, pomdp: TabularPOMDP, zeta: float = 0.5, max_depth: int | None = None, prune_every: int = 50,
