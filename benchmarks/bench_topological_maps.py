@@ -89,9 +89,11 @@ SAMPLERS = {
     "blocked+split-merge": {"split_merge": None, "blocked": 1},
     "sequential split-merge": {"split_merge": None, "allocation": "sequential"},
     "blocked+sequential split-merge": {"split_merge": None, "blocked": 1, "allocation": "sequential"},
+    "restricted split-merge": {"split_merge": None, "allocation": "restricted"},
+    "blocked+restricted split-merge": {"split_merge": None, "blocked": 1, "allocation": "restricted"},
 }
 """The samplers of ``--mixing``: today's single-site sweeps (with the ITM's label swaps), plus
-split-merge moves (random or sequential allocation), plus a blocked sweep (``None``: ``--moves``)."""
+split-merge moves (random, sequential or restricted-Gibbs allocation), plus a blocked sweep (``None``: ``--moves``)."""
 
 
 def _mixing_problem(name: str):

@@ -709,9 +709,12 @@ def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves:
     in a uniformly random order, join the side whose sensor predictive given the members placed
     so far is likelier, with that probability; the split's proposal probability is the product
     of those choices, and a merge computes it for the split that would undo it (same order
-    distribution), replacing ``2^-(|S|-2)`` in both ratios."""
-    if allocation not in ("random", "sequential"):
-        raise ValueError(f"split_merge: allocation must be 'random' or 'sequential', got {allocation!r}")
+    distribution), replacing ``2^-(|S|-2)`` in both ratios. ``allocation="restricted"`` (Jain
+    and Neal 2004 proper): a random launch, one restricted Gibbs scan of the other members
+    between the two labels by the whole joint, then a final scan whose probability (drawn for a
+    split, of the original sides for a merge) replaces it."""
+    if allocation not in ("random", "sequential", "restricted"):
+        raise ValueError(f"split_merge: allocation must be 'random', 'sequential' or 'restricted', got {allocation!r}")
     T, K = data.num_observations, data.capacity
     if T < 2:
         return 0
@@ -737,6 +740,8 @@ def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves:
             if allocation == "sequential":
                 others = others[torch.randperm(len(others), generator=generator).numpy()]
                 side, log_alloc = _allocate(data, i, j, others, None, generator)
+            elif allocation == "restricted":
+                side, log_alloc = _restricted(data, z, i, j, others, int(z[i]), new, None, generator)
             else:
                 side = torch.rand(len(others), generator=generator, dtype=torch.float64).numpy() < 0.5
                 log_alloc = -(len(members) - 2) * math.log(2.0)
@@ -754,6 +759,10 @@ def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves:
                 others = members[(members != i) & (members != j)]
                 others = others[torch.randperm(len(others), generator=generator).numpy()]
                 _, log_alloc = _allocate(data, i, j, others, z[others] == z[j], generator)
+            elif allocation == "restricted":
+                members = np.flatnonzero(proposal == z[i])
+                others = members[(members != i) & (members != j)]
+                _, log_alloc = _restricted(data, z, i, j, others, int(z[i]), int(z[j]), z[others] == z[j], generator)
             else:
                 log_alloc = -(merged - 2) * math.log(2.0)
             log_q = log_alloc - math.log(unused_after)
@@ -792,6 +801,38 @@ def _allocate(data: MapData, i: int, j: int, others: np.ndarray, sides: np.ndarr
         total += float(log_p[int(out[r])])
         sensor.add(stats, d, int(out[r]), int(k))
     return out, total
+
+
+def _restricted(data: MapData, z: np.ndarray, i: int, j: int, others: np.ndarray, li: int, lj: int,
+                sides: np.ndarray | None, generator: torch.Generator, scans: int = 1) -> tuple[np.ndarray, float]:
+    """Jain and Neal's restricted Gibbs split: ``i`` at ``li``, ``j`` at ``lj``, ``others`` at
+    random sides, ``scans`` restricted Gibbs scans (each member between ``li`` and ``lj`` by the
+    joint of :func:`log_joint_parts`, the rest of ``z`` fixed), then a final scan that draws the
+    sides (``sides=None``) or scores the given ones. Returns ``(sides, log probability of the
+    final scan)``, sides True at ``lj``."""
+    w = z.copy()
+    w[i], w[j] = li, lj
+    launch = torch.rand(len(others) * (scans + 2), generator=generator, dtype=torch.float64).numpy()
+    w[others] = np.where(launch[:len(others)] < 0.5, lj, li)
+    out = np.zeros(len(others), dtype=bool)
+    total = 0.0
+    for scan in range(scans + 1):
+        final = scan == scans
+        for r, k in enumerate(others):
+            w[k] = li
+            a = sum(log_joint_parts(w, data))
+            w[k] = lj
+            b = sum(log_joint_parts(w, data))
+            log_pj = b - np.logaddexp(a, b)
+            if final and sides is not None:
+                to_j = bool(sides[r])
+            else:
+                to_j = launch[len(others) * (scan + 1) + r] < math.exp(log_pj)
+            if final:
+                out[r] = to_j
+                total += log_pj if to_j else a - np.logaddexp(a, b)
+            w[k] = lj if to_j else li
+    return out, float(total)
 
 
 def _place_log_marginal(z: np.ndarray, data: MapData, k: int) -> float:
@@ -1409,8 +1450,9 @@ class MapGibbsKernel(MCMCKernel):
         self.blocked = int(blocked)
         self.block_length = int(block_length)
         self.grow = bool(grow) and isinstance(data.prior, ITMPrior)
-        if allocation not in ("random", "sequential"):
-            raise ValueError(f"{type(self).__name__}: allocation must be 'random' or 'sequential', got {allocation!r}")
+        if allocation not in ("random", "sequential", "restricted"):
+            raise ValueError(f"{type(self).__name__}: allocation must be 'random', 'sequential' or 'restricted', "
+                             f"got {allocation!r}")
         self.allocation = allocation
         if self.split_merge < 0 or self.blocked < 0 or self.block_length < 1:
             raise ValueError(f"{type(self).__name__}: split_merge and blocked must be non-negative and block_length "

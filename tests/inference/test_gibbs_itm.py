@@ -278,16 +278,18 @@ def test_generic_split_merge_draws_what_the_full_joint_draws(model):
 
 
 @pytest.mark.slow
-def test_sequential_split_merge_moves_alone_match_exact_posteriors():
-    """Split-merge moves with sequential allocation (Dahl 2003) alone, for the ITM (capacity
-    5, g = 0.8, labelled) and the PTM, against the exact posteriors."""
+@pytest.mark.parametrize("allocation", ["sequential", "restricted"])
+def test_allocated_split_merge_moves_alone_match_exact_posteriors(allocation):
+    """Split-merge moves with sequential allocation (Dahl 2003) or a restricted Gibbs launch
+    (Jain and Neal 2004) alone, for the ITM (capacity 5, g = 0.8, labelled) and the PTM,
+    against the exact posteriors."""
     from ignota.inference.gibbs_ptm import PTMGibbs
 
     from .map_exact import empirical, move_samples, tv_bound
 
-    n = 6000
+    n = 15000  # at 6000 samples the bound misses a merge without its reverse-split probability
     for kernel, labels, labelled in ((ITMGibbs(_sensor(), OBS, g=0.8, capacity=5, seed=4), 5, True),
                                      (PTMGibbs(_sensor(), OBS, alpha=1.5, seed=4), 5, False)):
         exact = exact_partition_posterior(kernel.data, labels, labelled=labelled)
-        emp = empirical(move_samples(kernel, n, thin=3, split_merge_moves=2, allocation="sequential"))
+        emp = empirical(move_samples(kernel, n, thin=3, split_merge_moves=2, allocation=allocation))
         assert tv(emp, exact) < tv_bound(exact, n), (type(kernel).__name__, tv(emp, exact))
