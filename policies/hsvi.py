@@ -473,7 +473,7 @@ class HSVI:
         # dense file: successors and backups cost O(A S^2 + A O S), not O(A O S^2) (measured 2-100x
         # faster per trial node on hallway2, tiger-grid and machine); on CPU only (the sparse form
         # is scipy's), a model on another device keeps the dense form
-        as_given = pomdp.is_sparse or pomdp.device.type != "cpu"
+        as_given = not isinstance(pomdp, TabularPOMDP) or pomdp.is_sparse or pomdp.device.type != "cpu"
         self.model = BeliefMDP.from_pomdp(pomdp if as_given else pomdp.to_sparse())
         self.zeta = zeta
         self.max_depth = None if max_depth is None else int(max_depth)

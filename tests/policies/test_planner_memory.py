@@ -128,6 +128,8 @@ def test_solve_with_a_small_max_memory_is_one_line_exit_2(capsys):
     args = (HALLWAY, "--max-memory", "1M", "--time-limit", "2", "--quiet")
     parts = ("60 states, 5 actions, 21 observations", "(5, 21, 60, 60)", "needs about 11.7 MiB",
              "over the memory limit of 1 MiB")
-    assert_user_error(ignota("solve", *args, "--method", "hsvi", "--json"), *parts)
+    # HSVI plans on the factored (sparse) form, about 0.3 MiB here: the same limit lets it run
+    done = ignota("solve", *args, "--method", "hsvi", "--json")
+    assert done.returncode == 0, done.stderr
     for method in ("exact", "value-iteration"):
         assert_user_error(in_process(capsys, "solve", *args, "--method", method), *parts)
