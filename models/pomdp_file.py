@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from .atomic import write_text_atomic
+from .limits import MemoryLimitError
 from .pomdp import SPARSE_MIN_ENTRIES, POMDPError, TabularPOMDP, choose_sparse, sparse_tensor
 
 __all__ = ["POMDPParseError", "parse_pomdp", "read_pomdp", "format_pomdp", "write_pomdp"]
@@ -304,7 +305,10 @@ class _Parser:
                     self.begin_entries(fields)
                     entries_started = True
                 self.pos += 2
-                {"T": self.transition_entry, "O": self.observation_entry, "R": self.reward_entry}[tok](here)
+                try:
+                    {"T": self.transition_entry, "O": self.observation_entry, "R": self.reward_entry}[tok](here)
+                except MemoryLimitError as error:  # a large table's growth, refused: name the entry
+                    raise self.error(str(error), here) from None
             else:
                 raise self.error(self.bad_keyword())
         if not entries_started:

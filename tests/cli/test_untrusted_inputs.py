@@ -16,10 +16,13 @@ PREAMBLE = "discount: 0.9\nvalues: reward\nstates: {S}\nactions: {A}\nobservatio
 
 
 # --------------------------------------------------------------------------- item 3: size guard
-@pytest.mark.parametrize("S, A, O, line", [(100000000, 2, 2, 3), (5000, 1000, 2, 4), (2, 2, 10**12, 5)])
-def test_info_refuses_a_huge_model_before_allocating(tmp_path, capsys, S, A, O, line):
+# (5000, 1000, 2): T's 2.5e10 entries are held sparse while parsing (nothing dense is
+# allocated), so the refusal comes where an entry would fill them: `T: * uniform` on line 6
+@pytest.mark.parametrize("S, A, O, body, line", [(100000000, 2, 2, "", 3), (5000, 1000, 2, "T: * uniform\n", 6),
+                                                  (2, 2, 10**12, "", 5)])
+def test_info_refuses_a_huge_model_before_allocating(tmp_path, capsys, S, A, O, body, line):
     path = tmp_path / "big.POMDP"
-    path.write_text(PREAMBLE.format(S=S, A=A, O=O))
+    path.write_text(PREAMBLE.format(S=S, A=A, O=O) + body)
     start = time.perf_counter()
     message = assert_user_error(in_process(capsys, "info", path), f"big.POMDP:{line}:", "over the memory limit of 8 GiB",
                                 "--max-memory")
@@ -29,8 +32,8 @@ def test_info_refuses_a_huge_model_before_allocating(tmp_path, capsys, S, A, O, 
 
 def test_named_lists_are_counted_too(tmp_path, capsys):
     path = tmp_path / "big.POMDP"
-    path.write_text(PREAMBLE.format(S=5000, A=" ".join(f"a{i}" for i in range(1000)), O=2) + "T: * identity\n")
-    assert_user_error(in_process(capsys, "info", path), "5000 states, 1000 actions", "186 GiB")
+    path.write_text(PREAMBLE.format(S=5000, A=" ".join(f"a{i}" for i in range(1000)), O=2) + "T: * uniform\n")
+    assert_user_error(in_process(capsys, "info", path), "big.POMDP:6:", "the T table (1000, 5000, 5000)", "2.27 TiB")
 
 
 def test_an_outcome_dependent_reward_is_guarded(tmp_path, capsys):
@@ -48,7 +51,7 @@ def test_max_memory_lowers_and_raises_the_limit(tmp_path, capsys):
         in_process(capsys, "info", path, "--max-memory", "lots")
     assert exit.value.code == 2 and "--max-memory: expected a size" in capsys.readouterr().err
     big = tmp_path / "big.POMDP"
-    big.write_text(PREAMBLE.format(S=50000, A=1, O=1))
+    big.write_text(PREAMBLE.format(S=50000, A=1, O=1) + "T: * uniform\n")
     assert_user_error(in_process(capsys, "info", big), "over the memory limit of 8 GiB")  # the limit did not leak
 
 
