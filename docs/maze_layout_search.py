@@ -122,24 +122,11 @@ def random_controller_mean(free, goal, starts, success, seed, controllers, episo
     ``episodes`` episodes each, on the layout ``free``: the draws of
     ``experiments/policy_search.py``'s ``bounds_run`` (sizes uniform on 1..5, weights U[0.1, 2]),
     so the shipped layout with ``bounds_run``'s seed gives the figure in the paper tables."""
-    import torch
-
+    from ignota.experiments.policy_search import random_controller_returns
     from ignota.models.worlds.barrier_maze import barrier_maze, parse_layout
-    from ignota.policies.fsc import FSCPopulation
-    from ignota.policies.rollout import rollout, set_threads
 
-    torch.set_num_threads(1)
-    set_threads(1)
     pomdp = barrier_maze(parse_layout(render(free, goal, starts)), success=success)
-    gen = torch.Generator().manual_seed(seed)
-    sizes = torch.randint(1, 6, (controllers,), generator=gen)
-    a, o = pomdp.num_actions, pomdp.num_observations
-    aw = 0.1 + 1.9 * torch.rand(controllers, 5, a, generator=gen, dtype=torch.float64)
-    tw = 0.1 + 1.9 * torch.rand(controllers, 5, o, 5, generator=gen, dtype=torch.float64)
-    mask = torch.arange(5)[None, :] < sizes[:, None]
-    aw = aw * mask[:, :, None]
-    tw = tw * (mask[:, :, None, None] & mask[:, None, None, :])
-    per = rollout(pomdp, FSCPopulation(aw, tw, sizes), episodes, gen, max_steps=max_steps).mean_returns(controllers)
+    per = random_controller_returns(pomdp, seed, controllers, episodes, max_steps)
     return float(per.mean()), float(per.std() / math.sqrt(controllers))
 
 

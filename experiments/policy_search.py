@@ -37,6 +37,8 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ignota.models import TabularPOMDP
+
 from . import verdicts
 from .registry import Experiment, Section, Unit, check_scale, register
 
@@ -44,6 +46,7 @@ __all__ = [
     "PolicySearchConfig",
     "annealing_run",
     "bounds_run",
+    "random_controller_returns",
     "run_policy_search",
     "population_means",
     "caption_summary",
@@ -206,17 +209,16 @@ def annealing_run(world: str, population: int, cloning: float, jumping: float, g
     return out
 
 
-def bounds_run(world: str, seed: int, controllers: int = 1000, episodes: int = 10, max_steps: int = 1000) -> dict:
-    """The bounds of 5.4: mean return of ``controllers`` random 1-5-state controllers (weights
-    U[0.1, 2], ``episodes`` episodes each) and the oracle (optimal MDP policy, exact value)."""
-    from ignota.models.worlds import make_world
+def random_controller_returns(pomdp: TabularPOMDP, seed: int, controllers: int = 1000, episodes: int = 10,
+                              max_steps: int = 1000) -> torch.Tensor:
+    """Mean return per controller of ``controllers`` random 1-5-state controllers (sizes uniform
+    on 1..5, weights U[0.1, 2]), ``episodes`` episodes each, one thread, from ``seed`` (5.4's
+    random-controller bound)."""
     from ignota.policies.fsc import FSCPopulation
     from ignota.policies.rollout import rollout, set_threads
-    from ignota.policies.value_iteration import expected_return, value_iteration
 
     torch.set_num_threads(1)
     set_threads(1)
-    pomdp = make_world(world)
     gen = torch.Generator().manual_seed(seed)
     sizes = torch.randint(1, 6, (controllers,), generator=gen)
     a, o = pomdp.num_actions, pomdp.num_observations
@@ -225,9 +227,18 @@ def bounds_run(world: str, seed: int, controllers: int = 1000, episodes: int = 1
     mask = torch.arange(5)[None, :] < sizes[:, None]
     aw = aw * mask[:, :, None]
     tw = tw * (mask[:, :, None, None] & mask[:, None, None, :])
-    pop = FSCPopulation(aw, tw, sizes)
-    res = rollout(pomdp, pop, episodes, gen, max_steps=max_steps)
-    per = res.mean_returns(controllers)
+    res = rollout(pomdp, FSCPopulation(aw, tw, sizes), episodes, gen, max_steps=max_steps)
+    return res.mean_returns(controllers)
+
+
+def bounds_run(world: str, seed: int, controllers: int = 1000, episodes: int = 10, max_steps: int = 1000) -> dict:
+    """The bounds of 5.4: mean return of ``controllers`` random 1-5-state controllers (weights
+    U[0.1, 2], ``episodes`` episodes each) and the oracle (optimal MDP policy, exact value)."""
+    from ignota.models.worlds import make_world
+    from ignota.policies.value_iteration import expected_return, value_iteration
+
+    pomdp = make_world(world)
+    per = random_controller_returns(pomdp, seed, controllers, episodes, max_steps)
     vi = value_iteration(pomdp)
     return {
         "world": world, "random_mean": float(per.mean()), "random_se": float(per.std() / math.sqrt(controllers)),
