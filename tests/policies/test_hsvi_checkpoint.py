@@ -7,20 +7,18 @@ import numpy as np
 import pytest
 import torch
 
-from ignota.models import TabularPOMDP
 from ignota.models.worlds import tiger
 from ignota.policies.hsvi import HSVI, hsvi
 from ignota.policies.hsvi_checkpoint import hsvi_state, load_hsvi_state, resumable_hsvi
+
+from .test_hsvi import random_pomdp as _random_pomdp
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def random_pomdp(seed, s=4, a=3, o=2, discount=0.9):
-    g = torch.Generator().manual_seed(seed)
-    t = torch.rand(a, s, s, generator=g) ** 3
-    z = torch.rand(a, s, o, generator=g) ** 2
-    r = torch.randn(a, s, generator=g)
-    return TabularPOMDP.from_arrays(t / t.sum(-1, keepdim=True), z / z.sum(-1, keepdim=True), r, discount=discount)
+    """test_hsvi's random POMDP, at this file's sizes."""
+    return _random_pomdp(seed, s, a, o, discount)
 
 
 def _same_state(a: dict, b: dict) -> None:
