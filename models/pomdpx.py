@@ -108,15 +108,15 @@ class _Reader:
                 prev, curr = element.get("vnamePrev"), element.get("vnameCurr")
                 if not prev or not curr:
                     raise self.error("a <StateVar> needs vnamePrev and vnameCurr")
-                values = self.values(element, prev)
+                values = self.values(element, prev, "s")
                 pair = (self.declare(prev, values), self.declare(curr, values))
                 self.states.append(pair)
             elif element.tag == "ObsVar":
-                self.observations.append(self.declare(self.vname(element), self.values(element, self.vname(element))))
+                self.observations.append(self.declare(self.vname(element), self.values(element, self.vname(element), "o")))
             elif element.tag == "ActionVar":
                 if self.action is not None:
                     raise self.error("more than one <ActionVar> (only one action variable is supported)")
-                self.action = self.declare(self.vname(element), self.values(element, self.vname(element)))
+                self.action = self.declare(self.vname(element), self.values(element, self.vname(element), "a"))
             elif element.tag == "RewardVar":
                 self.rewards.append(self.vname(element))
             else:
@@ -161,7 +161,10 @@ class _Reader:
             raise self.error(f"a <{element.tag}> needs a vname")
         return name
 
-    def values(self, element: ET.Element, name: str) -> list[str]:
+    def values(self, element: ET.Element, name: str, prefix: str) -> list[str]:
+        """The value names of a variable: its ``<ValueEnum>``, or for ``<NumValues>n</NumValues>``
+        the names SARSOP gives them, ``prefix`` followed by 0..n-1 (``s`` for state variables,
+        ``a`` for the action variable, ``o`` for observation variables)."""
         enum = element.find("ValueEnum")
         if enum is not None:
             values = (enum.text or "").split()
@@ -175,7 +178,7 @@ class _Reader:
                 raise self.error(f"variable {name!r}: <NumValues> must be an integer, got {count.text!r}") from None
             if not 0 < n <= 10**7:
                 raise self.error(f"variable {name!r}: <NumValues> must lie in 1..10^7, got {n}")
-            values = [f"s{i}" for i in range(n)]
+            values = [f"{prefix}{i}" for i in range(n)]
         if not values:
             raise self.error(f"variable {name!r} has no values")
         if len(set(values)) != len(values):
@@ -357,12 +360,23 @@ class _Reader:
             for v in parents:
                 j = parents_frame.index(v)
                 index = index * sizes[j] + (rows // strides[j]) % sizes[j]
-            check_memory(8 * 3 * rows.shape[0] * k, f"{self.source}: <{section}> product over "
-                                                   f"{rows.shape[0]} entries x {k} values of {c!r}")
-            probs = table.reshape(-1, k)[index]  # (E, k)
-            entry, value = np.nonzero(probs)
-            rows, cols = rows[entry], cols[entry] * k + value
-            vals = vals[entry] * probs[entry, value]
+            # the table's own non-zeros by table row (CSR), so that only the entries that come
+            # out are ever allocated (a dense (entries, k) block was 11 GiB on RockSample[11,11])
+            flat = table.reshape(-1, k)
+            nz_row, nz_value = np.nonzero(flat)
+            nz_prob = flat[nz_row, nz_value]
+            counts = np.bincount(nz_row, minlength=flat.shape[0])
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            per_entry = counts[index]
+            total = int(per_entry.sum())
+            check_memory(8 * 5 * total, f"{self.source}: <{section}> product over "
+                                        f"{rows.shape[0]} entries x {k} values of {c!r} ({total} non-zeros)")
+            entry = np.repeat(np.arange(rows.shape[0]), per_entry)
+            # position of each output among its entry's outputs, then in the table's non-zeros
+            first = np.cumsum(per_entry) - per_entry
+            position = starts[index[entry]] + (np.arange(total) - first[entry])
+            rows, cols = rows[entry], cols[entry] * k + nz_value[position]
+            vals = vals[entry] * nz_prob[position]
         return rows, cols, vals
 
     def conditional(self, section: str, children: list[str], n_children: int) -> torch.Tensor:

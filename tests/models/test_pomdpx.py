@@ -169,6 +169,86 @@ def test_sparse_product_equals_the_dense_product(text, monkeypatch, pomdp_dir):
     torch.testing.assert_close(sparse.expected_reward, dense.expected_reward)
 
 
+
+def test_num_values_names_follow_sarsop_per_variable_kind():
+    """``<NumValues>n</NumValues>`` names the values s0.. for a state variable, a0.. for the action
+    variable and o0.. for an observation variable, as SARSOP does (its Hallway.pomdpx writes
+    ``<Instance>a0 s0 s0</Instance>``); the file reads the same as with the names spelled out."""
+    counted = FACTORED.replace("<ValueEnum>near far</ValueEnum>", "<NumValues>2</NumValues>")
+    counted = counted.replace("<ValueEnum>stay go check</ValueEnum>", "<NumValues>3</NumValues>")
+    for name, number in (("stay", "a0"), ("go", "a1"), ("check", "a2")):
+        counted = counted.replace(f"<Instance>{name} ", f"<Instance>{number} ")
+    assert "a2 - s1 -" in counted
+    m, named = parse_pomdpx(counted), parse_pomdpx(FACTORED)
+    assert m.action_names == ("a0", "a1", "a2") and m.observation_names == ("o0", "o1")
+    for field in ("transition", "observation", "initial_belief", "expected_reward"):
+        torch.testing.assert_close(getattr(m, field), getattr(named, field), atol=0, rtol=0)
+
+
+WIDE = """<?xml version="1.0"?>
+<pomdpx version="1.0">
+<Discount>0.9</Discount>
+<Variable>
+  <StateVar vnamePrev="p0" vnameCurr="p1"><NumValues>300</NumValues></StateVar>
+  <StateVar vnamePrev="k0" vnameCurr="k1"><NumValues>300</NumValues></StateVar>
+  <ObsVar vname="o"><NumValues>2</NumValues></ObsVar>
+  <ActionVar vname="a"><NumValues>1</NumValues></ActionVar>
+  <RewardVar vname="r"/>
+</Variable>
+<InitialStateBelief>
+  <CondProb><Var>p0</Var><Parent>null</Parent><Parameter type="TBL">
+    <Entry><Instance>-</Instance><ProbTable>uniform</ProbTable></Entry></Parameter></CondProb>
+  <CondProb><Var>k0</Var><Parent>null</Parent><Parameter type="TBL">
+    <Entry><Instance>-</Instance><ProbTable>uniform</ProbTable></Entry></Parameter></CondProb>
+</InitialStateBelief>
+<StateTransitionFunction>
+  <CondProb><Var>p1</Var><Parent>a p0</Parent><Parameter type="TBL">
+    <Entry><Instance>* - -</Instance><ProbTable>identity</ProbTable></Entry>
+    <Entry><Instance>a0 s7 -</Instance><ProbTable>uniform</ProbTable></Entry></Parameter></CondProb>
+  <CondProb><Var>k1</Var><Parent>k0</Parent><Parameter type="TBL">
+    <Entry><Instance>- -</Instance><ProbTable>identity</ProbTable></Entry>
+    <Entry><Instance>s3 s4</Instance><ProbTable>0.5</ProbTable></Entry>
+    <Entry><Instance>s3 s3</Instance><ProbTable>0.5</ProbTable></Entry></Parameter></CondProb>
+</StateTransitionFunction>
+<ObsFunction>
+  <CondProb><Var>o</Var><Parent>a p1</Parent><Parameter type="TBL">
+    <Entry><Instance>* * -</Instance><ProbTable>0.5 0.5</ProbTable></Entry></Parameter></CondProb>
+</ObsFunction>
+<RewardFunction>
+  <Func><Var>r</Var><Parent>a p0</Parent><Parameter type="TBL">
+    <Entry><Instance>* s1</Instance><ValueTable>1</ValueTable></Entry></Parameter></Func>
+</RewardFunction>
+</pomdpx>
+"""
+
+
+def test_sparse_product_allocates_only_the_entries_that_come_out():
+    """90,000 product states, nearly deterministic: each child variable's step allocates its
+    non-zeros, not an (entries, values) block (that block was 0.6 GB here, and 11 GiB on SARSOP's
+    RockSample_11_11.pomdpx, refused); the entries are the product of the two tables'."""
+    from ignota.models.limits import memory_limit
+
+    with memory_limit("60M"):
+        m = parse_pomdpx(WIDE)
+    assert m.num_states == 90000 and m.is_sparse
+    t = m.transition.coalesce()
+    assert t._nnz() == (299 + 300) * (299 + 2)  # successors of p times successors of k, summed
+    index, values = t.indices(), t.values()
+
+    def p(s, s2):  # T(s' | s) from the two tables, s = p * 300 + k
+        tp = 1 / 300 if s // 300 == 7 else float(s // 300 == s2 // 300)
+        k, k2 = s % 300, s2 % 300
+        tk = 0.5 * (k2 in (3, 4)) if k == 3 else float(k == k2)
+        return tp * tk
+
+    rng = np.random.default_rng(0)
+    for j in rng.choice(t._nnz(), 200, replace=False).tolist() + [0, t._nnz() - 1]:
+        s, s2 = int(index[1, j]), int(index[2, j])
+        assert float(values[j]) == pytest.approx(p(s, s2), abs=1e-12)
+    row = index[1] == 7 * 300 + 3  # the one row that both tables spread
+    assert sorted(index[2, row].tolist()) == sorted(q * 300 + c for q in range(300) for c in (3, 4))
+    torch.testing.assert_close(torch.sparse.sum(t, dim=2).to_dense(), torch.ones(1, 90000, dtype=t.dtype))
+
 # --------------------------------------------------------------------------- .POMDP forms
 PREAMBLE = "discount: 0.9\nvalues: reward\nstates: a b c\nactions: x\nobservations: o\n"
 BODY = "T: x identity\nO: x : * : o 1\nR: x : * : * : * 1\n"
