@@ -308,6 +308,20 @@ class BeliefMDP:
         out = (self._work["block"] @ weighted.reshape(-1, n_a * n_s).T).T.reshape(-1, n_a, n_s)
         return out[0] if single else out
 
+    def backup_action_numpy(self, action: int, chosen: np.ndarray) -> np.ndarray:
+        """Row ``action`` of :meth:`backup_numpy`: ``sum_{o, s'} T[a, s, s'] O[a, s', o]
+        chosen[o, s']`` for ``chosen`` ``(O, S)``; returns ``(S,)``. A point-based backup needs
+        only the best action's vector, and its value at the belief is known beforehand."""
+        n_a, n_o, n_s = self.shape
+        if not self.sparse:
+            return self._np("backup_matrix")[action] @ chosen.reshape(n_o * n_s)
+        key = ("t", action)
+        if key not in self._work:  # T_a with terminal rows and columns zeroed, (S, S) CSR
+            block = self._work["block"]
+            self._work[key] = block[action * n_s:(action + 1) * n_s, action * n_s:(action + 1) * n_s].tocsr()
+        weighted = np.einsum("os,os->s", chosen, self._work["factor"][action])
+        return self._work[key] @ weighted
+
     def backup_vectors_numpy(self, vectors: np.ndarray) -> np.ndarray:
         """:meth:`backup_vectors` on a numpy array ``vectors`` ``(K, S)``; returns ``(A, O, K, S)``."""
         n_a, n_o, n_s = self.shape

@@ -103,6 +103,86 @@ def _sawtooth_kernel(b: np.ndarray, start: np.ndarray, length: np.ndarray, index
     return out, arg
 
 
+@njit(cache=True, nogil=True)
+def _sawtooth_rows_kernel(pointer: np.ndarray, states: np.ndarray, probs: np.ndarray, scratch: np.ndarray,
+                          start: np.ndarray, length: np.ndarray, index: np.ndarray, inverse: np.ndarray,
+                          delta: np.ndarray, first: int, last: int, skip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_sawtooth_kernel` on sparse queries: row ``m`` is ``probs[pointer[m]:pointer[m + 1]]``
+    at the states ``states[...]``. Each row is scattered into ``scratch`` ``(S,)`` (zeros, left
+    zeroed), then the same loop as there runs: the same values, bit for bit."""
+    n_r = pointer.shape[0] - 1
+    out = np.zeros(n_r, probs.dtype)
+    arg = np.full(n_r, -1, np.int64)
+    for m in range(n_r):
+        for j in range(pointer[m], pointer[m + 1]):
+            scratch[states[j]] = probs[j]
+        best = 0.0
+        for i in range(first, last):
+            d = delta[i]
+            if d >= 0.0 or i == skip[m]:
+                continue
+            phi = np.inf
+            for j in range(start[i], start[i] + length[i]):
+                v = scratch[index[j]] * inverse[j]
+                if v < phi:
+                    phi = v
+                    if phi * d >= best:
+                        break
+            if phi * d < best:
+                best = phi * d
+                arg[m] = i
+        out[m] = best
+        for j in range(pointer[m], pointer[m + 1]):
+            scratch[states[j]] = 0.0
+    return out, arg
+
+
+@njit(cache=True, nogil=True)
+def _rows_max_dot(vectors: np.ndarray, first: int, last: int, pointer: np.ndarray, states: np.ndarray,
+                  probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each sparse row ``m`` (as in :func:`_sawtooth_rows_kernel`), ``max_{first <= k < last}
+    vectors[k] . row_m`` and the first ``k`` reaching it (``-inf`` and ``first`` when there are no
+    vectors; ``0`` and ``first`` for an empty row, as numpy's ``argmax`` of zeros): the lower bound
+    over the support only."""
+    n_r = pointer.shape[0] - 1
+    best = np.full(n_r, -np.inf, probs.dtype)
+    arg = np.full(n_r, first, np.int64)
+    for k in range(first, last):
+        for r in range(n_r):
+            acc = 0.0
+            for j in range(pointer[r], pointer[r + 1]):
+                acc += probs[j] * vectors[k, states[j]]
+            if acc > best[r]:
+                best[r] = acc
+                arg[r] = k
+    return best, arg
+
+
+def _rows_dot(c: np.ndarray, pointer: np.ndarray, states: np.ndarray, probs: np.ndarray) -> np.ndarray:
+    """``c . row_m`` for each sparse row ``m``, ``(M,)``."""
+    rows = np.repeat(np.arange(pointer.shape[0] - 1), np.diff(pointer))
+    return np.bincount(rows, weights=c[states] * probs, minlength=pointer.shape[0] - 1)
+
+
+class _Rows:
+    """The unnormalised successors of a sparse belief as CSR rows over ``(a, o)``
+    (:meth:`BeliefMDP.successors_sparse`): row ``a O + o`` is ``probs[pointer[r]:pointer[r + 1]]``
+    at ``states[...]``; ``prob`` ``(A, O)`` their sums, ``P(o | b, a)``."""
+
+    __slots__ = ("pointer", "states", "probs", "prob", "nbytes")
+
+    def __init__(self, pointer: np.ndarray, states: np.ndarray, probs: np.ndarray, shape: tuple[int, int]):
+        self.pointer, self.states, self.probs = pointer, states, probs
+        rows = np.repeat(np.arange(pointer.shape[0] - 1), np.diff(pointer))
+        self.prob = np.bincount(rows, weights=probs, minlength=pointer.shape[0] - 1).reshape(shape)
+        self.nbytes = pointer.nbytes + states.nbytes + probs.nbytes + self.prob.nbytes
+
+    def child(self, row: int, p: float) -> tuple[np.ndarray, np.ndarray]:
+        """Row ``row`` normalised by ``p``: the successor belief ``(index, values)``."""
+        lo, hi = self.pointer[row], self.pointer[row + 1]
+        return self.states[lo:hi].copy(), self.probs[lo:hi] / p
+
+
 def _with_room(array: np.ndarray, used: int, extra: int) -> np.ndarray:
     """``array`` if ``extra`` more rows fit after its first ``used``; else a zeroed array of at
     least twice the rows holding those ``used`` rows (buffers that double when full)."""
@@ -173,11 +253,19 @@ class SawtoothUpperBound:
     values; it skips points early, see there); ``compiled=False`` is the plain numpy/torch path.
     """
 
-    def __init__(self, corners: Tensor, capacity: int = 256, compiled: bool = True):
+    def __init__(self, corners: Tensor, capacity: int = 256, compiled: bool = True, dense: bool = True):
         self.corners = corners
         c = corners.detach().cpu().numpy()
         self._c = c
         n_s = c.shape[0]
+        # ``dense=False``: the points are kept only as their support lists (below, with their
+        # entries in _list_value), never as (S, capacity) arrays; the compiled kernels only
+        # (HSVI's sparse beliefs, thousands of states)
+        self.dense = bool(dense)
+        if not dense and not compiled:
+            raise ValueError("a sawtooth without dense arrays needs the compiled kernel (compiled=True)")
+        if not dense:
+            capacity, n_s = 1, 1  # the dense arrays are unused placeholders
         self._points = np.zeros((capacity, n_s), c.dtype)
         # stored state-major, (S, capacity), so that the min over states in the sawtooth is an
         # elementwise minimum of contiguous slabs (numpy reduces a short last axis slowly)
@@ -199,20 +287,58 @@ class SawtoothUpperBound:
         self._list_length = np.zeros(capacity, np.int64)
         self._list_index = np.zeros(capacity * 8, np.int64)
         self._list_inverse = np.zeros(capacity * 8, c.dtype)
+        self._list_value = np.zeros(capacity * 8 if dense else 2048, c.dtype)  # b_i(s) (dense=False only)
         self._list_used = 0  # entries of _list_index in use
         self._listed = 0  # points with a list
+        if not dense:
+            self._delta, self._ids = np.zeros(256, c.dtype), np.zeros(256, np.int64)
+            self._list_start, self._list_length = np.zeros(256, np.int64), np.zeros(256, np.int64)
+            self._list_index, self._list_inverse = np.zeros(2048, np.int64), np.zeros(2048, c.dtype)
+            self._scratch = np.zeros(c.shape[0], c.dtype)
 
     def _out(self, array: np.ndarray) -> Tensor:
         return torch.from_numpy(np.array(array)).to(self.corners.device)
 
     @property
     def points(self) -> Tensor:
+        if not self.dense:  # (size, S) from the lists
+            pointer, states, values = self.point_rows()
+            dense = np.zeros((self.size, self._c.shape[0]), self._c.dtype)
+            dense[np.repeat(np.arange(self.size), np.diff(pointer)), states] = values
+            return self._out(dense)
         return self._out(self._points[: self.size])
 
     @property
     def values_at_points(self) -> Tensor:
         n = self.size
+        if not self.dense:
+            return self._out(self._delta[:n] + _rows_dot(self._c, *self.point_rows()))
         return self._out(self._delta[:n] + self._points[:n] @ self._c)
+
+    def point_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points as sparse rows ``(pointer, states, values)`` (``dense=False``: the lists,
+        which are kept contiguous and in point order)."""
+        n = self.size
+        if self.dense:
+            rows, states = np.nonzero(self._points[:n] > 0)
+            pointer = np.zeros(n + 1, np.int64)
+            pointer[1:] = np.cumsum(np.bincount(rows, minlength=n))
+            return pointer, states.astype(np.int64), self._points[:n][rows, states]
+        pointer = np.append(self._list_start[:n], self._list_used).astype(np.int64)
+        u = self._list_used
+        return pointer, self._list_index[:u], self._list_value[:u]
+
+    def evaluate_rows(self, pointer: np.ndarray, states: np.ndarray, probs: np.ndarray, start: int = 0) -> np.ndarray:
+        """:meth:`evaluate` on sparse rows (as :func:`_sawtooth_rows_kernel`), ``(M,)``: the same
+        values (the kernel loop of the compiled path, over a scattered copy of each row)."""
+        base = _rows_dot(self._c, pointer, states, probs)
+        n = self.size
+        if n <= start:
+            return base
+        scratch = self._scratch if not self.dense else np.zeros(self._c.shape[0], self._c.dtype)
+        skip = np.full(pointer.shape[0] - 1, -1, np.int64)
+        return base + _sawtooth_rows_kernel(pointer, states, probs, scratch, *self._lists(), self._delta,
+                                            start, n, skip)[0]
 
     def __call__(self, beliefs: Tensor, start: int = 0, chunk: int = 2_000_000) -> Tensor:
         """Upper bound at ``beliefs`` ``batch_shape + (S,)``; returns ``batch_shape``. With
@@ -252,10 +378,37 @@ class SawtoothUpperBound:
             best.scatter_reduce_(0, m, phi * tdelta[i], reduce="amin")
         return base + best.numpy()
 
+    def add_sparse(self, index: np.ndarray, values: np.ndarray, value: float) -> None:
+        """Add the point with entries ``values`` at the states ``index`` (increasing) and upper
+        value ``value``."""
+        if self.dense:
+            belief = np.zeros(self._c.shape[0], self._c.dtype)
+            belief[index] = values
+            return self.add(belief, value)
+        keep = values > 0
+        index, values = np.asarray(index[keep], np.int64), values[keep]
+        i, used, k = self.size, self._list_used, index.shape[0]
+        for name in ("_list_index", "_list_inverse", "_list_value"):
+            setattr(self, name, _with_room(getattr(self, name), used, k))
+        for name in ("_list_start", "_list_length", "_delta", "_ids"):
+            setattr(self, name, _with_room(getattr(self, name), i, 1))
+        self._list_index[used:used + k] = index
+        self._list_inverse[used:used + k] = 1.0 / np.maximum(values, _TINY)  # see add
+        self._list_value[used:used + k] = values
+        self._list_start[i], self._list_length[i] = used, k
+        self._delta[i] = value - float(values @ self._c[index])
+        self._ids[i] = self.next_id
+        self._list_used = used + k
+        self.next_id += 1
+        self.size = self._listed = i + 1
+
     def add(self, belief: Tensor | np.ndarray, value: float) -> None:
         """Add the point ``belief`` ``(S,)`` with upper value ``value``."""
         if isinstance(belief, Tensor):
             belief = belief.detach().cpu().numpy()
+        if not self.dense:
+            index = np.flatnonzero(belief > 0)
+            return self.add_sparse(index, belief[index], value)
         if self.size == self._points.shape[0]:
             grow = lambda t, axis=0: np.concatenate([t, np.zeros_like(t)], axis=axis)  # noqa: E731
             self._points, self._delta, self._support, self._ids = map(
@@ -295,7 +448,7 @@ class SawtoothUpperBound:
 
     def _lists(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The support lists of all points (rebuilt first where they are out of date)."""
-        if self._listed != self.size:
+        if self.dense and self._listed != self.size:
             n = self.size
             rows, states = np.nonzero(self._support[:n] > 0)  # row-major: point by point
             k = rows.shape[0]
@@ -320,6 +473,17 @@ class SawtoothUpperBound:
         """Keep only the points ``index`` (increasing integer indices, so that ids stay in order)."""
         index = index.cpu().numpy() if isinstance(index, Tensor) else np.asarray(index)
         k = index.shape[0]
+        if not self.dense:  # compact the lists, in point order
+            length = self._list_length[index]
+            entries = np.repeat(self._list_start[index] - (np.cumsum(length) - length), length) + np.arange(length.sum())
+            for name in ("_list_index", "_list_inverse", "_list_value"):
+                t = getattr(self, name)
+                t[:entries.shape[0]] = t[entries]
+            self._list_length[:k] = length
+            self._list_start[:k] = np.cumsum(length) - length
+            self._delta[:k], self._ids[:k] = self._delta[index], self._ids[index]
+            self._list_used, self.size, self._listed = int(length.sum()), k, k
+            return
         for name in ("_points", "_delta", "_support", "_ids"):
             t = getattr(self, name)
             t[:k] = t[index]
@@ -335,6 +499,13 @@ class SawtoothUpperBound:
         n = self.size
         if n < 2:
             return 0
+        if not self.dense:  # the points as sparse queries, each skipping itself
+            pointer, states, values = self.point_rows()
+            base = _rows_dot(self._c, pointer, states, values)
+            best, nearest = _sawtooth_rows_kernel(pointer, states, values, self._scratch, *self._lists(),
+                                                  self._delta, 0, n, np.arange(n, dtype=np.int64))
+            return self._drop_redundant_rows(pointer, states, values, (base + best) <= self._delta[:n] + base + 1e-12,
+                                             nearest)
         pts = self._points[:n]
         base = pts @ self._c
         vals = self._delta[:n] + base
@@ -353,6 +524,24 @@ class SawtoothUpperBound:
         # point i is redundant when some other point's sawtooth reaches its value
         redundant = (base + others.min(1)) <= vals + 1e-12
         return self._drop_redundant(pts, keep, redundant, others.argmin(1))
+
+    def _drop_redundant_rows(self, pointer: np.ndarray, states: np.ndarray, values: np.ndarray,
+                             redundant: np.ndarray, nearest: np.ndarray) -> int:
+        """:meth:`_drop_redundant` for points as sparse rows (``dense=False``)."""
+        keep = np.ones(self.size, dtype=bool)
+        for i in np.flatnonzero(redundant).tolist():
+            j = int(nearest[i])
+            if j > i and redundant[j] and keep[j]:
+                si, sj = states[pointer[i]:pointer[i + 1]], states[pointer[j]:pointer[j + 1]]
+                vi, vj = values[pointer[i]:pointer[i + 1]], values[pointer[j]:pointer[j + 1]]
+                if np.array_equal(si, sj) and bool(np.all(np.abs(vi - vj) <= 1e-8 + 1e-5 * np.abs(vj))):
+                    continue
+            keep[i] = False
+        keep[~redundant] = True
+        dropped = int((~keep).sum())
+        if dropped:
+            self.keep(np.flatnonzero(keep))
+        return dropped
 
     def _drop_redundant(self, pts: np.ndarray, keep: np.ndarray, redundant: np.ndarray, nearest: np.ndarray) -> int:
         """Drop the ``redundant`` points (``nearest[i]``: a point whose sawtooth reaches point
@@ -459,11 +648,21 @@ class HSVI:
     cache_bytes : the node cache's budget (emptied when full; successors in another half)
     compiled : the sawtooth's compiled kernel (:func:`_sawtooth_kernel`); ``False``: the plain
         numpy/torch path (the same values)
+    sparse_beliefs : keep trial beliefs as ``(states, values)`` over their support, successors
+        as sparse rows (:meth:`BeliefMDP.successors_sparse`), the sawtooth over each point's
+        support list (no dense point arrays), the lower bound as ``alpha[:, support] . values``
+        and the alpha backup only for the best action (its value at the belief is known from the
+        children's bounds). ``None`` (the default): when the model has at least
+        ``SPARSE_BELIEF_STATES`` states (RockSample[7,8]: a belief has at most 256 of 12,800);
+        the same bounds as the dense path (tested to 1e-9)
     """
+
+    #: the number of states from which trials keep beliefs sparse by default
+    SPARSE_BELIEF_STATES = 400
 
     def __init__(self, pomdp: TabularPOMDP, zeta: float = 0.5, max_depth: int | None = None, prune_every: int = 50,
                  sweeps: bool = True, deadline: float | None = None, cache: bool = True,
-                 cache_bytes: int = 256 * 2**20, compiled: bool = True):
+                 cache_bytes: int = 256 * 2**20, compiled: bool = True, sparse_beliefs: bool | None = None):
         if not 0.0 < pomdp.discount < 1.0:
             raise ValueError(f"HSVI needs a discount in (0, 1), got {pomdp.discount}")
         if not 0.0 < zeta <= 1.0:
@@ -482,7 +681,13 @@ class HSVI:
         self.b0 = live_belief(pomdp, pomdp.initial_belief)
         blind = blind_lower_bound(self.model)
         self.fib = fast_informed_bound(pomdp, self.model, deadline=deadline)
-        self.upper = SawtoothUpperBound(self.fib.max(0).values, compiled=compiled)
+        n_s = self.model.num_states
+        if sparse_beliefs is None:
+            sparse_beliefs = n_s >= self.SPARSE_BELIEF_STATES
+        self.sparse_beliefs = bool(sparse_beliefs)
+        if self.sparse_beliefs and not compiled:
+            raise ValueError("sparse_beliefs needs the compiled sawtooth (compiled=True)")
+        self.upper = SawtoothUpperBound(self.fib.max(0).values, compiled=compiled, dense=not self.sparse_beliefs)
         # CPU numpy working copies (see the class docstring)
         m = self.model
         self._device = m.device
@@ -500,7 +705,9 @@ class HSVI:
         self.trials = 0
         self.trace: list[dict] = []
         self.seconds = 0.0
-        self._visited = np.zeros((1024, m.num_states), self._b0.dtype)  # the first _n_visited rows
+        # visited beliefs: the first _n_visited rows (sparse beliefs: a list of (states, values))
+        self._visited = np.zeros((1024 if not self.sparse_beliefs else 0, m.num_states), self._b0.dtype)
+        self._visited_sparse: list[tuple[np.ndarray, np.ndarray]] = []
         self._n_visited = 0
         self._pruned_sizes = (0, 0)
         # belief nodes reached by trials (see _node): rounded belief bytes -> _Node
@@ -568,6 +775,8 @@ class HSVI:
         """Upper bound at the unnormalised successors ``tau`` ``(A, O, S)``, evaluated only at the
         flat indices ``live`` (the others have probability zero, hence value zero; with
         ``start``, the bound of the points from ``start`` on, infinite off ``live``)."""
+        if isinstance(tau, _Rows):
+            return self._rows_upper(tau, start)
         flat = tau.reshape(-1, tau.shape[-1])[live]
         if start == 0:
             out = np.zeros(tau.shape[0] * tau.shape[1], tau.dtype)
@@ -577,7 +786,22 @@ class HSVI:
             out[live] = self.upper.evaluate(flat, start)
         return out.reshape(tau.shape[:2])
 
-    def _node(self, b: np.ndarray) -> _Node:
+    def _rows_upper(self, rows: _Rows, start: int = 0) -> np.ndarray:
+        """:meth:`_sparse_upper` on sparse successors: ``min(FIB, sawtooth)`` over each row's
+        support (zero on empty rows), or with ``start`` the sawtooth of the points from ``start``
+        on (infinite on empty rows)."""
+        shape = rows.prob.shape
+        saw = self.upper.evaluate_rows(rows.pointer, rows.states, rows.probs, start)
+        empty = np.diff(rows.pointer) == 0
+        if start == 0:
+            fib = _rows_max_dot(self._fib, 0, self._fib.shape[0], rows.pointer, rows.states, rows.probs)[0]
+            out = np.minimum(fib, saw)
+            out[empty] = 0.0
+        else:
+            out = np.where(empty, np.inf, saw)
+        return out.reshape(shape)
+
+    def _node(self, b: np.ndarray | tuple[np.ndarray, np.ndarray]) -> _Node:
         """The cached node of belief ``b`` ``(S,)`` (a new one the first time). Beliefs are matched
         after rounding to 1e-10, and a match's own belief is used from then on (a trial through a
         near-duplicate continues from the first copy; every bound there is computed for that copy,
@@ -586,11 +810,16 @@ class HSVI:
         ``cache_bytes / 2``) it is emptied: it only holds what can be recomputed."""
         if not self.cache:
             return _Node(b)
-        key = np.round(b, 10).tobytes()
+        if isinstance(b, tuple):  # (states, values): the dense key's non-zero entries
+            rounded = np.round(b[1], 10)
+            nonzero = rounded != 0
+            key = b[0][nonzero].tobytes() + rounded[nonzero].tobytes()
+        else:
+            key = np.round(b, 10).tobytes()
         node = self._nodes.get(key)
         self.cache_hits += node is not None
         if node is None:
-            size = b.nbytes + 8 * self._shape[0] * self._shape[1] + 200
+            size = (b[0].nbytes + b[1].nbytes if isinstance(b, tuple) else b.nbytes) + 8 * self._shape[0] * self._shape[1] + 200
             if self._node_bytes + size > self.cache_bytes:
                 self._nodes.clear()
                 self._node_bytes = self._tau_bytes = 0
@@ -602,7 +831,10 @@ class HSVI:
         """``tau`` ``(A, O, S)`` of ``node``'s belief, from the cache where it was kept."""
         if node.tau is not None:
             return node.tau
-        tau = self.model.successors_numpy(node.b)
+        if self.sparse_beliefs:
+            tau = _Rows(*self.model.successors_sparse(*node.b), self._shape[:2])
+        else:
+            tau = self.model.successors_numpy(node.b)
         if self.cache and self._tau_bytes + tau.nbytes <= self.cache_bytes // 2:
             node.tau = tau
             self._tau_bytes += tau.nbytes
@@ -627,6 +859,8 @@ class HSVI:
         down and combining them with the vectors and points added since (exact: the lower
         bound is a max over vectors and the upper bound a min over points)."""
         node, tau = entry["node"], entry["tau"]
+        if isinstance(tau, _Rows):
+            return self._update_sparse(entry)
         b = node.b
         n_a, n_o, n_s = self._shape
         n_old = entry["n_vectors"]
@@ -651,6 +885,43 @@ class HSVI:
         if value < current - 1e-12:
             self.upper.add(b, value)
 
+    def _update_sparse(self, entry: dict) -> None:
+        """:meth:`_update` at a sparse belief: the lower bound over the support, and only the
+        best action's alpha vector is formed (``cand[a] . b = R_a . b + gamma sum_o
+        alpha_{k(a, o)} . tau[a, o]``, known from the children's lower bounds)."""
+        node, rows = entry["node"], entry["tau"]
+        index, values = node.b
+        n_a, n_o, _ = self._shape
+        n_old = entry["n_vectors"]
+        k, low = entry["k"].reshape(-1), entry["low"].reshape(-1)
+        if self._n_vec > n_old:
+            low_new, k_new = _rows_max_dot(self._vec, n_old, self._n_vec, rows.pointer, rows.states, rows.probs)
+            better = low_new > low
+            k, low = np.where(better, k_new, k), np.where(better, low_new, low)
+        up_tau = self._children_upper(node, rows, entry["live"])
+        reward = self._reward[:, index] @ values  # (A,)
+        vals = reward + self._gamma * low.reshape(n_a, n_o).sum(1)
+        a = int(vals.argmax())
+        single = np.array([0, index.shape[0]], np.int64)
+        if vals[a] > float(_rows_max_dot(self._vec, 0, self._n_vec, single, index, values)[0][0]) + 1e-12:
+            chosen = self._vec[k.reshape(n_a, n_o)[a]]  # (O, S)
+            self._append((self._reward[a] + self._gamma * self.model.backup_action_numpy(a, chosen))[None], np.array([a]))
+        value = float((reward + self._gamma * up_tau.sum(-1)).max())
+        since = self.upper.first_index(entry["up_b_id"])
+        current = min(entry["up_b"], float(self.upper.evaluate_rows(single, index, values, since)[0]))
+        if value < current - 1e-12:
+            self.upper.add_sparse(index, values, value)
+
+    def _children_lower(self, tau: np.ndarray | _Rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(P(o | b, a), max_k alpha_k . tau[a, o], argmax)``, each ``(A, O)``, at a node's
+        unnormalised successors (dense ``(A, O, S)`` or sparse rows)."""
+        shape = self._shape
+        if isinstance(tau, _Rows):
+            low, k = _rows_max_dot(self._vec, 0, self._n_vec, tau.pointer, tau.states, tau.probs)
+            return tau.prob, low.reshape(shape[:2]), k.reshape(shape[:2])
+        vals = (tau.reshape(-1, shape[2]) @ self._vectors.T).reshape(shape[0], shape[1], -1)
+        return tau.sum(-1), vals.max(-1), vals.argmax(-1)
+
     def depth_limit(self, epsilon: float) -> int:
         """The most nodes a trial of precision ``epsilon`` descends: ``max_depth``, or (``None``)
         the depth past which ``eps gamma^-t`` exceeds the widest possible gap ``W``, where every
@@ -670,7 +941,11 @@ class HSVI:
         shape = self._shape
         path = []
         started = time.perf_counter()
-        node = self._node(self._b0)
+        if self.sparse_beliefs:
+            index = np.flatnonzero(self._b0 > 0)
+            node = self._node((index, self._b0[index]))
+        else:
+            node = self._node(self._b0)
         threshold = epsilon
         lo, up = self.bounds()
         up_b_id = self.upper.next_id
@@ -682,15 +957,13 @@ class HSVI:
                 if now > deadline or (self.max_depth is None and now - started > (deadline - started) / 4):
                     break
             b = node.b
-            tau = self._successors(node)  # (A, O, S) unnormalised successors
-            prob = tau.sum(-1)
+            tau = self._successors(node)  # (A, O, S) unnormalised successors (or sparse rows)
             n_vec = self._n_vec
-            vals = (tau.reshape(-1, shape[2]) @ self._vectors.T).reshape(shape[0], shape[1], -1)
-            k = vals.argmax(-1)  # (A, O)
-            low = vals.max(-1)
+            prob, low, k = self._children_lower(tau)  # (A, O) each
             live = np.flatnonzero(prob.reshape(-1) > 0)  # children that can occur
             up_tau = self._children_upper(node, tau, live)  # (A, O), zero where P(o | b, a) = 0
-            q = self._reward @ b + gamma * up_tau.sum(-1)
+            reward = self._reward[:, b[0]] @ b[1] if isinstance(b, tuple) else self._reward @ b
+            q = reward + gamma * up_tau.sum(-1)
             a = int(q.argmax())
             path.append({"node": node, "tau": tau, "live": live, "k": k, "low": low, "n_vectors": n_vec,
                          "up_b": up, "up_b_id": up_b_id})
@@ -702,7 +975,7 @@ class HSVI:
             if not score[o] > 0:
                 break
             p = float(pa[o])
-            node = self._node(tau[a, o] / p)
+            node = self._node(tau.child(a * shape[1] + o, p) if isinstance(tau, _Rows) else tau[a, o] / p)
             lo, up = float(low[a, o]) / p, float(up_tau[a, o]) / p
             up_b_id = self.upper.next_id
         for entry in reversed(path):
@@ -717,6 +990,10 @@ class HSVI:
         n, k = self._n_visited, len(beliefs)
         if not k:
             return
+        if self.sparse_beliefs:
+            self._visited_sparse.extend(b if isinstance(b, tuple) else (np.flatnonzero(b > 0), b[b > 0]) for b in beliefs)
+            self._n_visited = n + k
+            return
         self._visited = _with_room(self._visited, n, k)
         self._visited[n:n + k] = beliefs
         self._n_visited = n + k
@@ -725,6 +1002,12 @@ class HSVI:
         """The last ``max_beliefs`` distinct beliefs among the last ``4 max_beliefs`` visited, in
         order of their last visit ``(N, S)`` (trials at discount 0.999 cycle through a few hundred
         beliefs: a sweep would back repeats up twice)."""
+        if self.sparse_beliefs:  # a list of (states, values), by the exact entries
+            last: dict[bytes, int] = {}
+            recent_list = self._visited_sparse[max(0, self._n_visited - 4 * max_beliefs):self._n_visited]
+            for i, (index, values) in enumerate(recent_list):
+                last[index.tobytes() + values.tobytes()] = i
+            return [recent_list[i] for i in sorted(last.values())[-max_beliefs:]]
         recent = self._visited[max(0, self._n_visited - 4 * max_beliefs):self._n_visited]
         _, first = np.unique(recent[::-1], axis=0, return_index=True)  # each belief's last visit
         return recent[np.sort(recent.shape[0] - 1 - first)[-max_beliefs:]]  # a fresh array
@@ -736,6 +1019,8 @@ class HSVI:
         many were added. Runs in torch on CPU views of the working arrays."""
         if not self._n_visited:
             return 0
+        if self.sparse_beliefs:
+            return self._sweep_sparse(max_beliefs)
         pts_np = self._recent_beliefs(max_beliefs)  # (N, S)
         n_a, n_o, n_s = self._shape
         vectors = torch.from_numpy(self._vectors)
@@ -762,10 +1047,46 @@ class HSVI:
             added += int(keep.sum())
         return added
 
+    def _sweep_sparse(self, max_beliefs: int) -> int:
+        """:meth:`sweep` over sparse beliefs, one at a time (as :meth:`_update_sparse`: the value
+        of each action's backup from the children's lower bounds, then the best action's vector
+        only); the vectors as they were at the start, as the dense sweep."""
+        n_a, n_o, _ = self._shape
+        n_vec = self._n_vec
+        added = 0
+        for index, values in self._recent_beliefs(max_beliefs):
+            rows = _Rows(*self.model.successors_sparse(index, values), self._shape[:2])
+            low, k = _rows_max_dot(self._vec, 0, n_vec, rows.pointer, rows.states, rows.probs)
+            vals = self._reward[:, index] @ values + self._gamma * low.reshape(n_a, n_o).sum(1)
+            a = int(vals.argmax())
+            single = np.array([0, index.shape[0]], np.int64)
+            if vals[a] - float(_rows_max_dot(self._vec, 0, n_vec, single, index, values)[0][0]) > 1e-9:
+                chosen = self._vec[k.reshape(n_a, n_o)[a]]
+                self._append((self._reward[a] + self._gamma * self.model.backup_action_numpy(a, chosen))[None],
+                             np.array([a]))
+                added += 1
+        return added
+
     def prune(self) -> None:
         """Keep the lower-bound vectors that are best at some visited belief or at ``b0``
         (passive bounded pruning, HSVI2); drop redundant upper points."""
-        if self._n_visited:
+        if self._n_visited and self.sparse_beliefs:
+            n = self._n_visited
+            if n > 20000:  # keep the last 20000
+                del self._visited_sparse[:n - 20000]
+                self._n_visited = n = 20000
+            index = np.flatnonzero(self._b0 > 0)
+            beliefs = self._visited_sparse + [(index, self._b0[index])]
+            pointer = np.zeros(len(beliefs) + 1, np.int64)
+            pointer[1:] = np.cumsum([b[0].shape[0] for b in beliefs])
+            states = np.concatenate([b[0] for b in beliefs])
+            probs = np.concatenate([b[1] for b in beliefs])
+            best = np.unique(_rows_max_dot(self._vec, 0, self._n_vec, pointer, states, probs)[1])
+            keep = np.unique(np.concatenate([np.arange(self._shape[0]), best]))
+            vec, act = self._vec[keep], self._act[keep]
+            self._n_vec = keep.shape[0]
+            self._vec[: self._n_vec], self._act[: self._n_vec] = vec, act
+        elif self._n_visited:
             n = self._n_visited
             if n > 20000:  # keep the last 20000
                 self._visited[:20000] = self._visited[n - 20000:n].copy()

@@ -34,6 +34,44 @@ __all__ = ["resumable_hsvi", "hsvi_state", "load_hsvi_state"]
 _KIND = "hsvi-checkpoint"
 _SAWTOOTH = ("_points", "_delta", "_support", "_ids")  # row-major (size, ...)
 _SAWTOOTH_T = ("_inv", "_mask")  # state-major (S, size)
+_SAWTOOTH_LISTS = ("_list_index", "_list_inverse", "_list_value")  # (entries,): a sawtooth without dense arrays
+
+
+def _sparse_state(solver: HSVI) -> dict[str, Any]:
+    """The visited beliefs and the sawtooth of a solver with sparse beliefs, as sparse rows."""
+    up = solver.upper
+    n, used = up.size, up._list_used
+    visited = solver._visited_sparse[: solver._n_visited]
+    pointer = np.zeros(len(visited) + 1, np.int64)
+    pointer[1:] = np.cumsum([b[0].shape[0] for b in visited])
+    state = {"sparse_beliefs": True, "visited": np.zeros((0, solver._shape[2])), "visited_pointer": pointer,
+             "visited_states": np.concatenate([b[0] for b in visited] or [np.zeros(0, np.int64)]),
+             "visited_values": np.concatenate([b[1] for b in visited] or [np.zeros(0)]),
+             "upper_delta": up._delta[:n].copy(), "upper_ids": up._ids[:n].copy(),
+             "upper_list_length": up._list_length[:n].copy()}
+    for name in _SAWTOOTH_LISTS:
+        state["upper" + name] = getattr(up, name)[:used].copy()
+    return state
+
+
+def _load_sparse_state(solver: HSVI, state: dict[str, Any]) -> None:
+    pointer = np.asarray(state["visited_pointer"]).astype(np.int64)
+    states, values = np.asarray(state["visited_states"]).astype(np.int64), np.asarray(state["visited_values"])
+    solver._visited_sparse = [(states[pointer[i]:pointer[i + 1]].copy(), values[pointer[i]:pointer[i + 1]].copy())
+                              for i in range(pointer.shape[0] - 1)]
+    solver._n_visited = len(solver._visited_sparse)
+    up = solver.upper
+    n = int(state["upper_size"])
+    length = np.asarray(state["upper_list_length"]).astype(np.int64).reshape(-1)
+    up._list_length = np.concatenate([length, np.zeros(max(1, n), np.int64)])
+    up._list_start = np.concatenate([np.cumsum(length) - length, np.zeros(max(1, n), np.int64)])
+    up._delta = np.concatenate([np.asarray(state["upper_delta"]).reshape(-1), np.zeros(max(1, n))])
+    up._ids = np.concatenate([np.asarray(state["upper_ids"]).astype(np.int64).reshape(-1), np.zeros(max(1, n), np.int64)])
+    for name in _SAWTOOTH_LISTS:
+        t = np.asarray(state["upper" + name]).reshape(-1)
+        setattr(up, name, np.concatenate([t.astype(np.int64) if name == "_list_index" else t, np.zeros(max(1, t.shape[0]), t.dtype if name != "_list_index" else np.int64)]))
+    up._list_used = int(length.sum())
+    up.size = up._listed = n
 
 
 def hsvi_state(solver: HSVI) -> dict[str, Any]:
@@ -47,6 +85,8 @@ def hsvi_state(solver: HSVI) -> dict[str, Any]:
         "fib": solver._fib.copy(), "corners": up._c.copy(), "upper_size": n, "upper_next_id": int(up.next_id),
         "trials": int(solver.trials), "seconds": float(solver.seconds), "trace": [dict(t) for t in solver.trace],
     }
+    if solver.sparse_beliefs:
+        return {**state, **_sparse_state(solver)}
     for name in _SAWTOOTH:
         state["upper" + name] = getattr(up, name)[:n].copy()
     for name in _SAWTOOTH_T:
@@ -61,8 +101,12 @@ def load_hsvi_state(solver: HSVI, state: dict[str, Any]) -> None:
     if vec.ndim != 2 or vec.shape[1] != solver._shape[2] or act.shape != (vec.shape[0],):
         raise ValueError(f"an HSVI state of {vec.shape[-1]} states does not fit a model of {solver._shape[2]}")
     solver._vec, solver._act, solver._n_vec = vec.copy(), act.copy(), vec.shape[0]
+    if bool(state.get("sparse_beliefs", False)) != solver.sparse_beliefs:
+        raise ValueError("an HSVI state with sparse beliefs does not fit a solver with dense ones, or the reverse "
+                         "(HSVI's sparse_beliefs)")
     visited = np.asarray(state["visited"]).reshape(-1, solver._shape[2])
-    solver._visited = np.zeros((max(1024, visited.shape[0]), solver._shape[2]), solver._b0.dtype)
+    solver._visited = np.zeros((max(1024, visited.shape[0]) if not solver.sparse_beliefs else 0, solver._shape[2]),
+                               solver._b0.dtype)
     solver._visited[: visited.shape[0]] = visited
     solver._n_visited = visited.shape[0]
     solver._pruned_sizes = tuple(int(x) for x in state["pruned_sizes"])
@@ -72,6 +116,13 @@ def load_hsvi_state(solver: HSVI, state: dict[str, Any]) -> None:
     up._c = np.asarray(state["corners"]).copy()
     up.corners = torch.from_numpy(up._c.copy()).to(solver._device)
     n = int(state["upper_size"])
+    solver.trials = int(state["trials"])
+    solver.seconds = float(state["seconds"])
+    solver.trace = [dict(t) for t in state["trace"]]
+    if solver.sparse_beliefs:
+        up.next_id = int(state["upper_next_id"])
+        _load_sparse_state(solver, state)
+        return
     if "upper_ids" not in state:  # a checkpoint from before point ids: number the points in order
         state = {**state, "upper_ids": np.arange(n, dtype=np.int64), "upper_next_id": n}
     for name in _SAWTOOTH:

@@ -388,3 +388,107 @@ def test_sweep_backs_up_each_recent_belief_once():
     limited.sweep(max_beliefs=3)
     last.sweep(max_beliefs=3)
     assert np.array_equal(limited._vectors, last._vectors)
+
+
+@pytest.mark.parametrize("density", [0.3, 1.0])
+def test_sawtooth_without_dense_arrays_is_the_dense_one_exactly(density):
+    """The sawtooth kept as support lists only (``dense=False``, HSVI's sparse beliefs) gives the
+    dense one's values bit for bit on dense and on sparse-row queries, from any start index,
+    prunes the same points and rebuilds the points it holds."""
+    rng = np.random.default_rng(int(7 * density))
+    n_s = 10
+    corners = torch.from_numpy(rng.uniform(5.0, 10.0, n_s))
+    dense, lists = SawtoothUpperBound(corners, capacity=2), SawtoothUpperBound(corners, dense=False)
+    pts = _random_points(rng, 120, n_s, density)
+    pts[90:100] = pts[:10]
+    for k, p in enumerate(pts):
+        value = float(p @ corners.numpy()) - rng.uniform(0.0, 3.0) + (0.5 if k >= 90 else 0.0)
+        dense.add(p, value)
+        index = np.flatnonzero(p > 0)
+        lists.add_sparse(index, p[index], value) if k % 2 else lists.add(p, value)
+    queries = np.concatenate([_random_points(rng, 50, n_s, density), pts[:20], 0.3 * pts[20:30]])
+    rows, states = np.nonzero(queries > 0)
+    pointer = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=queries.shape[0]))])
+    for start in (0, 1, 57, 119, 120):
+        want = dense.evaluate(queries, start)
+        assert np.array_equal(want, lists.evaluate(queries, start)), start
+        assert np.allclose(want, lists.evaluate_rows(pointer, states, queries[rows, states], start), rtol=0, atol=1e-12)
+        assert np.allclose(want, dense.evaluate_rows(pointer, states, queries[rows, states], start), rtol=0, atol=1e-12)
+    assert np.allclose(dense.values_at_points.numpy(), lists.values_at_points.numpy(), rtol=0, atol=1e-12)
+    assert dense.prune() == lists.prune() > 0
+    assert np.array_equal(dense._ids[: dense.size], lists._ids[: lists.size])
+    assert torch.equal(dense.points, lists.points)
+    assert np.array_equal(dense.evaluate(queries), lists.evaluate(queries))
+    lists.add(pts[0], float(pts[0] @ corners.numpy()) - 4.0)  # appending after the compaction
+    dense.add(pts[0], float(pts[0] @ corners.numpy()) - 4.0)
+    assert np.array_equal(dense.evaluate(queries), lists.evaluate(queries))
+    with pytest.raises(ValueError, match="compiled"):
+        SawtoothUpperBound(corners, dense=False, compiled=False)
+
+
+def test_lower_bound_over_the_support_is_the_dense_product():
+    """``_rows_max_dot`` (the lower bound at sparse rows, over a range of vectors) equals the
+    dense product's max and argmax, empty rows included."""
+    from ignota.policies.hsvi import _rows_max_dot
+
+    rng = np.random.default_rng(5)
+    vectors = rng.normal(size=(30, 14))
+    queries = _random_points(rng, 25, 14, 0.3) * rng.uniform(0.1, 1.0, (25, 1))
+    queries[[3, 17]] = 0.0
+    rows, states = np.nonzero(queries > 0)
+    pointer = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=25))])
+    for first, last in ((0, 30), (12, 30), (29, 30)):
+        best, arg = _rows_max_dot(vectors, first, last, pointer, states, queries[rows, states])
+        dense = queries @ vectors[first:last].T
+        assert np.allclose(best, dense.max(1), rtol=0, atol=1e-12)
+        assert np.array_equal(arg, dense.argmax(1) + first)
+
+
+def _sparse_random_pomdp(seed, s=8, a=3, o=4, discount=0.95):
+    """A random POMDP with zeros in T and O (observations of probability zero: empty successor
+    rows) and a terminal state."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.rand(a, s, s, generator=g) * (torch.rand(a, s, s, generator=g) < 0.4) + 0.01 * torch.eye(s)
+    z = torch.rand(a, s, o, generator=g) * (torch.rand(a, s, o, generator=g) < 0.4)
+    z[:, :, 0] += 0.05
+    r = torch.randn(a, s, generator=g)
+    terminal = torch.zeros(s, dtype=torch.bool)
+    terminal[-1] = True
+    b0 = torch.full((s,), 1.0 / (s - 1))
+    b0[-1] = 0.0
+    return TabularPOMDP.from_arrays(t / t.sum(-1, keepdim=True), z / z.sum(-1, keepdim=True), r, b0,
+                                    discount=discount, terminal=terminal)
+
+
+@pytest.mark.parametrize("make", [lambda: tiger(discount=0.95), lambda: random_pomdp(0, s=6, a=3, o=3, discount=0.95),
+                                  lambda: random_pomdp(1, s=7, a=2, o=4, discount=0.9), lambda: _sparse_random_pomdp(2)],
+                         ids=["tiger", "random0", "random1", "zeros"])
+def test_sparse_beliefs_give_the_dense_bounds(make):
+    """Trials over sparse beliefs (successors as sparse rows, the sawtooth over support lists,
+    the lower bound over the support, one action's backup, sparse sweeps and pruning) give the
+    dense path's bounds to 1e-9 trial by trial, with the same points."""
+    p = make()
+    dense, sparse = HSVI(p, prune_every=7, sparse_beliefs=False), HSVI(p, prune_every=7, sparse_beliefs=True)
+    assert not dense.sparse_beliefs and sparse.sparse_beliefs and not sparse.upper.dense
+    for _ in range(30):
+        dense.run(gap=1e-7, max_trials=dense.trials + 1)
+        sparse.run(gap=1e-7, max_trials=sparse.trials + 1)
+        assert np.allclose(dense.bounds(), sparse.bounds(), rtol=0, atol=1e-9)
+    # the same points; the vectors may differ by which of two vectors equal at every visited
+    # belief pruning keeps (ties broken after sums in another order), not in the bound there
+    assert dense.upper.size == sparse.upper.size and abs(dense._n_vec - sparse._n_vec) <= 0.05 * dense._n_vec
+    visited = torch.from_numpy(dense._visited[: dense._n_visited])
+    assert torch.allclose(dense.lower_bound(visited), sparse.lower_bound(visited), rtol=0, atol=1e-9)
+    beliefs = _beliefs(p.num_states, 50, 2)
+    for bound in ("lower_bound", "upper_bound"):
+        assert torch.allclose(getattr(dense, bound)(beliefs), getattr(sparse, bound)(beliefs), rtol=0, atol=1e-9)
+    assert sparse._n_visited == dense._n_visited > 0 and len(sparse._visited_sparse) == sparse._n_visited
+    assert sparse.cache_hits == dense.cache_hits
+
+
+def test_sparse_beliefs_are_chosen_by_size(monkeypatch):
+    assert not HSVI(tiger()).sparse_beliefs
+    monkeypatch.setattr(HSVI, "SPARSE_BELIEF_STATES", 2)
+    assert HSVI(tiger()).sparse_beliefs
+    with pytest.raises(ValueError, match="compiled"):
+        HSVI(tiger(), compiled=False)

@@ -104,3 +104,25 @@ def test_a_run_killed_mid_chunk_resumes_from_the_last_checkpoint(tmp_path, monke
     assert load_tree(path, "hsvi-checkpoint")["state"]["trials"] == 12
     resumed = resumable_hsvi(p, path, gap=1e-9, max_trials=25, every=4)
     assert (resumed.lower, resumed.upper, resumed.trials) == (whole.lower, whole.upper, 25)
+
+
+def test_sparse_beliefs_resume_as_uninterrupted(tmp_path):
+    """A solver with sparse beliefs (visited beliefs and sawtooth lists saved as sparse rows)
+    resumes to the uninterrupted run's bounds, bit for bit; a state of the other kind is refused."""
+    p = tiger().to(dtype=torch.float64)
+    whole = hsvi(p, gap=1e-9, max_trials=25, sparse_beliefs=True)
+    path = tmp_path / "h.npz"
+    part = resumable_hsvi(p, path, gap=1e-9, max_trials=11, every=4, sparse_beliefs=True)
+    resumed = resumable_hsvi(p, path, gap=1e-9, max_trials=25, every=4, sparse_beliefs=True)
+    assert (part.lower, part.upper) != (whole.lower, whole.upper)
+    assert (resumed.lower, resumed.upper, resumed.trials) == (whole.lower, whole.upper, 25)
+    assert torch.equal(resumed.alpha.vectors, whole.alpha.vectors)
+    solver = HSVI(p, sparse_beliefs=True)
+    from ignota.models.serialize import load_tree
+
+    state = load_tree(path, "hsvi-checkpoint")["state"]
+    load_hsvi_state(solver, state)
+    _same_state(hsvi_state(solver), {**state, "trace": hsvi_state(solver)["trace"]})
+    assert solver.bounds() == (resumed.lower, resumed.upper)
+    with pytest.raises(ValueError, match="sparse beliefs"):
+        load_hsvi_state(HSVI(p), state)
