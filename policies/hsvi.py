@@ -183,6 +183,30 @@ class _Rows:
         return self.states[lo:hi].copy(), self.probs[lo:hi] / p
 
 
+#: trial beliefs drop the entries below this fraction of their largest (:func:`_trim`)
+TRIM = 1e-10
+
+
+def _trim(b: np.ndarray | tuple[np.ndarray, np.ndarray]) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """The belief ``b`` (dense, or ``(states, values)``) with the entries below ``TRIM`` times its
+    largest set to zero and renormalised (as ZMDP drops entries below 1e-10 in its sparse
+    products). A belief driven towards a face of the simplex geometrically (paint.95: ``b(s0) =
+    0.5 * 0.1^t``) is otherwise a new belief at every step, with a tiny entry that makes its
+    sawtooth point useless at the next one (``phi = b(s) / b_i(s)``), and trials never stop. Only
+    where a trial goes next changes: the parent's backups use its exact successors, and the
+    point added at the trimmed belief is that belief's own backup, so the bounds stay true."""
+    values = b[1] if isinstance(b, tuple) else b
+    small = values < TRIM * values.max()
+    if not bool((small & (values > 0)).any()):
+        return b
+    if isinstance(b, tuple):
+        keep = ~small
+        kept = values[keep]
+        return b[0][keep], kept / kept.sum()
+    out = np.where(small, 0.0, values)
+    return out / out.sum()
+
+
 def _with_room(array: np.ndarray, used: int, extra: int) -> np.ndarray:
     """``array`` if ``extra`` more rows fit after its first ``used``; else a zeroed array of at
     least twice the rows holding those ``used`` rows (buffers that double when full)."""
@@ -210,7 +234,8 @@ def blind_lower_bound(model: BeliefMDP) -> AlphaVectors:
 
 
 def fast_informed_bound(pomdp: TabularPOMDP, model: BeliefMDP, tolerance: float = 1e-9,
-                        max_iterations: int = 100_000, deadline: float | None = None) -> Tensor:
+                        max_iterations: int = 100_000, deadline: float | None = None,
+                        mdp_deadline: float | None = None) -> Tensor:
     """The fast informed bound ``Q[a, s]`` ``(A, S)`` (Hauskrecht 2000):
     ``Q(a, s) = R(a, s) + gamma sum_o max_a' sum_s' T(s, a, s') O(a, s', o) Q(a', s')``.
 
@@ -219,10 +244,13 @@ def fast_informed_bound(pomdp: TabularPOMDP, model: BeliefMDP, tolerance: float 
     raised by their Bellman-residual margin so that they are an upper bound whether or not
     they converged, and iterated; the operator is monotone and maps upper bounds to upper
     bounds, so every iterate is an upper bound on ``V*``: stopping early at ``deadline`` (a
-    :func:`time.perf_counter` value) or ``max_iterations`` leaves a valid, looser bound."""
+    :func:`time.perf_counter` value) or ``max_iterations`` leaves a valid, looser bound.
+    ``mdp_deadline`` (default ``deadline``) stops the policy iteration instead (a cut policy
+    iteration leaves a much looser start than cut FIB iterations: RockSample[7,8]'s upper
+    bound at ``b0`` was 268 instead of 27.7 when a loaded machine cut it at 2 s)."""
     from .value_iteration import mdp_upper_margin, policy_iteration
 
-    mdp = policy_iteration(pomdp, deadline=deadline)
+    mdp = policy_iteration(pomdp, deadline=deadline if mdp_deadline is None else max(mdp_deadline, deadline or 0.0))
     gamma = model.discount
     margin = mdp_upper_margin(mdp)
     q = (mdp.q_values.to(dtype=model.dtype, device=model.device) + margin) * model.live.to(model.dtype)
@@ -255,7 +283,7 @@ class SawtoothUpperBound:
 
     def __init__(self, corners: Tensor, capacity: int = 256, compiled: bool = True, dense: bool = True):
         self.corners = corners
-        c = corners.detach().cpu().numpy()
+        c = corners.detach().cpu().numpy().copy()  # (lower_corner changes it)
         self._c = c
         n_s = c.shape[0]
         # ``dense=False``: the points are kept only as their support lists (below, with their
@@ -279,6 +307,7 @@ class SawtoothUpperBound:
         self._ids = np.zeros(capacity, np.int64)
         self.next_id = 0
         self.size = 0
+        self.corner_version = 0  # counts the changes of the corner values (lower_corner)
         # the compiled path (:func:`_sawtooth_kernel`) reads each point's support as a list:
         # point i's states are _list_index[_list_start[i]:_list_start[i] + _list_length[i]]
         # (appended by add, rebuilt by keep or when the arrays were set from outside)
@@ -377,6 +406,29 @@ class SawtoothUpperBound:
             phi = torch.addcmul(tmask[i], tb[m], tinv[i]).amin(-1)
             best.scatter_reduce_(0, m, phi * tdelta[i], reduce="amin")
         return base + best.numpy()
+
+    def lower_corner(self, state: int, value: float) -> bool:
+        """Lower the corner value ``c[state]`` to ``value`` (an upper bound on ``V*`` at the corner
+        belief ``e_state``, as a backup there gives) if that is lower; returns whether it was.
+        Every point's offset ``v_i - c . b_i`` follows, so each interpolation stays an upper
+        bound. A corner belief's backup is kept this way rather than as a point (as ZMDP's
+        sawtooth does): a point only ever acts through the min over points, the corners act
+        together, so that the improvements of many corners add up."""
+        old = float(self._c[state])
+        if not value < old:
+            return False
+        n = self.size
+        if self.dense:
+            self._delta[:n] += (old - value) * self._points[:n, state]
+        else:
+            used = self._list_used
+            entries = np.flatnonzero(self._list_index[:used] == state)
+            point = np.searchsorted(self._list_start[:n], entries, side="right") - 1
+            self._delta[point] += (old - value) * self._list_value[entries]
+        self._c[state] = value
+        self.corners = self._out(self._c)
+        self.corner_version += 1
+        return True
 
     def add_sparse(self, index: np.ndarray, values: np.ndarray, value: float) -> None:
         """Add the point with entries ``values`` at the states ``index`` (increasing) and upper
@@ -606,13 +658,14 @@ class _Node:
     unnormalised successors (kept while the cache has room), and ``up`` ``(A, O)``, the upper bound
     at them (``P(o | b, a) U(SE(b, a, o))``) over the sawtooth points with ids below ``up_id``."""
 
-    __slots__ = ("b", "tau", "up", "up_id")
+    __slots__ = ("b", "tau", "up", "up_id", "up_corners")
 
     def __init__(self, b: np.ndarray):
         self.b = b
         self.tau: np.ndarray | None = None
         self.up: np.ndarray | None = None
         self.up_id = 0
+        self.up_corners = 0  # the sawtooth's corner_version when ``up`` was computed
 
 
 class HSVI:
@@ -641,6 +694,8 @@ class HSVI:
     deadline : a :func:`time.perf_counter` value by which setup must end: the fast informed
         bound's iterations stop there (every iterate is an upper bound), so a time limit counts
         the setup too (:func:`hsvi` passes it)
+    mdp_deadline : the same for the policy iteration the fast informed bound starts from
+        (default ``deadline``; :func:`hsvi` gives it a third of the limit)
     cache : keep trial beliefs as nodes with their successors and the upper bound there, and
         bring it up to date with the points added since on a later visit (:meth:`_node`); the
         same bounds as ``cache=False`` (tested), much less sawtooth work where trials revisit
@@ -661,7 +716,7 @@ class HSVI:
     SPARSE_BELIEF_STATES = 400
 
     def __init__(self, pomdp: TabularPOMDP, zeta: float = 0.5, max_depth: int | None = None, prune_every: int = 50,
-                 sweeps: bool = True, deadline: float | None = None, cache: bool = True,
+                 sweeps: bool = True, deadline: float | None = None, mdp_deadline: float | None = None, cache: bool = True,
                  cache_bytes: int = 256 * 2**20, compiled: bool = True, sparse_beliefs: bool | None = None):
         if not 0.0 < pomdp.discount < 1.0:
             raise ValueError(f"HSVI needs a discount in (0, 1), got {pomdp.discount}")
@@ -680,7 +735,7 @@ class HSVI:
         self.sweeps = bool(sweeps)
         self.b0 = live_belief(pomdp, pomdp.initial_belief)
         blind = blind_lower_bound(self.model)
-        self.fib = fast_informed_bound(pomdp, self.model, deadline=deadline)
+        self.fib = fast_informed_bound(pomdp, self.model, deadline=deadline, mdp_deadline=mdp_deadline)
         n_s = self.model.num_states
         if sparse_beliefs is None:
             sparse_beliefs = n_s >= self.SPARSE_BELIEF_STATES
@@ -846,12 +901,12 @@ class HSVI:
         computed (exact, the sawtooth being a min over points; a point pruned since was
         redundant, so dropping it changed nothing), or computed afresh."""
         up = self.upper
-        if node.up is None:
+        if node.up is None or node.up_corners != up.corner_version:  # (corner values lowered since: afresh)
             value = self._sparse_upper(tau, live)
         else:
             first = up.first_index(node.up_id)
             value = node.up if first >= up.size else np.minimum(node.up, self._sparse_upper(tau, live, first))
-        node.up, node.up_id = value, up.next_id
+        node.up, node.up_id, node.up_corners = value, up.next_id, up.corner_version
         return value
 
     def _update(self, entry: dict) -> None:
@@ -883,7 +938,11 @@ class HSVI:
         since = self.upper.first_index(entry["up_b_id"])
         current = min(entry["up_b"], float(self.upper.evaluate(b[None], since)[0]))
         if value < current - 1e-12:
-            self.upper.add(b, value)
+            corner = np.flatnonzero(b > 0)
+            if corner.shape[0] == 1:  # a corner belief: its value is the corner's (lower_corner)
+                self.upper.lower_corner(int(corner[0]), value)
+            else:
+                self.upper.add(b, value)
 
     def _update_sparse(self, entry: dict) -> None:
         """:meth:`_update` at a sparse belief: the lower bound over the support, and only the
@@ -910,7 +969,10 @@ class HSVI:
         since = self.upper.first_index(entry["up_b_id"])
         current = min(entry["up_b"], float(self.upper.evaluate_rows(single, index, values, since)[0]))
         if value < current - 1e-12:
-            self.upper.add_sparse(index, values, value)
+            if index.shape[0] == 1:  # a corner belief (see _update)
+                self.upper.lower_corner(int(index[0]), value)
+            else:
+                self.upper.add_sparse(index, values, value)
 
     def _children_lower(self, tau: np.ndarray | _Rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(P(o | b, a), max_k alpha_k . tau[a, o], argmax)``, each ``(A, O)``, at a node's
@@ -975,7 +1037,7 @@ class HSVI:
             if not score[o] > 0:
                 break
             p = float(pa[o])
-            node = self._node(tau.child(a * shape[1] + o, p) if isinstance(tau, _Rows) else tau[a, o] / p)
+            node = self._node(_trim(tau.child(a * shape[1] + o, p) if isinstance(tau, _Rows) else tau[a, o] / p))
             lo, up = float(low[a, o]) / p, float(up_tau[a, o]) / p
             up_b_id = self.upper.next_id
         for entry in reversed(path):
@@ -1174,7 +1236,9 @@ def hsvi(pomdp: TabularPOMDP, gap: float = 0.01, time_limit: float | None = None
     start = time.perf_counter()
     # the fast informed bound gets at most a tenth of the limit (trials tighten the upper bound too)
     deadline = None if time_limit is None else start + time_limit / 10
-    solver = HSVI(pomdp, deadline=deadline, **options)
+    # its policy-iteration start may take up to a third (it is cheap, but a cut one is loose)
+    mdp_deadline = None if time_limit is None else start + time_limit / 3
+    solver = HSVI(pomdp, deadline=deadline, mdp_deadline=mdp_deadline, **options)
     setup = time.perf_counter() - start
     solver.seconds = setup
     left = None if time_limit is None else max(time_limit - setup, 1e-9)

@@ -167,7 +167,8 @@ def resumable_hsvi(pomdp: TabularPOMDP, checkpoint: str | os.PathLike, *, gap: f
         state = tree["state"]
     # as hsvi(): the fast informed bound gets at most a tenth of the limit (a resumed run loads its own)
     fib_deadline = None if time_limit is None or state is not None else start + time_limit / 10
-    solver = HSVI(pomdp, deadline=fib_deadline, **solver_options)
+    mdp_deadline = None if fib_deadline is None else start + time_limit / 3
+    solver = HSVI(pomdp, deadline=fib_deadline, mdp_deadline=mdp_deadline, **solver_options)
     if state is not None:
         load_hsvi_state(solver, state)
     else:

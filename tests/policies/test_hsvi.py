@@ -457,7 +457,7 @@ def _sparse_random_pomdp(seed, s=8, a=3, o=4, discount=0.95):
     b0 = torch.full((s,), 1.0 / (s - 1))
     b0[-1] = 0.0
     return TabularPOMDP.from_arrays(t / t.sum(-1, keepdim=True), z / z.sum(-1, keepdim=True), r, b0,
-                                    discount=discount, terminal=terminal)
+                                    discount=discount, terminal=terminal, name="zeros")
 
 
 @pytest.mark.parametrize("make", [lambda: tiger(discount=0.95), lambda: random_pomdp(0, s=6, a=3, o=3, discount=0.95),
@@ -484,6 +484,11 @@ def test_sparse_beliefs_give_the_dense_bounds(make):
         assert torch.allclose(getattr(dense, bound)(beliefs), getattr(sparse, bound)(beliefs), rtol=0, atol=1e-9)
     assert sparse._n_visited == dense._n_visited > 0 and len(sparse._visited_sparse) == sparse._n_visited
     assert sparse.cache_hits == dense.cache_hits
+    # corner beliefs reached (the deterministic rows of "zeros") lowered the same corner values
+    assert sparse.upper.corner_version == dense.upper.corner_version
+    assert np.allclose(sparse.upper._c, dense.upper._c, rtol=0, atol=1e-9)
+    if p.name == "zeros":
+        assert dense.upper.corner_version > 0
 
 
 def test_sparse_beliefs_are_chosen_by_size(monkeypatch):
@@ -492,3 +497,51 @@ def test_sparse_beliefs_are_chosen_by_size(monkeypatch):
     assert HSVI(tiger()).sparse_beliefs
     with pytest.raises(ValueError, match="compiled"):
         HSVI(tiger(), compiled=False)
+
+
+@pytest.mark.parametrize("dense", [True, False])
+def test_lowered_corner_moves_every_point_offset(dense):
+    """``lower_corner`` lowers ``c[s]`` and keeps each point's value: afterwards the sawtooth is
+    the formula with the new corners (brute force), only lower, and a higher value changes
+    nothing."""
+    rng = np.random.default_rng(11)
+    n_s = 8
+    corners = torch.from_numpy(rng.uniform(5.0, 10.0, n_s))
+    ub = SawtoothUpperBound(corners, dense=dense)
+    pts = _random_points(rng, 40, n_s, 0.5)
+    for p in pts:
+        ub.add(p, float(p @ corners.numpy()) - rng.uniform(0.0, 2.0))
+    vals = ub.values_at_points.numpy()
+    queries = _random_points(rng, 30, n_s, 0.6)
+    before = ub.evaluate(queries)
+    assert not ub.lower_corner(3, 11.0) and ub.corner_version == 0
+    assert ub.lower_corner(3, 2.0) and ub.lower_corner(5, 1.0) and ub.corner_version == 2
+    c = corners.numpy().copy()
+    c[3], c[5] = 2.0, 1.0
+    assert np.array_equal(ub._c, c) and np.array_equal(ub.corners.numpy(), c)
+    assert np.allclose(ub.values_at_points.numpy(), vals, rtol=0, atol=1e-12)
+
+    def brute(b):
+        best = 0.0
+        for p, v in zip(pts, vals):
+            phi = min(b[s] / p[s] for s in range(n_s) if p[s] > 0)
+            best = min(best, phi * (v - p @ c))
+        return b @ c + best
+
+    after = ub.evaluate(queries)
+    assert np.allclose(after, [brute(b) for b in queries], rtol=0, atol=1e-12)
+    assert (after <= before + 1e-12).all() and (after < before - 1e-6).any()
+
+
+def test_trial_beliefs_drop_tiny_entries():
+    """``_trim`` zeroes the entries below TRIM times the largest and renormalises (dense and
+    sparse alike), and leaves other beliefs untouched."""
+    from ignota.policies.hsvi import TRIM, _trim
+
+    b = np.array([0.5, 0.3 * TRIM, 0.0, 0.5 - 0.3 * TRIM])
+    out = _trim(b)
+    assert out[1] == 0.0 and out[2] == 0.0 and out.sum() == pytest.approx(1.0, abs=1e-15)
+    index, values = _trim((np.array([0, 1, 3]), b[[0, 1, 3]]))
+    assert np.array_equal(index, [0, 3]) and np.allclose(values, out[[0, 3]], rtol=0, atol=1e-15)
+    plain = np.array([0.5, 2 * TRIM, 0.5 - 2 * TRIM])
+    assert _trim(plain) is plain
