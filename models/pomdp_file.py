@@ -245,8 +245,11 @@ class _Parser:
         tok = self.peek()
         if tok is None or not _NUMBER.fullmatch(tok):
             raise self.error(self._not_number(what, 1, 0))
+        value = float(tok)
+        if not math.isfinite(value):
+            raise self.error(self._infinite(tok, what))
         self.pos += 1
-        return float(tok)
+        return value
 
     def numbers(self, count: int, what: str) -> np.ndarray:
         """Exactly ``count`` numbers, then something that is not a number."""
@@ -257,13 +260,22 @@ class _Parser:
             nxt = self.peek()
             if nxt is not None and nxt[0] in "0123456789+-.":
                 raise self.error(f"too many numbers for {what}: expected {count}")
-            return np.array(chunk, dtype=np.float64)
+            values = np.array(chunk, dtype=np.float64)
+            bad = np.flatnonzero(~np.isfinite(values))
+            if bad.size:  # e.g. 1e999: the position of the first one
+                self.pos = start + int(bad[0])
+                raise self.error(self._infinite(chunk[int(bad[0])], what))
+            return values
         for k, tok in enumerate(chunk):
             if not _NUMBER.fullmatch(tok):
                 self.pos = start + k
                 raise self.error(self._not_number(what, count, k))
         self.pos = start + len(chunk)
         raise self.error(self._not_number(what, count, len(chunk)))
+
+    @staticmethod
+    def _infinite(tok: str, what: str) -> str:
+        return f"{tok!r} is too large for a float64 (in {what}); every number must be finite"
 
     def _not_number(self, what: str, count: int, got: int) -> str:
         tok = self.peek()

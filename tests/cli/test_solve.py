@@ -132,3 +132,52 @@ def test_hsvi_on_rock_sample_within_the_time_limit(pomdp_dir):
     data = json.loads(result.stdout)
     assert data["lower"] <= 24.7093 and data["upper"] >= 21.0954  # V* is inside both brackets
     assert data["lower"] < data["upper"] and data["seconds"] < 4 * 1.1 + 2
+
+
+# SARSOP's own files (Hallway.pomdpx) count their values: <NumValues> names actions a0.. and
+# observations o0.. (states s0..); such a file was refused ("'a0' is not a value of ...")
+COUNTED_POMDPX = """<?xml version="1.0"?>
+<pomdpx version="0.1"><Discount>0.95</Discount>
+<Variable>
+  <StateVar vnamePrev="s_0" vnameCurr="s_1"><NumValues>2</NumValues></StateVar>
+  <ObsVar vname="o"><NumValues>2</NumValues></ObsVar>
+  <ActionVar vname="a"><NumValues>3</NumValues></ActionVar>
+  <RewardVar vname="r"/>
+</Variable>
+<InitialStateBelief><CondProb><Var>s_0</Var><Parent>null</Parent><Parameter type="TBL">
+  <Entry><Instance>-</Instance><ProbTable>uniform</ProbTable></Entry></Parameter></CondProb></InitialStateBelief>
+<StateTransitionFunction><CondProb><Var>s_1</Var><Parent>a s_0</Parent><Parameter type="TBL">
+  <Entry><Instance>a0 - -</Instance><ProbTable>identity</ProbTable></Entry>
+  <Entry><Instance>a1 * -</Instance><ProbTable>uniform</ProbTable></Entry>
+  <Entry><Instance>a2 * -</Instance><ProbTable>uniform</ProbTable></Entry></Parameter></CondProb></StateTransitionFunction>
+<ObsFunction><CondProb><Var>o</Var><Parent>a s_1</Parent><Parameter type="TBL">
+  <Entry><Instance>a0 s0 -</Instance><ProbTable>0.85 0.15</ProbTable></Entry>
+  <Entry><Instance>a0 s1 -</Instance><ProbTable>0.15 0.85</ProbTable></Entry>
+  <Entry><Instance>a1 * -</Instance><ProbTable>uniform</ProbTable></Entry>
+  <Entry><Instance>a2 * -</Instance><ProbTable>uniform</ProbTable></Entry></Parameter></CondProb></ObsFunction>
+<RewardFunction><Func><Var>r</Var><Parent>a s_0</Parent><Parameter type="TBL">
+  <Entry><Instance>a0 *</Instance><ValueTable>-1</ValueTable></Entry>
+  <Entry><Instance>a1 s0</Instance><ValueTable>-100</ValueTable></Entry>
+  <Entry><Instance>a1 s1</Instance><ValueTable>10</ValueTable></Entry>
+  <Entry><Instance>a2 s0</Instance><ValueTable>10</ValueTable></Entry>
+  <Entry><Instance>a2 s1</Instance><ValueTable>-100</ValueTable></Entry></Parameter></Func></RewardFunction>
+</pomdpx>
+"""
+
+
+def test_pomdpx_with_counted_values_solves_like_the_named_file(tmp_path, capsys):
+    """The counted file is Tiger (listen a0, open-left a1, open-right a2): the exact solve
+    brackets pomdp-solve's V*(b0) for tiger.95."""
+    path = tmp_path / "counted.pomdpx"
+    path.write_text(COUNTED_POMDPX)
+    summary = _json(in_process(capsys, "solve", path, "--method", "exact", "--json"))
+    assert summary["lower"] <= TIGER_95 <= summary["upper"]
+    assert summary["upper"] - summary["lower"] < 1e-3
+
+
+def test_overflowing_number_is_one_line_with_file_and_line(tmp_path, capsys):
+    path = tmp_path / "big.POMDP"
+    path.write_text("discount: 0.9\nvalues: reward\nstates: 2\nactions: 1\nobservations: 1\n"
+                    "T: * identity\nO: * uniform\nR: * : * : * : * 1e999\n")
+    assert_user_error(in_process(capsys, "solve", path, "--method", "value-iteration"),
+                      f"{path}:8:18:", "'1e999' is too large for a float64")

@@ -250,6 +250,10 @@ def error_of(text: str, filename: str = "bad.POMDP") -> POMDPParseError:
     ("T: 0 : sc : sc 1.0.0\n", 7, 16, "'1.0.0' is not a number"),
     ("T: 0 : sc : sc nan\n", 7, 16, "expected a number for a T: entry"),
     ("T: 0 : sc : sc 1_0\n", 7, 16, "'1_0' is not a number"),
+    # numbers that overflow float64 (they read as inf): at the token, not only in the validator
+    ("R: * : * : * : * 1e999\n", 7, 18, "'1e999' is too large for a float64 (in an R: entry)"),
+    ("T: 0\n1 0 0\n0 1 0\n0 0 -1e400\n", 10, 5, "'-1e400' is too large for a float64 (in the T: 0 matrix"),
+    ("start: 0.5 0.5 1e309\n", 7, 16, "'1e309' is too large for a float64 (in start:"),
     # bad keyword
     ("X: 0 : sc : sc 1.0\n", 7, 1, "expected a preamble field"),
     ("T: 0 : sc sc 1.0\n", 7, 11, "expected 3 numbers for a T: row"),
