@@ -5,6 +5,17 @@ solvers of ../shared/reference/values.md.
     .venv/bin/python benchmarks/bench_planning.py --side-by-side [--limit 20] [--small-limit 10]
         [--problems a.pomdp,b.POMDP] [--sarsop PATH] [--zmdp PATH] [--json FILE]
 
+``--cpu-matched``: per problem, ours and SARSOP started together, each given ``--limit`` seconds
+of CPU (SARSOP's ``--timeout`` counts its CPU time; ours runs :class:`HSVI` in a child process
+until its CPU time since the model was read passes the limit, setup included, the fast informed
+bound given a tenth and its policy iteration a third of the limit in wall-clock seconds, as
+:func:`~ignota.policies.hsvi.hsvi` does). A loaded machine gives the two different shares of
+the wall clock; this compares them per CPU second. Problems are file names in the shared data,
+paths, or ``tag`` (the 870-state Tag game of benchmarks/bench_sparse.py, written to a
+``.POMDP`` file for SARSOP); the default is RockSample[7,8], tag and the four medium problems.
+
+    .venv/bin/python benchmarks/bench_planning.py --cpu-matched [--limit 20] [--problems ...] [--json FILE]
+
 ``--side-by-side``: per problem, ``ignota solve --method hsvi --gap 0.001 --time-limit T`` started
 together with SARSOP's ``pomdpsol --timeout T --precision 0.001`` (one per core, the same load),
 then again together with ZMDP's ``zmdp solve -s hsvi -p 0.001 -t T``; T is ``--limit`` on
@@ -279,11 +290,94 @@ def bench_side_by_side(results: dict, names: list[str], limit: float, gap: float
     print("(* converged to the gap)")
 
 
+CPU_MATCHED = ["RockSample_7_8.pomdpx", "tag", "hallway.pomdp", "hallway2.pomdp", "tiger-grid.pomdp", "machine.pomdp"]
+
+
+def _problem_path(name: str, work: str) -> Path:
+    """A shared-data file name, a path, or ``tag`` (written once to ``work``)."""
+    if name == "tag":
+        path = Path(work) / "tag.POMDP"
+        if not path.exists():
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            from bench_sparse import tag_pomdp
+
+            from ignota.models import write_pomdp
+
+            write_pomdp(tag_pomdp().to_dense(), path)
+        return path
+    return Path(name) if Path(name).exists() else DATA / name
+
+
+def ours_cpu(path: Path, limit: float, gap: float = 1e-3) -> dict:
+    """HSVI on ``path`` until ``limit`` seconds of this process's CPU time since the model was read
+    (setup included), in :meth:`HSVI.run` calls of the CPU seconds left (a run is wall-clock
+    limited, and uses at most that much CPU)."""
+    from ignota.models import read_pomdp, read_pomdpx
+    from ignota.policies.hsvi import HSVI
+
+    pomdp = read_pomdpx(path) if path.suffix.lower() == ".pomdpx" else read_pomdp(path)
+    cpu, wall = time.process_time(), time.perf_counter()
+    solver = HSVI(pomdp, deadline=wall + limit / 10, mdp_deadline=wall + limit / 3)
+    while True:
+        result = solver.run(gap=gap, time_limit=max(0.3, limit - (time.process_time() - cpu)))
+        if result.converged or time.process_time() - cpu >= limit:
+            break
+    return {"lower": result.lower, "upper": result.upper, "converged": result.converged, "trials": result.trials,
+            "cpu": time.process_time() - cpu, "wall": time.perf_counter() - wall, "vectors": len(result.alpha),
+            "points": result.upper_points, "sparse_beliefs": solver.sparse_beliefs}
+
+
+def bench_cpu_matched(results: dict, names: list[str], limit: float, gap: float, sarsop: str | None) -> None:
+    """Ours and SARSOP, each ``limit`` CPU seconds, started together per problem (see the module
+    docstring); the ratio of the lower bounds is from the same run."""
+    import subprocess
+    import tempfile
+
+    work = tempfile.mkdtemp(prefix="bench_planning_cpu_")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+    print(f"\nCPU-matched, {limit:g} s of CPU each, gap {gap:g} (ours | SARSOP; lower, upper, CPU and wall seconds)")
+    for name in names:
+        path = _problem_path(name, work)
+        ours = subprocess.Popen([sys.executable, __file__, "--ours-cpu", str(path), "--limit", f"{limit:g}"],
+                                stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+        row: dict = {}
+        if sarsop and Path(sarsop).exists():
+            start = time.perf_counter()
+            peer = subprocess.Popen([sarsop, "--timeout", f"{limit:g}", "--precision", f"{gap:g}", "-o",
+                                     f"{work}/out.policy", str(path)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    text=True, cwd=work)
+            text = peer.stdout.read()
+            _, _, usage = os.wait4(peer.pid, 0)
+            try:
+                row["sarsop"] = {**_parse_sarsop(text), "cpu": usage.ru_utime + usage.ru_stime,
+                                 "wall": time.perf_counter() - start}
+            except (ValueError, IndexError):
+                row["sarsop"] = {"error": text.strip()[-200:]}
+        out, _ = ours.communicate()
+        try:
+            row["ours"] = json.loads(out.strip().splitlines()[-1])
+        except (ValueError, IndexError):
+            row["ours"] = {"error": out.strip()[-200:]}
+        results[f"cpu {name}"] = row
+        o, r = row["ours"], row.get("sarsop")
+        ours_cell = "error" if "error" in o else (f"[{o['lower']:.4f}, {o['upper']:.4f}] cpu {o['cpu']:.1f} wall "
+                                                  f"{o['wall']:.0f} trials {o['trials']}{' *' if o['converged'] else ''}")
+        peer_cell = "-" if not r else "error" if "error" in r else (f"[{r['lower']:.4f}, {r['upper']:.4f}] cpu {r['cpu']:.1f} "
+                                                                     f"wall {r['wall']:.0f}")
+        ratio = ""
+        if r and "error" not in r and "error" not in o and r["lower"]:
+            ratio = f"  lower vs SARSOP {100 * (o['lower'] - r['lower']) / abs(r['lower']):+.2f} %"
+        print(f"{name:24s} ours {ours_cell} | SARSOP {peer_cell}{ratio}", flush=True)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="10 s HSVI runs, exact VI for 30 s")
     parser.add_argument("--exact-limit", type=float, default=1200.0, help="time limit of exact VI (s)")
     parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--cpu-matched", action="store_true",
+                        help="ours and SARSOP, each --limit seconds of CPU, started together, per problem")
+    parser.add_argument("--ours-cpu", default=None, help=argparse.SUPPRESS)  # the child process of --cpu-matched
     parser.add_argument("--side-by-side", action="store_true",
                         help="only the side-by-side runs: ours beside SARSOP and ZMDP, started together, per problem")
     parser.add_argument("--limit", type=float, default=20.0, help="side by side: seconds per run (large problems)")
@@ -299,6 +393,14 @@ def main(argv=None) -> int:
         return 1
     print(f"one torch thread; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at start")
     results: dict = {}
+    if args.ours_cpu:
+        print(json.dumps(ours_cpu(Path(args.ours_cpu), args.limit)), flush=True)
+        return 0
+    if args.cpu_matched:
+        chosen = args.problems.split(",") if args.problems else CPU_MATCHED
+        bench_cpu_matched(results, chosen, args.limit, 1e-3, args.sarsop)
+        _write_json(args.json, results)
+        return 0
     if args.side_by_side:
         chosen = args.problems.split(",") if args.problems else SIDE_LARGE + SIDE_SMALL
         for name in chosen:
