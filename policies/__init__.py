@@ -81,6 +81,7 @@ _EXPORTS = {
     # pomcp
     "POMCP": "pomcp",
     "GenerativeModel": "pomcp",
+    "HistoryRollout": "pomcp",
     "TabularGenerative": "pomcp",
     "POMCPStats": "pomcp",
     "CompiledTabularSearch": "pomcp",

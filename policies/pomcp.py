@@ -45,7 +45,7 @@ import torch
 
 from ignota.models import TabularPOMDP
 
-__all__ = ["GenerativeModel", "TabularGenerative", "POMCP", "POMCPStats", "CompiledTabularSearch"]
+__all__ = ["GenerativeModel", "HistoryRollout", "TabularGenerative", "POMCP", "POMCPStats", "CompiledTabularSearch"]
 
 
 @runtime_checkable
@@ -62,6 +62,34 @@ class GenerativeModel(Protocol):
 
     def step(self, state: Hashable, action: int, rng: np.random.Generator) -> tuple[Hashable, int, float, bool]:
         """``(next_state, observation, reward, terminal)`` drawn given ``state`` and ``action``."""
+        ...
+
+
+@runtime_checkable
+class HistoryRollout(Protocol):
+    """A rollout policy that acts on the history rather than the simulated state, Silver and
+    Veness' ``pi_rollout(h, .)`` (their "preferred actions" are one): the history is summarised
+    in a float64 vector ``memory``, started from ``initial_memory`` at ``reset``.
+
+    - ``update(memory, action, observation)`` folds one step into ``memory`` (in place); POMCP
+      calls it for every real step, and for every step of a simulation, in the tree and in the
+      rollout, on a copy of the root's memory.
+    - ``choose(memory, u) -> action`` is the rollout's action, ``u`` a uniform draw in [0, 1)
+      for a random choice among preferred actions.
+    - optionally ``prior(memory, counts, values)``, an attribute that may be ``None``: sets the
+      initial per-action visit counts ``(A,)`` and mean returns ``(A,)`` of every new history
+      node (in place; the paper's knowledge in the tree), the node's visits being their sum.
+
+    On the compiled tabular path both must be numba-jitted functions (``numba.njit``); the
+    Python path calls them as they are. :meth:`ignota.models.worlds.rocksample.RockSample.preferred_actions`
+    is an example."""
+
+    initial_memory: np.ndarray
+
+    def update(self, memory: np.ndarray, action: int, observation: int) -> None:
+        ...
+
+    def choose(self, memory: np.ndarray, u: float) -> int:
         ...
 
 
@@ -234,8 +262,10 @@ class POMCP:
         policy of the user's acting on the simulated state (domain knowledge, e.g.
         :meth:`ignota.models.worlds.rocksample.RockSample.greedy_rollout_policy`), or a bool
         array ``(S, A)``: uniformly random rollouts over the actions it allows in each state
-        (the paper's "legal actions", e.g. ``RockSample.legal_actions``); all but the first on
-        the compiled tabular path only
+        (the paper's "legal actions", e.g. ``RockSample.legal_actions``), these three on the
+        compiled tabular path only; or a :class:`HistoryRollout`, a policy acting on the
+        history (the paper's "preferred actions", e.g.
+        :meth:`ignota.models.worlds.rocksample.RockSample.preferred_actions`), on either path
     reuse_tree : after the real step keep the subtree of ``h a o`` as the new root's tree (the
         paper's choice, default) rather than a fresh root
     rollout_steps : longest rollout in steps (default: up to the horizon); ``0`` values a new
@@ -244,16 +274,19 @@ class POMCP:
 
     def __init__(self, model: GenerativeModel | TabularPOMDP, simulations: int = 1000, exploration: float | None = None,
                  max_depth: int = 100, epsilon: float = 0.01, min_particles: int = 100, num_particles: int = 1000,
-                 max_rejections: int = 20_000, compiled: bool | None = None, rollout: str | np.ndarray = "random",
-                 rollout_steps: int | None = None, reuse_tree: bool = True):
+                 max_rejections: int = 20_000, compiled: bool | None = None,
+                 rollout: str | np.ndarray | HistoryRollout = "random", rollout_steps: int | None = None,
+                 reuse_tree: bool = True):
         if isinstance(model, TabularPOMDP):
             model = TabularGenerative(model)
         if compiled is None:
             compiled = isinstance(model, TabularGenerative)
         if compiled and not isinstance(model, TabularGenerative):
             raise ValueError("compiled=True needs a tabular model (a TabularPOMDP)")
-        if not (isinstance(rollout, str) and rollout == "random") and not compiled:
+        self._history = rollout if isinstance(rollout, HistoryRollout) else None
+        if not (isinstance(rollout, str) and rollout == "random") and self._history is None and not compiled:
             raise ValueError("rollout='mdp' or a rollout policy array is available on the compiled tabular path only")
+        self._memory = None if self._history is None else np.array(self._history.initial_memory, np.float64)
         self._fast = CompiledTabularSearch(model.pomdp, rollout) if compiled else None
         self._particles = np.zeros(0, np.int64)
         self._rng_state = np.array([0x9E3779B97F4A7C15], np.uint64)
@@ -298,7 +331,9 @@ class POMCP:
         if generator is not None:
             self.rng = np.random.default_rng(int(torch.randint(2**62, (), generator=generator)))
         self._rng_state[0] = np.uint64(int(self.rng.integers(1, 2**63)))
-        self.root = _Node(self.model.num_actions)
+        if self._history is not None:
+            self._memory = np.array(self._history.initial_memory, np.float64)
+        self.root = self._new_node(self._memory)
         self.root.particles = [self.model.initial_state(self.rng, observation) for _ in range(self.num_particles)]
         if self._fast is not None:
             self._particles = np.array(self.root.particles, np.int64)
@@ -312,6 +347,8 @@ class POMCP:
     def observe(self, action: int, observation: int, reward: float) -> None:
         """Move the root to ``h a o`` (keeping its subtree and particles), reinvigorated by
         rejection when it holds fewer than ``min_particles``."""
+        if self._history is not None:
+            self._history.update(self._memory, int(action), int(observation))
         if self._fast is not None:
             new = self._fast.reinvigorate(self._particles, action, observation, self.num_particles,
                                           self.max_rejections, self._rng_state)
@@ -328,7 +365,7 @@ class POMCP:
             return
         old = self.root
         child = old.children.get((action, observation)) if self.reuse_tree else None
-        new = child if child is not None else _Node(self.model.num_actions)
+        new = child if child is not None else self._new_node(self._memory)
         added = 0
         need = self.min_particles - len(new.particles)
         tries = 0
@@ -347,6 +384,16 @@ class POMCP:
         self.root = new
 
     # ---------------------------------------------------------------- search
+    def _new_node(self, memory: np.ndarray | None) -> _Node:
+        """A history node, its statistics set by the history rollout's ``prior`` if it has one."""
+        node = _Node(self.model.num_actions)
+        prior = None if memory is None else getattr(self._history, "prior", None)
+        if prior is not None:
+            counts, values = np.zeros(self.model.num_actions, np.int64), np.zeros(self.model.num_actions)
+            prior(memory, counts, values)
+            node.counts, node.values, node.visits = counts.tolist(), values.tolist(), int(counts.sum())
+        return node
+
     def best_action(self) -> int:
         root = self.root
         tried = [a for a in range(self.model.num_actions) if root.counts[a] > 0]
@@ -366,7 +413,7 @@ class POMCP:
                                            np.int64)
             start = time.perf_counter()
             self._fast.search(self._particles, n, self._horizon, self.exploration, self._rng_state,
-                              -1 if self.rollout_steps is None else self.rollout_steps)
+                              -1 if self.rollout_steps is None else self.rollout_steps, self._memory)
             seconds = time.perf_counter() - start
             root.visits, root.counts, root.values = self._fast.root()
             self.stats = POMCPStats(n, seconds, root.visits, int(self._particles.shape[0]), self.stats.reinvigorated)
@@ -376,14 +423,17 @@ class POMCP:
         particles = list(root.particles)  # draws come from the belief as the step began
         start = time.perf_counter()
         rng = self.rng
+        memory = None
         for _ in range(n):
             state = particles[int(rng.integers(len(particles)))]
-            self._simulate(state, root, 0)
+            if self._history is not None:  # each simulation folds its steps into a copy
+                memory = self._memory.copy()
+            self._simulate(state, root, 0, memory)
         seconds = time.perf_counter() - start
         self.stats = POMCPStats(n, seconds, root.visits, len(root.particles), self.stats.reinvigorated)
         return self.stats
 
-    def _simulate(self, state, node: _Node, depth: int) -> float:
+    def _simulate(self, state, node: _Node, depth: int, memory: np.ndarray | None = None) -> float:
         if depth >= self._horizon:
             return 0.0
         model, gamma = self.model, self.model.discount
@@ -398,29 +448,43 @@ class POMCP:
             c = self.exploration
             action = max(range(num_actions), key=lambda a: values[a] + c * math.sqrt(log_n / counts[a]))
         nxt, obs, reward, terminal = model.step(state, action, self.rng)
+        if memory is not None:
+            self._history.update(memory, action, obs)
         if terminal:
             ret = reward
         else:
             key = (action, obs)
             child = node.children.get(key)
             if child is None:
-                child = node.children[key] = _Node(num_actions)
+                child = node.children[key] = self._new_node(memory)
                 child.particles.append(nxt)
-                ret = reward + gamma * self._rollout(nxt, depth + 1)
+                ret = reward + gamma * self._rollout(nxt, depth + 1, memory)
             else:
                 child.particles.append(nxt)
-                ret = reward + gamma * self._simulate(nxt, child, depth + 1)
+                ret = reward + gamma * self._simulate(nxt, child, depth + 1, memory)
         node.visits += 1
         counts[action] += 1
         values[action] += (ret - values[action]) / counts[action]
         return ret
 
-    def _rollout(self, state, depth: int) -> float:
-        """Discounted return of uniformly random actions from ``state`` up to the horizon."""
+    def _rollout(self, state, depth: int, memory: np.ndarray | None = None) -> float:
+        """Discounted return of uniformly random actions (or the history rollout's, which
+        ``memory`` feeds) from ``state`` up to the horizon."""
         model, gamma = self.model, self.model.discount
         total, weight = 0.0, 1.0
         rng = self.rng
         stop = self._horizon if self.rollout_steps is None else min(self._horizon, depth + self.rollout_steps)
+        if memory is not None:
+            history = self._history
+            for _ in range(max(0, stop - depth)):
+                action = int(history.choose(memory, float(rng.random())))
+                state, obs, reward, terminal = model.step(state, action, rng)
+                history.update(memory, action, obs)
+                total += weight * reward
+                if terminal:
+                    break
+                weight *= gamma
+            return total
         actions = rng.integers(model.num_actions, size=max(0, stop - depth)).tolist()
         for action in actions:
             state, _, reward, terminal = model.step(state, action, rng)
@@ -441,6 +505,7 @@ class POMCP:
 # particles the simulations left in the tree; tests hold the two paths to the same root values.
 import numba  # noqa: E402
 from numba import njit  # noqa: E402
+from numba.core.registry import CPUDispatcher  # noqa: E402
 
 
 @njit(cache=True)
@@ -475,6 +540,51 @@ def _step(s, a, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rn
 
 
 @njit(cache=True)
+def _ucb_action(node, visits, counts, values, num_actions, c, rng):
+    """UCB1 at ``node``, an untried action first (a random one among them)."""
+    untried = 0
+    for a in range(num_actions):
+        if counts[node, a] == 0:
+            untried += 1
+    if untried > 0:
+        pick = min(int(_uniform01(rng) * untried), untried - 1)
+        for a in range(num_actions):
+            if counts[node, a] == 0:
+                if pick == 0:
+                    return a
+                pick -= 1
+    log_n = np.log(visits[node])
+    best = -np.inf
+    action = 0
+    for a in range(num_actions):
+        score = values[node, a] + c * np.sqrt(log_n / counts[node, a])
+        if score > best:
+            best = score
+            action = a
+    return action
+
+
+@njit(cache=True)
+def _clear_node(node, visits, counts, values, children):
+    visits[node] = 0
+    counts[node, :] = 0
+    values[node, :] = 0.0
+    children[node, :, :] = -1
+
+
+@njit(cache=True)
+def _backup(depth, leaf, path_node, path_action, path_reward, gamma, visits, counts, values):
+    """Discounted returns from the leaf value back to the root, as running means."""
+    ret = leaf
+    for k in range(depth - 1, -1, -1):
+        ret = path_reward[k] + gamma * ret
+        nd, a = path_node[k], path_action[k]
+        visits[nd] += 1
+        counts[nd, a] += 1
+        values[nd, a] += (ret - values[nd, a]) / counts[nd, a]
+
+
+@njit(cache=True)
 def _search_kernel(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum,
                    reward, terminal, gamma, horizon, c, rng, visits, counts, values, children, rollout_policy,
                    rollout_allowed, rollout_steps, n_nodes):
@@ -494,29 +604,7 @@ def _search_kernel(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_c
         depth = 0
         leaf = 0.0
         while depth < horizon:
-            # UCB1, an untried action first (a random one among them)
-            untried = 0
-            for a in range(num_actions):
-                if counts[node, a] == 0:
-                    untried += 1
-            if untried > 0:
-                pick = min(int(_uniform01(rng) * untried), untried - 1)
-                action = 0
-                for a in range(num_actions):
-                    if counts[node, a] == 0:
-                        if pick == 0:
-                            action = a
-                            break
-                        pick -= 1
-            else:
-                log_n = np.log(visits[node])
-                best = -np.inf
-                action = 0
-                for a in range(num_actions):
-                    score = values[node, a] + c * np.sqrt(log_n / counts[node, a])
-                    if score > best:
-                        best = score
-                        action = a
+            action = _ucb_action(node, visits, counts, values, num_actions, c, rng)
             s2, o, r = _step(s, action, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rng)
             path_node[depth] = node
             path_action[depth] = action
@@ -528,10 +616,7 @@ def _search_kernel(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_c
             if child < 0:
                 child = n_nodes
                 n_nodes += 1
-                visits[child] = 0
-                counts[child, :] = 0
-                values[child, :] = 0.0
-                children[child, :, :] = -1
+                _clear_node(child, visits, counts, values, children)
                 children[node, action, o] = child
                 # rollout of random actions from s2 up to the horizon
                 weight = 1.0
@@ -563,14 +648,76 @@ def _search_kernel(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_c
                 break
             node = child
             s = s2
-        ret = leaf
-        for k in range(depth - 1, -1, -1):
-            ret = path_reward[k] + gamma * ret
-            nd, a = path_node[k], path_action[k]
-            visits[nd] += 1
-            counts[nd, a] += 1
-            values[nd, a] += (ret - values[nd, a]) / counts[nd, a]
+        _backup(depth, leaf, path_node, path_action, path_reward, gamma, visits, counts, values)
     return n_nodes
+
+
+def _search_kernel_history(n_sims, particles, num_states, num_actions, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum,
+                           reward, terminal, gamma, horizon, c, rng, visits, counts, values, children, memory0,
+                           update, choose, prior, rollout_steps, n_nodes):
+    """:func:`_search_kernel` with a :class:`HistoryRollout`: each simulation carries a copy of
+    the root's ``memory0``, folds every step (tree and rollout) into it with ``update``, and
+    takes its rollout actions from ``choose``; ``prior(memory, counts, values)`` sets a new
+    node's statistics (a no-op unless the policy has one). Jitted per rollout policy (``update``
+    and ``choose`` are compiled functions, so this is not cached)."""
+    if n_nodes == 0:
+        _clear_node(0, visits, counts, values, children)
+        prior(memory0, counts[0], values[0])
+        visits[0] = counts[0].sum()
+        n_nodes = 1
+    path_node = np.empty(horizon, np.int64)
+    path_action = np.empty(horizon, np.int64)
+    path_reward = np.empty(horizon, np.float64)
+    memory = memory0.copy()
+    n_particles = particles.shape[0]
+    for _ in range(n_sims):
+        memory[:] = memory0
+        s = particles[min(int(_uniform01(rng) * n_particles), n_particles - 1)]
+        node = 0
+        depth = 0
+        leaf = 0.0
+        while depth < horizon:
+            action = _ucb_action(node, visits, counts, values, num_actions, c, rng)
+            s2, o, r = _step(s, action, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rng)
+            update(memory, action, o)
+            path_node[depth] = node
+            path_action[depth] = action
+            path_reward[depth] = r
+            depth += 1
+            if terminal[s2]:
+                break
+            child = children[node, action, o]
+            if child < 0:
+                child = n_nodes
+                n_nodes += 1
+                _clear_node(child, visits, counts, values, children)
+                prior(memory, counts[child], values[child])
+                visits[child] = counts[child].sum()
+                children[node, action, o] = child
+                weight = 1.0
+                state = s2
+                stop = horizon if rollout_steps < 0 else min(horizon, depth + rollout_steps)
+                for _k in range(depth, stop):
+                    a = choose(memory, _uniform01(rng))
+                    state, o2, rr = _step(state, a, num_states, t_ptr, t_idx, t_cum, o_ptr, o_idx, o_cum, reward, rng)
+                    update(memory, a, o2)
+                    leaf += weight * rr
+                    if terminal[state]:
+                        break
+                    weight *= gamma
+                break
+            node = child
+            s = s2
+        _backup(depth, leaf, path_node, path_action, path_reward, gamma, visits, counts, values)
+    return n_nodes
+
+
+_search_kernel_history = njit(_search_kernel_history)
+
+
+@njit(cache=True)
+def _no_prior(memory, counts, values):
+    pass
 
 
 @njit(cache=True)
@@ -645,7 +792,15 @@ class CompiledTabularSearch:
         self.shape = (n_a, n_s, n_o)
         self.rollout_policy = np.zeros(0, np.int64)
         self.rollout_allowed = np.zeros((0, n_a), np.bool_)
-        if not isinstance(rollout, str) and np.asarray(rollout).dtype == np.bool_:  # allowed actions
+        self.history = rollout if isinstance(rollout, HistoryRollout) else None
+        if self.history is not None:  # a history-based rollout policy: jitted update and choose
+            for name in ("update", "choose", "prior"):
+                if name == "prior" and getattr(rollout, name, None) is None:
+                    continue
+                if not isinstance(getattr(rollout, name), CPUDispatcher):
+                    raise TypeError(f"on the compiled path the rollout's {name} must be a numba.njit function, "
+                                    f"got {type(getattr(rollout, name)).__name__} (or pass compiled=False)")
+        elif not isinstance(rollout, str) and np.asarray(rollout).dtype == np.bool_:  # allowed actions
             allowed = np.asarray(rollout)
             if allowed.shape != (n_s, n_a):
                 raise ValueError(f"a rollout action mask must have shape ({n_s}, {n_a}), got {allowed.shape}")
@@ -701,7 +856,7 @@ class CompiledTabularSearch:
         return self._n_nodes
 
     def search(self, particles: np.ndarray, n_sims: int, horizon: int, c: float, rng_state: np.ndarray,
-               rollout_steps: int = -1) -> int:
+               rollout_steps: int = -1, memory: np.ndarray | None = None) -> int:
         need = self._n_nodes + n_sims + 1  # each simulation adds at most one node
         if self._capacity < need:
             cap = max(need, 2 * self._capacity)
@@ -712,6 +867,13 @@ class CompiledTabularSearch:
             self._visits, self._counts, self._values, self._children = fresh
             self._capacity = cap
         n_a, n_s, _ = self.shape
+        if self.history is not None:
+            memory = np.array(self.history.initial_memory if memory is None else memory, np.float64)
+            self._n_nodes = int(_search_kernel_history(
+                n_sims, particles, n_s, n_a, *self.t, *self.o, self.reward, self.stop, self.gamma, horizon, c,
+                rng_state, self._visits, self._counts, self._values, self._children, memory, self.history.update,
+                self.history.choose, getattr(self.history, "prior", None) or _no_prior, rollout_steps, self._n_nodes))
+            return self._n_nodes
         self._n_nodes = int(_search_kernel(n_sims, particles, n_s, n_a, *self.t, *self.o, self.reward, self.stop,
                                            self.gamma, horizon, c, rng_state, self._visits, self._counts,
                                            self._values, self._children, self.rollout_policy,

@@ -27,10 +27,23 @@ without ever building the 12,800 x 12,800 transition table.
 from __future__ import annotations
 
 import math
+from typing import Callable, NamedTuple
 
 import numpy as np
+from numba import njit
 
-__all__ = ["RockSample", "ROCKSAMPLE_7_8"]
+__all__ = ["RockSample", "ROCKSAMPLE_7_8", "PreferredActions"]
+
+class PreferredActions(NamedTuple):
+    """A history-based rollout policy (the ``HistoryRollout`` protocol of
+    :mod:`ignota.policies.pomcp`): ``initial_memory``, ``update(memory, action, observation)``
+    and ``choose(memory, u) -> action``."""
+
+    initial_memory: np.ndarray
+    update: Callable[[np.ndarray, int, int], None]
+    choose: Callable[[np.ndarray, float], int]
+    prior: Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None = None
+
 
 #: the rocks of ``RockSample_7_8.pomdpx`` ((x, y), in the file's order)
 ROCKSAMPLE_7_8 = ((2, 0), (0, 1), (3, 1), (6, 3), (2, 4), (3, 4), (5, 5), (1, 6))
@@ -174,6 +187,36 @@ class RockSample:
                 policy[state] = 0 if ry > cell[1] else 2
         return policy
 
+    def preferred_actions(self, max_checks: int = 5, tree: bool = False, prior_count: int = 10,
+                          prior_value: float = 0.0) -> PreferredActions:
+        """Silver and Veness' (2010) domain-knowledge rollout for RockSample, a history-based
+        policy for :class:`ignota.policies.pomcp.POMCP` (``rollout=``, its ``HistoryRollout``
+        protocol). The history is summarised per rock: the count of ``good`` minus ``bad``
+        check results, the number of checks, and whether it was sampled, beside the robot's
+        cell (known from the moves). At each step of a rollout:
+
+        1. on an unsampled rock with more ``good`` than ``bad`` results: sample;
+        2. else, with no unsampled rock left that is not believed bad (count < 0): move east,
+           to the exit;
+        3. else pick uniformly among the moves towards such a rock (staying on the grid) and the
+           checks of rocks whose value is uncertain (unsampled, fewer than ``max_checks``
+           checks, ``|count| < 2``); a check from the rock's own cell is exact and settles it;
+           with none of these, move east.
+
+        The two functions are numba-jitted (the geometry is frozen in), so the compiled
+        tabular path runs them inside its kernel; the Python path calls them as they are.
+        Memory: ``[x, y, out, count_0.., checks_0.., sampled_0..]`` (``out`` = 1 once the robot
+        has left the grid or sampled where no rock is).
+
+        With ``tree=True`` it also brings knowledge into the tree (``prior``, which POMCP calls
+        for every new history): the actions this variant punishes with -100 and the exit
+        (leaving the grid but to the east, sampling where no rock is) start at their exact
+        value -100 with 100 visits, so the search need not try them (the original game has no
+        such actions), and the preferred actions start with ``prior_count`` visits at
+        ``prior_value`` (the paper's knowledge in the tree; ``prior_count=0`` leaves them)."""
+        return _preferred_actions(self.size, self.rocks, self.start, int(max_checks), bool(tree),
+                                  int(prior_count), float(prior_value))
+
     def observation_probability(self, action: int, next_state: int) -> float:
         """``P(observation = good | action, next_state)`` (what :meth:`step` draws from)."""
         k = len(self.rocks)
@@ -183,3 +226,119 @@ class RockSample:
         rock = action - 4
         accuracy = self._accuracy[rock][robot]
         return accuracy if bits >> (k - 1 - rock) & 1 else 1.0 - accuracy
+
+
+def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tuple[int, int],
+                       max_checks: int, tree: bool, prior_count: int, prior_value: float) -> PreferredActions:
+    """The jitted functions of :meth:`RockSample.preferred_actions` for one geometry."""
+    k = len(rocks)
+    rock_x = np.array([x for x, _ in rocks], np.int64)
+    rock_y = np.array([y for _, y in rocks], np.int64)
+    rock_at = np.full((size, size), -1, np.int64)
+    for i, (x, y) in enumerate(rocks):
+        rock_at[x, y] = i
+    n = size
+    count0, checks0, sampled0 = 3, 3 + k, 3 + 2 * k  # offsets in memory
+    north, east, south, west, sample = 0, 1, 2, 3, 4 + k
+
+    @njit
+    def update(memory, action, observation):
+        if memory[2] > 0:
+            return
+        x, y = int(memory[0]), int(memory[1])
+        if action < 4:
+            dx = 1 if action == east else (-1 if action == west else 0)
+            dy = 1 if action == north else (-1 if action == south else 0)
+            if 0 <= x + dx < n and 0 <= y + dy < n:
+                memory[0] = x + dx
+                memory[1] = y + dy
+            else:
+                memory[2] = 1.0
+        elif action == sample:
+            rock = rock_at[x, y]
+            if rock < 0:
+                memory[2] = 1.0
+            else:
+                memory[sampled0 + rock] = 1.0
+        else:
+            rock = action - 4
+            memory[checks0 + rock] += 1.0
+            if rock_x[rock] == x and rock_y[rock] == y:  # from the rock's cell the check is exact
+                memory[count0 + rock] = 1e6 if observation == 0 else -1e6
+            else:
+                memory[count0 + rock] += 1.0 if observation == 0 else -1.0
+
+    @njit
+    def preferred(memory, options):
+        """The preferred actions at ``memory`` into ``options``; returns how many."""
+        if memory[2] > 0:
+            options[0] = east
+            return 1
+        x, y = int(memory[0]), int(memory[1])
+        rock = rock_at[x, y]
+        if rock >= 0 and memory[sampled0 + rock] == 0 and memory[count0 + rock] > 0:
+            options[0] = sample
+            return 1
+        go_n = go_e = go_s = go_w = False
+        any_left = False
+        for i in range(k):
+            if memory[sampled0 + i] == 0 and memory[count0 + i] >= 0:
+                any_left = True
+                go_n |= rock_y[i] > y
+                go_e |= rock_x[i] > x
+                go_s |= rock_y[i] < y
+                go_w |= rock_x[i] < x
+        if not any_left:
+            options[0] = east
+            return 1
+        m = 0
+        if go_n and y + 1 < n:
+            options[m] = north
+            m += 1
+        if go_e:
+            options[m] = east
+            m += 1
+        if go_s and y - 1 >= 0:
+            options[m] = south
+            m += 1
+        if go_w and x - 1 >= 0:
+            options[m] = west
+            m += 1
+        for i in range(k):
+            if memory[sampled0 + i] == 0 and memory[checks0 + i] < max_checks and abs(memory[count0 + i]) < 2:
+                options[m] = 4 + i
+                m += 1
+        if m == 0:
+            options[0] = east
+            return 1
+        return m
+
+    @njit
+    def choose(memory, u):
+        options = np.empty(5 + k, np.int64)
+        m = preferred(memory, options)
+        return options[min(int(u * m), m - 1)]
+
+    @njit
+    def prior(memory, counts, values):
+        if memory[2] > 0:
+            return
+        x, y = int(memory[0]), int(memory[1])
+        for action in range(4):  # leaving the grid but to the east: -100 and the exit, exactly
+            dx = 1 if action == east else (-1 if action == west else 0)
+            dy = 1 if action == north else (-1 if action == south else 0)
+            if action != east and not (0 <= x + dx < n and 0 <= y + dy < n):
+                counts[action] = 100
+                values[action] = -100.0
+        if rock_at[x, y] < 0:  # sampling where no rock is: the same
+            counts[sample] = 100
+            values[sample] = -100.0
+        if prior_count > 0:
+            options = np.empty(5 + k, np.int64)
+            for j in range(preferred(memory, options)):
+                counts[options[j]] = prior_count
+                values[options[j]] = prior_value
+
+    memory = np.zeros(3 + 3 * k, np.float64)
+    memory[0], memory[1] = start
+    return PreferredActions(memory, update, choose, prior if tree else None)

@@ -10,7 +10,7 @@ import torch
 
 from ignota.models.pomdpx import read_pomdpx
 from ignota.models.worlds.rocksample import RockSample
-from ignota.policies.pomcp import GenerativeModel
+from ignota.policies.pomcp import POMCP, GenerativeModel
 from tests.conftest import POMDP_DIR, require_shared
 
 
@@ -123,3 +123,50 @@ def test_legal_actions_are_those_without_the_variant_penalty():
         agent.reset(0, torch.Generator().manual_seed(seed))
         agent.search()
         assert agent.root.counts == [1, 1, 1] and agent.root.values[0] == pytest.approx(-1.95)
+
+
+def test_preferred_actions_follow_the_papers_rules():
+    """The history rollout of Silver and Veness: at the start it picks among the moves towards
+    rocks (north, east, south: no rock lies west of x = 0) and the checks of all eight rocks;
+    a check from the rock's own cell settles it, so it is not checked again; on a rock believed
+    good it samples; once every rock is sampled or believed bad it moves east; the tree prior
+    gives the variant's -100 actions their exact value."""
+    sim = RockSample()
+    pa = sim.preferred_actions(tree=True, prior_count=10, prior_value=5.0)
+    k = len(sim.rocks)
+    memory = pa.initial_memory.copy()
+    chosen = {int(pa.choose(memory, u)) for u in np.linspace(0, 0.999, 200)}
+    assert chosen == {0, 1, 2, *range(4, 4 + k)}
+    counts, values = np.zeros(sim.num_actions, np.int64), np.zeros(sim.num_actions)
+    pa.prior(memory, counts, values)
+    assert counts[3] == 100 and values[3] == -100.0  # west at x = 0
+    assert counts[4 + k] == 100 and values[4 + k] == -100.0  # sampling where no rock is
+    assert counts[0] == 10 and values[0] == 5.0 and counts[4] == 10  # preferred: north, check-0
+    for action in (2, 2, 2, 1, 1):  # from (0, 3) south three times, east twice: rock 0 at (2, 0)
+        pa.update(memory, action, 0)
+    assert tuple(memory[:2]) == (2, 0)
+    pa.update(memory, 4 + 0, 0)  # checked from its own cell: good for certain
+    assert int(pa.choose(memory, 0.5)) == 4 + k  # sample it
+    assert all(int(pa.choose(memory, u)) != 4 for u in np.linspace(0, 0.999, 50))
+    pa.update(memory, 4 + k, 0)  # sampled
+    for rock in range(1, k):  # every other rock reported bad twice
+        pa.update(memory, 4 + rock, 1)
+        pa.update(memory, 4 + rock, 1)
+    assert {int(pa.choose(memory, u)) for u in np.linspace(0, 0.999, 50)} == {1}
+    with pytest.raises(TypeError):  # unknown keyword
+        sim.preferred_actions(bogus=1)
+
+
+def test_pomcp_plans_with_the_preferred_actions_in_the_simulator():
+    """The history rollout and its tree prior on POMCP's Python path (the hand-written
+    simulator of a small RockSample[3, 2]; the compiled path is held to the Python path in
+    tests/policies/test_pomcp.py): the root starts west at its exact -100, the search acts,
+    and the agent's memory follows the real moves."""
+    sim = RockSample(size=3, rocks=((0, 0), (2, 1)), start=(0, 1))
+    pa = sim.preferred_actions(tree=True)
+    agent = POMCP(sim, simulations=200, max_depth=20, rollout=pa)
+    agent.reset(None, torch.Generator().manual_seed(0))
+    a = agent.act()
+    assert 0 <= a < sim.num_actions and agent.root.counts[3] >= 100  # west is known to be -100
+    agent.observe(1, 0, 0.0)
+    assert tuple(agent._memory[:2]) == (1, 1)

@@ -209,3 +209,79 @@ def test_cli_simulate_with_pomcp_on_rocksample():
     assert result.returncode == 0, result.stderr
     episode = json.loads(result.stdout.splitlines()[0])
     assert len(episode["actions"]) == 8 and all(0 <= a < 13 for a in episode["actions"])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_root_values_reach_the_exact_lookahead_where_the_search_goes(seed):
+    """Depth-3 POMCP at b0 of a random 3-state POMDP (full rewards R(a, s, s', o), discount 0.9),
+    100,000 simulations: its most-visited root action is the exact 3-step lookahead's argmax
+    (:func:`ignota.policies.lookahead.lookahead`), and that action's running mean is within 0.05
+    of ``Q_3(b0, a)`` (the measured error is 0.01-0.03; the other action, visited 1-2% of the
+    time, keeps its exploration cost and stays below its Q_3). Holds the discount in the
+    backups and rollouts, the depth cut-off and the reward draws to the exact values."""
+    from ignota.policies.belief_mdp import BeliefMDP
+    from ignota.policies.lookahead import lookahead
+
+    p = random_pomdp(seed, s=3, a=2, o=2)
+    exact = lookahead(BeliefMDP.from_pomdp(p), p.initial_belief, 3).numpy()
+    agent = POMCP(p, simulations=100_000, max_depth=3, num_particles=10_000)
+    agent.reset(None, torch.Generator().manual_seed(seed))
+    agent.search()
+    best = int(np.argmax(agent.root.counts))
+    assert best == int(np.argmax(exact))
+    assert agent.root.values[best] == pytest.approx(exact[best], abs=0.05)
+
+
+class ListenTwice:
+    """A history rollout for Tiger written by a user: listen until two more 'hear-left' than
+    'hear-right' (or the reverse), then open the other door; memory = [count]."""
+
+    initial_memory = np.zeros(1)
+    prior = None
+
+    @staticmethod
+    def update(memory, action, observation):
+        if action == 0:
+            memory[0] += 1.0 if observation == 0 else -1.0
+        else:
+            memory[0] = 0.0
+
+    @staticmethod
+    def choose(memory, u):
+        return 2 if memory[0] >= 2 else (1 if memory[0] <= -2 else 0)
+
+
+def test_history_rollout_on_both_paths():
+    """A :class:`HistoryRollout` (ListenTwice, plain Python on the Python path, the same
+    functions jitted on the compiled path) replaces random rollouts: with three simulations
+    per fresh tree (each root action once), the root's listen value is -1 plus one discounted
+    rollout of that policy, 8 steps in all; over 400 trees both paths agree, far above what
+    random rollouts give (which open a door two steps in three); the agent folds the real
+    steps into its memory."""
+    from numba import njit
+
+    from ignota.policies.pomcp import HistoryRollout
+
+    jitted = type("Jitted", (), {"initial_memory": np.zeros(1), "prior": None,
+                                 "update": staticmethod(njit(ListenTwice.update)),
+                                 "choose": staticmethod(njit(ListenTwice.choose))})
+    assert isinstance(ListenTwice(), HistoryRollout)
+    p = tiger()
+    means = {}
+    for compiled, rollout in ((False, ListenTwice()), (True, jitted())):
+        agent = POMCP(HandTiger() if not compiled else p, simulations=3, max_depth=8, rollout=rollout,
+                      compiled=compiled, reuse_tree=False)
+        agent.reset(0, torch.Generator().manual_seed(1))
+        values = []
+        for _ in range(400):
+            agent.search()
+            values.append(agent.root.values[0])  # listen first, then the rollout
+            agent.reset(0)
+        means[compiled] = np.mean(values)
+        agent.observe(0, 0, -1.0)
+        agent.observe(0, 0, -1.0)
+        assert agent._memory[0] == 2.0
+    assert min(means.values()) > 0  # random rollouts: about -150
+    assert means[True] == pytest.approx(means[False], abs=1.5)
+    with pytest.raises(TypeError, match="numba.njit"):
+        POMCP(p, rollout=ListenTwice())
