@@ -175,20 +175,26 @@ def laser_scale_ari(names, seeds, iterations: int) -> None:
             print(f"{name} scale={scale:4s}: best ARI {' '.join(f'{a:.3f}' for a in v)}  mean {np.mean(v):.3f}")
 
 
-def odometry_prior_ari(names, seeds, sampler_seeds, iterations: int) -> None:
+def odometry_prior_ari(names, seeds, sampler_seeds, iterations: int, priors=None,
+                       place_separation: float = 8.0) -> None:
     """Best-map ARI of the ITM with the command line's defaults and each odometry prior
     (``load_problem(odometry_prior=...)``, as ``ignota map`` calls it), per data seed and sampler
     seed, with the best map's splits and merges of true places (docs/deviations.md, issue 15)."""
-    from ignota.experiments.topological_maps import DEFAULT_LASER_SCALE, DEFAULT_MATCHER, load_problem
+    from ignota.experiments.topological_maps import (
+        DEFAULT_LASER_SCALE,
+        DEFAULT_MATCHER,
+        ODOMETRY_PRIORS,
+        load_problem,
+    )
     from ignota.inference.map_summary import fit_map
 
     torch.set_default_dtype(torch.float64)
     for name in names:
         table = {}
         for seed in seeds:
-            for prior in ("thesis", "extent"):
+            for prior in priors or ODOMETRY_PRIORS:
                 p = load_problem(name, seed=seed, matcher=DEFAULT_MATCHER, laser_scale=DEFAULT_LASER_SCALE,
-                                 odometry_prior=prior)
+                                 odometry_prior=prior, place_separation=place_separation)
                 truth = np.asarray(p.truth)
                 for chain_seed in sampler_seeds:
                     s, _, _ = fit_map(p.sensor, p.observations, model="itm", iterations=iterations, seed=chain_seed,
@@ -219,6 +225,10 @@ def main() -> None:
     ap.add_argument("--odometry-ari", nargs="*", metavar="LOG",
                     help="best-map ARI per odometry prior on these logs (austin, csail or CARMEN files; data seeds "
                          "0-5, sampler seeds 0-1) and stop")
+    ap.add_argument("--data-seeds", type=int, default=6, help="--odometry-ari: data seeds 0..N-1 (default 6)")
+    ap.add_argument("--sampler-seeds", type=int, default=2, help="--odometry-ari: sampler seeds 0..N-1 (default 2)")
+    ap.add_argument("--priors", nargs="*", default=None, help="--odometry-ari: odometry priors (default all)")
+    ap.add_argument("--place-separation", type=float, default=8.0, help="--odometry-ari: place separation (m)")
     ap.add_argument("--iterations", type=int, default=1000)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -227,7 +237,8 @@ def main() -> None:
                   args.full_baseline)
         return
     if args.odometry_ari is not None:
-        odometry_prior_ari(args.odometry_ari or ["austin", "csail"], range(6), (0, 1), args.iterations)
+        odometry_prior_ari(args.odometry_ari or ["austin", "csail"], range(args.data_seeds), range(args.sampler_seeds),
+                           args.iterations, args.priors, args.place_separation)
         return
     if args.ari is not None:
         laser_scale_ari(args.ari or ["austin", "csail"], [0, 1, 2], args.iterations)

@@ -443,6 +443,26 @@ DEFAULT_MATCHER = "correlative"
 DEFAULT_ODOMETRY_PRIOR = "thesis"
 #: ``odometry_sensor(prior="extent")``'s reading variance as a fraction of the odometry's variance
 ODOMETRY_NOISE_FRACTION = 0.03
+#: the priors :func:`odometry_sensor` knows
+ODOMETRY_PRIORS = ("thesis", "extent", "drift")
+
+
+def odometry_drift_variance(odometry: np.ndarray, simulations: int = 200, seed: int = 0) -> np.ndarray:
+    """The odometry error that Algorithm 7.1 accumulates along a walk, per axis: the variance
+    over the walk's ``T`` steps of the error ``e_t`` of simulated odometry readings of the path
+    the odometry ``(T, 2)`` itself traces
+    (:func:`ignota.models.robot_data.synthesise_odometry`'s noise), averaged over
+    ``simulations`` draws (a fixed ``seed``: deterministic). It equals half the mean of
+    ``(e_s - e_t)^2`` over all pairs of steps, the spread that two readings of one place taken
+    at random times of the walk show; shape ``(2,)``."""
+    from ignota.models.robot_data import synthesise_odometry
+
+    path = np.asarray(odometry, dtype=np.float64)[:, :2]
+    if len(path) < 2:
+        return np.zeros(2)
+    generator = torch.Generator().manual_seed(int(seed))
+    error = np.stack([synthesise_odometry(path, generator)[:, :2] - path for _ in range(int(simulations))])
+    return error.var(axis=1, ddof=1).mean(axis=0)
 
 
 def odometry_sensor(odometry: np.ndarray, prior: str = "thesis") -> OdometrySensor:
@@ -450,13 +470,18 @@ def odometry_sensor(odometry: np.ndarray, prior: str = "thesis") -> OdometrySens
     ``prior="thesis"``: prior variance 10 m^2, reading variance 3 m^2 (the thesis' Austin values);
     ``prior="extent"``: prior variance the odometry's own per-axis variance and reading variance
     :data:`ODOMETRY_NOISE_FRACTION` of it, so that both scale with the building
-    (docs/deviations.md, issue 15: the odometry prior). ``odometry (T, 2)``."""
+    (docs/deviations.md, issue 15: the odometry prior); ``prior="drift"``: prior variance the
+    odometry's own, reading variance the drift Algorithm 7.1 accumulates along this walk
+    (:func:`odometry_drift_variance`). ``odometry (T, 2)``."""
     odo = np.asarray(odometry, dtype=np.float64)[:, :2]
     if prior == "thesis":
         return OdometrySensor(odo.mean(0).tolist(), 10.0, 3.0)
-    if prior != "extent":
-        raise ValueError(f"odometry prior must be 'thesis' or 'extent', got {prior!r}")
+    if prior not in ODOMETRY_PRIORS:
+        raise ValueError(f"odometry prior must be one of {', '.join(ODOMETRY_PRIORS)}, got {prior!r}")
     spread = np.maximum(odo.var(0), 1e-6)
+    if prior == "drift":
+        return OdometrySensor(odo.mean(0).tolist(), spread.tolist(),
+                              np.maximum(odometry_drift_variance(odo), 1e-6).tolist())
     return OdometrySensor(odo.mean(0).tolist(), spread.tolist(), (ODOMETRY_NOISE_FRACTION * spread).tolist())
 
 

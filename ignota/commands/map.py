@@ -55,10 +55,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     robot.add_argument("--odometry-gate", type=float, default=None, metavar="M",
                        help="candidate filter: match only scans whose odometry lies within M m (others count as "
                             "no match); default off")
-    robot.add_argument("--odometry-prior", choices=("thesis", "extent"), default=None,
-                       help="odometry model: thesis (default: place prior variance 10 m^2, reading variance 3 m^2) or "
+    robot.add_argument("--odometry-prior", choices=("thesis", "extent", "drift"), default=None,
+                       help="odometry model: thesis (default: place prior variance 10 m^2, reading variance 3 m^2), "
                             "extent (prior variance the odometry's own, reading variance 0.03 of it: scales with the "
-                            "building)")
+                            "building) or drift (prior variance the odometry's own, reading variance the drift that "
+                            "the simulated odometry's noise accumulates along this walk)")
     robot.add_argument("--device", default="cpu", metavar="DEV",
                        help="torch device for scan matching, e.g. cuda (default cpu; sampling runs on the CPU)")
     p.add_argument("--chains", type=int, default=1, metavar="C",

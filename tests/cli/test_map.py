@@ -101,6 +101,10 @@ def test_robot_log_knobs_and_one_cache(tmp_path, monkeypatch):
     extent = ignota(*args, "--odometry-prior", "extent")  # another odometry model, the same matrix
     assert extent.returncode == 0, extent.stderr
     assert list((tmp_path / "scan_matching").glob("*.npz")) == cached
+    drift = ignota(*args, "--odometry-prior", "drift")  # the walk's own drift: the same matrix too
+    assert drift.returncode == 0, drift.stderr
+    assert json.loads(drift.stdout)["observations"] == out["observations"]
+    assert list((tmp_path / "scan_matching").glob("*.npz")) == cached
     gated = ignota(*args, "--odometry-gate", "3")  # the candidate filter: its own cache entry
     assert gated.returncode == 0, gated.stderr
     assert len(list((tmp_path / "scan_matching").glob("*.npz"))) == 2

@@ -92,3 +92,24 @@ def test_odometry_prior_scales_with_the_building():
     np.testing.assert_allclose(thesis.prior_variance, 10.0) and np.testing.assert_allclose(thesis.variance, 3.0)
     with pytest.raises(ValueError, match="odometry prior"):
         odometry_sensor(odo, "wide")
+
+
+def test_drift_prior_is_algorithm_7_1s_accumulated_error():
+    """prior="drift": reading variance the variance along the walk of Algorithm 7.1's odometry
+    error. On a straight walk of unit legs there is no turn noise and the error is a random walk
+    with step variances 0.1^2 (forward) and 0.05^2 (sideways), whose variance over T steps has
+    expectation sigma^2 (T + 1) / 6; stretching the walk by c stretches the error by c exactly."""
+    from ignota.experiments.topological_maps import odometry_drift_variance, odometry_sensor
+
+    T = 30
+    walk = np.stack([np.arange(T, dtype=float), np.zeros(T)], axis=1)
+    drift = odometry_drift_variance(walk, simulations=400)
+    np.testing.assert_allclose(drift, np.array([0.1, 0.05]) ** 2 * (T + 1) / 6, rtol=0.15)
+    np.testing.assert_allclose(odometry_drift_variance(3.0 * walk, simulations=400), 9.0 * drift, rtol=1e-9)
+    np.testing.assert_array_equal(odometry_drift_variance(walk, simulations=400), drift)  # seeded: deterministic
+    rng = np.random.default_rng(1)
+    odo = np.cumsum(rng.normal(0.0, 5.0, (25, 2)), axis=0)
+    sensor = odometry_sensor(odo, "drift")
+    np.testing.assert_allclose(sensor.prior_variance, odo.var(0))
+    np.testing.assert_allclose(sensor.variance, odometry_drift_variance(odo))
+    assert np.all(sensor.variance < sensor.prior_variance)
