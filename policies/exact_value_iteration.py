@@ -69,6 +69,9 @@ class ExactResult:
     backup_error : float, ``e``: how far below the exact backup one epoch may be (pruning)
     discount : float
     horizon : int or None, the horizon asked for
+    initial_is_lower : bool, the run started from a lower bound on ``V*`` (e.g. the blind
+        policies' values): then every ``V_t`` is one too (``V_t <= H V_{t-1} <= H V* = V*``,
+        pruning only drops vectors) and :meth:`bounds` takes ``V_t(b)`` itself as the lower end
     stopped_by : str, ``"converged"``, ``"horizon"``, ``"time limit"``, ``"max epochs"`` or
         ``"memory"`` (a cross sum above ``max_vectors``)
     """
@@ -84,6 +87,7 @@ class ExactResult:
     discount: float = 1.0
     horizon: int | None = None
     stopped_by: str = "converged"
+    initial_is_lower: bool = False
 
     def value(self, belief: Tensor) -> float:
         return float(self.alpha.values(belief))
@@ -100,6 +104,12 @@ class ExactResult:
                 return -math.inf, math.inf
             loss = e * sum(gamma**k for k in range(self.epochs))
             return value, value + loss  # pruning only drops vectors: V_H <= V*_H
+        if not (gamma < 1.0 and math.isfinite(self.residual)):
+            return -math.inf, math.inf
+        if self.initial_is_lower and self.horizon is None:  # V_t <= V* (see the attribute)
+            if not (gamma < 1.0 and math.isfinite(self.residual)):
+                return value, math.inf
+            return value, value + (gamma * self.residual + e) / (1.0 - gamma)
         if not (gamma < 1.0 and math.isfinite(self.residual)):
             return -math.inf, math.inf
         slack = (gamma * self.residual + e) / (1.0 - gamma)
@@ -208,6 +218,7 @@ def exact_value_iteration(
     tolerance: float = 1e-9,
     max_epochs: int = 100_000,
     max_vectors: int | None = 2_000_000,
+    initial_is_lower: bool = False,
 ) -> ExactResult:
     """Exact value iteration from ``initial`` (default ``V_0 = 0``) (thesis 2.6.3).
 
@@ -226,6 +237,10 @@ def exact_value_iteration(
         ``2 |O| tolerance`` per epoch that :meth:`ExactResult.bounds` accounts for
     max_vectors : cap on the vectors of one cross sum (memory: ``max_vectors * S * 8`` bytes);
         an epoch that would exceed it is dropped as at the time limit
+    initial_is_lower : ``initial`` is a lower bound on ``V*`` (e.g. the blind policies' vectors,
+        :func:`ignota.policies.hsvi.blind_lower_bound`): the bounds then keep ``V_t(b)`` as the
+        lower end, with no residual slack (:attr:`ExactResult.initial_is_lower`); infinite
+        horizon only. Claiming it for an initial that is not a lower bound makes the bounds false.
     """
     if horizon is not None and (int(horizon) != horizon or horizon < 0):
         raise ValueError(f"horizon must be a non-negative integer, got {horizon}")
@@ -238,6 +253,7 @@ def exact_value_iteration(
     start = time.perf_counter()
     deadline = None if time_limit is None else start + time_limit
     model = BeliefMDP.from_pomdp(pomdp)
+    lower_start = bool(initial_is_lower and initial is not None and horizon is None)
     if initial is None:
         initial = AlphaVectors(torch.zeros(1, pomdp.num_states, dtype=pomdp.dtype, device=pomdp.device),
                                torch.zeros(1, dtype=torch.long, device=pomdp.device))
@@ -284,4 +300,5 @@ def exact_value_iteration(
             break
     return ExactResult(alpha, epochs, residual, converged, time.perf_counter() - start, sizes,
                        interrupted=interrupted, backup_error=error,
-                       discount=float(pomdp.discount), horizon=horizon, stopped_by=stopped_by)
+                       discount=float(pomdp.discount), horizon=horizon, stopped_by=stopped_by,
+                       initial_is_lower=lower_start)

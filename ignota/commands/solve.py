@@ -7,7 +7,9 @@ What ``lower`` and ``upper`` mean (both bound the optimal V*(b0), or the optimal
 - ``hsvi``: HSVI's lower (alpha vectors) and upper (sawtooth) bounds when it stopped.
 - ``exact``: exact value iteration, ``V_t(b0) -/+ (gamma r + e) / (1 - gamma)`` with ``r`` the
   last epoch's Bellman residual and ``e = 2 |O| tolerance`` what pruning with ``--tolerance``
-  may lose per epoch, converged or not (``--epsilon`` only decides when to stop); with
+  may lose per epoch, converged or not (``--epsilon`` only decides when to stop); without
+  ``--checkpoint`` the iteration starts from the blind policies' vectors (below), a lower bound
+  on V*, so every ``V_t`` is one too and ``lower`` is ``V_t(b0)`` itself; with
   ``--horizon`` and all its epochs run, ``[V_H(b0), V_H(b0) + e sum_k gamma^k]``. The
   ``--time-limit`` is checked inside an epoch (an unfinished epoch is dropped). Both ends are
   then clipped to the ``value-iteration`` bracket below, which is also what a run stopped in
@@ -194,7 +196,8 @@ def run(args: argparse.Namespace) -> int:
         # the always-true blind / MDP bracket first (the answer when no epoch finishes); its
         # time counts against the limit
         mdp_upper, _, _ = _mdp_upper(pomdp, args.horizon, args.epsilon)
-        blind = float(_blind(pomdp, args.horizon).values(b0))
+        blind_vectors = _blind(pomdp, args.horizon)
+        blind = float(blind_vectors.values(b0))
         left = None if args.time_limit is None else max(args.time_limit - (time.perf_counter() - start), 1e-3)
         if args.checkpoint:
             from ignota.policies.exact_checkpoint import resumable_exact_value_iteration
@@ -202,8 +205,12 @@ def run(args: argparse.Namespace) -> int:
             result = resumable_exact_value_iteration(pomdp, args.checkpoint, horizon=args.horizon, epsilon=args.epsilon,
                                                      time_limit=left, tolerance=args.tolerance)
         else:
+            # infinite horizon: from the blind policies' values, a lower bound on V*, so every
+            # V_t is one too and the lower end needs no residual slack
+            start_from = blind_vectors if args.horizon is None else None
             result = exact_value_iteration(pomdp, horizon=args.horizon, epsilon=args.epsilon,
-                                           time_limit=left, tolerance=args.tolerance)
+                                           time_limit=left, tolerance=args.tolerance, initial=start_from,
+                                           initial_is_lower=start_from is not None)
         alpha = result.alpha
         converged = result.converged
         lower, upper = result.bounds(b0)

@@ -81,6 +81,8 @@ def test_exact_brackets_are_true_converged_loosely_and_interrupted(capsys):
     loose = _json(in_process(capsys, "solve", "tiger", "--method", "exact", "--epsilon", "1e-2", "--json"))
     assert loose["converged"] is True and loose["value"] < TIGER_95 - 1e-3
     assert loose["lower"] <= TIGER_95 <= loose["upper"]
+    # started from the blind policies' values, V_t(b0) is itself a lower bound: no slack below
+    assert loose["lower"] == loose["value"] > 19.0
     cut = _json(in_process(capsys, "solve", "tiger", "--method", "exact", "--time-limit", "0.05", "--json"))
     assert cut["converged"] is False and cut["stopped_by"] == "time limit"
     assert cut["lower"] <= TIGER_95 <= cut["upper"]

@@ -160,6 +160,40 @@ def test_bounds_bracket_exact_value_on_random_pomdps_at_many_beliefs():
                 _contains(partial, b, exact.value(b), slack=1e-7)
 
 
+
+def test_a_blind_start_keeps_every_epoch_below_v_star_and_lifts_the_lower_end():
+    """From the blind policies' vectors (a lower bound on V*) every V_t is below V* at every
+    belief, so the lower end is V_t(b) itself, above the zero start's V_t - slack; the upper
+    end still holds V*. Random POMDPs (rewards of both signs) and tiger.95."""
+    from ignota.policies.belief_mdp import BeliefMDP
+    from ignota.policies.hsvi import blind_lower_bound
+
+    g = torch.Generator().manual_seed(5)
+    e = -torch.log(torch.rand(40, 3, generator=g))
+    pts = e / e.sum(1, keepdim=True)
+    for seed in range(3):
+        p = random_pomdp(seed, discount=0.8)
+        blind = blind_lower_bound(BeliefMDP.from_pomdp(p))
+        exact = exact_value_iteration(p, epsilon=1e-10)
+        for epochs in (1, 3):
+            lifted = exact_value_iteration(p, max_epochs=epochs, initial=blind, initial_is_lower=True)
+            plain = exact_value_iteration(p, max_epochs=epochs)
+            assert lifted.initial_is_lower and not plain.initial_is_lower
+            for b in pts:
+                v_star = exact.value(b)
+                lo, up = _contains(lifted, b, v_star, slack=1e-7)
+                assert lo == lifted.value(b) >= float(blind.values(b)) - 1e-12
+                assert lo >= plain.bounds(b)[0] - 1e-12
+    p = tiger()
+    b0 = p.initial_belief
+    blind = blind_lower_bound(BeliefMDP.from_pomdp(p))
+    for epochs in (1, 5, 20):
+        lo, up = _contains(exact_value_iteration(p, max_epochs=epochs, initial=blind, initial_is_lower=True),
+                           b0, TIGER_95)
+        assert lo > exact_value_iteration(p, max_epochs=epochs).bounds(b0)[0]
+    # no initial given (V_0 = 0 need not be below V*): the flag does not apply
+    assert not exact_value_iteration(p, max_epochs=2, initial_is_lower=True).initial_is_lower
+
 def test_horizon_bounds_hold_the_finite_values():
     p = tiger()
     for d, value in TIGER_FINITE.items():
