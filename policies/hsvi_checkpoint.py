@@ -101,6 +101,7 @@ def load_hsvi_state(solver: HSVI, state: dict[str, Any]) -> None:
     if vec.ndim != 2 or vec.shape[1] != solver._shape[2] or act.shape != (vec.shape[0],):
         raise ValueError(f"an HSVI state of {vec.shape[-1]} states does not fit a model of {solver._shape[2]}")
     solver._vec, solver._act, solver._n_vec = vec.copy(), act.copy(), vec.shape[0]
+    solver._set_vectors_t()
     if bool(state.get("sparse_beliefs", False)) != solver.sparse_beliefs:
         raise ValueError("an HSVI state with sparse beliefs does not fit a solver with dense ones, or the reverse "
                          "(HSVI's sparse_beliefs)")

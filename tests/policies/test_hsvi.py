@@ -429,7 +429,7 @@ def test_sawtooth_without_dense_arrays_is_the_dense_one_exactly(density):
 def test_lower_bound_over_the_support_is_the_dense_product():
     """``_rows_max_dot`` (the lower bound at sparse rows, over a range of vectors) equals the
     dense product's max and argmax, empty rows included."""
-    from ignota.policies.hsvi import _rows_max_dot
+    from ignota.policies.hsvi import _rows_max_dot, _rows_max_dot_t
 
     rng = np.random.default_rng(5)
     vectors = rng.normal(size=(30, 14))
@@ -442,6 +442,11 @@ def test_lower_bound_over_the_support_is_the_dense_product():
         dense = queries @ vectors[first:last].T
         assert np.allclose(best, dense.max(1), rtol=0, atol=1e-12)
         assert np.array_equal(arg, dense.argmax(1) + first)
+        # the state-major kernel: the same sums in the same order, bit for bit
+        padded = np.zeros((14, 40))
+        padded[:, :30] = vectors.T
+        best_t, arg_t = _rows_max_dot_t(padded, first, last, pointer, states, queries[rows, states])
+        assert np.array_equal(best_t, best) and np.array_equal(arg_t, arg)
 
 
 def _sparse_random_pomdp(seed, s=8, a=3, o=4, discount=0.95):
