@@ -35,10 +35,11 @@ def _time(kernel, sweeps, compiled=True):
     kernel.setup(0)
     state = kernel.state
     g = torch.Generator().manual_seed(0)
-    state = step(state, kernel.data, g, compiled)  # compile / warm
+    update = getattr(kernel, "thesis_update", "gibbs")
+    state = step(state, kernel.data, g, compiled, thesis_update=update)  # compile / warm
     wall, cpu = time.perf_counter(), time.process_time()
     for _ in range(sweeps):
-        state = step(state, kernel.data, g, compiled)
+        state = step(state, kernel.data, g, compiled, thesis_update=update)
     return (time.perf_counter() - wall) / sweeps, (time.process_time() - cpu) / sweeps, state
 
 
@@ -73,6 +74,8 @@ def scaling(sizes, sweeps: int) -> None:
         obs = tuple(o.numpy() for o in sample.observations)
         for name, kern in [("itm-exact", ITMGibbs(sensor, obs, g=g, capacity=K, edge_model="exact")),
                            ("itm-thesis", ITMGibbs(sensor, obs, g=g, capacity=K, edge_model="thesis")),
+                           ("thesis-mh", ITMGibbs(sensor, obs, g=g, capacity=K, edge_model="thesis",
+                                                  thesis_update="metropolis")),
                            ("ptm", PTMGibbs(sensor, obs, alpha=5.0))]:
             kern.initial_params = {"assignment": sample.places}  # start at the true map
             n = max(1, sweeps * 300 // T)
@@ -82,13 +85,58 @@ def scaling(sizes, sweeps: int) -> None:
             print(f"{T:6d} {name:<11} {places:7d} {cpu:9.2e} {1e6 * cpu / (T * places):14.3f} {1e6 * cpu / (T * cap):9.4f}")
 
 
+def urn_scaling(sizes, sweeps: int, generic_sizes=(100, 300, 1000)) -> None:
+    """The thesis' urn network (``edge_model="thesis"``): seconds per sweep of the exact Gibbs
+    update (O(T) per observation) against Metropolis-within-Gibbs from the exact network's
+    conditional (``thesis_update="metropolis"``), compiled and generic (the sensor object's
+    path, as a user-written sensor), on synthetic ITM data (g = 0.9, capacity 350) started at
+    the true map; the per-(T x places) cost and the ratio of the two in the same run."""
+    g, K = 0.9, 350
+    sensor = ProductSensor(ObstacleSensor(), OdometrySensor((0.0, 0.0), 100.0, 1.0))
+    prior = ITMPrior(g, K)
+    print(f"\nThe thesis' urn network, synthetic ITM data, g = {g}, capacity {K} (cpu seconds per sweep)")
+    print(f"{'T':>6} {'path':<9} {'places':>7} {'gibbs s/sweep':>14} {'mh s/sweep':>11} {'gibbs/mh':>9} "
+          f"{'mh us/(T*places)':>17}")
+    for T in sizes:
+        gen = torch.Generator().manual_seed(T)
+        while True:
+            sample = sample_itm(prior, sensor, T, gen)
+            if sample.complete:
+                break
+        obs = tuple(o.numpy() for o in sample.observations)
+        for compiled in (True, False):
+            if not compiled and T not in generic_sizes:
+                continue
+            row = {}
+            for update in ("gibbs", "metropolis"):
+                kern = ITMGibbs(sensor, obs, g=g, capacity=K, edge_model="thesis", thesis_update=update)
+                kern.initial_params = {"assignment": sample.places}
+                n = max(1, sweeps * 300 // T) if compiled else max(1, sweeps * 30 // T)
+                _, cpu, state = _time(kern, n, compiled)
+                row[update] = (cpu, int(state.active.sum()), state)
+            places = row["metropolis"][1]
+            print(f"{T:6d} {'compiled' if compiled else 'generic':<9} {places:7d} {row['gibbs'][0]:14.2e} "
+                  f"{row['metropolis'][0]:11.2e} {row['gibbs'][0] / row['metropolis'][0]:9.1f} "
+                  f"{1e6 * row['metropolis'][0] / (T * places):17.3f}",
+                  flush=True)
+
+
 SAMPLERS = {
     "single-site": {},
+    "single-site generic": {"compiled": False},
+    "urn metropolis": {"thesis_update": "metropolis"},
     "split-merge": {"split_merge": None},
     "blocked": {"blocked": 1},
     "blocked+split-merge": {"split_merge": None, "blocked": 1},
     "sequential split-merge": {"split_merge": None, "allocation": "sequential"},
     "blocked+sequential split-merge": {"split_merge": None, "blocked": 1, "allocation": "sequential"},
+    "sequential split-merge, similar pairs": {"split_merge": None, "allocation": "sequential", "pair_temperature": 3.0},
+    "blocked+sequential split-merge, similar pairs": {"split_merge": None, "blocked": 1, "allocation": "sequential",
+                                                      "pair_temperature": 3.0},
+    "blocked+sequential split-merge, similar pairs, no single-site": {
+        "split_merge": None, "blocked": 1, "allocation": "sequential", "pair_temperature": 3.0, "gibbs": False},
+    "joint split-merge": {"split_merge": None, "allocation": "joint"},
+    "blocked+joint split-merge": {"split_merge": None, "blocked": 1, "allocation": "joint"},
     "restricted split-merge": {"split_merge": None, "allocation": "restricted"},
     "blocked+restricted split-merge": {"split_merge": None, "blocked": 1, "allocation": "restricted"},
 }
@@ -133,6 +181,9 @@ def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_le
                 if "blocked" in kw:
                     kw["block_length"] = block_length
                 make = ITMGibbs if model == "itm" else PTMGibbs
+                if model == "itm-thesis":
+                    def make(*a, **k):
+                        return ITMGibbs(*a, edge_model="thesis", **k)
                 run_mcmc(make(sensor, data, seed=99, prepared=True, **kw), 3)  # compile before timing
                 lj, pl, cpu, reach = [], [], 0.0, []
                 for c in range(chains):
@@ -171,17 +222,25 @@ def _histogram(chains) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--urn", type=int, nargs="*", metavar="T",
+                   help="only the thesis' urn network: Gibbs against Metropolis-within-Gibbs per sweep at these T")
     p.add_argument("--mixing", type=int, nargs="?", const=1000, metavar="SWEEPS",
                    help="only the mixing comparison (single-site against split-merge), SWEEPS per chain")
     p.add_argument("--moves", type=int, default=10, help="split-merge moves per sweep in --mixing")
     p.add_argument("--block-length", type=int, default=8, help="observations per run of a blocked sweep in --mixing")
     p.add_argument("--datasets", nargs="+", default=["two-squares", "austin"], help="data sets of --mixing")
-    p.add_argument("--models", nargs="+", default=["itm", "ptm"], choices=["itm", "ptm"], help="models of --mixing")
+    p.add_argument("--models", nargs="+", default=["itm", "ptm"], choices=["itm", "ptm", "itm-thesis"],
+                   help="models of --mixing (itm: the exact network, itm-thesis: the thesis' urn)")
     p.add_argument("--chains", type=int, default=4, help="random-start (and single-place) chains per sampler")
     p.add_argument("--samplers", nargs="+", default=["single-site", "split-merge", "blocked", "blocked+split-merge"],
                    choices=list(SAMPLERS),
                    help="samplers of --mixing, the first the baseline of the ratios")
     args = p.parse_args()
+    if args.urn is not None:
+        torch.set_num_threads(1)
+        torch.set_default_dtype(torch.float64)
+        urn_scaling(args.urn or [100, 300, 1000, 3000], 3 if args.quick else 10)
+        return
     if args.mixing:
         torch.set_num_threads(1)
         mixing(args.mixing, args.moves, tuple(args.datasets), args.block_length, tuple(args.samplers), args.chains,

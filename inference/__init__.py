@@ -90,6 +90,8 @@ _EXPORTS = {
     "run_mcmc": "map_gibbs",
     "blocked_sweep": "map_gibbs",
     "grown_data": "map_gibbs",
+    "pair_weights": "map_gibbs",
+    "ALLOCATIONS": "map_gibbs",
     "split_merge": "map_gibbs",
     # map_resumable
     "resumable_fit_map": "map_resumable",

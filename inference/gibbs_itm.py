@@ -30,11 +30,14 @@ class ITMGibbs(MapGibbsKernel):
 
     def __init__(self, sensor: Sensor, observations: Any, g: float = 0.5, capacity: int | None = None, edge_model: str = "exact",
                  seed: int = 0, generator: torch.Generator | None = None, init: str = "random", prepared: bool = False,
-                 split_merge: int = 0, blocked: int = 0, block_length: int = 8, allocation: str = "random"):
+                 split_merge: int = 0, blocked: int = 0, block_length: int = 8, allocation: str = "random",
+                 compiled: bool = True, thesis_update: str = "gibbs", gibbs: bool = True,
+                 pair_temperature: float | None = None):
         data0 = observations if prepared else sensor.prepare(observations)
         T = sensor.num_observations(data0)
         K = default_capacity(g, T) if capacity is None else int(capacity)
         prior = ITMPrior(g=float(g), capacity=K, edge_model=edge_model)
         super().__init__(make_data(sensor, data0, prior, prepared=True), seed=seed, generator=generator, init=init,
                          split_merge=split_merge, blocked=blocked, block_length=block_length, grow=capacity is None,
-                         allocation=allocation)
+                         allocation=allocation, compiled=compiled,
+                         thesis_update=thesis_update, gibbs=gibbs, pair_temperature=pair_temperature)

@@ -23,8 +23,10 @@ class PTMGibbs(MapGibbsKernel):
 
     def __init__(self, sensor: Sensor, observations: Any, alpha: float = 5.0, seed: int = 0, generator: torch.Generator | None = None,
                  init: str = "random", prepared: bool = False, split_merge: int = 0, blocked: int = 0,
-                 block_length: int = 8, allocation: str = "random"):
+                 block_length: int = 8, allocation: str = "random", compiled: bool = True,
+                 gibbs: bool = True, pair_temperature: float | None = None):
         data0 = observations if prepared else sensor.prepare(observations)
         super().__init__(make_data(sensor, data0, PTMPrior(float(alpha)), prepared=True), seed=seed,
                          generator=generator, init=init, split_merge=split_merge, blocked=blocked,
-                         block_length=block_length, allocation=allocation)
+                         block_length=block_length, allocation=allocation, compiled=compiled, gibbs=gibbs,
+                         pair_temperature=pair_temperature)

@@ -82,6 +82,9 @@ class MapData:
     pb: np.ndarray
     conjugate: tuple | None = None
     """The sensor's :meth:`conjugate_form` arrays when it has one: the sweep is then compiled."""
+    pairs: np.ndarray | None = None
+    """(T, T) cumulative rows of the split-merge moves' similarity-weighted pair choice
+    (:func:`pair_weights`), or None: pairs uniform."""
 
 
 def make_data(sensor: Sensor, observations: Any, prior: ITMPrior | PTMPrior, capacity: int | None = None, prepared: bool = False) -> MapData:
@@ -109,11 +112,35 @@ def make_data(sensor: Sensor, observations: Any, prior: ITMPrior | PTMPrior, cap
 
 
 def _conjugate(sensor, data):
-    form = getattr(sensor, "conjugate_form", None)
-    form = form(data) if form is not None else None
-    if form is None:
-        return None
-    return tuple(np.ascontiguousarray(np.asarray(a, dtype=np.float64)) for a in form)
+    """The compiled sensor form: the seven :meth:`conjugate_form` arrays (Beta-Bernoulli and
+    known-variance Gaussian dimensions) plus a laser part ``lap`` ((T, T) prepared match errors
+    of a :class:`ignota.models.laser.LaserSensor`, or (0, 0)) and ``lpar = [s, mode]`` (mode 0:
+    no laser, 1: ``combine="mean"``, 2: ``"sum"``). A :class:`ProductSensor` of conjugate
+    components and at most one laser sensor has one; anything else None (the generic path)."""
+    from ignota.models.laser import LaserSensor
+    from ignota.models.sensors import ProductSensor
+
+    comps, parts = ((sensor.components, data) if isinstance(sensor, ProductSensor) else ((sensor,), (data,)))
+    forms, laser = [], None
+    for c, d in zip(comps, parts):
+        if isinstance(c, LaserSensor) and type(c).log_predictive is LaserSensor.log_predictive:
+            if laser is not None:
+                return None
+            laser = (d["d"], d["s"], 1.0 if c.combine == "mean" else 2.0)
+            continue
+        form = getattr(c, "conjugate_form", None)
+        form = form(d) if form is not None else None
+        if form is None:
+            return None
+        forms.append(tuple(np.asarray(a, dtype=np.float64) for a in form))
+    T = sensor.num_observations(data)
+    if not forms:
+        e = np.zeros(0)
+        forms = [(np.zeros((T, 0)), e, e, np.zeros((T, 0)), e, e, e)]
+    arrays = tuple(np.concatenate([f[i] for f in forms], axis=1 if i in (0, 3) else 0) for i in range(7))
+    lap = np.zeros((0, 0)) if laser is None else np.asarray(laser[0], dtype=np.float64)
+    lpar = np.array([0.0, 0.0]) if laser is None else np.array([float(laser[1]), laser[2]])
+    return tuple(np.ascontiguousarray(a) for a in arrays + (lap, lpar))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -442,26 +469,167 @@ def _net_conditional_exact(z, t, trans, m, nd, sumlogq, cache, valid, q, logq, l
         s2 += 1.0
     out[a] = sumlogq[a] + extra + _log_expect(s2, mm2, src)
 
+# the thesis' urn network by Metropolis-within-Gibbs: the exact network's conditional (the
+# incremental state above, O(capacity) per observation) proposes z_t, and the urn's own ratio,
+# read from each place's departures kept in a time-ordered linked list, accepts
+
+
 @numba.njit(cache=True)
-def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, alpha, q, logq, log_start, pb):
-    # one sweep with Beta-Bernoulli and known-variance Gaussian sensor dimensions, in place on z
+def _urn_lists(z, K):
+    # head[k]: the first departure time of place k (-1: none); nxt / prv: the list links
+    T = z.shape[0]
+    head = np.full(K, -1, np.int64)
+    tail = np.full(K, -1, np.int64)
+    nxt = np.full(T, -1, np.int64)
+    prv = np.full(T, -1, np.int64)
+    for s in range(T - 1):
+        k = z[s]
+        if tail[k] < 0:
+            head[k] = s
+        else:
+            nxt[tail[k]] = s
+            prv[s] = tail[k]
+        tail[k] = s
+    return head, nxt, prv
+
+
+@numba.njit(cache=True)
+def _urn_unlink(k, t, head, nxt, prv):
+    if prv[t] >= 0:
+        nxt[prv[t]] = nxt[t]
+    else:
+        head[k] = nxt[t]
+    if nxt[t] >= 0:
+        prv[nxt[t]] = prv[t]
+    nxt[t] = -1
+    prv[t] = -1
+
+
+@numba.njit(cache=True)
+def _urn_insert(k, t, head, nxt, prv):
+    # O(departures of k): walk to the first departure after t
+    before = -1
+    s = head[k]
+    while s >= 0 and s < t:
+        before = s
+        s = nxt[s]
+    prv[t] = before
+    nxt[t] = s
+    if before >= 0:
+        nxt[before] = t
+    else:
+        head[k] = t
+    if s >= 0:
+        prv[s] = t
+
+
+@numba.njit(cache=True)
+def _urn_factor(i, z, t, head, nxt, q, sumq, counts, distinct):
+    # log urn factor (eq. 7.13-7.25 as in _factor) of place i's departures in time order: its
+    # list, plus the departure at t (not in any list) when z[t] == i; successors read from z
+    T = z.shape[0]
+    extra = t if (t < T - 1 and z[t] == i) else -1
+    total = 0.0
+    W = sumq
+    nd = 0
+    s = head[i]
+    while True:
+        if extra >= 0 and (s < 0 or extra < s):
+            d = extra
+            extra = -1
+        elif s >= 0:
+            d = s
+            s = nxt[s]
+        else:
+            break
+        j = z[d + 1]
+        c = counts[j]
+        total += math.log((q[j] + c) / (1.0 + c)) - math.log(W)
+        W += (c + 1.0) * (1.0 - q[j]) / (c + 2.0) - c * (1.0 - q[j]) / (c + 1.0)
+        if c == 0.0:
+            distinct[nd] = j
+            nd += 1
+        counts[j] = c + 1.0
+    for r in range(nd):
+        counts[distinct[r]] = 0.0
+    return total
+
+
+@numba.njit(cache=True)
+def _urn_delta(z, t, k, c, head, nxt, q, sumq, log_start, counts, distinct):
+    # log p_urn(z_t = k, z_-t) - log p_urn(z_t = c, z_-t) (z[t] = -1 on entry and exit): the
+    # factors of z[t-1], c and k, and the start term; O(their departures)
+    a = z[t - 1] if t > 0 else -1
+    total = 0.0
+    for r in range(3):
+        p = a if r == 0 else (c if r == 1 else k)
+        if p < 0 or (r >= 1 and p == a) or (r == 2 and p == c):
+            continue
+        z[t] = k
+        fk = _urn_factor(p, z, t, head, nxt, q, sumq, counts, distinct)
+        z[t] = c
+        fc = _urn_factor(p, z, t, head, nxt, q, sumq, counts, distinct)
+        total += fk - fc
+    z[t] = -1
+    if t == 0:
+        total += log_start[k] - log_start[c]
+    return total
+
+
+@numba.njit(cache=True)
+def _laser_move(t, k, sign, lsum, lsq, lap, lpar):
+    # the laser statistics of place k gain (sign 1) or lose (-1) scan t: lsum[k, r] = sum over
+    # members m of lap[m, r] (LaserSensor.add), lsq the squares (combine="sum" only)
+    Tl = lap.shape[1]
+    if Tl == 0:
+        return
+    for r in range(Tl):
+        lsum[k, r] += sign * lap[t, r]
+    if lpar[1] == 2.0:
+        for r in range(Tl):
+            lsq[k, r] += sign * lap[t, r] * lap[t, r]
+
+
+@numba.njit(cache=True)
+def _laser_lp(t, k, n, lsum, lsq, lpar):
+    # LaserSensor.log_predictive of scan t at place k
+    s = lpar[0]
+    empty = -0.5 * math.log(2.0 * math.pi) - math.log(s) - 0.5
+    if lpar[1] == 1.0:
+        if n[k] > 0.5:
+            avg = lsum[k, t] / max(n[k], 1.0)
+            return -0.5 * math.log(2.0 * math.pi) - math.log(s) - 0.5 * (avg / s) ** 2
+        return empty
+    return empty - 0.5 * (lsq[k, t] - n[k] * s * s) / (s * s)
+
+
+@numba.njit(cache=True)
+def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, is_itm, exact, alpha, q, logq, log_start, pb,
+                     urn_mh, u_mh):
+    # one sweep with Beta-Bernoulli and known-variance Gaussian sensor dimensions (and a laser
+    # sensor's match errors, _conjugate), in place on z
     T = z.shape[0]
     Db = bern.shape[1]
     Dg = gauss.shape[1]
     ones = np.zeros((K, Db))
     sums = np.zeros((K, Dg))
     n = np.zeros(K)
+    Tl = lap.shape[1]
+    lsum = np.zeros((K if Tl > 0 else 0, Tl))
+    lsq = np.zeros((K if Tl > 0 and lpar[1] == 2.0 else 0, Tl))
     for t in range(T):
         for d in range(Db):
             ones[z[t], d] += bern[t, d]
         for d in range(Dg):
             sums[z[t], d] += gauss[t, d]
         n[z[t]] += 1.0
+        _laser_move(t, z[t], 1.0, lsum, lsq, lap, lpar)
     out = np.empty(K)
     logw = np.empty(K)
     log_alpha = math.log(alpha) if alpha > 0.0 else 0.0
     half_log_2pi = 0.5 * math.log(2.0 * math.pi)
-    incremental = is_itm and exact
+    urn_mh = urn_mh and is_itm and not exact
+    incremental = is_itm and (exact or urn_mh)
     L = pb.shape[0]
     # the network state exists only for the exact ITM: the PTM (capacity T) allocates no K x K
     Kn = K if incremental else 0
@@ -476,6 +644,10 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
     if incremental:
         for t in range(T - 1):
             _net_change(z[t], z[t + 1], 1, trans, m, nd, sumlogq, valid, logq)
+    head, nxt, prv = _urn_lists(z if urn_mh else z[:0], K if urn_mh else 0)
+    sumq = q.sum()
+    ucounts = np.zeros(K if urn_mh else 0)
+    udistinct = np.empty(T + 2 if urn_mh else 0, np.int64)
     # PTM: labels above the highest in use + 1 have weight 0 (new places take the lowest free
     # label), so the loops stop there: O(places) per update instead of O(capacity)
     hi = 0
@@ -489,6 +661,7 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
         for d in range(Dg):
             sums[k0, d] -= gauss[t, d]
         n[k0] -= 1.0
+        _laser_move(t, k0, -1.0, lsum, lsq, lap, lpar)
         while hi > 0 and n[hi] == 0.0:
             hi -= 1
         Kp = K if is_itm else min(K, hi + 2)
@@ -497,6 +670,8 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
                 _net_change(z[t - 1], k0, -1, trans, m, nd, sumlogq, valid, logq)
             if t < T - 1:
                 _net_change(k0, z[t + 1], -1, trans, m, nd, sumlogq, valid, logq)
+        if urn_mh and t < T - 1:
+            _urn_unlink(k0, t, head, nxt, prv)
         z[t] = -1
         if incremental:
             _net_conditional_exact(z, t, trans, m, nd, sumlogq, cache, valid, q, logq, log_start, pb, out,
@@ -532,6 +707,8 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
                     var = 1.0 / prec + v[d]
                     diff = gauss[t, d] - mean
                     lp -= half_log_2pi + 0.5 * math.log(var) + 0.5 * diff * diff / var
+                if Tl > 0:
+                    lp += _laser_lp(t, k, n, lsum, lsq, lpar)
                 if n[k] == 0.0:
                     empty_lp = lp
             logw[k] = out[k] + lp
@@ -551,6 +728,14 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
                 break
         while logw[knew] == 0.0 and knew > 0:
             knew -= 1
+        if urn_mh and knew != k0:
+            # the exact network's conditional proposed knew: accept by the urn's ratio over the
+            # proposal's (the sensor parts cancel)
+            log_r = _urn_delta(z, t, knew, k0, head, nxt, q, sumq, log_start, ucounts, udistinct) - (out[knew] - out[k0])
+            if not math.log(max(u_mh[t], 1e-300)) < log_r:
+                knew = k0
+        if urn_mh and t < T - 1:
+            _urn_insert(knew, t, head, nxt, prv)
         z[t] = knew
         if incremental:
             if t > 0:
@@ -562,13 +747,15 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, al
         for d in range(Dg):
             sums[knew, d] += gauss[t, d]
         n[knew] += 1.0
+        _laser_move(t, knew, 1.0, lsum, lsq, lap, lpar)
         if knew > hi:
             hi = knew
 
 
 @numba.njit(cache=True)
-def _conjugate_log_likelihood(z, K, bern, ba, bb, gauss, mu0, v0, v):
+def _conjugate_log_likelihood(z, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar):
     # sum over places of the closed-form marginals (ObstacleSensor / OdometrySensor.log_marginal)
+    # and the laser's product of predictives with each place's scans in time order
     T = z.shape[0]
     Db = bern.shape[1]
     Dg = gauss.shape[1]
@@ -600,6 +787,16 @@ def _conjugate_log_likelihood(z, K, bern, ba, bb, gauss, mu0, v0, v):
             quad = sxx[k, d] / s_ - s0 * sx[k, d] * sx[k, d] / (s_ * (s_ + n[k] * s0))
             logdet = (n[k] - 1.0) * math.log(s_) + math.log(s_ + n[k] * s0)
             total -= 0.5 * (n[k] * log_2pi + logdet + quad)
+    Tl = lap.shape[1]
+    if Tl > 0:
+        lsum = np.zeros((K, Tl))
+        lsq = np.zeros((K if lpar[1] == 2.0 else 0, Tl))
+        seen = np.zeros(K)
+        for t in range(T):
+            k = z[t]
+            total += _laser_lp(t, k, seen, lsum, lsq, lpar)
+            _laser_move(t, k, 1.0, lsum, lsq, lap, lpar)
+            seen[k] += 1.0
     return total
 
 
@@ -686,24 +883,54 @@ def _label_swaps(z: np.ndarray, data: MapData, generator: torch.Generator) -> No
             current = new
 
 
+def pair_weights(data: MapData, temperature: float = 1.0) -> np.ndarray:
+    """The split-merge moves' similarity weights, (T, T) cumulative rows: ``w_ij ∝ exp(s_ij /
+    temperature)``, ``s_ij = log p(x_j | x_i) - log p(x_j)`` by the sensor's predictive (a
+    place holding ``i`` against an empty one), ``w_ii = 0``. A function of the data only, so a
+    move that draws its pair partly from them keeps the pair's probability equal in both
+    directions (it cancels from the acceptance ratio); merges of similar places and splits of
+    places holding dissimilar observations are then proposed more often. ``T`` calls of the
+    sensor's predictive over ``T + 1`` places (place ``i`` holding observation ``i`` alone, the
+    last one empty); O(T^2) memory."""
+    if not temperature > 0:
+        raise ValueError(f"pair_weights: temperature must be positive, got {temperature}")
+    sensor, d, T = data.sensor, data.data, data.num_observations
+    if T < 2:
+        return np.zeros((0, 0))
+    stats = sensor.empty_stats(d, T + 1)
+    for i in range(T):
+        sensor.add(stats, d, i, i)
+    sim = np.empty((T, T))
+    for j in range(T):
+        lp = np.asarray(sensor.log_predictive(stats, d, j), dtype=np.float64)
+        sim[:, j] = (lp[:T] - lp[T]) / float(temperature)
+    np.fill_diagonal(sim, -np.inf)
+    w = np.exp(sim - sim.max(axis=1, keepdims=True))
+    return np.ascontiguousarray(np.cumsum(w, axis=1))
+
+
+ALLOCATIONS = ("random", "sequential", "joint", "restricted")
+"""The split-merge moves' allocations (:func:`split_merge`)."""
+
+
 def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves: int = 1,
-                allocation: str = "random") -> int:
-    """Random-launch split-merge Metropolis-Hastings moves (Jain and Neal 2004 with no
-    intermediate restricted scans), exact for the joint of :func:`log_joint_parts`, in place on
-    ``z``; returns the number accepted.
+                allocation: str = "random", compiled: bool = True) -> int:
+    """Split-merge Metropolis-Hastings moves (Jain and Neal 2004; by default with a random
+    launch and no intermediate restricted scans), exact for the joint of :func:`log_joint_parts`,
+    in place on ``z``; returns the number accepted.
 
     Each move draws an ordered pair of observations ``(i, j)``, ``i != j``, uniformly. If they
     share a place ``S``, it proposes to split it: ``i`` keeps ``S``'s label, ``j`` opens a place
-    with a label drawn uniformly from the ``U`` unused ones, every other member of ``S`` joins
-    either side with probability 1/2 (proposal probability ``2^-(|S|-2) / U``). Otherwise it
-    proposes to merge ``j``'s place into ``i``'s (probability 1; ``i``'s label stays). The split
-    of ``S`` and the merge of its two halves are each other's only reverse moves, so the
-    acceptance ratio is ``p(z') / p(z)`` times ``2^(|S|-2) U`` for a split and
-    ``2^-(|S'|-2) / U'`` for a merge (``S'`` the merged place, ``U'`` the unused labels after).
-    The PTM's state is a partition (its labels are renumbered after every move), so there the
-    new place takes the lowest unused label and ``U = U' = 1``.
-    Moves whole places at once, which single-site Gibbs does only through unlikely intermediate
-    states. Cost: two evaluations of the joint per move.
+    with a label drawn from the ``U`` unused ones (ITM: with probability ``q_l / sum_free q``,
+    as the blocked move's new place, so that a split rarely proposes a label the network factor
+    ``prod q_j`` rules out; PTM: the lowest), every other member of ``S`` joins either side with
+    probability 1/2 (allocation probability ``2^-(|S|-2)``). Otherwise it proposes to merge
+    ``j``'s place into ``i``'s (probability 1; ``i``'s label stays). The split of ``S`` and the
+    merge of its two halves are each other's only reverse moves, so the acceptance ratio is
+    ``p(z') / p(z)`` divided by the split's allocation and label probabilities (a split) or
+    times those of the split that would undo the merge (a merge: the label ``j``'s place had,
+    among the labels unused after the merge). The PTM's state is a partition (its labels are
+    renumbered after every move), so there the label probability is 1.
 
     ``allocation="sequential"`` (Dahl 2003's sequentially allocated split): the other members,
     in a uniformly random order, join the side whose sensor predictive given the members placed
@@ -712,60 +939,86 @@ def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves:
     distribution), replacing ``2^-(|S|-2)`` in both ratios. ``allocation="restricted"`` (Jain
     and Neal 2004 proper): a random launch, one restricted Gibbs scan of the other members
     between the two labels by the whole joint, then a final scan whose probability (drawn for a
-    split, of the original sides for a merge) replaces it."""
-    if allocation not in ("random", "sequential", "restricted"):
-        raise ValueError(f"split_merge: allocation must be 'random', 'sequential' or 'restricted', got {allocation!r}")
+    split, of the original sides for a merge) replaces it. ``allocation="joint"``: sequential
+    allocation by the whole joint, the network included: from the merged place (every other
+    member at ``i``'s label, ``j`` at the new one), the members in a uniformly random order each
+    move to ``j``'s side with its conditional probability under the joint given the members
+    placed so far (those not yet placed still at ``i``'s label); a merge scores the split that
+    would undo it the same way.
+
+    With a compiled sensor form (:func:`_conjugate`; conjugate sensors and the laser sensor) the
+    random, sequential and joint moves are compiled (``compiled=False``: this generic path, the same
+    draws). Randomness: ``4 + 2 T`` uniforms per move, drawn up front (the pair, the label, the
+    acceptance, one key per observation for the order or the random sides, one per choice)."""
+    if allocation not in ALLOCATIONS:
+        raise ValueError(f"split_merge: allocation must be one of {ALLOCATIONS}, got {allocation!r}")
     T, K = data.num_observations, data.capacity
-    if T < 2:
+    if T < 2 or moves < 1:
         return 0
     labelled = isinstance(data.prior, ITMPrior)
-    u = torch.rand(4 * moves, generator=generator, dtype=torch.float64).numpy()
+    width = 4 + 2 * T
+    u = torch.rand(width * moves, generator=generator, dtype=torch.float64).numpy()
+    if compiled and data.conjugate is not None and allocation != "restricted":
+        exact = labelled and data.prior.edge_model == "exact"
+        alpha = 0.0 if labelled else float(data.prior.alpha)
+        return int(_split_merge_conjugate(z, u, int(moves), K, *data.conjugate, labelled, exact, alpha,
+                                          ALLOCATIONS.index(allocation), data.q, data.log_q, data.log_start, data.pb,
+                                          np.zeros((0, 0)) if data.pairs is None else data.pairs))
     ll, lp = log_joint_parts(z, data)
     current = ll + lp
     accepted = 0
     for r in range(moves):
-        i = min(int(u[4 * r] * T), T - 1)
-        j = min(int(u[4 * r + 1] * (T - 1)), T - 2)
-        j += j >= i
+        ur = u[r * width:(r + 1) * width]
+        i, j = _pick_pair(ur[0], ur[1], T, np.zeros((0, 0)) if data.pairs is None else data.pairs)
         proposal = z.copy()
         used = np.bincount(z, minlength=K) > 0
         if z[i] == z[j]:
-            unused = np.flatnonzero(~used)
-            if len(unused) == 0:
+            free = np.flatnonzero(~used)
+            if len(free) == 0:
                 continue
             members = np.flatnonzero(z == z[i])
-            n_new = len(unused) if labelled else 1
-            new = int(unused[min(int(u[4 * r + 2] * n_new), n_new - 1)])
+            if labelled:
+                w = np.cumsum(data.q[free])
+                new = int(free[min(int(np.searchsorted(w, ur[2] * w[-1], side="right")), len(free) - 1)])
+                log_label = math.log(data.q[new]) - math.log(w[-1])
+            else:
+                new, log_label = int(free[0]), 0.0
             others = members[(members != i) & (members != j)]
             if allocation == "sequential":
-                others = others[torch.randperm(len(others), generator=generator).numpy()]
-                side, log_alloc = _allocate(data, i, j, others, None, generator)
+                others = others[np.argsort(ur[4 + others], kind="stable")]
+                side, log_alloc = _allocate(data, i, j, others, None, ur[4 + T:])
+            elif allocation == "joint":
+                others = others[np.argsort(ur[4 + others], kind="stable")]
+                side, log_alloc = _joint_allocate(data, z, i, j, others, int(z[i]), new, None, ur[4 + T:])
             elif allocation == "restricted":
                 side, log_alloc = _restricted(data, z, i, j, others, int(z[i]), new, None, generator)
             else:
-                side = torch.rand(len(others), generator=generator, dtype=torch.float64).numpy() < 0.5
-                log_alloc = -(len(members) - 2) * math.log(2.0)
+                side = ur[4 + others] < 0.5
+                log_alloc = -len(others) * math.log(2.0)
             proposal[others[side]] = new
             proposal[j] = new
-            log_q = -log_alloc + math.log(n_new)
+            log_q = -log_alloc - log_label
             touched = (int(z[i]), new)
         else:
             touched = (int(z[i]), int(z[j]))
             proposal[z == z[j]] = z[i]
-            merged = int((proposal == z[i]).sum())
-            unused_after = int(K - (used.sum() - 1)) if labelled else 1
+            members = np.flatnonzero(proposal == z[i])
+            others = members[(members != i) & (members != j)]
+            if labelled:
+                log_label = math.log(data.q[z[j]]) - math.log(data.q[~used].sum() + data.q[z[j]])
+            else:
+                log_label = 0.0
             if allocation == "sequential":
-                members = np.flatnonzero(proposal == z[i])
-                others = members[(members != i) & (members != j)]
-                others = others[torch.randperm(len(others), generator=generator).numpy()]
-                _, log_alloc = _allocate(data, i, j, others, z[others] == z[j], generator)
+                others = others[np.argsort(ur[4 + others], kind="stable")]
+                _, log_alloc = _allocate(data, i, j, others, z[others] == z[j], ur[4 + T:])
+            elif allocation == "joint":
+                others = others[np.argsort(ur[4 + others], kind="stable")]
+                _, log_alloc = _joint_allocate(data, z, i, j, others, int(z[i]), int(z[j]), z[others] == z[j], ur[4 + T:])
             elif allocation == "restricted":
-                members = np.flatnonzero(proposal == z[i])
-                others = members[(members != i) & (members != j)]
                 _, log_alloc = _restricted(data, z, i, j, others, int(z[i]), int(z[j]), z[others] == z[j], generator)
             else:
-                log_alloc = -(merged - 2) * math.log(2.0)
-            log_q = log_alloc - math.log(unused_after)
+                log_alloc = -len(others) * math.log(2.0)
+            log_q = log_alloc + log_label
         if data.conjugate is None:  # a user-written sensor: only the two places involved change
             pll = ll + sum(_place_log_marginal(proposal, data, k) - _place_log_marginal(z, data, k) for k in touched)
             plp = _network_log_prior(proposal, data)
@@ -773,24 +1026,204 @@ def split_merge(z: np.ndarray, data: MapData, generator: torch.Generator, moves:
             pll, plp = log_joint_parts(proposal, data)
         if plp + pll == -math.inf:
             continue
-        if math.log(max(u[4 * r + 3], 1e-300)) < pll + plp - current + log_q:
+        if math.log(max(ur[3], 1e-300)) < pll + plp - current + log_q:
             z[:] = proposal
             ll, current = pll, pll + plp
             accepted += 1
     return accepted
 
 
+@numba.njit(cache=True)
+def _crp_log(z, K, alpha):
+    # the CRP's log partition probability up to a constant: places log alpha + sum lgamma(size)
+    n = np.zeros(K)
+    for t in range(z.shape[0]):
+        n[z[t]] += 1.0
+    total = 0.0
+    for k in range(K):
+        if n[k] > 0.0:
+            total += math.log(alpha) + math.lgamma(n[k])
+    return total
+
+
+@numba.njit(cache=True)
+def _pick_pair(u0, u1, T, pairs):
+    # the ordered pair of a split-merge move: i uniform; j uniform among the others, or (pairs
+    # given, with probability 1/2) from row i of the similarity weights; independent of the state
+    i = min(int(u0 * T), T - 1)
+    if pairs.shape[0] > 0 and u1 >= 0.5:
+        target = (2.0 * u1 - 1.0) * pairs[i, T - 1]
+        j = min(int(np.searchsorted(pairs[i], target, side="right")), T - 1)
+        while j == i or (j > 0 and pairs[i, j] == pairs[i, j - 1]):  # round-off onto an empty bin
+            j = j - 1 if j > 0 else T - 1
+        return i, j
+    v1 = 2.0 * u1 if pairs.shape[0] > 0 else u1
+    j = min(int(v1 * (T - 1)), T - 2)
+    if j >= i:
+        j += 1
+    return i, j
+
+
+@numba.njit(cache=True)
+def _split_merge_conjugate(z, u, moves, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, is_itm, exact, alpha,
+                           mode, q, logq, log_start, pb, pairs):
+    # split_merge (mode 0: random, 1: sequential, 2: joint allocation) with the compiled sensor
+    # form; the same draws
+    T = z.shape[0]
+    width = 4 + 2 * T
+    Db, Dg, Tl = bern.shape[1], gauss.shape[1], lap.shape[1]
+    ll = _conjugate_log_likelihood(z, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar)
+    lp = _itm_log_prior(z, q, logq, log_start, pb, exact) if is_itm else _crp_log(z, K, alpha)
+    current = ll + lp
+    accepted = 0
+    sizes = np.zeros(K)
+    prop = np.empty(T, np.int64)
+    others = np.empty(T, np.int64)
+    keys = np.empty(T)
+    ones = np.zeros((2, Db))
+    sums = np.zeros((2, Dg))
+    n2 = np.zeros(2)
+    lsum = np.zeros((2 if Tl > 0 else 0, Tl))
+    lsq = np.zeros((2 if Tl > 0 and lpar[1] == 2.0 else 0, Tl))
+    side = np.zeros(T, np.bool_)
+    for r in range(moves):
+        b = r * width
+        i, j = _pick_pair(u[b], u[b + 1], T, pairs)
+        li, lj = z[i], z[j]
+        sizes[:] = 0.0
+        for t in range(T):
+            sizes[z[t]] += 1.0
+            prop[t] = z[t]
+        no = 0
+        for t in range(T):
+            if t != i and t != j and (z[t] == li or z[t] == lj):
+                others[no] = t
+                keys[no] = u[b + 4 + t]
+                no += 1
+        split = li == lj
+        new = -1
+        log_label = 0.0
+        if split:
+            sumfree = 0.0
+            for k in range(K):
+                if sizes[k] == 0.0:
+                    if is_itm:
+                        sumfree += q[k]
+                    elif new < 0:
+                        new = k
+            if is_itm and sumfree > 0.0:
+                target = u[b + 2] * sumfree
+                acc = 0.0
+                last = -1
+                for k in range(K):
+                    if sizes[k] == 0.0:
+                        last = k
+                        acc += q[k]
+                        if acc > target:
+                            new = k
+                            break
+                if new < 0:
+                    new = last
+                log_label = logq[new] - math.log(sumfree)
+            if new < 0:
+                continue
+        elif is_itm:
+            sumfree = q[lj]
+            for k in range(K):
+                if sizes[k] == 0.0:
+                    sumfree += q[k]
+            log_label = logq[lj] - math.log(sumfree)
+        order = np.arange(no)
+        if mode > 0:
+            order = np.argsort(keys[:no], kind="mergesort")
+        log_alloc = 0.0
+        if mode == 2:
+            # from the merged place: every other member at li, j at the new label
+            lnew = new if split else lj
+            for t in range(T):
+                if t == j:
+                    prop[t] = lnew
+                elif z[t] == li or z[t] == lj:
+                    prop[t] = li
+            for pos in range(no):
+                k = others[order[pos]]
+                prop[k] = li
+                a0 = (_conjugate_log_likelihood(prop, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar)
+                      + (_itm_log_prior(prop, q, logq, log_start, pb, exact) if is_itm else _crp_log(prop, K, alpha)))
+                prop[k] = lnew
+                a1 = (_conjugate_log_likelihood(prop, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar)
+                      + (_itm_log_prior(prop, q, logq, log_start, pb, exact) if is_itm else _crp_log(prop, K, alpha)))
+                top = max(a0, a1)
+                lse = top + math.log(math.exp(a0 - top) + math.exp(a1 - top))
+                if split:
+                    to_j = u[b + 4 + T + pos] < math.exp(a1 - lse)
+                else:
+                    to_j = z[k] == lj
+                log_alloc += (a1 if to_j else a0) - lse
+                side[k] = to_j
+                prop[k] = lnew if to_j else li
+            for t in range(T):
+                prop[t] = z[t]
+        elif mode == 1:
+            ones[:] = 0.0
+            sums[:] = 0.0
+            n2[:] = 0.0
+            lsum[:] = 0.0
+            lsq[:] = 0.0
+            _conj_move(i, 0, 1.0, ones, sums, n2, lsum, lsq, bern, gauss, lap, lpar)
+            _conj_move(j, 1, 1.0, ones, sums, n2, lsum, lsq, bern, gauss, lap, lpar)
+            for pos in range(no):
+                k = others[order[pos]]
+                a0 = _conj_lp(k, 0, ones, sums, n2, lsum, lsq, bern, ba, bb, gauss, mu0, v0, v, lpar)
+                a1 = _conj_lp(k, 1, ones, sums, n2, lsum, lsq, bern, ba, bb, gauss, mu0, v0, v, lpar)
+                top = max(a0, a1)
+                lse = top + math.log(math.exp(a0 - top) + math.exp(a1 - top))
+                if split:
+                    to_j = u[b + 4 + T + pos] < math.exp(a1 - lse)
+                else:
+                    to_j = z[k] == lj
+                log_alloc += (a1 if to_j else a0) - lse
+                side[k] = to_j
+                _conj_move(k, 1 if to_j else 0, 1.0, ones, sums, n2, lsum, lsq, bern, gauss, lap, lpar)
+        else:
+            log_alloc = -no * math.log(2.0)
+            for pos in range(no):
+                k = others[pos]
+                side[k] = u[b + 4 + k] < 0.5 if split else z[k] == lj
+        if split:
+            prop[j] = new
+            for pos in range(no):
+                k = others[pos]
+                if side[k]:
+                    prop[k] = new
+            log_q = -log_alloc - log_label
+        else:
+            for t in range(T):
+                if z[t] == lj:
+                    prop[t] = li
+            log_q = log_alloc + log_label
+        pll = _conjugate_log_likelihood(prop, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar)
+        plp = _itm_log_prior(prop, q, logq, log_start, pb, exact) if is_itm else _crp_log(prop, K, alpha)
+        if pll + plp == -np.inf:
+            continue
+        if math.log(max(u[b + 3], 1e-300)) < pll + plp - current + log_q:
+            for t in range(T):
+                z[t] = prop[t]
+            ll, current = pll, pll + plp
+            accepted += 1
+    return accepted
+
+
 def _allocate(data: MapData, i: int, j: int, others: np.ndarray, sides: np.ndarray | None,
-              generator: torch.Generator) -> tuple[np.ndarray, float]:
+              u: np.ndarray) -> tuple[np.ndarray, float]:
     """Sequential allocation of ``others`` (in that order) to ``i``'s side (False) or ``j``'s
     (True), each with the probability of its sensor predictive given the members placed so far;
-    draws the sides (``sides=None``) or scores the given ones. Returns ``(sides, log
-    probability)``."""
+    draws the sides (``sides=None``, member ``r`` by the uniform ``u[r]``) or scores the given
+    ones. Returns ``(sides, log probability)``."""
     sensor, d = data.sensor, data.data
     stats = sensor.empty_stats(d, 2)
     sensor.add(stats, d, 0, int(i))
     sensor.add(stats, d, 1, int(j))
-    u = torch.rand(len(others), generator=generator, dtype=torch.float64).numpy() if sides is None else None
     out = np.zeros(len(others), dtype=bool) if sides is None else np.asarray(sides, dtype=bool)
     total = 0.0
     for r, k in enumerate(others):
@@ -800,6 +1233,29 @@ def _allocate(data: MapData, i: int, j: int, others: np.ndarray, sides: np.ndarr
             out[r] = u[r] < math.exp(log_p[1])
         total += float(log_p[int(out[r])])
         sensor.add(stats, d, int(out[r]), int(k))
+    return out, total
+
+
+def _joint_allocate(data: MapData, z: np.ndarray, i: int, j: int, others: np.ndarray, li: int, lj: int,
+                    sides: np.ndarray | None, u: np.ndarray) -> tuple[np.ndarray, float]:
+    """``allocation="joint"``: from ``others`` and ``i`` at ``li``, ``j`` at ``lj`` (the rest of
+    ``z`` fixed), each member of ``others`` in turn moves to ``lj`` (True) with its conditional
+    probability under the joint of :func:`log_joint_parts`; draws the sides (``sides=None``, by
+    ``u[r]``) or scores the given ones. Returns ``(sides, log probability)``."""
+    w = z.copy()
+    w[others], w[i], w[j] = li, li, lj
+    out = np.zeros(len(others), dtype=bool) if sides is None else np.asarray(sides, dtype=bool)
+    total = 0.0
+    for r, k in enumerate(others):
+        w[k] = li
+        a = sum(log_joint_parts(w, data))
+        w[k] = lj
+        b = sum(log_joint_parts(w, data))
+        lse = np.logaddexp(a, b)
+        if sides is None:
+            out[r] = u[r] < math.exp(b - lse)
+        total += float((b if out[r] else a) - lse)
+        w[k] = lj if out[r] else li
     return out, total
 
 
@@ -940,7 +1396,7 @@ def _network_delta(z: np.ndarray, proposal: np.ndarray, data: MapData) -> float:
 
 
 @numba.njit(cache=True)
-def _conj_lp(t, k, ones, sums, n, bern, ba, bb, gauss, mu0, v0, v):
+def _conj_lp(t, k, ones, sums, n, lsum, lsq, bern, ba, bb, gauss, mu0, v0, v, lpar):
     # log predictive of observation t at place k (the compiled sweep's formulas)
     lp = 0.0
     for d in range(bern.shape[1]):
@@ -952,11 +1408,14 @@ def _conj_lp(t, k, ones, sums, n, bern, ba, bb, gauss, mu0, v0, v):
         var = 1.0 / prec + v[d]
         diff = gauss[t, d] - mean
         lp -= 0.5 * math.log(2.0 * math.pi) + 0.5 * math.log(var) + 0.5 * diff * diff / var
+    if lsum.shape[1] > 0:
+        lp += _laser_lp(t, k, n, lsum, lsq, lpar)
     return lp
 
 
 @numba.njit(cache=True)
-def _conj_move(t, k, sign, ones, sums, n, bern, gauss):
+def _conj_move(t, k, sign, ones, sums, n, lsum, lsq, bern, gauss, lap, lpar):
+    _laser_move(t, k, sign, lsum, lsq, lap, lpar)
     for d in range(bern.shape[1]):
         ones[k, d] += sign * bern[t, d]
     for d in range(gauss.shape[1]):
@@ -979,16 +1438,20 @@ def _lse(w):
 
 
 @numba.njit(cache=True)
-def _blocked_conjugate(z, u, B, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exact, alpha, q, logq, log_start, pb):
+def _blocked_conjugate(z, u, B, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, is_itm, exact, alpha, q, logq, log_start,
+                       pb):
     # blocked_sweep with the conjugate sensor's statistics compiled; the same draws
     T = z.shape[0]
     Db, Dg = bern.shape[1], gauss.shape[1]
     ones = np.zeros((K, Db))
     sums = np.zeros((K, Dg))
     n = np.zeros(K)
+    Tl = lap.shape[1]
+    lsum = np.zeros((K if Tl > 0 else 0, Tl))
+    lsq = np.zeros((K if Tl > 0 and lpar[1] == 2.0 else 0, Tl))
     hi_label = 0
     for t in range(T):
-        _conj_move(t, z[t], 1.0, ones, sums, n, bern, gauss)
+        _conj_move(t, z[t], 1.0, ones, sums, n, lsum, lsq, bern, gauss, lap, lpar)
         if z[t] > hi_label:
             hi_label = z[t]
     offset = 1 + min(int(u[0] * B), B - 1)
@@ -1004,7 +1467,7 @@ def _blocked_conjugate(z, u, B, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exac
         base = 1 + b * (B + 2)
         W = K if is_itm else min(K, hi_label + 2)
         for r in range(lo, hi):
-            _conj_move(r, z[r], -1.0, ones, sums, n, bern, gauss)
+            _conj_move(r, z[r], -1.0, ones, sums, n, lsum, lsq, bern, gauss, lap, lpar)
         # states: labels in use outside the run (ascending), then the new one
         ns = 0
         nfree_w = 0.0
@@ -1084,14 +1547,14 @@ def _blocked_conjugate(z, u, B, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exac
                 log_a[a, c] = math.log(C[a, c] + pi[c]) - math.log(rs + 1.0)
         alpha_f = np.empty((L, ns))
         for j in range(ns):
-            e = _conj_lp(lo, states[j], ones, sums, n, bern, ba, bb, gauss, mu0, v0, v)
+            e = _conj_lp(lo, states[j], ones, sums, n, lsum, lsq, bern, ba, bb, gauss, mu0, v0, v, lpar)
             alpha_f[0, j] = (log_a[index[z[lo - 1]], j] if lo > 0 else math.log(pi[j])) + e
         w = np.empty(ns)
         for r in range(1, L):
             for j in range(ns):
                 for a in range(ns):
                     w[a] = alpha_f[r - 1, a] + log_a[a, j]
-                alpha_f[r, j] = _lse(w) + _conj_lp(lo + r, states[j], ones, sums, n, bern, ba, bb, gauss, mu0, v0, v)
+                alpha_f[r, j] = _lse(w) + _conj_lp(lo + r, states[j], ones, sums, n, lsum, lsq, bern, ba, bb, gauss, mu0, v0, v, lpar)
         log_q = 0.0
         log_back = 0.0
         nxt = -1
@@ -1136,10 +1599,10 @@ def _blocked_conjugate(z, u, B, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exac
             for sign in (1.0, -1.0):
                 path = prop if sign > 0 else cur
                 for r in range(L):
-                    sens += sign * _conj_lp(lo + r, path[r], ones, sums, n, bern, ba, bb, gauss, mu0, v0, v)
-                    _conj_move(lo + r, path[r], 1.0, ones, sums, n, bern, gauss)
+                    sens += sign * _conj_lp(lo + r, path[r], ones, sums, n, lsum, lsq, bern, ba, bb, gauss, mu0, v0, v, lpar)
+                    _conj_move(lo + r, path[r], 1.0, ones, sums, n, lsum, lsq, bern, gauss, lap, lpar)
                 for r in range(L):
-                    _conj_move(lo + r, path[r], -1.0, ones, sums, n, bern, gauss)
+                    _conj_move(lo + r, path[r], -1.0, ones, sums, n, lsum, lsq, bern, gauss, lap, lpar)
             z_cur = z.copy()
             z_new = z.copy()
             for r in range(L):
@@ -1161,7 +1624,7 @@ def _blocked_conjugate(z, u, B, K, bern, ba, bb, gauss, mu0, v0, v, is_itm, exac
         for j in range(ns):
             index[states[j]] = -1
         for r in range(lo, hi):
-            _conj_move(r, z[r], 1.0, ones, sums, n, bern, gauss)
+            _conj_move(r, z[r], 1.0, ones, sums, n, lsum, lsq, bern, gauss, lap, lpar)
             if z[r] > hi_label:
                 hi_label = z[r]
     return accepted
@@ -1270,7 +1733,7 @@ def blocked_sweep(z: np.ndarray, data: MapData, generator: torch.Generator, leng
 
 def step(state: MapState, data: MapData, generator: torch.Generator, compiled: bool = True,
          split_merge_moves: int = 0, gibbs: bool = True, blocked_sweeps: int = 0, block_length: int = 8,
-         allocation: str = "random") -> MapState:
+         allocation: str = "random", thesis_update: str = "gibbs") -> MapState:
     """One Gibbs sweep over the observations in order ``0..T-1`` (for the ITM followed by label
     swaps, :func:`_label_swaps`), then ``blocked_sweeps`` sweeps of :func:`blocked_sweep` (runs
     of ``block_length`` observations), then ``split_merge_moves`` moves of :func:`split_merge`
@@ -1278,13 +1741,22 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
     pure function of its inputs (randomness only from the generator). With a sensor that has a
     :meth:`conjugate_form` the whole sweep is compiled (``compiled=False`` forces the generic
     path through the sensor object's methods; both draw the same samples). ``gibbs=False``
-    skips the sweep (the other moves alone, for tests)."""
+    skips the sweep (the other moves alone, for tests).
+
+    ``thesis_update="metropolis"`` (the ITM with ``edge_model="thesis"`` only; ignored
+    otherwise): each ``z_t`` is proposed from its conditional under the exact network model
+    (with the same sensor predictive; O(capacity) per observation from the incremental state)
+    and accepted with the urn's ratio ``p_urn(k) q(c) / (p_urn(c) q(k))``, which needs the
+    factors of the three places involved only (O(their departures)); the default ``"gibbs"``
+    draws from the urn's conditional itself (O(T) per observation)."""
+    if thesis_update not in ("gibbs", "metropolis"):
+        raise ValueError(f"step: thesis_update must be 'gibbs' or 'metropolis', got {thesis_update!r}")
     if not gibbs or split_merge_moves or blocked_sweeps:
-        new = step(state, data, generator, compiled) if gibbs else state
+        new = step(state, data, generator, compiled, thesis_update=thesis_update) if gibbs else state
         z = new.assignment.cpu().numpy().astype(np.int64).copy()
         for _ in range(int(blocked_sweeps)):
             blocked_sweep(z, data, generator, block_length, compiled)
-        split_merge(z, data, generator, split_merge_moves, allocation)
+        split_merge(z, data, generator, split_merge_moves, allocation, compiled)
         if not isinstance(data.prior, ITMPrior):
             z = _first_appearance(z)
         return _state(z, data, state.sweeps + 1)
@@ -1294,11 +1766,14 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
     if z.shape != (T,):
         raise ValueError(f"step: state.assignment has shape {tuple(z.shape)}, expected ({T},)")
     is_itm = isinstance(data.prior, ITMPrior)
+    urn_mh = is_itm and thesis_update == "metropolis" and data.prior.edge_model == "thesis"
     if compiled and data.conjugate is not None:
         u = torch.rand(T, generator=generator, dtype=torch.float64).numpy()
+        u_mh = torch.rand(T if urn_mh else 0, generator=generator, dtype=torch.float64).numpy()
         exact = is_itm and data.prior.edge_model == "exact"
         alpha = 0.0 if is_itm else float(data.prior.alpha)
-        _sweep_conjugate(z, u, K, *data.conjugate, is_itm, exact, alpha, data.q, data.log_q, data.log_start, data.pb)
+        _sweep_conjugate(z, u, K, *data.conjugate, is_itm, exact, alpha, data.q, data.log_q, data.log_start, data.pb,
+                         urn_mh, u_mh)
         if is_itm:
             _label_swaps(z, data, generator)
         else:
@@ -1318,11 +1793,15 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
 
     stats = fresh_stats(Kw)
     u = torch.rand(T, generator=generator, dtype=torch.float64).numpy()
+    u_mh = torch.rand(T if urn_mh else 0, generator=generator, dtype=torch.float64).numpy()
     exact = is_itm and data.prior.edge_model == "exact"
     out = np.empty(Kw)
     log_alpha = math.log(data.prior.alpha) if not is_itm else 0.0
     sizes = np.bincount(z, minlength=Kw).astype(np.float64) if not is_itm else None
-    if exact:
+    if urn_mh:
+        head, nxt, prv = _urn_lists(z, K)
+        sumq, ucounts, udistinct = float(data.q.sum()), np.zeros(K), np.empty(T + 2, np.int64)
+    if exact or urn_mh:
         # the exact network's incremental state, as in the compiled sweep: O(capacity) per
         # observation instead of rebuilding every place's departures (O(T))
         L = data.pb.shape[0]
@@ -1334,13 +1813,15 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
     for t in range(T):
         old = int(z[t])
         sensor.remove(stats, d, old, t)
-        if exact:
+        if exact or urn_mh:
             if t > 0:
                 _net_change(z[t - 1], old, -1, *net[:4], net[5], data.log_q)
             if t < T - 1:
                 _net_change(old, z[t + 1], -1, *net[:4], net[5], data.log_q)
+        if urn_mh and t < T - 1:
+            _urn_unlink(old, t, head, nxt, prv)
         z[t] = -1
-        if exact:
+        if exact or urn_mh:
             _net_conditional_exact(z, t, *net, data.q, data.log_q, data.log_start, data.pb, out, scratch, moments)
         elif is_itm:
             _itm_conditional(z, t, data.q, data.log_q, data.log_start, data.pb, exact, out)
@@ -1361,9 +1842,15 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
         cdf = np.cumsum(w)
         k = int(np.searchsorted(cdf, u[t] * cdf[-1], side="right"))
         k = min(k, Kw - 1)
+        if urn_mh and k != old:  # the exact network's conditional proposed k: the urn's ratio accepts
+            log_r = _urn_delta(z, t, k, old, head, nxt, data.q, sumq, data.log_start, ucounts, udistinct) - (out[k] - out[old])
+            if not math.log(max(u_mh[t], 1e-300)) < log_r:
+                k = old
+        if urn_mh and t < T - 1:
+            _urn_insert(k, t, head, nxt, prv)
         z[t] = k
         sensor.add(stats, d, k, t)
-        if exact:
+        if exact or urn_mh:
             if t > 0:
                 _net_change(z[t - 1], k, 1, *net[:4], net[5], data.log_q)
             if t < T - 1:
@@ -1399,7 +1886,8 @@ def grown_data(assignment: np.ndarray, data: MapData) -> MapData:
     if top <= K and (K >= T or K >= top + margin):
         return data
     new = max(top, min(T, max(2 * K, top + margin)))
-    return make_data(data.sensor, data.data, replace(data.prior, capacity=int(new)), prepared=True)
+    grown = make_data(data.sensor, data.data, replace(data.prior, capacity=int(new)), prepared=True)
+    return replace(grown, pairs=data.pairs)
 
 
 def _first_appearance(z: np.ndarray) -> np.ndarray:
@@ -1433,16 +1921,28 @@ class MapGibbsKernel(MCMCKernel):
     split_merge : split-merge moves (:func:`split_merge`) after every sweep (default 0)
     blocked : blocked sweeps (:func:`blocked_sweep`) after every sweep (default 0)
     block_length : observations per run of a blocked sweep (default 8)
-    allocation : the split-merge moves' allocation, ``"random"`` or ``"sequential"`` (:func:`split_merge`)
+    allocation : the split-merge moves' allocation, one of :data:`ALLOCATIONS` (:func:`split_merge`)
     grow : ITM only: let the capacity grow with the labels in use (:func:`grown_data`); ``data``
         is then replaced as the chain needs more labels (default False: the capacity is fixed)
+    compiled : use the compiled moves where the sensor has a compiled form (default True;
+        False: the generic path through the sensor object, the same draws)
+    thesis_update : ``"gibbs"`` or ``"metropolis"``, how the sweep updates ``z_t`` under the
+        thesis' urn network (:func:`step`; other models ignore it)
+    gibbs : run the single-site sweep (default True; False: only the blocked sweeps and
+        split-merge moves, which then need ``blocked >= 1`` to reach every assignment)
+    pair_temperature : the split-merge moves draw half their pairs by similarity
+        (:func:`pair_weights` at this temperature; default None: all pairs uniform)
     """
 
     def __init__(self, data: MapData, seed: int = 0, generator: torch.Generator | None = None, init: str = "random",
                  split_merge: int = 0, blocked: int = 0, block_length: int = 8, grow: bool = False,
-                 allocation: str = "random"):
+                 allocation: str = "random", compiled: bool = True, thesis_update: str = "gibbs",
+                 gibbs: bool = True, pair_temperature: float | None = None):
         if not isinstance(data, MapData):
             raise TypeError(f"{type(self).__name__}: data must be a MapData (see make_data), got {type(data).__name__}")
+        if pair_temperature is not None and int(split_merge) > 0:
+            data = replace(data, pairs=pair_weights(data, float(pair_temperature)))
+        self.pair_temperature = pair_temperature
         self.data = data
         self.generator = generator if generator is not None else torch.Generator().manual_seed(int(seed))
         self.init = init
@@ -1450,10 +1950,17 @@ class MapGibbsKernel(MCMCKernel):
         self.blocked = int(blocked)
         self.block_length = int(block_length)
         self.grow = bool(grow) and isinstance(data.prior, ITMPrior)
-        if allocation not in ("random", "sequential", "restricted"):
-            raise ValueError(f"{type(self).__name__}: allocation must be 'random', 'sequential' or 'restricted', "
-                             f"got {allocation!r}")
+        if allocation not in ALLOCATIONS:
+            raise ValueError(f"{type(self).__name__}: allocation must be one of {ALLOCATIONS}, got {allocation!r}")
         self.allocation = allocation
+        self.compiled = bool(compiled)
+        if thesis_update not in ("gibbs", "metropolis"):
+            raise ValueError(f"{type(self).__name__}: thesis_update must be 'gibbs' or 'metropolis', got {thesis_update!r}")
+        self.thesis_update = thesis_update
+        self.gibbs = bool(gibbs)
+        if not self.gibbs and self.blocked < 1:
+            raise ValueError(f"{type(self).__name__}: gibbs=False needs blocked >= 1 (the blocked sweep moves single "
+                             f"observations; split-merge moves alone do not reach every assignment)")
         if self.split_merge < 0 or self.blocked < 0 or self.block_length < 1:
             raise ValueError(f"{type(self).__name__}: split_merge and blocked must be non-negative and block_length "
                              f"positive, got {split_merge}, {blocked}, {block_length}")
@@ -1503,8 +2010,9 @@ class MapGibbsKernel(MCMCKernel):
         if self.state is None or not torch.equal(given, self.state.assignment) or \
                 self.state.active.shape[0] != self.data.capacity:
             self.state = _state(given.cpu().numpy().astype(np.int64), self.data, self.state.sweeps if self.state else 0)
-        self.state = step(self.state, self.data, self.generator, split_merge_moves=self.split_merge,
-                          blocked_sweeps=self.blocked, block_length=self.block_length, allocation=self.allocation)
+        self.state = step(self.state, self.data, self.generator, self.compiled, split_merge_moves=self.split_merge,
+                          blocked_sweeps=self.blocked, block_length=self.block_length, allocation=self.allocation,
+                          thesis_update=self.thesis_update, gibbs=self.gibbs)
         if self.grow:
             z = self.state.assignment.numpy()
             data = grown_data(z, self.data)
@@ -1541,4 +2049,4 @@ def run_mcmc(kernel: MapGibbsKernel, num_samples: int, warmup_steps: int = 0, pr
     return (samples, mcmc) if return_mcmc else samples
 
 
-__all__ += ["MapGibbsKernel", "run_mcmc", "split_merge", "blocked_sweep", "grown_data"]
+__all__ += ["MapGibbsKernel", "run_mcmc", "split_merge", "blocked_sweep", "grown_data", "pair_weights", "ALLOCATIONS"]

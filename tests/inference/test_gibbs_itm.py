@@ -44,11 +44,14 @@ def test_conditional_equals_joint_differences(edge_model, K, T):
         np.testing.assert_allclose(got - got.max(), ref - ref.max(), atol=1e-10)
 
 
-@pytest.mark.parametrize("edge_model", ["exact", "thesis"])
-def test_samples_match_exact_posterior(edge_model):
-    # 8000 thinned samples; TV bound from map_exact.tv_bound (failure rate 1e-3 per test)
+@pytest.mark.parametrize("edge_model,update", [("exact", "gibbs"), ("thesis", "gibbs"), ("thesis", "metropolis")])
+def test_samples_match_exact_posterior(edge_model, update):
+    # 8000 thinned samples; TV bound from map_exact.tv_bound (failure rate 1e-3 per test). The
+    # thesis' urn by Metropolis-within-Gibbs (proposals from the exact network's conditional)
+    # targets the urn's posterior, not its proposal's: the check against the other model's
+    # posterior below is its negative control
     sensor = _sensor()
-    kernel = ITMGibbs(sensor, OBS, g=0.5, capacity=3, edge_model=edge_model, seed=5)
+    kernel = ITMGibbs(sensor, OBS, g=0.5, capacity=3, edge_model=edge_model, seed=5, thesis_update=update)
     exact = exact_partition_posterior(kernel.data, 3)
     n = 8000
     emp, bound = sampled_within_bound(kernel, exact, n)
@@ -278,18 +281,135 @@ def test_generic_split_merge_draws_what_the_full_joint_draws(model):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("allocation", ["sequential", "restricted"])
-def test_allocated_split_merge_moves_alone_match_exact_posteriors(allocation):
-    """Split-merge moves with sequential allocation (Dahl 2003) or a restricted Gibbs launch
-    (Jain and Neal 2004) alone, for the ITM (capacity 5, g = 0.8, labelled) and the PTM,
-    against the exact posteriors."""
+@pytest.mark.parametrize("allocation,pairs", [("sequential", False), ("sequential", True), ("joint", False),
+                                              ("random", True), ("restricted", False)])
+def test_allocated_split_merge_moves_alone_match_exact_posteriors(allocation, pairs):
+    """Split-merge moves with sequential allocation (Dahl 2003; by the sensor, or by the whole
+    joint) or a restricted Gibbs launch (Jain and Neal 2004) alone, for the ITM (capacity 5,
+    g = 0.8, labelled) and the PTM, against the exact posteriors."""
+    from dataclasses import replace
+
     from ignota.inference.gibbs_ptm import PTMGibbs
+    from ignota.inference.map_gibbs import pair_weights
 
     from .map_exact import empirical, move_samples, tv_bound
 
     n = 15000  # at 6000 samples the bound misses a merge without its reverse-split probability
     for kernel, labels, labelled in ((ITMGibbs(_sensor(), OBS, g=0.8, capacity=5, seed=4), 5, True),
                                      (PTMGibbs(_sensor(), OBS, alpha=1.5, seed=4), 5, False)):
+        if pairs:  # pairs drawn partly by similarity (split_merge's pair choice)
+            kernel.data = replace(kernel.data, pairs=pair_weights(kernel.data))
         exact = exact_partition_posterior(kernel.data, labels, labelled=labelled)
         emp = empirical(move_samples(kernel, n, thin=3, split_merge_moves=2, allocation=allocation))
         assert tv(emp, exact) < tv_bound(exact, n), (type(kernel).__name__, tv(emp, exact))
+
+
+def _laser_problem(combine, T=24):
+    from ignota.models.laser import LaserSensor
+
+    gen = torch.Generator().manual_seed(3)
+    pos = torch.randint(0, 5, (T,), generator=gen)
+    e = (pos[:, None] != pos[None, :]).double() * 0.4 + 0.1 * torch.rand(T, T, generator=gen)
+    odo = pos[:, None].double() * 2 + torch.randn(T, 2, generator=gen)
+    return ProductSensor(LaserSensor(combine=combine), OdometrySensor((0.0, 0.0), 10.0, 3.0)), (e.numpy(), odo.numpy())
+
+
+@pytest.mark.parametrize("combine", ["mean", "sum"])
+@pytest.mark.parametrize("model", ["exact", "thesis", "ptm"])
+def test_compiled_laser_moves_draw_what_the_generic_moves_draw(combine, model):
+    """The laser sensor's compiled form (match errors read in the compiled sweep, blocked sweep
+    and split-merge moves) against the generic path through the sensor object: the same draws,
+    and the compiled log-likelihood equals the sensor's marginals (the thesis' "mean" predictive
+    in time order)."""
+    from ignota.inference.gibbs_ptm import PTMGibbs
+    from ignota.inference.map_gibbs import MapData, blocked_sweep, split_merge
+
+    sensor, obs = _laser_problem(combine)
+    kernel = PTMGibbs(sensor, obs, alpha=2.0) if model == "ptm" else ITMGibbs(sensor, obs, g=0.85, edge_model=model)
+    assert kernel.data.conjugate is not None
+    generic = MapData(**{**kernel.data.__dict__, "conjugate": None})
+    kernel.setup(0)
+    a = b = kernel.state
+    for i in range(4):
+        a = step(a, kernel.data, torch.Generator().manual_seed(i), compiled=True)
+        b = step(b, kernel.data, torch.Generator().manual_seed(i), compiled=False)
+        assert torch.equal(a.assignment, b.assignment), i
+        assert log_joint_parts(a.assignment, kernel.data)[0] == pytest.approx(log_joint_parts(a.assignment, generic)[0],
+                                                                              rel=1e-12)
+    za = a.assignment.numpy().astype(np.int64).copy()
+    zb, moved = za.copy(), 0
+    for i in range(6):
+        na = blocked_sweep(za, kernel.data, torch.Generator().manual_seed(i), 5, compiled=True)
+        nb = blocked_sweep(zb, kernel.data, torch.Generator().manual_seed(i), 5, compiled=False)
+        assert na == nb and np.array_equal(za, zb), i
+        for allocation in ("random", "sequential"):
+            na = split_merge(za, kernel.data, torch.Generator().manual_seed(i), 10, allocation, compiled=True)
+            nb = split_merge(zb, kernel.data, torch.Generator().manual_seed(i), 10, allocation, compiled=False)
+            assert na == nb and np.array_equal(za, zb), (i, allocation)
+            moved += na
+    assert moved > 0
+
+
+@pytest.mark.parametrize("model", ["exact", "ptm"])
+@pytest.mark.parametrize("allocation,pairs", [("random", False), ("sequential", False), ("joint", True)])
+def test_compiled_split_merge_draws_what_the_generic_one_draws(model, allocation, pairs):
+    from dataclasses import replace
+
+    from ignota.inference.gibbs_ptm import PTMGibbs
+    from ignota.inference.map_gibbs import pair_weights, split_merge
+
+    gen = torch.Generator().manual_seed(4)
+    obs = ((torch.rand(30, 4, generator=gen) < 0.4).double(), torch.randn(30, 2, generator=gen) * 3)
+    sensor = ProductSensor(ObstacleSensor(), OdometrySensor((0.0, 0.0), 10.0, 3.0))
+    kernel = PTMGibbs(sensor, obs, alpha=2.0) if model == "ptm" else ITMGibbs(sensor, obs, g=0.85)
+    if pairs:
+        kernel.data = replace(kernel.data, pairs=pair_weights(kernel.data))
+    kernel.setup(0)
+    a = kernel.state.assignment.numpy().astype(np.int64).copy()
+    b, moved = a.copy(), 0
+    for i in range(10):
+        na = split_merge(a, kernel.data, torch.Generator().manual_seed(i), 20, allocation, compiled=True)
+        nb = split_merge(b, kernel.data, torch.Generator().manual_seed(i), 20, allocation, compiled=False)
+        assert na == nb and np.array_equal(a, b), i
+        moved += na
+    assert moved > 0
+
+
+@pytest.mark.parametrize("init", ["random", "one"])
+def test_urn_metropolis_sweep_compiled_equals_generic_and_moves(init):
+    """The thesis' urn by Metropolis-within-Gibbs: the compiled sweep draws what the generic one
+    draws, accepts most proposals, and its urn ratio equals the difference of the urn's log
+    walk probabilities (plain Python, :meth:`ITMPrior.log_walk`)."""
+    from ignota.inference.map_gibbs import _urn_delta, _urn_lists
+
+    gen = torch.Generator().manual_seed(2)
+    obs = ((torch.rand(30, 4, generator=gen) < 0.4).double(), torch.randn(30, 2, generator=gen) * 3)
+    sensor = ProductSensor(ObstacleSensor(), OdometrySensor((0.0, 0.0), 10.0, 3.0))
+    kernel = ITMGibbs(sensor, obs, g=0.85, edge_model="thesis", init=init, thesis_update="metropolis")
+    kernel.setup(0)
+    a = b = kernel.state
+    for i in range(5):
+        a = step(a, kernel.data, torch.Generator().manual_seed(i), compiled=True, thesis_update="metropolis")
+        b = step(b, kernel.data, torch.Generator().manual_seed(i), compiled=False, thesis_update="metropolis")
+        assert torch.equal(a.assignment, b.assignment), i
+    assert len(set(a.assignment.tolist())) > 1
+    prior = kernel.data.prior
+    rng = np.random.default_rng(0)
+    z = a.assignment.numpy().astype(np.int64)
+    q = kernel.data.q
+    for _ in range(20):
+        t = int(rng.integers(0, len(z)))
+        k, c = (int(v) for v in rng.integers(0, 8, 2))
+        zt = z.copy()
+        zt[t] = -1
+        head, nxt, prv = _urn_lists(np.where(np.arange(len(z)) == t, 0, z), prior.capacity)
+        # t's departure is in no list: unlink it from label 0's list, where it was placed
+        from ignota.inference.map_gibbs import _urn_unlink
+
+        if t < len(z) - 1:
+            _urn_unlink(0, t, head, nxt, prv)
+        got = _urn_delta(zt, t, k, c, head, nxt, q, q.sum(), kernel.data.log_start, np.zeros(prior.capacity),
+                         np.empty(len(z) + 2, np.int64))
+        zk, zc = z.copy(), z.copy()
+        zk[t], zc[t] = k, c
+        assert got == pytest.approx(prior.log_walk(zk) - prior.log_walk(zc), abs=1e-9)
