@@ -332,8 +332,8 @@ def _outcome(cum, alias_p, alias_k, lo, hi, u):
     n = hi - lo
     if n <= 8:
         k = lo
-        while k < hi - 1 and cum[k] <= u:
-            k += 1
+        for j in range(lo, hi - 1):
+            k += cum[j] <= u
         return k
     x = u * n
     j = int(x)
@@ -345,10 +345,27 @@ def _outcome(cum, alias_p, alias_k, lo, hi, u):
 
 
 @njit(cache=True, inline="always")
+def _advance(z):
+    """One splitmix64 step on a stream state held in a local: (new state, uniform in [0, 1)),
+    the same numbers as :func:`_uniform` on ``rng[i] = z``."""
+    z = z + _GOLDEN
+    x = (z ^ (z >> _S30)) * _MIX1
+    x = (x ^ (x >> _S27)) * _MIX2
+    x = x ^ (x >> _S31)
+    return z, np.float64(x >> _S11) * _INV53
+
+
+@njit(cache=True)
+def _start_state(b0_cum, n_s, u):
+    """:func:`_pick` on the whole of ``b0_cum`` (a plain call: no reference counting per episode)."""
+    return _pick(b0_cum, 0, n_s, u)
+
+
+@njit(cache=True, inline="always")
 def _pick_row(row, n, u):
     k = 0
-    while k < n - 1 and row[k] <= u:
-        k += 1
+    for j in range(n - 1):
+        k += row[j] <= u
     return k
 
 
@@ -411,8 +428,10 @@ def policy_arrays(population: FSCPopulation) -> tuple[np.ndarray, np.ndarray, np
 def _episode(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s, gamma,
              cum_a, cum_c, m0, max_steps, rng, ri):
     """One episode of one controller (tables cum_a (N, A), cum_c (N, O, N)); (return, steps, terminated)."""
-    s = _pick(b0_cum, 0, n_s, _uniform(rng, ri))
+    z, u = _advance(rng[ri])
+    s = _start_state(b0_cum, n_s, u)
     if terminal[s]:
+        rng[ri] = z
         return 0.0, 0, True
     n_a = cum_a.shape[1]
     n_max = cum_c.shape[2]
@@ -420,15 +439,39 @@ def _episode(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum, n_s,
     g = 0.0
     disc = 1.0
     for t in range(max_steps):
-        a = _pick_row(cum_a[m], n_a, _uniform(rng, ri))
+        # the draws of _pick_row and _outcome, written out: no array views or inlined calls with
+        # array arguments (their reference counting cost more than the step)
+        z, u = _advance(z)
+        a = 0
+        for j in range(n_a - 1):
+            a += cum_a[m, j] <= u
         row = a * n_s + s
-        k = _outcome(cum, alias_p, alias_k, start[row], start[row + 1], _uniform(rng, ri))
+        z, u = _advance(z)
+        lo = start[row]
+        hi = start[row + 1]
+        if hi - lo <= 8:
+            k = lo
+            for j in range(lo, hi - 1):
+                k += cum[j] <= u
+        else:
+            x = u * (hi - lo)
+            j = int(x)
+            if j >= hi - lo:
+                j = hi - lo - 1
+            k = lo + j if x - j < alias_p[lo + j] else lo + alias_k[lo + j]
         g += disc * rew[k]
         disc *= gamma
         s = nxt[k]
         if terminal[s]:
+            rng[ri] = z
             return g, t + 1, True
-        m = _pick_row(cum_c[m, obs[k]], n_max, _uniform(rng, ri))
+        o = obs[k]
+        z, u = _advance(z)
+        mn = 0
+        for j in range(n_max - 1):
+            mn += cum_c[m, o, j] <= u
+        m = mn
+    rng[ri] = z
     return g, max_steps, False
 
 
@@ -441,8 +484,10 @@ def _episode_grad(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum,
     Every log-probability term of a choice is weighted by the discounted rewards that follow it
     (thesis eq. 4.12): the action at step t by sum_{t' >= t} gamma^t' r_t', the memory move after
     step t by sum_{t' > t} gamma^t' r_t'. d log softmax_j / d w_i = (1[i = j] - mu_i) / tau."""
-    s = _pick(b0_cum, 0, n_s, _uniform(rng, ri))
+    z, u = _advance(rng[ri])
+    s = _start_state(b0_cum, n_s, u)
     if terminal[s]:
+        rng[ri] = z
         return 0.0, 0, True
     n_a = cum_a.shape[1]
     n_max = cum_c.shape[2]
@@ -451,9 +496,24 @@ def _episode_grad(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum,
     done = False
     disc = 1.0
     for t in range(max_steps):
-        a = _pick_row(cum_a[m], n_a, _uniform(rng, ri))
+        z, u = _advance(z)  # the draws written out, as in _episode
+        a = 0
+        for j in range(n_a - 1):
+            a += cum_a[m, j] <= u
         row = a * n_s + s
-        k = _outcome(cum, alias_p, alias_k, start[row], start[row + 1], _uniform(rng, ri))
+        z, u = _advance(z)
+        lo = start[row]
+        hi = start[row + 1]
+        if hi - lo <= 8:
+            k = lo
+            for j in range(lo, hi - 1):
+                k += cum[j] <= u
+        else:
+            x = u * (hi - lo)
+            j = int(x)
+            if j >= hi - lo:
+                j = hi - lo - 1
+            k = lo + j if x - j < alias_p[lo + j] else lo + alias_k[lo + j]
         buf_m[t] = m
         buf_a[t] = a
         buf_r[t] = disc * rew[k]
@@ -465,7 +525,12 @@ def _episode_grad(start, nxt, obs, cum, rew, alias_p, alias_k, terminal, b0_cum,
             break
         o = obs[k]
         buf_o[t] = o
-        m = _pick_row(cum_c[m, o], n_max, _uniform(rng, ri))
+        z, u = _advance(z)
+        mn = 0
+        for j in range(n_max - 1):
+            mn += cum_c[m, o, j] <= u
+        m = mn
+    rng[ri] = z
     # backward pass: reward to go
     to_go = 0.0
     for t in range(steps - 1, -1, -1):

@@ -326,3 +326,45 @@ def test_general_path_on_a_vector_env_is_reproducible():
     runs = [population_annealing(env, cfg, torch.Generator().manual_seed(0), engine="general") for _ in range(2)]
     assert torch.equal(runs[0].estimated_returns, runs[1].estimated_returns)
     assert sum(runs[0].history[0]["operator_tries"].values()) == 15 and runs[0].env_steps > 0
+
+
+def dense_world() -> TabularPOMDP:
+    """Six states, 18 outcomes per row: the sampler's alias path (rows longer than 8)."""
+    g = torch.Generator().manual_seed(3)
+    S, A, O = 6, 2, 3
+    T = torch.rand(A, S, S, generator=g, dtype=torch.float64)
+    T[:, :, -1] += 0.3
+    T = T / T.sum(-1, keepdim=True)
+    Z = torch.rand(A, S, O, generator=g, dtype=torch.float64)
+    Z = Z / Z.sum(-1, keepdim=True)
+    R = -torch.rand(A, S, 1, 1, generator=g, dtype=torch.float64)
+    term = torch.zeros(S, dtype=torch.bool)
+    term[-1] = True
+    return TabularPOMDP(T, Z, R, torch.full((S,), 1.0 / S, dtype=torch.float64), 1.0, terminal=term)
+
+
+# Exact output of short runs, recorded before the sampler's speed changes (2026-12-15, 13speed): the
+# stored paper-scale units are only valid while the same seed gives the same numbers, so a change to
+# the kernel or the sampler that moves any draw fails here.
+PINNED = {
+    "m-maze-gaps": (dict(population=4, proposals=30, cloning=0.1, jumping=0.05, gaps=0.45),
+                    [-38.2, -28.2, -30.0, -36.2], [2, 2, 2, 2], 1722150, 13),
+    "m-maze-gaps-episode": (dict(population=3, proposals=20, cloning=0.1, jumping=0.05, gaps=0.45, gaps_update="episode"),
+                            [-19.2, -21.0, -14.4], [2, 2, 2], 1307654, 11),
+    "dense-metropolis": (dict(population=4, proposals=40, acceptance="metropolis"),
+                         [-0.059076628282923725, -0.16169000014028295, -0.11185053650660133, -0.09538601313065993],
+                         [2, 2, 2, 2], 36967, 17),
+    "small-maze-stochastic": (dict(population=3, proposals=10, max_iterations=6), [-38.8, -249.2, -60.8], [2, 2, 2], 339655, 6),
+}
+
+
+@pytest.mark.parametrize("case", sorted(PINNED))
+def test_short_runs_give_their_pinned_numbers(case):
+    from ignota.models.worlds import make_world
+
+    set_threads(1)
+    overrides, returns, sizes, env_steps, iterations = PINNED[case]
+    world = dense_world() if case.startswith("dense") else make_world(case.split("-gaps")[0])
+    res = population_annealing(world, AnnealingConfig(episodes=5, cooling=0.5, **overrides), torch.Generator().manual_seed(11))
+    assert (res.estimated_returns.tolist(), res.population.sizes.tolist(), res.env_steps, res.iterations) == \
+        (returns, sizes, env_steps, iterations)
