@@ -14,6 +14,10 @@ warm-up call; prints the median seconds per call and simulations per second of
 - ``ignota python``: the same planner with ``compiled=False`` (any generative model); on
   RockSample it plans in the hand-written simulator ``ignota.models.worlds.rocksample`` (a
   user's simulator, no table),
+- ``ignota preferred`` (RockSample only): the compiled path with Silver and Veness' preferred
+  actions (``RockSample.preferred_actions(tree=True)``, :data:`PREFERRED`) as rollout and tree
+  prior, the setting whose returns benchmarks/README.md reports (pomdp-py's rows stay random
+  rollouts: it ships no preferred-action rollout for RockSample),
 - ``pomdp-py POMCP``: pomdp-py's POMCP on its own Tiger and its cythonized RockSample (same
   grid, rocks and start as the file; its variant forbids nothing and exits to the east only),
   in a subprocess of the interpreter given by ``--pomdp-py`` (skipped without it; pomdp-py is
@@ -38,6 +42,7 @@ import time
 from pathlib import Path
 
 DEPTHS = (3, 20, 90)
+PREFERRED = {"tree": True, "prior_count": 0}  # RockSample.preferred_actions(**PREFERRED)
 ROCKSAMPLE_FILE = Path(__file__).resolve().parents[2] / "shared" / "data" / "pomdp" / "RockSample_7_8.pomdpx"
 
 POMDP_PY = textwrap.dedent("""
@@ -90,7 +95,7 @@ def _model(problem: str, compiled: bool):
     return RockSample()
 
 
-def ours(problem: str, compiled: bool, sims: int, repeats: int) -> dict[int, float]:
+def ours(problem: str, compiled: bool, sims: int, repeats: int, preferred: bool = False) -> dict[int, float]:
     """Median seconds per planning call of ``sims`` simulations, per depth."""
     import torch
 
@@ -98,9 +103,15 @@ def ours(problem: str, compiled: bool, sims: int, repeats: int) -> dict[int, flo
 
     model = _model(problem, compiled)
     first = 0 if problem == "tiger" else None
+    rollout = "random"
+    if preferred:
+        from ignota.models.worlds.rocksample import RockSample
+
+        rollout = RockSample().preferred_actions(**PREFERRED)
     out = {}
     for depth in DEPTHS:
-        agent = POMCP(model, simulations=sims, max_depth=depth, compiled=compiled, exploration=110.0)
+        agent = POMCP(model, simulations=sims, max_depth=depth, compiled=compiled, exploration=110.0,
+                      rollout=rollout)
         agent.reset(first, torch.Generator().manual_seed(0))
         agent.search()  # warm-up (compilation)
         times = []
@@ -124,6 +135,8 @@ def main(argv=None) -> int:
     for problem in args.problems:
         rows = {"ignota compiled": ours(problem, True, args.simulations, args.repeats),
                 "ignota python": ours(problem, False, args.simulations, max(3, args.repeats // 5))}
+        if problem == "rocksample":
+            rows["ignota preferred"] = ours(problem, True, args.simulations, args.repeats, preferred=True)
         if args.pomdp_py:
             done = subprocess.run([args.pomdp_py, "-c", POMDP_PY, str(args.simulations), str(args.repeats), problem],
                                   capture_output=True, text=True, timeout=3600)

@@ -285,3 +285,43 @@ def test_history_rollout_on_both_paths():
     assert means[True] == pytest.approx(means[False], abs=1.5)
     with pytest.raises(TypeError, match="numba.njit"):
         POMCP(p, rollout=ListenTwice())
+
+
+@pytest.mark.slow  # ~2 minutes
+def test_episodic_tiger_at_depth_ten_reaches_the_exact_optimum():
+    """Depth 10 (> 1): on the thesis' episodic Tiger (6.4.1: opening a door ends the episode)
+    the search converges to the exact optimum at enough simulations.
+
+    - At the one close belief (two net 'hear-left': listen 7.205, open 6.678 by the exact
+      10-step lookahead) 10^6 simulations from a fresh tree listen, and the running mean of
+      listening is within 0.5 below its exact value (it carries its subtree's exploration:
+      5.6 at 10^5 simulations, when the search still opens).
+    - The mean expected discounted return of 60 episodes at 300,000 simulations per step
+      (tree reuse) is within three standard errors of V*(b0) = 3.7702 (exact lookahead to depth
+      60). Measured: 3.769 +- 0.199 over 100 episodes. At this count 3 SE (about 0.75) does
+      not exclude the next best policy (open after a margin of two, 3.299); the decision check
+      above does. The continuing Tiger (tiger.95) at depth > 1 does not get there: see
+      docs/deviations.md ("POMCP")."""
+    from ignota.policies.belief_mdp import BeliefMDP
+    from ignota.policies.lookahead import lookahead
+
+    p = tiger(episodic=True)
+    model = BeliefMDP.from_pomdp(p)
+    v_star = float(lookahead(model, p.initial_belief, 60)[0])
+    assert v_star == pytest.approx(3.7702, abs=1e-4)
+    left = 0.85**2 / (0.85**2 + 0.15**2)
+    exact = lookahead(model, torch.tensor([left, 1 - left, 0.0], dtype=torch.float64), 10).numpy()
+    for seed in range(2):
+        agent = POMCP(p, simulations=1_000_000, max_depth=10, num_particles=10_000)
+        agent.reset(0, torch.Generator().manual_seed(seed))
+        k = round(left * 10_000)
+        agent._particles = np.array([0] * k + [1] * (10_000 - k), np.int64)
+        agent.search()
+        assert agent.best_action() == 0
+        assert exact[0] - 0.5 < agent.root.values[0] <= exact[0] + 0.05
+    agent = POMCP(p, simulations=300_000, max_depth=10, num_particles=10_000)
+    g = torch.Generator().manual_seed(11)
+    episodes = [sample_episode(p, agent, g, max_steps=100) for _ in range(60)]
+    values = np.array([expected_discounted_return(p, e, 0.95) for e in episodes])
+    mean, se = values.mean(), values.std(ddof=1) / math.sqrt(values.size)
+    assert abs(mean - v_star) < 3 * se, (mean, se)
