@@ -269,16 +269,15 @@ def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tup
                 memory[count0 + rock] += 1.0 if observation == 0 else -1.0
 
     @njit
-    def preferred(memory, options):
-        """The preferred actions at ``memory`` into ``options``; returns how many."""
+    def preferred(memory, j):
+        """With ``j < 0`` the number of preferred actions at ``memory``, else the ``j``-th
+        (two passes rather than a list: nothing is allocated per rollout step)."""
         if memory[2] > 0:
-            options[0] = east
-            return 1
+            return 1 if j < 0 else east
         x, y = int(memory[0]), int(memory[1])
         rock = rock_at[x, y]
         if rock >= 0 and memory[sampled0 + rock] == 0 and memory[count0 + rock] > 0:
-            options[0] = sample
-            return 1
+            return 1 if j < 0 else sample
         go_n = go_e = go_s = go_w = False
         any_left = False
         for i in range(k):
@@ -289,35 +288,37 @@ def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tup
                 go_s |= rock_y[i] < y
                 go_w |= rock_x[i] < x
         if not any_left:
-            options[0] = east
-            return 1
+            return 1 if j < 0 else east
         m = 0
         if go_n and y + 1 < n:
-            options[m] = north
+            if m == j:
+                return north
             m += 1
         if go_e:
-            options[m] = east
+            if m == j:
+                return east
             m += 1
         if go_s and y - 1 >= 0:
-            options[m] = south
+            if m == j:
+                return south
             m += 1
         if go_w and x - 1 >= 0:
-            options[m] = west
+            if m == j:
+                return west
             m += 1
         for i in range(k):
             if memory[sampled0 + i] == 0 and memory[checks0 + i] < max_checks and abs(memory[count0 + i]) < 2:
-                options[m] = 4 + i
+                if m == j:
+                    return 4 + i
                 m += 1
         if m == 0:
-            options[0] = east
-            return 1
+            return 1 if j < 0 else east
         return m
 
     @njit
     def choose(memory, u):
-        options = np.empty(5 + k, np.int64)
-        m = preferred(memory, options)
-        return options[min(int(u * m), m - 1)]
+        m = preferred(memory, -1)
+        return preferred(memory, min(int(u * m), m - 1))
 
     @njit
     def prior(memory, counts, values):
@@ -334,10 +335,10 @@ def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tup
             counts[sample] = 100
             values[sample] = -100.0
         if prior_count > 0:
-            options = np.empty(5 + k, np.int64)
-            for j in range(preferred(memory, options)):
-                counts[options[j]] = prior_count
-                values[options[j]] = prior_value
+            for j in range(preferred(memory, -1)):
+                action = preferred(memory, j)
+                counts[action] = prior_count
+                values[action] = prior_value
 
     memory = np.zeros(3 + 3 * k, np.float64)
     memory[0], memory[1] = start
