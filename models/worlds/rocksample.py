@@ -187,7 +187,7 @@ class RockSample:
                 policy[state] = 0 if ry > cell[1] else 2
         return policy
 
-    def preferred_actions(self, max_checks: int = 5, tree: bool = False, prior_count: int = 10,
+    def preferred_actions(self, max_checks: int = 5, tree: bool = True, prior_count: int = 0,
                           prior_value: float = 0.0) -> PreferredActions:
         """Silver and Veness' (2010) domain-knowledge rollout for RockSample, a history-based
         policy for :class:`ignota.policies.pomcp.POMCP` (``rollout=``, its ``HistoryRollout``
@@ -208,12 +208,15 @@ class RockSample:
         Memory: ``[x, y, out, count_0.., checks_0.., sampled_0..]`` (``out`` = 1 once the robot
         has left the grid or sampled where no rock is).
 
-        With ``tree=True`` it also brings knowledge into the tree (``prior``, which POMCP calls
-        for every new history): the actions this variant punishes with -100 and the exit
-        (leaving the grid but to the east, sampling where no rock is) start at their exact
-        value -100 with 100 visits, so the search need not try them (the original game has no
-        such actions), and the preferred actions start with ``prior_count`` visits at
-        ``prior_value`` (the paper's knowledge in the tree; ``prior_count=0`` leaves them)."""
+        With ``tree=True`` (the default) it also brings knowledge into the tree (``prior``,
+        which POMCP calls for every new history): the actions this variant punishes with -100
+        and the exit (leaving the grid but to the east, sampling where no rock is) start at
+        their exact value -100 with 100 visits, so the search need not try them (the original
+        game has no such actions), and with ``prior_count > 0`` the preferred actions start
+        with ``prior_count`` visits at ``prior_value`` (the paper's knowledge in the tree).
+        Measured on RockSample[7,8] (4000 simulations, c = 20, 30 episodes): the rollout alone
+        8.46 +- 0.98, with the -100 actions known 17.28 +- 1.24, adding 10 visits at 10 for the
+        preferred actions 16.14 +- 1.39 (benchmarks/README.md)."""
         return _preferred_actions(self.size, self.rocks, self.start, int(max_checks), bool(tree),
                                   int(prior_count), float(prior_value))
 
