@@ -32,7 +32,11 @@ visits the points whose support lies inside the query's (the others contribute n
 is what makes it cheap on the sparse beliefs of navigation problems. By default the sawtooth
 runs in a compiled kernel over each point's support instead (the same values), trial beliefs
 are cached with the upper bound at their successors, and trials have no fixed depth cap (see
-:class:`HSVI`'s ``cache``, ``compiled`` and ``max_depth``, and docs/deviations.md).
+:class:`HSVI`'s ``cache``, ``compiled`` and ``max_depth``, and docs/deviations.md). On large
+models (``sparse_beliefs``) trial beliefs are kept as their support and values, and every
+product of a trial node runs over supports only. A backup at a corner belief ``e_s`` lowers the
+corner value ``c(s)`` (so that the improvements of many corners add up), and a trial goes on
+from its next belief with the entries below 1e-10 of the largest dropped (docs/deviations.md).
 """
 
 from __future__ import annotations
