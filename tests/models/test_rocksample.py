@@ -145,6 +145,10 @@ def test_preferred_actions_follow_the_papers_rules():
     for action in (2, 2, 2, 1, 1):  # from (0, 3) south three times, east twice: rock 0 at (2, 0)
         pa.update(memory, action, 0)
     assert tuple(memory[:2]) == (2, 0)
+    assert all(int(pa.choose(memory, u)) != 4 + k for u in np.linspace(0, 0.999, 50))  # unknown: no sample
+    bad = memory.copy()
+    pa.update(bad, 4 + 0, 1)  # checked from its own cell: bad for certain, so never checked again
+    assert all(int(pa.choose(bad, u)) not in (4, 4 + k) for u in np.linspace(0, 0.999, 50))
     pa.update(memory, 4 + 0, 0)  # checked from its own cell: good for certain
     assert int(pa.choose(memory, 0.5)) == 4 + k  # sample it
     assert all(int(pa.choose(memory, u)) != 4 for u in np.linspace(0, 0.999, 50))
