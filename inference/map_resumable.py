@@ -36,7 +36,8 @@ def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathL
                       edge_model: str = "exact", capacity: int | None = None, warmup: int = 0, prepared: bool = False,
                       chains: int = 1, split_merge: int = 0, every: int = 100,
                       settings: dict | None = None, blocked: int = 0,
-                      block_length: int = 8) -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
+                      block_length: int = 8, allocation: str = "random", pair_temperature: float | None = None,
+                      thesis_update: str = "gibbs") -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
     """:func:`~ignota.inference.map_summary.fit_map` (same arguments and returns), checkpointed to
     ``checkpoint`` every ``every`` sweeps and resumed from it. ``settings`` names the data (e.g.
     the data set and its options); a checkpoint of other data or arguments is refused
@@ -50,6 +51,13 @@ def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathL
              "split_merge": int(split_merge), "extra": settings or {}}
     if blocked:  # keyed only when used, so that checkpoints written before the blocked move still resume
         keyed.update(blocked=int(blocked), block_length=int(block_length))
+    # the same for the split-merge allocation, the similar pairs and the urn's update
+    if split_merge and allocation != "random":
+        keyed.update(allocation=allocation)
+    if split_merge and pair_temperature is not None:
+        keyed.update(pair_temperature=float(pair_temperature))
+    if thesis_update != "gibbs":
+        keyed.update(thesis_update=thesis_update)
     path = Path(checkpoint)
     done: list[dict] = []
     current = None
@@ -63,7 +71,8 @@ def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathL
     kernel = None
     for c in range(int(chains)):
         kernel = chain_kernel(sensor, data, model, seed + c, g=g, alpha=alpha, edge_model=edge_model,
-                              capacity=capacity, split_merge=split_merge, blocked=blocked, block_length=block_length)
+                              capacity=capacity, split_merge=split_merge, blocked=blocked, block_length=block_length,
+                              allocation=allocation, pair_temperature=pair_temperature, thesis_update=thesis_update)
         if c < len(done):
             continue
         kernel.setup(warmup)

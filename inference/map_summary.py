@@ -265,21 +265,25 @@ def chain_diagnostics(traces: dict[str, Sequence[Sequence[float]]]) -> tuple[dic
 
 def chain_kernel(sensor: Sensor, data: Any, model: str, seed: int, *, g: float = 0.5, alpha: float = 5.0,
                  edge_model: str = "exact", capacity: int | None = None, split_merge: int = 0, blocked: int = 0,
-                 block_length: int = 8) -> MapGibbsKernel:
+                 block_length: int = 8, allocation: str = "random", pair_temperature: float | None = None,
+                 thesis_update: str = "gibbs") -> MapGibbsKernel:
     """The Gibbs kernel of one chain of :func:`fit_map`: the ITM's (``model="itm"``) or the PTM's
     (``"ptm"``) over prepared ``data``, seeded with ``seed``."""
+    moves = dict(split_merge=split_merge, blocked=blocked, block_length=block_length, allocation=allocation,
+                 pair_temperature=pair_temperature)
     if model == "itm":
         return ITMGibbs(sensor, data, g=g, capacity=capacity, edge_model=edge_model, seed=seed, prepared=True,
-                        split_merge=split_merge, blocked=blocked, block_length=block_length)
-    return PTMGibbs(sensor, data, alpha=alpha, seed=seed, prepared=True, split_merge=split_merge, blocked=blocked,
-                    block_length=block_length)
+                        thesis_update=thesis_update, **moves)
+    return PTMGibbs(sensor, data, alpha=alpha, seed=seed, prepared=True, **moves)
 
 
 def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: int = 5000, seed: int = 0,
             truth: Sequence[int] | None = None,
             g: float = 0.5, alpha: float = 5.0, edge_model: str = "exact", capacity: int | None = None,
             warmup: int = 0, progress: bool = False, prepared: bool = False, chains: int = 1,
-            split_merge: int = 0, blocked: int = 0, block_length: int = 8) -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
+            split_merge: int = 0, blocked: int = 0, block_length: int = 8, allocation: str = "random",
+            pair_temperature: float | None = None,
+            thesis_update: str = "gibbs") -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
     """Run the ITM (``model="itm"``) or PTM (``"ptm"``) Gibbs kernel under ``pyro.infer.MCMC``
     for ``iterations`` recorded sweeps and summarise. Returns ``(summary, samples, kernel)``.
 
@@ -290,7 +294,9 @@ def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: i
     (:func:`chain_diagnostics`; with one chain, its two halves). ``split_merge`` adds that many
     split-merge moves (:func:`ignota.inference.map_gibbs.split_merge`) to every sweep, ``blocked``
     that many blocked sweeps (:func:`ignota.inference.map_gibbs.blocked_sweep`, runs of
-    ``block_length`` observations)."""
+    ``block_length`` observations); ``allocation`` and ``pair_temperature`` are the split-merge
+    moves' (:class:`ignota.inference.map_gibbs.MapGibbsKernel`), ``thesis_update`` the ITM's
+    update under ``edge_model="thesis"`` (``"gibbs"`` or ``"metropolis"``)."""
     if model not in ("itm", "ptm"):
         raise ValueError(f"fit_map: model must be 'itm' or 'ptm', got {model!r}")
     if iterations < 1:
@@ -303,7 +309,8 @@ def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: i
     kernel: MapGibbsKernel
     for c in range(int(chains)):
         kernel = chain_kernel(sensor, data, model, seed + c, g=g, alpha=alpha, edge_model=edge_model,
-                              capacity=capacity, split_merge=split_merge, blocked=blocked, block_length=block_length)
+                              capacity=capacity, split_merge=split_merge, blocked=blocked, block_length=block_length,
+                              allocation=allocation, pair_temperature=pair_temperature, thesis_update=thesis_update)
         all_samples.append(run_mcmc(kernel, iterations, warmup_steps=warmup, progress=progress))
         ll.append(list(kernel.history["log_likelihood"]))
         lj.append(list(kernel.history["log_joint"]))

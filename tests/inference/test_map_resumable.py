@@ -27,9 +27,13 @@ def _same(a, b) -> None:
             assert tree_equal(getattr(a[0], f.name), getattr(b[0], f.name)), f.name
 
 
-@pytest.mark.parametrize("model, stop", [("itm", 17), ("itm", 43), ("ptm", 36)])
-def test_interrupted_and_resumed_equals_fit_map(problem, tmp_path, monkeypatch, model, stop):
-    kwargs = dict(model=model, iterations=25, seed=1, truth=problem.truth, chains=2, warmup=3)
+MOVES = dict(split_merge=5, allocation="sequential", pair_temperature=3.0, blocked=1)
+
+
+@pytest.mark.parametrize("model, stop, moves", [("itm", 17, {}), ("itm", 43, {}), ("ptm", 36, {}), ("itm", 17, MOVES),
+                                                ("ptm", 36, MOVES)])
+def test_interrupted_and_resumed_equals_fit_map(problem, tmp_path, monkeypatch, model, stop, moves):
+    kwargs = dict(model=model, iterations=25, seed=1, truth=problem.truth, chains=2, warmup=3, **moves)
     whole = fit_map(problem.sensor, problem.observations, **kwargs)
     original, calls = map_gibbs.MapGibbsKernel.sample, [0]
 
@@ -54,3 +58,12 @@ def test_a_checkpoint_of_other_arguments_is_refused(problem, tmp_path):
     resumable_fit_map(problem.sensor, problem.observations, path, iterations=3, seed=1)
     with pytest.raises(ValueError, match="other data or arguments"):
         resumable_fit_map(problem.sensor, problem.observations, path, iterations=3, seed=2)
+
+
+def test_a_checkpoint_of_other_moves_is_refused(problem, tmp_path):
+    path = tmp_path / "c.npz"
+    resumable_fit_map(problem.sensor, problem.observations, path, iterations=3, seed=1, split_merge=2,
+                      allocation="sequential")
+    with pytest.raises(ValueError, match="other data or arguments"):
+        resumable_fit_map(problem.sensor, problem.observations, path, iterations=3, seed=1, split_merge=2,
+                          allocation="random")
