@@ -25,8 +25,9 @@ included; SARSOP: its last progress row, CPU seconds; ZMDP: its last bounds line
 ``-`` when it did not get there.
 
 Every row also checks the brackets against each other: every solver's ``[lower, upper]`` must
-contain V*(b0), so any two must overlap (to 1e-6 relative); a row where ours does not overlap a
-peer's is marked ``FALSE BRACKET``. ``--json`` keeps every figure and is read back on a rerun
+contain V*(b0), so any two must overlap (to 1e-5 relative, the peers' printed precision); a
+row where ours does not overlap a peer's is marked ``FALSE BRACKET`` (recomputed from the
+stored figures on a rerun). ``--json`` keeps every figure and is read back on a rerun
 (finished files are skipped), so an interrupted sweep resumes.
 """
 
@@ -169,12 +170,14 @@ def peer(label: str, exe: str, path: Path, limit: float, gap: float, work: str, 
 
 
 def overlaps(a: dict, b: dict) -> bool:
-    """Whether two brackets overlap (both contain V*(b0) when both are true)."""
+    """Whether two brackets overlap (both contain V*(b0) when both are true), to 1e-5 relative:
+    SARSOP prints six significant digits (on test04.pomdp its lower = upper = 51.6905 where
+    V*(b0) = 51.690560 by exact value iteration over the whole horizon), ZMDP four decimals."""
     if not a or not b or a.get("lower") is None or b.get("lower") is None:
         return True
     if a.get("upper") is None or b.get("upper") is None:
         return True
-    scale = 1e-6 * max(1.0, abs(a["lower"]), abs(b["lower"]))
+    scale = 1e-5 * max(1.0, abs(a["lower"]), abs(b["lower"]))
     return a["lower"] <= b["upper"] + scale and b["lower"] <= a["upper"] + scale
 
 
@@ -188,10 +191,15 @@ def bench_file(path: Path, args, work: str) -> dict:
     for label, exe in (("sarsop", args.sarsop), ("zmdp", args.zmdp)):
         if exe and Path(exe).exists():
             row[label] = peer(label, exe, path, args.limit, args.gap, work, args.peer_wall)
-    solvers = [k for k in ("hsvi", "exact", "value-iteration", "sarsop", "zmdp") if k in row]
-    row["false_brackets"] = [f"{a} vs {b}" for i, a in enumerate(solvers) for b in solvers[i + 1:]
-                             if a in ("hsvi", "exact", "value-iteration") and not overlaps(row[a], row[b])]
+    row["false_brackets"] = _false_brackets(row)
     return row
+
+
+def _false_brackets(row: dict) -> list[str]:
+    """The pairs (ours, another solver) whose brackets do not overlap."""
+    solvers = [k for k in ("hsvi", "exact", "value-iteration", "sarsop", "zmdp") if k in row]
+    return [f"{a} vs {b}" for i, a in enumerate(solvers) for b in solvers[i + 1:]
+            if a in ("hsvi", "exact", "value-iteration") and not overlaps(row[a], row[b])]
 
 
 def cell(r: dict | None) -> str:
@@ -248,6 +256,7 @@ def main(argv=None) -> int:
     print("cells: [lower, upper] gap@<seconds to the target gap, '-' if not reached> cpu <CPU seconds of the process>")
     for path in files:
         row = done.get(path.name) or bench_file(path, args, work)
+        row["false_brackets"] = _false_brackets(row)
         done[path.name] = row
         print_row(row)
         if args.json:
