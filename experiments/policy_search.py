@@ -58,6 +58,10 @@ __all__ = [
     "paper_tables",
     "write_paper_tables",
     "run_paper_stores",
+    "table_5_3_results",
+    "paper_verdict_rows",
+    "update_paper_results",
+    "CLAIMS_5_3",
 ]
 
 # (world, population, runs, best, worst, mean, sd, optimal) as printed in Table 5.3
@@ -428,6 +432,7 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
         labels.append(f"{world}\npop {p}")
         ours.append(est)
         thesis.append((mean, sd))
+    lines += _population_claims(results, cfg, table, data, rows)
     if any(f"bounds-{world}" in results for world in BOUNDS):
         lines += ["", "Bounds quoted in 5.4 (random: mean over random 1-5-state controllers, 10 episodes each; "
                   "oracle: optimal policy of the underlying MDP, exact):", "",
@@ -454,6 +459,62 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
         out_dir.mkdir(parents=True, exist_ok=True)
         figures.append(_figure(out_dir / "table_5_3.png", labels, ours, thesis, "Table 5.3"))
     return Section("\n".join(lines), data, figures, rows)
+
+
+#: Table 5.3's claim (5.5: "increased population size is associated with improvement in the mean
+#: policy and decreased variance across the population"): (world, larger, smaller) populations; the
+#: pairs marked True (the extremes) are the summary's verdict rows, the others are shown only
+CLAIMS_5_3 = [("m-maze", 20, 10, False), ("m-maze", 40, 20, False), ("m-maze", 80, 40, False), ("m-maze", 80, 10, True),
+              ("small-maze", 20, 10, False), ("small-maze", 40, 20, False), ("small-maze", 40, 10, True)]
+
+
+def _population_claims(results: dict[str, dict], cfg: PolicySearchConfig, table, data: dict, rows: list) -> list[str]:
+    """Welch's tests of Table 5.3's population claim for each pair of :data:`CLAIMS_5_3` whose two rows
+    have runs: the larger population minus the smaller under the per-run-best reading, the caption's
+    (population means) and the sd within a population (smaller minus larger: positive when the larger
+    population is less spread), beside the same test on the thesis' printed figures."""
+    from scipy.stats import ttest_ind_from_stats
+
+    printed = {(w, pop): (mean, sd, runs) for w, pop, runs, _b, _w, mean, sd, _o in table}
+    lines = []
+    for world, big, small, verdict_row in CLAIMS_5_3:
+        if cfg.population(big) == cfg.population(small):
+            continue
+        got = {pop: _collect(results, "t53", world, "sharing", cfg.population(pop)) for pop in (big, small)}
+        if not got[big] or not got[small] or (world, big) not in printed or (world, small) not in printed:
+            continue
+        t_e, p_e = _welch([r["best_estimated_return"] for r in got[big]], [r["best_estimated_return"] for r in got[small]])
+        t_c, p_c = _welch(population_means(got[big]), population_means(got[small]))
+        within = {pop: [float(np.std(r["estimated_returns"], ddof=1)) for r in got[pop] if len(r["estimated_returns"]) > 1]
+                  for pop in (big, small)}
+        t_w, p_w = _welch(within[small], within[big])
+        (m1, s1, n1), (m0, s0, n0) = printed[(world, big)], printed[(world, small)]
+        thesis = ttest_ind_from_stats(m1, s1, n1, m0, s0, n0, equal_var=False)
+        t_t, p_t = float(thesis.statistic), float(thesis.pvalue)
+        holds = None if p_e is None else bool(p_e < 0.05 and t_e > 0)
+        holds_cap = None if p_c is None else bool(p_c < 0.05 and t_c > 0)
+        if not lines:
+            lines = ["", "Population size (5.5: larger populations improve the mean policy and decrease the variance "
+                     "across the population). Welch's t-test, two-sided, 0.05, larger population minus smaller; "
+                     "`within sd`: each run's sd inside its population, smaller minus larger; `thesis`: the same "
+                     "test on the thesis' printed mean, sd and runs:", "",
+                     "| world | claim | runs | t (per-run best) | p (per-run best) | holds | t (caption) | p (caption) "
+                     "| holds (caption) | t (within sd) | p (within sd) | t (thesis) | p (thesis) |",
+                     "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines.append(f"| {world} | pop {big} > pop {small} | {len(got[big])} [{n1}], {len(got[small])} [{n0}] "
+                     f"| {_f(t_e)} | {_f(p_e, 4)} | {holds} | {_f(t_c)} | {_f(p_c, 4)} | {holds_cap} | {_f(t_w)} "
+                     f"| {_f(p_w, 4)} | {_f(t_t)} | {_f(p_t, 4)} |")
+        data[f"claim-{world}-pop{big}-vs-pop{small}"] = {
+            "world": world, "larger": big, "smaller": small, "t_estimated": t_e, "p_estimated": p_e, "holds": holds,
+            "t_caption": t_c, "p_caption": p_c, "holds_caption": holds_cap, "t_within_sd": t_w, "p_within_sd": p_w,
+            "t_thesis": t_t, "p_thesis": p_t}
+        if verdict_row:
+            n = min(len(got[big]), len(got[small]))
+            for suffix, t, p, h in (("", t_e, p_e, holds), (" (caption: population means)", t_c, p_c, holds_cap)):
+                rows.append({"experiment": "table-5.3", "quantity": f"{world}: pop {big} beats pop {small}{suffix}",
+                             "ours": "-" if t is None else f"t = {t:.2f}", "thesis": f"t = {t_t:.2f}", "agrees": h,
+                             **verdicts.claim(t, p, n, min(n0, n1))})
+    return lines
 
 
 _QUICK_NOTE = ("_Quick scale: the thesis' per-run protocol (population 10, 1000 proposals, 10 episodes, "
@@ -603,10 +664,17 @@ PAPER_STORES = (
     ("printed", {"acceptance": "printed"}, ("table-5.4", "table-5.5")),
     ("metropolis", {"acceptance": "metropolis"}, ("table-5.4", "table-5.5")),
     ("episode", {"gaps_update": "episode"}, ("table-5.5",)),
+    ("store", {}, ("table-5.3",)),
 )
+#: the store of Table 5.3 (``ignota reproduce table-5.3 --scale paper --out ROOT/store``): every row but
+#: Load/Unload and M-Maze at population 10, which may come from the text store's Table 5.4 sharing units
+TABLE_5_3_STORE = "store"
 #: everything after this line of docs/chapter5_paper_tables.md is kept when it is regenerated
 KEEP_MARKER = "<!-- end of the generated tables; sections below this line are kept on regeneration -->"
-_UNITS = {"table-5.4": _units_5_4, "table-5.5": _units_5_5}
+_UNITS = {"table-5.3": _units_5_3, "table-5.4": _units_5_4, "table-5.5": _units_5_5}
+#: sections an earlier session wrote below the marker by hand, now generated above it: dropped from the
+#: kept tail on regeneration (start line, end line)
+_RETIRED = [("## Table 5.3: Small Maze and Tunnels rows", "<!-- end of: Table 5.3: Small Maze and Tunnels rows -->")]
 
 
 def stored_results(root: Path | str, config: PolicySearchConfig,
@@ -673,6 +741,72 @@ def run_paper_stores(root: Path | str, stores: tuple[str, ...] | None = None, ta
     return ran
 
 
+def table_5_3_results(root: Path | str) -> tuple[dict[str, dict], dict]:
+    """Table 5.3's stored units under ``root``: ``root/store``'s, and for each unit it lacks whose twin in
+    the text store's Table 5.4 (the Load/Unload and M-Maze pop-10 information-sharing rows, key
+    ``t54-...`` for ``t53-...``) is stored and is the same call (same function and arguments: world,
+    population, operators, seed, config), that twin's result. Returns ``(results, provenance)``:
+    provenance counts ``store`` units, ``reused`` twins and lists twins ``refused`` as different calls."""
+    root = Path(root)
+    cfg = PolicySearchConfig.paper()
+    results: dict[str, dict] = {}
+    if (root / TABLE_5_3_STORE).is_dir():
+        results = dict(stored_results(root / TABLE_5_3_STORE, cfg, ("table-5.3",))["table-5.3"])
+    prov = {"store": sum(1 for k in results if k.startswith("t53-")), "reused": 0, "refused": []}
+    text = stored_results(root / "text", cfg, ("table-5.4",))["table-5.4"] if (root / "text").is_dir() else {}
+    twins = {u.key: u for u in _units_5_4("paper", cfg)}
+    for u in _units_5_3("paper", cfg):
+        twin = twins.get("t54-" + u.key[4:])
+        if u.key in results or twin is None or twin.key not in text:
+            continue
+        if twin.fn is not u.fn or twin.kwargs != u.kwargs:
+            prov["refused"].append(u.key)
+            continue
+        results[u.key] = text[twin.key]
+        prov["reused"] += 1
+    return results, prov
+
+
+def _cpu_table(results: dict[str, dict]) -> list[str]:
+    lines = ["| world | pop. | runs [thesis] | CPU s per run: mean | min | max | wall s per run: mean |",
+             "|---|---|---|---|---|---|---|"]
+    for world, pop, runs, *_ in TABLE_5_3:
+        got = _collect(results, "t53", world, "sharing", pop)
+        cpu = [r["cpu_seconds"] for r in got if r.get("cpu_seconds") is not None]
+        if not cpu:
+            lines.append(f"| {world} | {pop} | {len(got)} [{runs}] | | | | |")
+            continue
+        lines.append(f"| {world} | {pop} | {len(got)} [{runs}] | {np.mean(cpu):.1f} | {min(cpu):.1f} | {max(cpu):.1f} "
+                     f"| {np.mean([r['seconds'] for r in got]):.1f} |")
+    return lines
+
+
+def _table_5_3_section(root: Path, figures: Path) -> tuple[list[str], Section | None, str]:
+    results, prov = table_5_3_results(root)
+    runs = sum(1 for k in results if k.startswith("t53-"))
+    count = (f"`{TABLE_5_3_STORE}` 5.3 {prov['store']} of {sum(1 for u in _units_5_3('paper') if u.key.startswith('t53-'))}"
+             + (f" (and {prov['reused']} from `text`'s 5.4)" if prov["reused"] else ""))
+    if not results:
+        return [], None, count
+    sec = _summarise_5_3("paper", results, figures, PolicySearchConfig.paper())
+    reuse = (f"{prov['reused']} of them are the text store's Table 5.4 information-sharing units (Load/Unload and "
+             "M-Maze, population 10), reused because each is the same call as the Table 5.3 unit it stands for "
+             "(same function and arguments: world, population, operators, seed, config; checked unit by unit; "
+             "table-5.3's revision 1 changed only the Small Maze and Tunnels layouts)" if prov["reused"] else
+             "none of them is reused from Table 5.4")
+    if prov["refused"]:
+        reuse += f"; {len(prov['refused'])} Table 5.4 units were not reused, their arguments differ ({', '.join(prov['refused'][:3])}, ...)"
+    md = sec.markdown.replace("### Table 5.3: scalability (perturbation, jumping, cloning)\n\n", "")
+    lines = ["## Table 5.3: every row", "",
+             f"{runs} runs (the `runs` column: ours [thesis']), {prov['store']} of them stored in `{TABLE_5_3_STORE}` "
+             f"(`ignota reproduce table-5.3 --scale paper --out ROOT/{TABLE_5_3_STORE}`: the text rule, table-5.3 "
+             f"revision 1, the searched Small Maze and Tunnels layouts); {reuse}. Rows short of the thesis' count "
+             "were not run further (no padding). The random-controller rows are the paper unit's 1000 controllers.",
+             "", md, "", "CPU time per run (one thread; wall time on the shared machine is several times it):", "",
+             *_cpu_table(results)]
+    return lines, sec, count
+
+
 def _rule_rows(label: str, sections: dict[str, Section]) -> tuple[list[str], list[str]]:
     """One line per table row and one per claim, for the comparison of the stores."""
     rows, claims = [], []
@@ -703,11 +837,17 @@ def paper_tables(root: Path | str) -> str:
     """docs/chapter5_paper_tables.md from the stores under ``root`` (``root/<name>`` for each of
     :data:`PAPER_STORES` that exists): the comparison of the stores, then each store's Tables
     5.3 (the Load/Unload and M-Maze pop-10 rows, which are the same units as 5.4's sharing rows),
-    5.4 and 5.5 as the summaries of this module print them."""
+    5.4 and 5.5 as the summaries of this module print them. Table 5.3 in full comes first, from
+    :func:`table_5_3_results` (``root/store`` and the reusable 5.4 units), with its population claims."""
     root = Path(root)
     body, rows, claims, counts = [], [], [], []
     with tempfile.TemporaryDirectory() as figures:
+        t53, _sec, count = _table_5_3_section(root, Path(figures))
+        body += ["", *t53] if t53 else []
         for label, overrides, tables in PAPER_STORES:
+            if label == TABLE_5_3_STORE:
+                counts.append(count)
+                continue
             if not (root / label).is_dir():
                 continue
             cfg = replace(PolicySearchConfig.paper(), **overrides)
@@ -763,7 +903,73 @@ def write_paper_tables(root: Path | str, path: Path | str) -> None:
         old = path.read_text(encoding="utf-8")
         if KEEP_MARKER in old:
             tail = old.split(KEEP_MARKER, 1)[1]
+        for head, end in _RETIRED:
+            if head in tail and end in tail.split(head, 1)[1]:
+                before, rest = tail.split(head, 1)
+                tail = before.rstrip("\n") + "\n\n" + rest.split(end, 1)[1].lstrip("\n")
+                tail = tail if tail.strip() else "\n"
     path.write_text(paper_tables(root) + "\n" + KEEP_MARKER + tail, encoding="utf-8")
+
+
+def paper_verdict_rows(root: Path | str) -> list[dict]:
+    """The summary rows (with verdicts) of the paper-scale stores under ``root``, under the default
+    rule: Table 5.3 in full (:func:`table_5_3_results`) and the text store's Tables 5.4 and 5.5."""
+    root = Path(root)
+    cfg = PolicySearchConfig.paper()
+    rows: list[dict] = []
+    with tempfile.TemporaryDirectory() as figures:
+        results, _prov = table_5_3_results(root)
+        if results:
+            rows += _summarise_5_3("paper", results, Path(figures), cfg).summary_rows
+        if (root / "text").is_dir():
+            got = stored_results(root / "text", cfg)
+            if got["table-5.4"]:
+                rows += _summarise_5_4("paper", got["table-5.4"], Path(figures), cfg).summary_rows
+            if got["table-5.5"]:
+                rows += _summarise_5_5("paper", got["table-5.5"], Path(figures), cfg).summary_rows
+    return rows
+
+
+def _recorded_p(p: float | None, digits: int) -> float | None:
+    """``p`` as the tables print it (``digits`` decimals); one that prints as zero is recorded as half
+    the last printed digit (p < 10^-digits), as the earlier entries were."""
+    if p is None or not math.isfinite(p):
+        return None
+    return round(p, digits) or 0.5 * 10.0 ** -digits
+
+
+def update_paper_results(root: Path | str, path: Path | str | None = None, write: bool = False) -> list[str]:
+    """Set ``experiments/paper_results.json``'s chapter 5 entries (or ``path``'s) from
+    :func:`paper_verdict_rows`: each row with runs replaces the entry of its key when it has at least
+    as many runs as the entry records (entries made from more runs, in earlier sessions, stay); rows
+    without an entry are added. Returns one line per entry set; ``write`` writes the file."""
+    import json
+
+    path = Path(path) if path is not None else Path(__file__).with_name("paper_results.json")
+    raw = path.read_text(encoding="utf-8")
+    doc = json.loads(raw)
+    changed = []
+    for row in paper_verdict_rows(root):
+        n = row.get("n")
+        if row.get("verdict") is None or (n is not None and n < 1):
+            continue
+        name, key = row["experiment"], row.get("key", row["quantity"])
+        old = doc["results"].setdefault(name, {}).get(key)
+        if old is not None and (old.get("n") or 0) > (n or 0):
+            continue
+        claim = " beats " in key
+        ours = row.get("ours")
+        new = {"ours": round(ours, 2) if isinstance(ours, float) else ours, "verdict": row["verdict"],
+               "p": _recorded_p(row.get("p"), 4 if claim else 3), "n": n, "source": "docs/chapter5_paper_tables.md",
+               "command": (old or {}).get("command", f"ignota reproduce {name} --scale paper")}
+        if new != old:
+            doc["results"][name][key] = new
+            changed.append(f"{name} | {key}: {new['ours']} {new['verdict']} (n {n}, p {new['p']})"
+                           + ("" if old is None else f" [was {old.get('ours')} {old.get('verdict')}, n {old.get('n')}]"))
+    if write:
+        path.write_text(json.dumps(doc, indent=1) + ("\n" if raw.endswith("\n") else ""),
+                        encoding="utf-8")
+    return changed
 
 
 def _main(argv: list[str] | None = None) -> None:
@@ -776,14 +982,25 @@ def _main(argv: list[str] | None = None) -> None:
     tables.add_argument("root", help="folder holding one ignota reproduce --out folder per store: "
                         + ", ".join(name for name, *_ in PAPER_STORES))
     tables.add_argument("--write", metavar="FILE", help="write FILE, keeping what follows its marker line")
+    verdict = sub.add_parser("verdicts", help="set experiments/paper_results.json's chapter 5 verdicts from ROOT's "
+                             "stores (prints each entry set; --write writes the file)")
+    verdict.add_argument("root", help="folder of the stores")
+    verdict.add_argument("--file", help="the paper_results.json to update (default: the package's)")
+    verdict.add_argument("--write", action="store_true", help="write the file (default: only print)")
     run = sub.add_parser("run", help="run the paper-scale units missing from ROOT's stores, one at a time")
     run.add_argument("root", help="folder of the stores (created)")
     run.add_argument("--store", action="append", choices=[name for name, *_ in PAPER_STORES],
                      help="only this store (repeatable; default all)")
     run.add_argument("--table", action="append", choices=sorted(_UNITS), help="only this table (repeatable)")
-    run.add_argument("--world", action="append", choices=QUICK_WORLDS, help="only this world (repeatable)")
+    run.add_argument("--world", action="append", choices=sorted({w for w, *_ in TABLE_5_3}),
+                     help="only this world (repeatable)")
     args = parser.parse_args(argv)
-    if args.command == "run":
+    if args.command == "verdicts":
+        if args.file is not None and not Path(args.file).is_file():
+            parser.error(f"--file {args.file}: no such file")
+        for line in update_paper_results(args.root, args.file, write=args.write):
+            print(line)
+    elif args.command == "run":
         tup = lambda v: tuple(v) if v else None  # noqa: E731
         run_paper_stores(args.root, tup(args.store), tup(args.table), tup(args.world), log=lambda line: print(line, flush=True))
     elif args.write:

@@ -186,3 +186,99 @@ def test_policy_search_module_command_line(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "ignota.experiments.policy_search", "run", str(tmp_path),
                           "--store", "nope"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "invalid choice: 'nope'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def _fake_53(world, pop, r, best, others):
+    return {"world": world, "population": pop, "seed": r, "best_estimated_return": best, "best_exact_value": best - 1,
+            "estimated_returns": [best] + others, "exact_values": [best - 1] * (1 + len(others)), "seconds": 3.0,
+            "cpu_seconds": 1.0 + r, "env_steps": 1}
+
+
+def _tiny_stores(root):
+    """Table 5.3 units in root/store (Small Maze pop 10 and 40, three runs each) and Table 5.4's
+    Load/Unload sharing units in root/text (three runs), through the runner's store."""
+    from ignota.experiments.runner import ResultStore
+
+    revisions = {n: getattr(e, "revision", 0) for n, e in experiments().items()}
+    store = ResultStore(root / "store", "paper", revisions)
+    for u in ps._units_5_3("paper"):
+        w, pop = u.kwargs.get("world"), u.kwargs.get("population")
+        r = int(u.key.rsplit("run", 1)[1]) if "-run" in u.key else None
+        if w == "small-maze" and pop in (10, 40) and r < 3:
+            best = (-30.0 if pop == 10 else -13.0) - 0.5 * r
+            store.save("table-5.3", u, _fake_53(w, pop, r, best, [best - 2 - r] * (pop - 1)), 3.0)
+    text = ResultStore(root / "text", "paper", revisions)
+    for u in ps._units_5_4("paper"):
+        r = int(u.key.rsplit("run", 1)[1])
+        if u.key.startswith("t54-load-unload-sharing-") and r < 3:
+            text.save("table-5.4", u, _fake_53("load-unload", 10, r, -4.0 - 0.1 * r, [-4.5] * 9), 1.0)
+
+
+def test_table_5_3_in_full_from_its_store_and_the_reusable_5_4_units(tmp_path, monkeypatch):
+    _tiny_stores(tmp_path)
+    results, prov = ps.table_5_3_results(tmp_path)
+    assert prov == {"store": 6, "reused": 3, "refused": []}
+    assert results["t53-load-unload-sharing-pop10-run2"]["best_estimated_return"] == pytest.approx(-4.2)
+    text = ps.paper_tables(tmp_path)
+    t53 = text.split("## Table 5.3: every row")[1].split("## Store")[0]
+    assert "3 of them are the text store's Table 5.4" in t53 and "`store` 5.3 6 of 273 (and 3 from `text`'s 5.4)" in text
+    assert "| load-unload | 10 [10] | 3 [30] |" in t53 and "| small-maze | 40 [40] | 3 [3] |" in t53
+    assert "| small-maze | pop 40 > pop 10 | 3 [3], 3 [30] |" in t53  # the population claim, both readings
+    assert "| small-maze | 10 | 3 [30] | 2.0 | 1.0 | 3.0 | 3.0 |" in t53  # CPU per run
+    claim = ps._summarise_5_3("paper", results, tmp_path, ps.PolicySearchConfig.paper()).data["claim-small-maze-pop40-vs-pop10"]
+    assert claim["t_caption"] > 0 and claim["holds_caption"] and claim["t_estimated"] > 0 and claim["holds"]
+    assert claim["t_within_sd"] > 0 and claim["t_thesis"] == pytest.approx(7.99, abs=0.01)
+    # a 5.4 unit that is not the same call as its 5.3 twin is not reused
+    real = ps._units_5_4
+
+    def other_seeds(scale, config=None):
+        return [ps.Unit(u.key, u.fn, {**u.kwargs, "seed": u.kwargs["seed"] + 1}) for u in real(scale, config)]
+
+    monkeypatch.setattr(ps, "_units_5_4", other_seeds)
+    results, prov = ps.table_5_3_results(tmp_path)
+    assert prov["reused"] == 0 and len(prov["refused"]) == 3 and "t53-load-unload-sharing-pop10-run0" not in results
+
+
+def test_verdicts_from_the_stores_keep_entries_of_more_runs(tmp_path):
+    import json
+
+    _tiny_stores(tmp_path)
+    path = tmp_path / "paper_results.json"
+    path.write_text(json.dumps({"results": {"table-5.3": {
+        "small-maze pop 10: mean best estimated return": {"ours": -27.0, "verdict": "disagrees", "p": 0.002, "n": 9,
+                                                          "source": "x", "command": "c"},
+        "small-maze pop 40: mean best estimated return": {"ours": -1.0, "verdict": "agrees", "p": 0.5, "n": 2,
+                                                          "source": "x", "command": "c40"}}}}, indent=1) + "\n")
+    before = path.read_text()
+    lines = ps.update_paper_results(tmp_path, path)
+    assert path.read_text() == before  # not written without write=True
+    ps.update_paper_results(tmp_path, path, write=True)
+    got = json.loads(path.read_text())["results"]
+    assert got["table-5.3"]["small-maze pop 10: mean best estimated return"]["n"] == 9  # 9 recorded runs > 3 stored
+    pop40 = got["table-5.3"]["small-maze pop 40: mean best estimated return"]
+    assert pop40["n"] == 3 and pop40["ours"] == -13.5 and pop40["command"] == "c40"
+    claim = got["table-5.3"]["small-maze: pop 40 beats pop 10 (caption: population means)"]
+    assert claim["ours"].startswith("t = ") and claim["n"] == 3 and claim["command"] == "ignota reproduce table-5.3 --scale paper"
+    assert got["table-5.4"]["load-unload sharing: mean best estimated return"]["n"] == 3
+    assert any("small-maze pop 40" in line and "was -1.0" in line for line in lines)
+
+
+def test_regeneration_drops_the_hand_written_table_5_3_section(tmp_path):
+    doc = tmp_path / "tables.md"
+    doc.write_text("old\n" + ps.KEEP_MARKER + "\n\n## Table 5.3: Small Maze and Tunnels rows\n\nold rows\n\n"
+                   "<!-- end of: Table 5.3: Small Maze and Tunnels rows -->\n\n## Earlier runs\n\nkept\n")
+    ps.write_paper_tables(tmp_path, doc)
+    written = doc.read_text()
+    assert "old rows" not in written and written.endswith(ps.KEEP_MARKER + "\n\n## Earlier runs\n\nkept\n")
+
+
+def test_verdicts_command_line(tmp_path):
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "ignota.experiments.policy_search", "verdicts", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout == ""
+    bad = subprocess.run([sys.executable, "-m", "ignota.experiments.policy_search", "verdicts", str(tmp_path),
+                          "--file", str(tmp_path / "nope.json")], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no such file" in bad.stderr and "Traceback" not in bad.stderr
