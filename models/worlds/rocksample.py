@@ -272,56 +272,58 @@ def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tup
                 memory[count0 + rock] += 1.0 if observation == 0 else -1.0
 
     @njit
-    def preferred(memory, j):
-        """With ``j < 0`` the number of preferred actions at ``memory``, else the ``j``-th
-        (two passes rather than a list: nothing is allocated per rollout step)."""
+    def preferred(memory, j, u):
+        """With ``u >= 0`` the preferred action at ``memory`` of rank ``floor(u * count)``;
+        else with ``j >= 0`` the ``j``-th, with ``j < 0`` their number (counted rather than
+        listed, in one pass: nothing is allocated per rollout step)."""
         if memory[2] > 0:
-            return 1 if j < 0 else east
+            return 1 if j < 0 and u < 0 else east
         x, y = int(memory[0]), int(memory[1])
         rock = rock_at[x, y]
         if rock >= 0 and memory[sampled0 + rock] == 0 and memory[count0 + rock] > 0:
-            return 1 if j < 0 else sample
+            return 1 if j < 0 and u < 0 else sample
         go_n = go_e = go_s = go_w = False
         any_left = False
+        n_checks = 0  # one pass: the directions of rocks not believed bad, the uncertain rocks
         for i in range(k):
-            if memory[sampled0 + i] == 0 and memory[count0 + i] >= 0:
-                any_left = True
-                go_n |= rock_y[i] > y
-                go_e |= rock_x[i] > x
-                go_s |= rock_y[i] < y
-                go_w |= rock_x[i] < x
+            if memory[sampled0 + i] == 0:
+                if memory[count0 + i] >= 0:
+                    any_left = True
+                    go_n |= rock_y[i] > y
+                    go_e |= rock_x[i] > x
+                    go_s |= rock_y[i] < y
+                    go_w |= rock_x[i] < x
+                if memory[checks0 + i] < max_checks and abs(memory[count0 + i]) < 2:
+                    n_checks += 1
         if not any_left:
-            return 1 if j < 0 else east
-        m = 0
-        if go_n and y + 1 < n:
-            if m == j:
-                return north
-            m += 1
-        if go_e:
-            if m == j:
-                return east
-            m += 1
-        if go_s and y - 1 >= 0:
-            if m == j:
-                return south
-            m += 1
-        if go_w and x - 1 >= 0:
-            if m == j:
-                return west
-            m += 1
+            return 1 if j < 0 and u < 0 else east
+        go_n &= y + 1 < n
+        go_s &= y - 1 >= 0
+        go_w &= x - 1 >= 0
+        n_moves = int(go_n) + int(go_e) + int(go_s) + int(go_w)
+        if n_moves + n_checks == 0:
+            return 1 if j < 0 and u < 0 else east
+        if u >= 0:
+            j = min(int(u * (n_moves + n_checks)), n_moves + n_checks - 1)
+        elif j < 0:
+            return n_moves + n_checks
+        if j < n_moves:  # the j-th of north, east, south, west that are preferred
+            for action, go in ((north, go_n), (east, go_e), (south, go_s), (west, go_w)):
+                if go:
+                    if j == 0:
+                        return action
+                    j -= 1
+        j -= n_moves
         for i in range(k):
             if memory[sampled0 + i] == 0 and memory[checks0 + i] < max_checks and abs(memory[count0 + i]) < 2:
-                if m == j:
+                if j == 0:
                     return 4 + i
-                m += 1
-        if m == 0:
-            return 1 if j < 0 else east
-        return m
+                j -= 1
+        return east
 
     @njit
     def choose(memory, u):
-        m = preferred(memory, -1)
-        return preferred(memory, min(int(u * m), m - 1))
+        return preferred(memory, 0, u)
 
     @njit
     def prior(memory, counts, values):
@@ -338,8 +340,8 @@ def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tup
             counts[sample] = 100
             values[sample] = -100.0
         if prior_count > 0:
-            for j in range(preferred(memory, -1)):
-                action = preferred(memory, j)
+            for j in range(preferred(memory, -1, -1.0)):
+                action = preferred(memory, j, -1.0)
                 counts[action] = prior_count
                 values[action] = prior_value
 
