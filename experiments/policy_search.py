@@ -408,7 +408,7 @@ def _summarise_5_3(scale: str, results: dict[str, dict], out_dir: Path, config: 
         key = f"{world} pop {pop}: mean best estimated return"
         if not got:
             lines.append(f"| {world} | {pop} | 0 [{runs}] | not run at this scale [{best}] | [{worst}] | [{mean}] "
-                         f"| [{sd}] | | | {optimal} | |")
+                         f"| [{sd}] | | | {optimal} | | [{mean}] | | [{sd}] | | |")
             rows.append({"experiment": "table-5.3", "quantity": key, "ours": None, "thesis": mean,
                          **verdicts.matches_row(None, 0)})
             continue
@@ -801,7 +801,8 @@ def _table_5_3_section(root: Path, figures: Path) -> tuple[list[str], Section | 
              f"{runs} runs (the `runs` column: ours [thesis']), {prov['store']} of them stored in `{TABLE_5_3_STORE}` "
              f"(`ignota reproduce table-5.3 --scale paper --out ROOT/{TABLE_5_3_STORE}`: the text rule, table-5.3 "
              f"revision 1, the searched Small Maze and Tunnels layouts); {reuse}. Rows short of the thesis' count "
-             "were not run further (no padding). The random-controller rows are the paper unit's 1000 controllers.",
+             "were not run further (no padding); where an earlier session ran them, its per-run-best figures are below the "
+             "marker line (\"Earlier paper-scale runs\"). The random-controller rows are the paper unit's 1000 controllers.",
              "", md, "", "CPU time per run (one thread; wall time on the shared machine is several times it):", "",
              *_cpu_table(results)]
     return lines, sec, count
