@@ -433,14 +433,15 @@ def _positive(value, path, name: str, count: int, expected: str):
     return values[0] if count == 1 else tuple(values)
 
 
-#: the command line's laser scale (LaserSensor(scale=...)), chosen by agreement with the true places
-#: on the shared logs (docs/deviations.md, Chapter 7: the default laser scale)
-DEFAULT_LASER_SCALE = "std"
+#: the command line's laser scale (LaserSensor(scale=...)): "mean", the author's code's, chosen
+#: together with :data:`DEFAULT_ODOMETRY_PRIOR` by agreement with the true places on the shared logs
+#: and on held-out sub-logs (docs/deviations.md, issue 15: the defaults, second measurement)
+DEFAULT_LASER_SCALE = "mean"
 #: the command line's matcher (the batched correlative front end; the thesis used IDC)
 DEFAULT_MATCHER = "correlative"
-#: the command line's odometry prior for robot logs (:func:`odometry_sensor`): the thesis', kept
-#: after measuring "extent" against it on the shared logs (docs/deviations.md, issue 15: the odometry prior)
-DEFAULT_ODOMETRY_PRIOR = "thesis"
+#: the command line's odometry prior for robot logs (:func:`odometry_sensor`): "extent", variances
+#: that scale with the building (the thesis' fixed 10 and 3 m^2 before; docs/deviations.md, issue 15)
+DEFAULT_ODOMETRY_PRIOR = "extent"
 #: ``odometry_sensor(prior="extent")``'s reading variance as a fraction of the odometry's variance
 ODOMETRY_NOISE_FRACTION = 0.03
 #: the priors :func:`odometry_sensor` knows

@@ -41,8 +41,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                        help="scan matcher for the laser sensor: correlative (batched Olson 2009, the default) or idc "
                             "(the thesis' Iterative Dual Correspondence, slow)")
     robot.add_argument("--laser-scale", default=None, metavar="S",
-                       help="laser model scale s: std (default, chosen by agreement with the true places on the shared "
-                            "logs), rms, mean (the author's code) or a positive number in m^2")
+                       help="laser model scale s: mean (default: the author's code; chosen with --odometry-prior by "
+                            "agreement with the true places on the shared logs), std (the thesis' text), rms or a "
+                            "positive number in m^2")
     robot.add_argument("--places", type=int, default=None, metavar="N",
                        help="number of places to select (default: every qualifying one; nine for austin)")
     robot.add_argument("--place-radius", type=float, default=1.5, metavar="M",
@@ -56,9 +57,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                        help="candidate filter: match only scans whose odometry lies within M m (others count as "
                             "no match); default off")
     robot.add_argument("--odometry-prior", choices=("thesis", "extent", "drift"), default=None,
-                       help="odometry model: thesis (default: place prior variance 10 m^2, reading variance 3 m^2), "
-                            "extent (prior variance the odometry's own, reading variance 0.03 of it: scales with the "
-                            "building) or drift (prior variance the odometry's own, reading variance the drift that "
+                       help="odometry model: extent (default: prior variance the odometry's own, reading variance "
+                            "0.03 of it: scales with the building), thesis (place prior variance 10 m^2, reading "
+                            "variance 3 m^2) or drift (prior variance the odometry's own, reading variance the drift that "
                             "the simulated odometry's noise accumulates along this walk)")
     robot.add_argument("--device", default="cpu", metavar="DEV",
                        help="torch device for scan matching, e.g. cuda (default cpu; sampling runs on the CPU)")

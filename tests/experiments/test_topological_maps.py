@@ -113,3 +113,30 @@ def test_drift_prior_is_algorithm_7_1s_accumulated_error():
     np.testing.assert_allclose(sensor.prior_variance, odo.var(0))
     np.testing.assert_allclose(sensor.variance, odometry_drift_variance(odo))
     assert np.all(sensor.variance < sensor.prior_variance)
+
+
+@pytest.mark.slow
+def test_default_settings_map_the_shared_logs(robot_dir, tmp_path, monkeypatch):
+    """The command line's defaults (matcher, laser scale "mean", odometry prior "extent", one
+    chain of 1000 sweeps, sampler seed 0) on data seeds 0-2 of both shared logs: the best map's
+    ARI (measured 0.975 0.814 1.000 on Austin, 0.941 0.872 0.896 on CSAIL; docs/deviations.md,
+    issue 15) stays at least 0.85 in each log's mean and 0.75 in every run. The earlier defaults
+    (scale "std", the thesis' prior: CSAIL 0.920 0.827 0.774) and ``odometry_prior="drift"``
+    (CSAIL 0.546 0.835 0.730) fail it."""
+    from ignota.experiments.topological_maps import (
+        DEFAULT_LASER_SCALE,
+        DEFAULT_MATCHER,
+        DEFAULT_ODOMETRY_PRIOR,
+        load_problem,
+    )
+    from ignota.inference.map_summary import fit_map
+
+    monkeypatch.setenv("IGNOTA_CACHE", str(tmp_path / "cache"))
+    for log in ("austin", "csail"):
+        ari = []
+        for seed in range(3):
+            p = load_problem(log, seed=seed, matcher=DEFAULT_MATCHER, laser_scale=DEFAULT_LASER_SCALE,
+                             odometry_prior=DEFAULT_ODOMETRY_PRIOR)
+            summary, _, _ = fit_map(p.sensor, p.observations, model="itm", iterations=1000, seed=0, truth=p.truth)
+            ari.append(summary.best_adjusted_rand_index)
+        assert np.mean(ari) >= 0.85 and min(ari) >= 0.75, (log, ari)
