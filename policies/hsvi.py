@@ -1124,7 +1124,7 @@ class HSVI:
         _, first = np.unique(recent[::-1], axis=0, return_index=True)  # each belief's last visit
         return recent[np.sort(recent.shape[0] - 1 - first)[-max_beliefs:]]  # a fresh array
 
-    def sweep(self, max_beliefs: int = 400, chunk: int = 4_000_000) -> int:
+    def sweep(self, max_beliefs: int = 400, chunk: int = 4_000_000, deadline: float | None = None) -> int:
         """Point-based backups of the lower bound at the most recently visited beliefs, all at
         once (vectorised over beliefs, actions and observations: thesis eq. 2.35-2.37 restricted
         to each belief); keeps the vectors that raise the bound at their belief. Returns how
@@ -1132,7 +1132,7 @@ class HSVI:
         if not self._n_visited:
             return 0
         if self.sparse_beliefs:
-            return self._sweep_sparse(max_beliefs)
+            return self._sweep_sparse(max_beliefs, deadline)
         pts_np = self._recent_beliefs(max_beliefs)  # (N, S)
         n_a, n_o, n_s = self._shape
         vectors = torch.from_numpy(self._vectors)
@@ -1159,7 +1159,7 @@ class HSVI:
             added += int(keep.sum())
         return added
 
-    def _sweep_sparse(self, max_beliefs: int) -> int:
+    def _sweep_sparse(self, max_beliefs: int, deadline: float | None = None) -> int:
         """:meth:`sweep` over sparse beliefs, one at a time (as :meth:`_update_sparse`: the value
         of each action's backup from the children's lower bounds, then the best action's vector
         only); the vectors as they were at the start, as the dense sweep."""
@@ -1167,6 +1167,8 @@ class HSVI:
         n_vec = self._n_vec
         added = 0
         for index, values in self._recent_beliefs(max_beliefs):
+            if deadline is not None and time.perf_counter() > deadline:
+                break  # (each backup only tightens the bound: stopping early is safe)
             rows = _Rows(*self.model.successors_sparse(index, values), self._shape[:2])
             low, k = self._max_dot(0, n_vec, rows.pointer, rows.states, rows.probs)
             vals = self._reward[:, index] @ values + self._gamma * low.reshape(n_a, n_o).sum(1)
@@ -1179,9 +1181,11 @@ class HSVI:
                 added += 1
         return added
 
-    def prune(self) -> None:
+    def prune(self, deadline: float | None = None) -> None:
         """Keep the lower-bound vectors that are best at some visited belief or at ``b0``
-        (passive bounded pruning, HSVI2); drop redundant upper points."""
+        (passive bounded pruning, HSVI2); drop redundant upper points. With sparse beliefs a
+        ``deadline`` (a :func:`time.perf_counter` value) passed while the visited beliefs are
+        scanned leaves both bounds unpruned (as :meth:`sweep` stops its backups there)."""
         if self._n_visited and self.sparse_beliefs:
             n = self._n_visited
             if n > 20000:  # keep the last 20000
@@ -1193,7 +1197,14 @@ class HSVI:
             pointer[1:] = np.cumsum([b[0].shape[0] for b in beliefs])
             states = np.concatenate([b[0] for b in beliefs])
             probs = np.concatenate([b[1] for b in beliefs])
-            best = np.unique(self._max_dot(0, self._n_vec, pointer, states, probs)[1])
+            best = []
+            for first in range(0, len(beliefs), 256):  # in blocks, so that a deadline can stop it
+                if deadline is not None and time.perf_counter() > deadline:
+                    return  # (no pruning at all: every vector is a valid lower bound)
+                last = min(len(beliefs), first + 256)
+                best.append(self._max_dot(0, self._n_vec, pointer[first:last + 1] - pointer[first],
+                                          states[pointer[first]:pointer[last]], probs[pointer[first]:pointer[last]])[1])
+            best = np.unique(np.concatenate(best))
             keep = np.unique(np.concatenate([np.arange(self._shape[0]), best]))
             vec, act = self._vec[keep], self._act[keep]
             self._n_vec = keep.shape[0]
@@ -1247,8 +1258,8 @@ class HSVI:
                                  self.upper.size > self._growth * self._pruned_sizes[0] + 20 or
                                  self._n_vec > self._growth * self._pruned_sizes[1] + 20):
                     if self.sweeps:
-                        self.sweep(self._sweep_beliefs)
-                    self.prune()
+                        self.sweep(self._sweep_beliefs, deadline=deadline)
+                    self.prune(deadline=deadline)
                     self._pruned_sizes = (self.upper.size, self._vectors.shape[0])
                 lo, up = self.bounds()
                 converged = up - lo <= gap
