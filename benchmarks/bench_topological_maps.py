@@ -152,9 +152,12 @@ def _mixing_problem(name: str):
         cfg = TwoSquaresConfig()
         d = two_squares_data(cfg)
         return two_squares_sensor(cfg), (d["obstacle"], d["odometry"])
-    from ignota.experiments.topological_maps import load_problem
+    from ignota.experiments.topological_maps import (DEFAULT_LASER_SCALE, DEFAULT_MATCHER, DEFAULT_ODOMETRY_PRIOR,
+                                                     load_problem)
 
-    problem = load_problem(name, matcher="correlative")
+    # the command line's defaults (matcher, laser scale, odometry prior)
+    problem = load_problem(name, matcher=DEFAULT_MATCHER, laser_scale=DEFAULT_LASER_SCALE,
+                           odometry_prior=DEFAULT_ODOMETRY_PRIOR)
     return problem.sensor, problem.observations
 
 
