@@ -76,6 +76,27 @@ __all__ = ["AnnealingConfig", "AnnealingResult", "population_annealing", "clonin
 
 log = logging.getLogger(__name__)
 
+
+def _drop_stale_kernels() -> None:
+    """numba's ``cache=True`` checks only the file that defines a function: the kernels cached here
+    compile rollout.py's episode code into themselves, so after an edit of rollout.py alone they would
+    keep running the old code. Cache files here older than rollout.py are removed (the kernels compile
+    again on first use). Only numba's default cache location (``__pycache__`` beside this file)."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    from . import rollout as _rollout
+
+    try:
+        source = Path(_rollout.__file__).stat().st_mtime
+        for f in (Path(__file__).parent / "__pycache__").glob("annealing.*.nb[ic]"):
+            if f.stat().st_mtime < source:
+                f.unlink(missing_ok=True)
+    except OSError:  # a read-only install, or another process removed it first
+        pass
+
+
+_drop_stale_kernels()
+
 OPERATORS = ("cloning", "jumping", "gaps", "perturbation")
 ACCEPTANCE = ("text", "metropolis", "printed")
 GAPS_UPDATES = ("batch", "episode")

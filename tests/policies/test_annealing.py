@@ -368,3 +368,26 @@ def test_short_runs_give_their_pinned_numbers(case):
     res = population_annealing(world, AnnealingConfig(episodes=5, cooling=0.5, **overrides), torch.Generator().manual_seed(11))
     assert (res.estimated_returns.tolist(), res.population.sizes.tolist(), res.env_steps, res.iterations) == \
         (returns, sizes, env_steps, iterations)
+
+
+def test_kernel_caches_older_than_the_rollout_code_are_dropped(monkeypatch):
+    # numba's cache checks only the defining file; annealing's kernels compile rollout.py's episode code in
+    import os
+    from pathlib import Path
+
+    from ignota.policies import annealing, rollout
+
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    cache = Path(annealing.__file__).parent / "__pycache__"
+    cache.mkdir(exist_ok=True)
+    stale, fresh = cache / "annealing._test_stale-1.py311.nbi", cache / "annealing._test_fresh-1.py311.nbi"
+    src = Path(rollout.__file__).stat().st_mtime
+    for f, t in ((stale, src - 10), (fresh, src + 10)):
+        f.write_bytes(b"")
+        os.utime(f, (t, t))
+    try:
+        annealing._drop_stale_kernels()
+        assert not stale.exists() and fresh.exists()
+    finally:
+        stale.unlink(missing_ok=True)
+        fresh.unlink(missing_ok=True)
