@@ -550,3 +550,21 @@ def test_trial_beliefs_drop_tiny_entries():
     assert np.array_equal(index, [0, 3]) and np.allclose(values, out[[0, 3]], rtol=0, atol=1e-15)
     plain = np.array([0.5, 2 * TRIM, 0.5 - 2 * TRIM])
     assert _trim(plain) is plain
+
+
+def test_sparse_sweep_and_pruning_stop_at_a_deadline():
+    """With sparse beliefs a sweep past its deadline backs nothing up and a pruning past its
+    deadline keeps every vector and point; without a deadline both do their work."""
+    import time
+
+    p = random_pomdp(0, s=6, a=3, o=3, discount=0.95)
+    solver = HSVI(p, prune_every=0, sparse_beliefs=True)
+    solver.run(gap=1e-7, max_trials=25)
+    n_vec, n_up, past = solver._n_vec, solver.upper.size, time.perf_counter() - 1.0
+    assert solver.sweep(100, deadline=past) == 0 and solver._n_vec == n_vec
+    solver.prune(deadline=past)
+    assert (solver._n_vec, solver.upper.size) == (n_vec, n_up)
+    added = solver.sweep(100)
+    assert added > 0 and solver._n_vec == n_vec + added
+    solver.prune()
+    assert solver._n_vec < n_vec + added and solver.upper.size <= n_up
