@@ -142,6 +142,46 @@ def _sawtooth_rows_kernel(pointer: np.ndarray, states: np.ndarray, probs: np.nda
 
 
 @njit(cache=True, nogil=True)
+def _sawtooth_rows_indexed(pointer: np.ndarray, states: np.ndarray, probs: np.ndarray, scratch: np.ndarray,
+                           start: np.ndarray, length: np.ndarray, index: np.ndarray, inverse: np.ndarray,
+                           delta: np.ndarray, first: int, last: int, by_state: np.ndarray,
+                           listed: np.ndarray) -> np.ndarray:
+    """:func:`_sawtooth_rows_kernel`'s values, visiting only the points whose first support state
+    lies in the row's support (``listed[by_state[s]:by_state[s + 1]]``: the points whose lowest
+    support state is ``s``); the others have ``phi = 0``. The same products, and a min does not
+    depend on the order: the same values bit for bit. (Tag, 870 states: a belief's support is
+    at most 29 states, so most of thousands of points are never touched.)"""
+    n_r = pointer.shape[0] - 1
+    out = np.zeros(n_r, probs.dtype)
+    for m in range(n_r):
+        for j in range(pointer[m], pointer[m + 1]):
+            scratch[states[j]] = probs[j]
+        best = 0.0
+        for q in range(pointer[m], pointer[m + 1]):
+            s = states[q]
+            for t in range(by_state[s], by_state[s + 1]):
+                i = listed[t]
+                if i < first or i >= last:
+                    continue
+                d = delta[i]
+                if d >= 0.0:
+                    continue
+                phi = np.inf
+                for j in range(start[i], start[i] + length[i]):
+                    v = scratch[index[j]] * inverse[j]
+                    if v < phi:
+                        phi = v
+                        if phi * d >= best:
+                            break
+                if phi * d < best:
+                    best = phi * d
+        out[m] = best
+        for j in range(pointer[m], pointer[m + 1]):
+            scratch[states[j]] = 0.0
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _rows_max_dot(vectors: np.ndarray, first: int, last: int, pointer: np.ndarray, states: np.ndarray,
                   probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each sparse row ``m`` (as in :func:`_sawtooth_rows_kernel`), ``max_{first <= k < last}
@@ -338,6 +378,8 @@ class SawtoothUpperBound:
         self.next_id = 0
         self.size = 0
         self.corner_version = 0  # counts the changes of the corner values (lower_corner)
+        self._indexed: tuple[int, int] = (-1, -1)  # (size, next_id) of the last _state_index
+        self._index_cache: tuple[np.ndarray, np.ndarray] = (np.zeros(1, np.int64), np.zeros(0, np.int64))
         # the compiled path (:func:`_sawtooth_kernel`) reads each point's support as a list:
         # point i's states are _list_index[_list_start[i]:_list_start[i] + _list_length[i]]
         # (appended by add, rebuilt by keep or when the arrays were set from outside)
@@ -395,9 +437,26 @@ class SawtoothUpperBound:
         if n <= start:
             return base
         scratch = self._scratch if not self.dense else np.zeros(self._c.shape[0], self._c.dtype)
+        if not self.dense:  # only the points whose first support state the row has
+            return base + _sawtooth_rows_indexed(pointer, states, probs, scratch, *self._lists(), self._delta,
+                                                 start, n, *self._state_index())
         skip = np.full(pointer.shape[0] - 1, -1, np.int64)
         return base + _sawtooth_rows_kernel(pointer, states, probs, scratch, *self._lists(), self._delta,
                                             start, n, skip)[0]
+
+    def _state_index(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(by_state (S + 1,), listed (size,))``: the points grouped by their lowest support
+        state (``dense=False``; rebuilt when the points changed)."""
+        n = self.size
+        if self._indexed != (n, self.next_id):
+            first = self._list_index[self._list_start[:n]] if n else np.zeros(0, np.int64)
+            first = np.where(self._list_length[:n] > 0, first, 0)
+            listed = np.argsort(first, kind="stable").astype(np.int64)
+            by_state = np.zeros(self._c.shape[0] + 1, np.int64)
+            by_state[1:] = np.cumsum(np.bincount(first, minlength=self._c.shape[0]))
+            self._index_cache = (by_state, listed)
+            self._indexed = (n, self.next_id)
+        return self._index_cache
 
     def __call__(self, beliefs: Tensor, start: int = 0, chunk: int = 2_000_000) -> Tensor:
         """Upper bound at ``beliefs`` ``batch_shape + (S,)``; returns ``batch_shape``. With
