@@ -121,8 +121,9 @@ def test_default_settings_map_the_shared_logs(robot_dir, tmp_path, monkeypatch):
     chain of 1000 sweeps, sampler seed 0) on data seeds 0-2 of both shared logs: the best map's
     ARI (measured 0.975 0.814 1.000 on Austin, 0.941 0.872 0.896 on CSAIL; docs/deviations.md,
     issue 15) stays at least 0.85 in each log's mean and 0.75 in every run. The earlier defaults
-    (scale "std", the thesis' prior: CSAIL 0.920 0.827 0.774) and ``odometry_prior="drift"``
-    (CSAIL 0.546 0.835 0.730) fail it."""
+    (scale "std", the thesis' prior: CSAIL 0.779 0.827 0.774 with the sampler's split-merge
+    default, 0.920 0.827 0.774 with single-site sweeps only) and ``odometry_prior="drift"`` (CSAIL
+    0.546 0.835 0.730) fail it."""
     from ignota.experiments.topological_maps import (
         DEFAULT_LASER_SCALE,
         DEFAULT_MATCHER,
