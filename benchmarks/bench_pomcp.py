@@ -25,9 +25,11 @@ warm-up call; prints the median seconds per call and simulations per second of
   pomdp-py's ``max_depth=d`` simulates ``d + 1`` steps (it stops at ``depth > max_depth``), so
   it is given ``d - 1``: both simulate ``d`` steps,
 
-all with exploration constant 110 and uniformly random rollouts, and the ratios against
-pomdp-py measured in the same run. The machine is shared and noisy: compare ratios, not
-seconds.
+all with exploration constant 110 and uniformly random rollouts (but the preferred row), and
+the ratios against pomdp-py measured in the same run. Times are the process's CPU seconds
+(``time.process_time``), both for ours and in pomdp-py's subprocess: on a loaded machine
+wall-clock time penalises long calls more than short ones (a 10 ms search is preempted, a 0.6 ms
+one mostly not), which skewed the ratios of earlier runs. Compare ratios, not seconds.
 """
 
 from __future__ import annotations
@@ -72,10 +74,10 @@ POMDP_PY = textwrap.dedent("""
             world = make()
             planner = pomdp_py.POMCP(max_depth=depth - 1, discount_factor=0.95, num_sims=sims,
                                      exploration_const=110, rollout_policy=world.agent.policy_model)
-            start = time.perf_counter()
+            start = time.process_time()
             planner.plan(world.agent)
             if k:
-                times.append(time.perf_counter() - start)
+                times.append(time.process_time() - start)
         out[depth] = statistics.median(times)
     print(json.dumps(out))
 """)
@@ -117,9 +119,9 @@ def ours(problem: str, compiled: bool, sims: int, repeats: int, preferred: bool 
         times = []
         for _ in range(repeats):
             agent.reset(first, torch.Generator().manual_seed(len(times)))
-            start = time.perf_counter()
+            start = time.process_time()
             agent.search()
-            times.append(time.perf_counter() - start)
+            times.append(time.process_time() - start)
         out[depth] = statistics.median(times)
     return out
 
