@@ -205,8 +205,9 @@ class RockSample:
 
         The two functions are numba-jitted (the geometry is frozen in), so the compiled
         tabular path runs them inside its kernel; the Python path calls them as they are.
-        Memory: ``[x, y, out, count_0.., checks_0.., sampled_0..]`` (``out`` = 1 once the robot
-        has left the grid or sampled where no rock is).
+        Memory: ``[x, y, out, count_0.., checks_0.., sampled_0.., interesting, checkable]``
+        (``out`` = 1 once the robot has left the grid or sampled where no rock is; the last two
+        are bit masks over the rocks kept in step with the entries).
 
         With ``tree=True`` (the default) it also brings knowledge into the tree (``prior``,
         which POMCP calls for every new history): the actions this variant punishes with -100
@@ -234,8 +235,15 @@ class RockSample:
 
 def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tuple[int, int],
                        max_checks: int, tree: bool, prior_count: int, prior_value: float) -> PreferredActions:
-    """The jitted functions of :meth:`RockSample.preferred_actions` for one geometry."""
+    """The jitted functions of :meth:`RockSample.preferred_actions` for one geometry.
+
+    Besides the per-rock entries the memory keeps two bit masks up to date (rock ``i`` is bit
+    ``i``): the rocks not sampled and not believed bad, and the rocks still worth a check; a
+    table ``moves[mask, x, y]`` (4 bits: north, east, south, west) precomputed for every mask
+    then gives the preferred moves, so a rollout step costs no loop over the rocks."""
     k = len(rocks)
+    if k > 16:
+        raise ValueError(f"preferred_actions handles at most 16 rocks, got {k}")
     rock_x = np.array([x for x, _ in rocks], np.int64)
     rock_y = np.array([y for _, y in rocks], np.int64)
     rock_at = np.full((size, size), -1, np.int64)
@@ -243,7 +251,33 @@ def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tup
         rock_at[x, y] = i
     n = size
     count0, checks0, sampled0 = 3, 3 + k, 3 + 2 * k  # offsets in memory
+    interesting_at, checkable_at = 3 + 3 * k, 4 + 3 * k
     north, east, south, west, sample = 0, 1, 2, 3, 4 + k
+    masks = np.arange(2**k)[:, None]
+    bit = (masks >> np.arange(k)) & 1  # (2^k, k)
+    xs, ys = np.arange(n)[:, None, None], np.arange(n)[None, :, None]  # (n, 1, 1), (1, n, 1)
+    moves = np.zeros((2**k, n, n), np.int8)
+    for m in range(2**k):
+        live = bit[m].astype(bool)
+        go_n = (rock_y[live] > ys).any(-1) & (ys[..., 0] + 1 < n)
+        go_e = (rock_x[live] > xs).any(-1) & np.ones((1, n), bool)
+        go_s = (rock_y[live] < ys).any(-1) & (ys[..., 0] - 1 >= 0)
+        go_w = (rock_x[live] < xs).any(-1) & (xs[..., 0] - 1 >= 0)
+        moves[m] = go_n * 1 + go_e * 2 + go_s * 4 + go_w * 8
+    popcount = bit.sum(1).astype(np.int64)
+
+    @njit
+    def refresh(memory, i):
+        """Rock ``i``'s bits in the two masks, from its entries."""
+        interesting = int(memory[interesting_at]) & ~(1 << i)
+        checkable = int(memory[checkable_at]) & ~(1 << i)
+        if memory[sampled0 + i] == 0:
+            if memory[count0 + i] >= 0:
+                interesting |= 1 << i
+            if memory[checks0 + i] < max_checks and abs(memory[count0 + i]) < 2:
+                checkable |= 1 << i
+        memory[interesting_at] = interesting
+        memory[checkable_at] = checkable
 
     @njit
     def update(memory, action, observation):
@@ -264,6 +298,7 @@ def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tup
                 memory[2] = 1.0
             else:
                 memory[sampled0 + rock] = 1.0
+                refresh(memory, rock)
         else:
             rock = action - 4
             memory[checks0 + rock] += 1.0
@@ -271,52 +306,41 @@ def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tup
                 memory[count0 + rock] = 1e6 if observation == 0 else -1e6
             else:
                 memory[count0 + rock] += 1.0 if observation == 0 else -1.0
+            refresh(memory, rock)
 
     @njit
     def preferred(memory, j, u):
         """With ``u >= 0`` the preferred action at ``memory`` of rank ``floor(u * count)``;
-        else with ``j >= 0`` the ``j``-th, with ``j < 0`` their number (counted rather than
-        listed, in one pass: nothing is allocated per rollout step)."""
+        else with ``j >= 0`` the ``j``-th, with ``j < 0`` their number (counted, not listed:
+        nothing is allocated per rollout step)."""
         if memory[2] > 0:
             return 1 if j < 0 and u < 0 else east
         x, y = int(memory[0]), int(memory[1])
         rock = rock_at[x, y]
         if rock >= 0 and memory[sampled0 + rock] == 0 and memory[count0 + rock] > 0:
             return 1 if j < 0 and u < 0 else sample
-        go_n = go_e = go_s = go_w = False
-        any_left = False
-        n_checks = 0  # one pass: the directions of rocks not believed bad, the uncertain rocks
-        for i in range(k):
-            if memory[sampled0 + i] == 0:
-                if memory[count0 + i] >= 0:
-                    any_left = True
-                    go_n |= rock_y[i] > y
-                    go_e |= rock_x[i] > x
-                    go_s |= rock_y[i] < y
-                    go_w |= rock_x[i] < x
-                if memory[checks0 + i] < max_checks and abs(memory[count0 + i]) < 2:
-                    n_checks += 1
-        if not any_left:
+        interesting = int(memory[interesting_at])
+        if interesting == 0:
             return 1 if j < 0 and u < 0 else east
-        go_n &= y + 1 < n
-        go_s &= y - 1 >= 0
-        go_w &= x - 1 >= 0
-        n_moves = int(go_n) + int(go_e) + int(go_s) + int(go_w)
-        if n_moves + n_checks == 0:
+        go = moves[interesting, x, y]
+        checkable = int(memory[checkable_at])
+        n_moves = (go & 1) + ((go >> 1) & 1) + ((go >> 2) & 1) + ((go >> 3) & 1)
+        total = n_moves + popcount[checkable]
+        if total == 0:
             return 1 if j < 0 and u < 0 else east
         if u >= 0:
-            j = min(int(u * (n_moves + n_checks)), n_moves + n_checks - 1)
+            j = min(int(u * total), total - 1)
         elif j < 0:
-            return n_moves + n_checks
+            return total
         if j < n_moves:  # the j-th of north, east, south, west that are preferred
-            for action, go in ((north, go_n), (east, go_e), (south, go_s), (west, go_w)):
-                if go:
+            for action in range(4):
+                if go >> action & 1:
                     if j == 0:
                         return action
                     j -= 1
         j -= n_moves
         for i in range(k):
-            if memory[sampled0 + i] == 0 and memory[checks0 + i] < max_checks and abs(memory[count0 + i]) < 2:
+            if checkable >> i & 1:
                 if j == 0:
                     return 4 + i
                 j -= 1
@@ -346,6 +370,8 @@ def _preferred_actions(size: int, rocks: tuple[tuple[int, int], ...], start: tup
                 counts[action] = prior_count
                 values[action] = prior_value
 
-    memory = np.zeros(3 + 3 * k, np.float64)
+    memory = np.zeros(5 + 3 * k, np.float64)
     memory[0], memory[1] = start
+    memory[interesting_at] = 2**k - 1
+    memory[checkable_at] = 2**k - 1 if max_checks > 0 else 0
     return PreferredActions(memory, update, choose, prior if tree else None)
