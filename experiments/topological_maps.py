@@ -179,7 +179,8 @@ def run_two_squares(config: TwoSquaresConfig = TwoSquaresConfig(), model: str = 
     data = two_squares_data(config)
     summary, _, _ = fit_map(two_squares_sensor(config), (data["obstacle"], data["odometry"]), model=model,
                             iterations=config.iterations, seed=config.seed, truth=data["places"].tolist(),
-                            g=config.g, alpha=config.alpha, edge_model=config.edge_model, progress=progress)
+                            g=config.g, alpha=config.alpha, edge_model=config.edge_model, progress=progress,
+                            split_merge=0)  # the thesis' sampler: single-site sweeps
     return summary, data
 
 
@@ -581,7 +582,7 @@ def run_austin(config: AustinConfig = AustinConfig(), model: str = "itm", robot_
     problem = robot_problem(ds, matcher=config.matcher, combine=config.combine, cache_dir=default_cache_dir())
     summary, _, _ = fit_map(problem.sensor, problem.observations, model=model, iterations=config.iterations,
                             seed=config.seed, truth=problem.truth, g=config.g, alpha=config.alpha,
-                            edge_model=config.edge_model)
+                            edge_model=config.edge_model, split_merge=0)  # the thesis' sampler
     return summary, problem
 
 

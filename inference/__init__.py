@@ -102,6 +102,7 @@ _EXPORTS = {
     "edge_probabilities": "map_summary",
     "summarise_samples": "map_summary",
     "fit_map": "map_summary",
+    "default_split_merge": "map_summary",
     "chain_diagnostics": "map_summary",
     "chain_kernel": "map_summary",
     "map_graph": "map_summary",

@@ -23,7 +23,7 @@ import torch
 from ignota.models.serialize import load_tree, save_tree
 
 from .map_gibbs import MapGibbsKernel, MapState
-from .map_summary import MapSummary, chain_diagnostics, chain_kernel, summarise_samples
+from .map_summary import MapSummary, chain_diagnostics, chain_kernel, default_split_merge, summarise_samples
 
 __all__ = ["resumable_fit_map"]
 
@@ -34,9 +34,9 @@ _TYPES = {"MapState": MapState}
 def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathLike, *, model: str = "itm",
                       iterations: int = 5000, seed: int = 0, truth: Any = None, g: float = 0.5, alpha: float = 5.0,
                       edge_model: str = "exact", capacity: int | None = None, warmup: int = 0, prepared: bool = False,
-                      chains: int = 1, split_merge: int = 0, every: int = 100,
+                      chains: int = 1, split_merge: int | None = None, every: int = 100,
                       settings: dict | None = None, blocked: int = 0,
-                      block_length: int = 8, allocation: str = "random", pair_temperature: float | None = None,
+                      block_length: int = 8, allocation: str = "sequential", pair_temperature: float | None = None,
                       thesis_update: str = "gibbs") -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
     """:func:`~ignota.inference.map_summary.fit_map` (same arguments and returns), checkpointed to
     ``checkpoint`` every ``every`` sweeps and resumed from it. ``settings`` names the data (e.g.
@@ -46,6 +46,7 @@ def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathL
         raise ValueError(f"fit_map: model must be 'itm' or 'ptm', got {model!r}")
     if iterations < 1 or chains < 1 or every < 1:
         raise ValueError(f"iterations, chains and every must be positive, got {iterations}, {chains}, {every}")
+    split_merge = default_split_merge(model, edge_model) if split_merge is None else int(split_merge)
     keyed = {"model": model, "iterations": int(iterations), "seed": int(seed), "g": float(g), "alpha": float(alpha),
              "edge_model": edge_model, "capacity": capacity, "warmup": int(warmup), "chains": int(chains),
              "split_merge": int(split_merge), "extra": settings or {}}

@@ -37,6 +37,7 @@ __all__ = [
     "chain_diagnostics",
     "chain_kernel",
     "fit_map",
+    "default_split_merge",
     "map_graph",
     "write_graphml",
 ]
@@ -277,11 +278,24 @@ def chain_kernel(sensor: Sensor, data: Any, model: str, seed: int, *, g: float =
     return PTMGibbs(sensor, data, alpha=alpha, seed=seed, prepared=True, **moves)
 
 
+DEFAULT_SPLIT_MERGE = 40
+"""Split-merge moves per sweep that :func:`fit_map` adds by default to the ITM's sweeps (with
+the exact network model), with sequential allocation: measured better in effective samples
+per CPU second than single-site sweeps alone on Two Squares and Austin (benchmarks/README.md);
+for the PTM (and the thesis' urn network, not measured) the default stays 0."""
+
+
+def default_split_merge(model: str, edge_model: str = "exact") -> int:
+    """The split-merge moves per sweep :func:`fit_map` uses when given ``split_merge=None``:
+    :data:`DEFAULT_SPLIT_MERGE` for the ITM with the exact network model, otherwise 0."""
+    return DEFAULT_SPLIT_MERGE if model == "itm" and edge_model == "exact" else 0
+
+
 def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: int = 5000, seed: int = 0,
             truth: Sequence[int] | None = None,
             g: float = 0.5, alpha: float = 5.0, edge_model: str = "exact", capacity: int | None = None,
             warmup: int = 0, progress: bool = False, prepared: bool = False, chains: int = 1,
-            split_merge: int = 0, blocked: int = 0, block_length: int = 8, allocation: str = "random",
+            split_merge: int | None = None, blocked: int = 0, block_length: int = 8, allocation: str = "sequential",
             pair_temperature: float | None = None,
             thesis_update: str = "gibbs") -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
     """Run the ITM (``model="itm"``) or PTM (``"ptm"``) Gibbs kernel under ``pyro.infer.MCMC``
@@ -292,7 +306,8 @@ def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: i
     chain; ``kernel`` is the last chain's), and ``summary.extra`` holds ``chains`` and the split
     R-hat and effective sample size of the log joint and the number of places
     (:func:`chain_diagnostics`; with one chain, its two halves). ``split_merge`` adds that many
-    split-merge moves (:func:`ignota.inference.map_gibbs.split_merge`) to every sweep, ``blocked``
+    split-merge moves (:func:`ignota.inference.map_gibbs.split_merge`) to every sweep (default
+    None: :func:`default_split_merge`, 40 for the ITM with the exact network, 0 otherwise), ``blocked``
     that many blocked sweeps (:func:`ignota.inference.map_gibbs.blocked_sweep`, runs of
     ``block_length`` observations); ``allocation`` and ``pair_temperature`` are the split-merge
     moves' (:class:`ignota.inference.map_gibbs.MapGibbsKernel`), ``thesis_update`` the ITM's
@@ -303,6 +318,7 @@ def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: i
         raise ValueError(f"fit_map: iterations must be positive, got {iterations}")
     if chains < 1:
         raise ValueError(f"fit_map: chains must be positive, got {chains}")
+    split_merge = default_split_merge(model, edge_model) if split_merge is None else int(split_merge)
     data = observations if prepared else sensor.prepare(observations)
     all_samples, ll, lj, places = [], [], [], []
     start = time.perf_counter()

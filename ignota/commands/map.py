@@ -66,8 +66,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--chains", type=int, default=1, metavar="C",
                    help="independent chains (seeds S, S+1, ...); the summary pools them and reports split R-hat and "
                         "effective sample size of the log joint and the number of places (default 1)")
-    p.add_argument("--split-merge", type=int, default=0, metavar="M",
-                   help="split-merge Metropolis-Hastings moves (Jain and Neal 2004) after every sweep (default 0)")
+    p.add_argument("--split-merge", type=int, default=None, metavar="M",
+                   help="split-merge Metropolis-Hastings moves (Jain and Neal 2004, sequential allocation) after every "
+                        "sweep (default 40 for the ITM with the exact network, 0 otherwise)")
     p.add_argument("--blocked", type=int, default=0, metavar="B",
                    help="blocked sweeps after every sweep: runs of observations' places resampled jointly by forward "
                         "filtering, backward sampling, Metropolis-Hastings corrected (default 0)")
@@ -89,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--g must lie in (0, 1), got {args.g}")
     if not args.alpha > 0.0:
         raise CLIError(f"--alpha must be positive, got {args.alpha}")
-    if args.split_merge < 0:
+    if args.split_merge is not None and args.split_merge < 0:
         raise CLIError(f"--split-merge must be non-negative, got {args.split_merge}")
     if args.blocked < 0:
         raise CLIError(f"--blocked must be non-negative, got {args.blocked}")

@@ -92,3 +92,18 @@ def test_map_graph_carries_places_and_edge_probabilities(tmp_path):
     assert back.number_of_edges() == 3 and back.nodes["1"]["observations"] == 1
     with pytest.raises(ValueError, match="edge-probability"):
         map_graph(places, prob[:2, :2])
+
+
+def test_fit_map_adds_sequential_split_merge_moves_to_the_itm_by_default():
+    """fit_map's default (measured in benchmarks/README.md): 40 sequential split-merge moves per
+    sweep for the ITM with the exact network, none for the PTM or the thesis' urn; an explicit
+    ``split_merge`` wins."""
+    from ignota.experiments.topological_maps import load_problem
+    from ignota.inference.map_summary import DEFAULT_SPLIT_MERGE, default_split_merge, fit_map
+
+    problem = load_problem("two-squares", seed=1)
+    for model, edge_model, moves in (("itm", "exact", DEFAULT_SPLIT_MERGE), ("itm", "thesis", 0), ("ptm", "exact", 0)):
+        _, _, kernel = fit_map(problem.sensor, problem.observations, model=model, edge_model=edge_model, iterations=2)
+        assert kernel.split_merge == moves == default_split_merge(model, edge_model) and kernel.allocation == "sequential"
+    _, _, kernel = fit_map(problem.sensor, problem.observations, iterations=2, split_merge=0)
+    assert kernel.split_merge == 0
