@@ -23,7 +23,8 @@ import torch
 from ignota.models.serialize import load_tree, save_tree
 
 from .map_gibbs import MapGibbsKernel, MapState
-from .map_summary import MapSummary, chain_diagnostics, chain_kernel, default_split_merge, summarise_samples
+from .map_summary import (DEFAULT_PAIR_TEMPERATURE, MapSummary, chain_diagnostics, chain_kernel, default_split_merge,
+                          summarise_samples)
 
 __all__ = ["resumable_fit_map"]
 
@@ -36,7 +37,8 @@ def resumable_fit_map(sensor: Any, observations: Any, checkpoint: str | os.PathL
                       edge_model: str = "exact", capacity: int | None = None, warmup: int = 0, prepared: bool = False,
                       chains: int = 1, split_merge: int | None = None, every: int = 100,
                       settings: dict | None = None, blocked: int = 0,
-                      block_length: int = 8, allocation: str = "sequential", pair_temperature: float | None = None,
+                      block_length: int = 8, allocation: str = "sequential",
+                      pair_temperature: float | None = DEFAULT_PAIR_TEMPERATURE,
                       thesis_update: str = "gibbs") -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
     """:func:`~ignota.inference.map_summary.fit_map` (same arguments and returns), checkpointed to
     ``checkpoint`` every ``every`` sweeps and resumed from it. ``settings`` names the data (e.g.

@@ -280,9 +280,14 @@ def chain_kernel(sensor: Sensor, data: Any, model: str, seed: int, *, g: float =
 
 DEFAULT_SPLIT_MERGE = 40
 """Split-merge moves per sweep that :func:`fit_map` adds by default to the ITM's sweeps (with
-the exact network model), with sequential allocation: measured better in effective samples
-per CPU second than single-site sweeps alone on Two Squares and Austin (benchmarks/README.md);
-for the PTM (and the thesis' urn network, not measured) the default stays 0."""
+the exact network model), with sequential allocation and half the pairs drawn by similarity
+(:data:`DEFAULT_PAIR_TEMPERATURE`): measured better in effective samples per CPU second than
+the single-site sweeps ``ignota map`` ran before, on Two Squares and Austin
+(benchmarks/README.md); for the PTM (and the thesis' urn network, not measured) the default
+stays 0."""
+
+DEFAULT_PAIR_TEMPERATURE = 3.0
+"""The split-merge moves' similarity temperature by default (:func:`ignota.inference.map_gibbs.pair_weights`)."""
 
 
 def default_split_merge(model: str, edge_model: str = "exact") -> int:
@@ -296,7 +301,7 @@ def fit_map(sensor: Sensor, observations: Any, model: str = "itm", iterations: i
             g: float = 0.5, alpha: float = 5.0, edge_model: str = "exact", capacity: int | None = None,
             warmup: int = 0, progress: bool = False, prepared: bool = False, chains: int = 1,
             split_merge: int | None = None, blocked: int = 0, block_length: int = 8, allocation: str = "sequential",
-            pair_temperature: float | None = None,
+            pair_temperature: float | None = DEFAULT_PAIR_TEMPERATURE,
             thesis_update: str = "gibbs") -> tuple[MapSummary, torch.Tensor, MapGibbsKernel]:
     """Run the ITM (``model="itm"``) or PTM (``"ptm"``) Gibbs kernel under ``pyro.infer.MCMC``
     for ``iterations`` recorded sweeps and summarise. Returns ``(summary, samples, kernel)``.

@@ -67,8 +67,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="independent chains (seeds S, S+1, ...); the summary pools them and reports split R-hat and "
                         "effective sample size of the log joint and the number of places (default 1)")
     p.add_argument("--split-merge", type=int, default=None, metavar="M",
-                   help="split-merge Metropolis-Hastings moves (Jain and Neal 2004, sequential allocation) after every "
-                        "sweep (default 40 for the ITM with the exact network, 0 otherwise)")
+                   help="split-merge Metropolis-Hastings moves (Jain and Neal 2004, sequential allocation, half the "
+                        "pairs by sensor similarity) after every sweep (default 40 for the ITM with the exact network, "
+                        "0 otherwise)")
     p.add_argument("--blocked", type=int, default=0, metavar="B",
                    help="blocked sweeps after every sweep: runs of observations' places resampled jointly by forward "
                         "filtering, backward sampling, Metropolis-Hastings corrected (default 0)")

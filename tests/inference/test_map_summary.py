@@ -105,5 +105,6 @@ def test_fit_map_adds_sequential_split_merge_moves_to_the_itm_by_default():
     for model, edge_model, moves in (("itm", "exact", DEFAULT_SPLIT_MERGE), ("itm", "thesis", 0), ("ptm", "exact", 0)):
         _, _, kernel = fit_map(problem.sensor, problem.observations, model=model, edge_model=edge_model, iterations=2)
         assert kernel.split_merge == moves == default_split_merge(model, edge_model) and kernel.allocation == "sequential"
+        assert (kernel.data.pairs is not None) == (moves > 0)  # similar pairs (only with split-merge moves)
     _, _, kernel = fit_map(problem.sensor, problem.observations, iterations=2, split_merge=0)
     assert kernel.split_merge == 0
