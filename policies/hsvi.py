@@ -305,7 +305,7 @@ def blind_lower_bound(model: BeliefMDP) -> AlphaVectors:
 
 def fast_informed_bound(pomdp: TabularPOMDP, model: BeliefMDP, tolerance: float = 1e-9,
                         max_iterations: int = 100_000, deadline: float | None = None,
-                        mdp_deadline: float | None = None) -> Tensor:
+                        mdp_deadline: float | None = None, chunk_entries: int = 2**24) -> Tensor:
     """The fast informed bound ``Q[a, s]`` ``(A, S)`` (Hauskrecht 2000):
     ``Q(a, s) = R(a, s) + gamma sum_o max_a' sum_s' T(s, a, s') O(a, s', o) Q(a', s')``.
 
@@ -317,7 +317,10 @@ def fast_informed_bound(pomdp: TabularPOMDP, model: BeliefMDP, tolerance: float 
     :func:`time.perf_counter` value) or ``max_iterations`` leaves a valid, looser bound.
     ``mdp_deadline`` (default ``deadline``) stops the policy iteration instead (a cut policy
     iteration leaves a much looser start than cut FIB iterations: RockSample[7,8]'s upper
-    bound at ``b0`` was 268 instead of 27.7 when a loaded machine cut it at 2 s)."""
+    bound at ``b0`` was 268 instead of 27.7 when a loaded machine cut it at 2 s). Where the
+    ``(A, O, A, S)`` products pass ``chunk_entries`` they are formed one ``a'`` at a time (a running
+    max; RockSample[11,11], 249,856 states: 1 GB at once, a 9 s iteration), and a deadline passed
+    inside an iteration drops that iteration."""
     from .value_iteration import mdp_upper_margin, policy_iteration
 
     mdp = policy_iteration(pomdp, deadline=deadline if mdp_deadline is None else max(mdp_deadline, deadline or 0.0))
@@ -328,13 +331,30 @@ def fast_informed_bound(pomdp: TabularPOMDP, model: BeliefMDP, tolerance: float 
         if deadline is not None and time.perf_counter() > deadline:
             break
         # future[a, o, s] = max_a' sum_s' dyn[a, o, s, s'] Q[a', s'] (backup_vectors: (A, O, A', S))
-        future = model.backup_vectors(q).max(2).values
+        future = _fib_future(model, q, deadline, chunk_entries)
+        if future is None:  # the deadline passed inside the iteration: keep the last iterate
+            break
         new = model.reward + gamma * future.sum(1)
         change = float((q - new).abs().max())
         q = torch.minimum(q, new)
         if change < tolerance:
             break
     return q
+
+
+def _fib_future(model: BeliefMDP, q: Tensor, deadline: float | None, chunk_entries: int) -> Tensor | None:
+    """``max_a' backup_vectors(q)[:, :, a']`` ``(A, O, S)``: at once when ``(A, O, A, S)`` is at most
+    ``chunk_entries`` entries, else one ``a'`` at a time (``None`` when ``deadline`` passes first)."""
+    n_a, n_o, n_s = model.shape
+    if n_a * n_o * q.shape[0] * n_s <= chunk_entries:
+        return model.backup_vectors(q).max(2).values
+    future = None
+    for k in range(q.shape[0]):
+        if deadline is not None and time.perf_counter() > deadline:
+            return None
+        part = model.backup_vectors(q[k:k + 1])[:, :, 0]
+        future = part if future is None else torch.maximum(future, part)
+    return future
 
 
 class SawtoothUpperBound:

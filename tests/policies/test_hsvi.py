@@ -568,3 +568,22 @@ def test_sparse_sweep_and_pruning_stop_at_a_deadline():
     assert added > 0 and solver._n_vec == n_vec + added
     solver.prune()
     assert solver._n_vec < n_vec + added and solver.upper.size <= n_up
+
+
+def test_fib_one_action_at_a_time_is_the_same_bound():
+    """The FIB formed one ``a'`` at a time (large models) is the bound formed at once, and a
+    deadline already passed leaves the policy-iteration start (an upper bound too)."""
+    import time
+
+    p = random_pomdp(2, s=6, a=3, o=3, discount=0.9)
+    model = BeliefMDP.from_pomdp(p)
+    whole = fast_informed_bound(p, model)
+    parts = fast_informed_bound(p, model, chunk_entries=1)
+    assert torch.allclose(whole, parts, rtol=0, atol=1e-12)
+    start = fast_informed_bound(p, model, deadline=time.perf_counter() - 1.0, mdp_deadline=time.perf_counter() + 60,
+                                chunk_entries=1)
+    assert (start >= whole - 1e-12).all() and (start > whole + 1e-6).any()
+    from ignota.policies.hsvi import _fib_future
+
+    assert _fib_future(model, whole, time.perf_counter() - 1.0, 1) is None  # an iteration cut is dropped
+    assert torch.equal(_fib_future(model, whole, time.perf_counter() - 1.0, 10**9), model.backup_vectors(whole).max(2).values)
