@@ -12,7 +12,10 @@ grows with the number of observations.
 Run: ``.venv/bin/python benchmarks/bench_topological_maps.py [--quick]``. CPU, one thread.
 ``--mixing [SWEEPS]`` instead compares, on Two Squares and Austin, today's single-site sweeps with
 sweeps plus split-merge moves, plus a blocked sweep, and plus both (effective samples
-per CPU second, ratios in one run; sweeps from a single-place start to the mode's number of places).
+per CPU second, ratios in one run; sweeps from a single-place start to the mode's number of places;
+Austin at the command line's defaults; ``--models itm-thesis`` for the urn network).
+``--urn [T ...]`` instead times the thesis' urn network's Gibbs update against its
+Metropolis-within-Gibbs update (``thesis_update="metropolis"``) per sweep at those T.
 """
 
 from __future__ import annotations

@@ -16,13 +16,17 @@ candidate; unused labels are the "new places".
 PTM: ``p(z, x) = CRP_alpha(partition of z) prod_places p(x at place)``; the usual conditional
 (existing place ``k``: ``n_k``; the first unused label: ``alpha``).
 
-Besides the sweep, :func:`split_merge` moves whole places (Jain and Neal 2004) and
+Besides the sweep, :func:`split_merge` moves whole places (Jain and Neal 2004; random,
+sequential or joint allocation, pairs partly by similarity, :func:`pair_weights`) and
 :func:`blocked_sweep` resamples runs of observations jointly (FFBS proposal, Metropolis-Hastings
-corrected), both exact for the same joints; :func:`grown_data` lets the ITM's capacity grow. The PTM's labels are renumbered by first appearance after every sweep (its joint
+corrected), both exact for the same joints; :func:`grown_data` lets the ITM's capacity grow.
+Under the thesis' urn network :func:`step` can update ``z_t`` by Metropolis-within-Gibbs from the
+exact network's conditional (``thesis_update="metropolis"``, O(capacity) per observation). The PTM's labels are renumbered by first appearance after every sweep (its joint
 is a function of the partition), which keeps a sweep's work O(T x places).
 
 The network part of an ITM conditional is compiled with numba; the sensor part calls the sensor
-object (any :class:`ignota.models.sensors.Sensor`). The sampler is sequential and runs on the
+object (any :class:`ignota.models.sensors.Sensor`), or, for conjugate sensors and the laser
+sensor (:func:`_conjugate`), runs compiled too, drawing the same samples. The sampler is sequential and runs on the
 CPU; states hold CPU tensors.
 """
 
