@@ -263,7 +263,7 @@ def main(argv=None) -> int:
             tmp = Path(args.json).with_suffix(".tmp")
             tmp.write_text(json.dumps(done, indent=1))
             os.replace(tmp, args.json)
-    bad = [n for n, r in done.items() if r["false_brackets"]]
+    bad = [n for n, r in done.items() if _false_brackets(r)]
     tracebacks = [n for n, r in done.items() for k in ("hsvi", "exact", "value-iteration") if r.get(k, {}).get("traceback")]
     print(f"false brackets: {bad or 'none'}; tracebacks: {tracebacks or 'none'}")
     return 0
