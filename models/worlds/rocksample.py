@@ -216,8 +216,8 @@ class RockSample:
         game has no such actions), and with ``prior_count > 0`` the preferred actions start
         with ``prior_count`` visits at ``prior_value`` (the paper's knowledge in the tree).
         Measured on RockSample[7,8] (4000 simulations, c = 20, 30 episodes): the rollout alone
-        8.46 +- 0.98, with the -100 actions known 17.28 +- 1.24 (19.94 +- 1.57 at 16,000
-        simulations), adding 10 visits at 10 for the preferred actions 16.14 +- 1.39
+        8.46 +- 0.98, with the -100 actions known 17.28 +- 1.24 (19.72 +- 1.13 at 16,000
+        simulations, 50 episodes), adding 10 visits at 10 for the preferred actions 16.14 +- 1.39
         (benchmarks/README.md)."""
         return _preferred_actions(self.size, self.rocks, self.start, int(max_checks), bool(tree),
                                   int(prior_count), float(prior_value))
