@@ -139,3 +139,19 @@ def test_blocked_move_on_the_command_line(capsys):
     base = ("map", "two-squares", "--model", "ptm")
     assert_user_error(in_process(capsys, *base, "--blocked", "-1"), "--blocked")
     assert_user_error(in_process(capsys, *base, "--block-length", "0"), "--block-length")
+
+
+def test_split_merge_default_is_40_for_the_exact_itm_and_0_for_the_thesis_urn():
+    """The documented ``--split-merge`` default: 40 moves per sweep for the ITM with the exact
+    network (the same draws as ``--split-merge 40``, not those of ``0``), none for the thesis' urn."""
+    def run(*extra):
+        r = ignota("map", "two-squares", "--model", "itm", "--iterations", "30", "--json", *extra)
+        assert r.returncode == 0, r.stderr
+        out = json.loads(r.stdout)
+        out.pop("seconds")
+        return out
+
+    default = run()
+    assert default == run("--split-merge", "40")
+    assert default != run("--split-merge", "0")
+    assert run("--edge-model", "thesis") == run("--edge-model", "thesis", "--split-merge", "0")
