@@ -87,7 +87,8 @@ class MapData:
     conjugate: tuple | None = None
     """The sensor's :meth:`conjugate_form` arrays when it has one: the sweep is then compiled."""
     pairs: np.ndarray | None = None
-    """(T, T) cumulative rows of the split-merge moves' similarity-weighted pair choice
+    """The split-merge moves' similarity table, ``(T, 2 k + 1)``: per row the cumulative weights
+    of its ``k`` most similar partners, the row's total weight, the partners
     (:func:`pair_weights`), or None: pairs uniform."""
 
 
@@ -887,30 +888,98 @@ def _label_swaps(z: np.ndarray, data: MapData, generator: torch.Generator) -> No
             current = new
 
 
-def pair_weights(data: MapData, temperature: float = 1.0) -> np.ndarray:
-    """The split-merge moves' similarity weights, (T, T) cumulative rows: ``w_ij ∝ exp(s_ij /
-    temperature)``, ``s_ij = log p(x_j | x_i) - log p(x_j)`` by the sensor's predictive (a
-    place holding ``i`` against an empty one), ``w_ii = 0``. A function of the data only, so a
-    move that draws its pair partly from them keeps the pair's probability equal in both
-    directions (it cancels from the acceptance ratio); merges of similar places and splits of
-    places holding dissimilar observations are then proposed more often. ``T`` calls of the
-    sensor's predictive over ``T + 1`` places (place ``i`` holding observation ``i`` alone, the
-    last one empty); O(T^2) memory."""
+@numba.njit(cache=True)
+def _pair_similarity(lo, hi, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, out):
+    # rows lo..hi-1 of pair_weights' similarity for the compiled sensor form: out[r, j] =
+    # log p(x_{lo+r} | a place holding j alone) - log p(x_{lo+r} | an empty place), the
+    # sensor's conjugate predictives (Beta-Bernoulli, known-variance Gaussian, and the laser's
+    # match error e_{j t}: both combine modes give -(e^2 - s^2) / (2 s^2) for one member)
+    T = out.shape[1]
+    for r in range(hi - lo):
+        t = lo + r
+        base = 0.0
+        for d in range(bern.shape[1]):
+            p0 = ba[d] / (ba[d] + bb[d])
+            base += math.log(p0) if bern[t, d] > 0.5 else math.log(1.0 - p0)
+        for d in range(gauss.shape[1]):
+            var0 = v0[d] + v[d]
+            diff = gauss[t, d] - mu0[d]
+            base -= 0.5 * math.log(var0) + 0.5 * diff * diff / var0
+        for j in range(T):
+            lp = 0.0
+            for d in range(bern.shape[1]):
+                p1 = (ba[d] + bern[j, d]) / (ba[d] + bb[d] + 1.0)
+                lp += math.log(p1) if bern[t, d] > 0.5 else math.log(1.0 - p1)
+            for d in range(gauss.shape[1]):
+                prec = 1.0 / v0[d] + 1.0 / v[d]
+                mean = (mu0[d] / v0[d] + gauss[j, d] / v[d]) / prec
+                var = 1.0 / prec + v[d]
+                diff = gauss[t, d] - mean
+                lp -= 0.5 * math.log(var) + 0.5 * diff * diff / var
+            if lap.shape[1] > 0:
+                e = lap[j, t] / lpar[0]
+                lp -= 0.5 * (e * e - 1.0)
+            out[r, j] = lp - base
+
+
+def pair_weights(data: MapData, temperature: float = 1.0, partners: int = 64) -> np.ndarray:
+    """The split-merge moves' similarity weights: ``w_ij ∝ exp(s_ij / temperature)``, ``s_ij
+    = log p(x_i | x_j) - log p(x_i)`` by the sensor's predictive (a place holding ``j`` alone
+    against an empty one; pointwise mutual information, symmetric for a sensor with a true
+    marginal), ``w_ii = 0``. Row ``i`` keeps its ``k = min(partners, T - 1)`` most similar
+    partners exactly and spreads the rest of its weight evenly over the other ``T - 1 - k``
+    (every partner while ``T <= partners + 1``, by default 65 observations: Two Squares,
+    Austin, the 20-30 scans of a CARMEN log): a ``(T, 2 k + 1)`` float64 table, per row the
+    cumulative weights of the partners in index order, the row's total weight, then the
+    partners' indices; O(T k) memory, computed ``B`` rows at a time in O(B T).
+
+    A function of the data only, so a move that draws its pair partly from it keeps the pair's
+    probability equal in both directions (it cancels from the acceptance ratio); merges of
+    similar places and splits of places holding dissimilar observations are then proposed
+    more often. The compiled sensor form (conjugate sensors, the laser) is read directly;
+    otherwise ``T`` calls of the sensor's predictive over ``T + 1`` places (place ``j`` holding
+    observation ``j`` alone, the last one empty), each giving a row."""
     if not temperature > 0:
         raise ValueError(f"pair_weights: temperature must be positive, got {temperature}")
+    if isinstance(partners, bool) or not isinstance(partners, (int, np.integer)) or partners < 1:
+        raise ValueError(f"pair_weights: partners must be a positive int, got {partners!r}")
     sensor, d, T = data.sensor, data.data, data.num_observations
     if T < 2:
         return np.zeros((0, 0))
-    stats = sensor.empty_stats(d, T + 1)
-    for i in range(T):
-        sensor.add(stats, d, i, i)
-    sim = np.empty((T, T))
-    for j in range(T):
-        lp = np.asarray(sensor.log_predictive(stats, d, j), dtype=np.float64)
-        sim[:, j] = (lp[:T] - lp[T]) / float(temperature)
-    np.fill_diagonal(sim, -np.inf)
-    w = np.exp(sim - sim.max(axis=1, keepdims=True))
-    return np.ascontiguousarray(np.cumsum(w, axis=1))
+    k = min(int(partners), T - 1)
+    table = np.empty((T, 2 * k + 1))
+    stats = None
+    if data.conjugate is None:
+        stats = sensor.empty_stats(d, T + 1)
+        for j in range(T):
+            sensor.add(stats, d, j, j)
+    B = max(1, min(T, (1 << 20) // T))
+    block = np.empty((B, T))
+    for lo in range(0, T, B):
+        hi = min(T, lo + B)
+        s = block[:hi - lo]
+        if stats is None:
+            _pair_similarity(lo, hi, *data.conjugate, s)
+        else:
+            for t in range(lo, hi):
+                lp = np.asarray(sensor.log_predictive(stats, d, t), dtype=np.float64)
+                s[t - lo] = lp[:T] - lp[T]
+        s /= float(temperature)
+        # a floor under -inf and NaN, so that the diagonal (-inf) ranks strictly last
+        np.copyto(s, np.where(s > -1e300, np.minimum(s, 1e300), -1e300))
+        rows = np.arange(hi - lo)
+        s[rows, rows + lo] = -np.inf
+        idx = np.sort(np.argpartition(-s, k - 1, axis=1)[:, :k], axis=1)
+        top = np.take_along_axis(s, idx, axis=1)
+        peak = top.max(axis=1, keepdims=True)
+        w = np.exp(s - peak)
+        kept = np.take_along_axis(w, idx, axis=1)
+        np.put_along_axis(w, idx, 0.0, axis=1)
+        out = table[lo:hi]
+        np.cumsum(kept, axis=1, out=out[:, :k])
+        out[:, k] = out[:, k - 1] + (w.sum(axis=1) if k < T - 1 else 0.0)
+        out[:, k + 1:] = idx
+    return table
 
 
 ALLOCATIONS = ("random", "sequential", "joint", "restricted")
@@ -1053,13 +1122,33 @@ def _crp_log(z, K, alpha):
 @numba.njit(cache=True)
 def _pick_pair(u0, u1, T, pairs):
     # the ordered pair of a split-merge move: i uniform; j uniform among the others, or (pairs
-    # given, with probability 1/2) from row i of the similarity weights; independent of the state
+    # given, with probability 1/2) from row i of the similarity table (pair_weights: k partners'
+    # cumulative weights, the row's total, the partners); independent of the state
     i = min(int(u0 * T), T - 1)
     if pairs.shape[0] > 0 and u1 >= 0.5:
-        target = (2.0 * u1 - 1.0) * pairs[i, T - 1]
-        j = min(int(np.searchsorted(pairs[i], target, side="right")), T - 1)
-        while j == i or (j > 0 and pairs[i, j] == pairs[i, j - 1]):  # round-off onto an empty bin
-            j = j - 1 if j > 0 else T - 1
+        k = (pairs.shape[1] - 1) // 2
+        row = pairs[i]
+        target = (2.0 * u1 - 1.0) * row[k]
+        if target < row[k - 1] or not row[k] > row[k - 1]:  # one of the k partners
+            m = min(int(np.searchsorted(row[:k], target, side="right")), k - 1)
+            while m > 0 and row[m] == row[m - 1]:  # round-off onto an empty bin
+                m -= 1
+            return i, int(row[k + 1 + m])
+        # the rest of the weight: uniform over the T - 1 - k others, the r-th of them in order
+        n = T - 1 - k
+        j = min(int((target - row[k - 1]) / (row[k] - row[k - 1]) * n), n - 1)
+        p, passed = 0, False
+        while True:  # step over i and the partners (ascending) at or below j
+            if p < k and (passed or row[k + 1 + p] < i):
+                e = int(row[k + 1 + p])
+                p += 1
+            elif not passed:
+                e, passed = i, True
+            else:
+                break
+            if e > j:
+                break
+            j += 1
         return i, j
     v1 = 2.0 * u1 if pairs.shape[0] > 0 else u1
     j = min(int(v1 * (T - 1)), T - 2)
