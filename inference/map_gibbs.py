@@ -1994,6 +1994,130 @@ def _first_appearance(z: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
+# many sweeps in one compiled call (run_mcmc's path for compiled sensor forms): the same draws
+# as step, without the per-sweep Python, Pyro and tensor overhead
+
+
+@numba.njit(cache=True)
+def _label_swaps_compiled(z, u, K, q, logq, log_start, pb, exact):
+    # _label_swaps with its uniforms given (3 per place in use, counted before the first swap)
+    T = z.shape[0]
+    counts = np.zeros(K, np.int64)
+    used = np.empty(K, np.int64)
+    prop = np.empty(T, np.int64)
+    current = _itm_log_prior(z, q, logq, log_start, pb, exact)
+    for t in range(T):
+        counts[z[t]] += 1
+    occupied = 0
+    for k in range(K):
+        if counts[k] > 0:
+            occupied += 1
+    for r in range(occupied):
+        counts[:] = 0
+        for t in range(T):
+            counts[z[t]] += 1
+        nu = 0
+        for k in range(K):
+            if counts[k] > 0:
+                used[nu] = k
+                nu += 1
+        i = used[min(int(u[3 * r] * nu), nu - 1)]
+        j = min(int(u[3 * r + 1] * (K - 1)), K - 2)
+        if j >= i:
+            j += 1
+        for t in range(T):
+            prop[t] = j if z[t] == i else (i if z[t] == j else z[t])
+        new = _itm_log_prior(prop, q, logq, log_start, pb, exact)
+        if math.log(max(u[3 * r + 2], 1e-300)) < new - current:
+            for t in range(T):
+                z[t] = prop[t]
+            current = new
+    return occupied
+
+
+@numba.njit(cache=True)
+def _first_appearance_compiled(z, K):
+    rank = np.full(K, -1, np.int64)
+    nxt = 0
+    for t in range(z.shape[0]):
+        if rank[z[t]] < 0:
+            rank[z[t]] = nxt
+            nxt += 1
+        z[t] = rank[z[t]]
+
+
+@numba.njit(cache=True)
+def _crp_log_prob(z, K, alpha):
+    # crp_log_prob of labels in first-appearance order (0..B-1), summed in the same order
+    n = np.zeros(K)
+    B = 0
+    for t in range(z.shape[0]):
+        n[z[t]] += 1.0
+        if z[t] + 1 > B:
+            B = z[t] + 1
+    s = 0.0
+    for b in range(B):
+        s += math.lgamma(n[b])
+    return B * math.log(alpha) + s + math.lgamma(alpha) - math.lgamma(alpha + z.shape[0])
+
+
+@numba.njit(cache=True)
+def _run_conjugate(z, u, sweeps, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, is_itm, exact, alpha, q, logq,
+                   log_start, pb, urn_mh, moves, mode, pairs, margin, zs, lls, ljs, places):
+    # up to `sweeps` steps (the sweep, the ITM's label swaps or the PTM's renumbering, `moves`
+    # split-merge moves of allocation `mode`) on z in place, reading the uniforms of u in step's
+    # order; records each sweep's assignment, log likelihood, log joint and places. Stops early
+    # after a sweep whose labels need a larger capacity (grown_data; margin < 0: never). Returns
+    # (sweeps done, uniforms used).
+    T = z.shape[0]
+    urn = urn_mh and is_itm and not exact
+    width = 4 + 2 * T
+    o = 0
+    done = 0
+    for s in range(sweeps):
+        _sweep_conjugate(z, u[o:o + T], K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, is_itm, exact, alpha, q, logq,
+                         log_start, pb, urn, u[o + T:o + 2 * T] if urn else u[o:o])
+        o += 2 * T if urn else T
+        if is_itm:
+            if K >= 2:
+                counts = np.zeros(K, np.int64)
+                occ = 0
+                for t in range(T):
+                    if counts[z[t]] == 0:
+                        occ += 1
+                    counts[z[t]] += 1
+                _label_swaps_compiled(z, u[o:o + 3 * occ], K, q, logq, log_start, pb, exact)
+                o += 3 * occ
+        else:
+            _first_appearance_compiled(z, K)
+        if moves > 0 and T >= 2:
+            _split_merge_conjugate(z, u[o:o + width * moves], moves, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar,
+                                   is_itm, exact, alpha, mode, q, logq, log_start, pb, pairs)
+            o += width * moves
+            if not is_itm:
+                _first_appearance_compiled(z, K)
+        ll = _conjugate_log_likelihood(z, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar)
+        lp = _itm_log_prior(z, q, logq, log_start, pb, exact) if is_itm else _crp_log_prob(z, K, alpha)
+        top = 0
+        seen = np.zeros(K, np.bool_)
+        npl = 0
+        for t in range(T):
+            zs[s, t] = z[t]
+            if z[t] + 1 > top:
+                top = z[t] + 1
+            if not seen[z[t]]:
+                seen[z[t]] = True
+                npl += 1
+        lls[s] = ll
+        ljs[s] = ll + lp
+        places[s] = npl
+        done += 1
+        if margin >= 0 and not (top <= K and (K >= T or K >= top + margin)):
+            break
+    return done, o
+
+
+# ----------------------------------------------------------------------------------------------
 # the Pyro MCMC kernel around the pure step
 
 from pyro.infer.mcmc.mcmc_kernel import MCMCKernel  # noqa: E402
@@ -2127,19 +2251,172 @@ class MapGibbsKernel(MCMCKernel):
         return {"sweeps": self.state.sweeps if self.state else 0}
 
 
+BATCH_SWEEPS = 256
+"""Sweeps per compiled call of :func:`run_mcmc`'s batched path (:func:`advance`)."""
+
+
+def batched(kernel: MapGibbsKernel) -> bool:
+    """Whether :func:`run_mcmc` runs ``kernel`` many sweeps per compiled call (:func:`advance`):
+    a compiled sensor form (:func:`_conjugate`) with ``compiled=True``, the single-site sweep
+    on, no blocked sweeps, split-merge moves (if any) with random, sequential or joint
+    allocation, and the kernel's own ``setup`` and ``sample``. Otherwise it runs one
+    :func:`step` per ``pyro.infer.MCMC`` sample."""
+    return (kernel.compiled and kernel.data.conjugate is not None and kernel.gibbs and kernel.blocked == 0
+            and (kernel.split_merge == 0 or kernel.allocation != "restricted")
+            and type(kernel).sample is MapGibbsKernel.sample and type(kernel).setup is MapGibbsKernel.setup)
+
+
+_DRAW = 1 << 16
+"""The fewest uniforms :class:`_Uniforms` draws at once."""
+
+
+class _Uniforms:
+    """The kernel generator's uniforms for :func:`advance`, read ahead in large draws: the
+    values a chunk of sweeps did not use stay for the next chunk, and :meth:`settle` leaves the
+    generator where :func:`step`'s own draws (one ``torch.rand`` per move, the same stream)
+    would have left it, by redrawing the used part of the last draw not used up."""
+
+    def __init__(self, generator: torch.Generator):
+        self.g = generator
+        self.buf = np.empty(0)
+        self.draws: list[list] = []  # [state before, length, used] of draws not used up, in order
+
+    def take(self, need: int) -> np.ndarray:
+        if len(self.buf) < need:
+            n = max(need - len(self.buf), _DRAW)
+            self.draws.append([self.g.get_state(), n, 0])
+            self.buf = np.concatenate([self.buf, torch.rand(n, generator=self.g, dtype=torch.float64).numpy()])
+        return self.buf
+
+    def used(self, n: int) -> None:
+        self.buf = self.buf[n:]
+        while n > 0:
+            d = self.draws[0]
+            k = min(n, d[1] - d[2])
+            d[2] += k
+            n -= k
+            if d[2] == d[1]:
+                self.draws.pop(0)
+
+    def settle(self) -> None:
+        if self.draws:
+            state, _, used = self.draws[0]
+            self.g.set_state(state)
+            if used:
+                torch.rand(used, generator=self.g, dtype=torch.float64)
+        self.buf, self.draws = np.empty(0), []
+
+
+def advance(kernel: MapGibbsKernel, sweeps: int, progress: Any = None) -> torch.Tensor:
+    """Run ``sweeps`` more sweeps of a :func:`batched` ``kernel`` from ``kernel.state`` (after
+    ``kernel.setup``), :data:`BATCH_SWEEPS` per call of the compiled :func:`_run_conjugate`:
+    the same draws, traces (``kernel.history``, from sweep ``kernel._warmup + 1`` on), final
+    state, data (capacity growth, :func:`grown_data`) and generator state as ``sweeps`` calls of
+    ``kernel.sample``. Returns the recorded sweeps' assignments ``(n, T)`` (long; the sweeps
+    past the warmup). ``progress``: a tqdm bar to update, or None."""
+    if not batched(kernel):
+        raise ValueError(f"advance: the kernel does not run batched (see batched()): {type(kernel).__name__}")
+    if kernel.state is None:
+        kernel.setup(0)
+    T = kernel.data.num_observations
+    z = kernel.state.assignment.cpu().numpy().astype(np.int64).copy()
+    if z.shape != (T,):
+        raise ValueError(f"advance: kernel.state.assignment has shape {tuple(z.shape)}, expected ({T},)")
+    warmup = kernel._warmup
+    done = kernel.state.sweeps
+    total = done + int(sweeps)
+    base = max(done, warmup)  # the first recorded sweep is base + 1
+    out = np.empty((max(0, total - base), T), np.int64)
+    stream = _Uniforms(kernel.generator)
+    ptm_prior: dict[bytes, float] = {}
+    while done < total:
+        if kernel.grow:
+            kernel.data = grown_data(z, kernel.data)
+        d = kernel.data
+        K = d.capacity
+        is_itm = isinstance(d.prior, ITMPrior)
+        exact = is_itm and d.prior.edge_model == "exact"
+        urn = is_itm and kernel.thesis_update == "metropolis" and d.prior.edge_model == "thesis"
+        moves = kernel.split_merge if T >= 2 else 0
+        # the most uniforms a sweep can use: the sweep, 3 per place in use for the label swaps, the moves
+        per = T * (2 if urn else 1) + (3 * min(K, T) if is_itm and K >= 2 else 0) + moves * (4 + 2 * T)
+        n = min(BATCH_SWEEPS, total - done)
+        u = stream.take(n * per)
+        zs = np.empty((n, T), np.int64)
+        lls, ljs, places = np.empty(n), np.empty(n), np.empty(n, np.int64)
+        margin = default_capacity(d.prior.g) if kernel.grow else -1
+        ran, used = _run_conjugate(z, u, n, K, *d.conjugate, is_itm, exact, 0.0 if is_itm else float(d.prior.alpha),
+                                   d.q, d.log_q, d.log_start, d.pb, urn, int(moves),
+                                   ALLOCATIONS.index(kernel.allocation), np.zeros((0, 0)) if d.pairs is None else d.pairs,
+                                   int(margin), zs, lls, ljs, places)
+        ran = int(ran)
+        stream.used(int(used))
+        if not is_itm:  # the CRP's log probability as log_joint_parts sums it (math.lgamma, not libm's)
+            for r in range(ran):
+                key = np.bincount(zs[r]).tobytes()
+                lp = ptm_prior.get(key)
+                if lp is None:
+                    lp = ptm_prior[key] = _network_log_prior(zs[r], d)
+                ljs[r] = lls[r] + lp
+        if kernel.grow:  # a sweep that needs more labels is recorded under the grown data (as sample())
+            grown = grown_data(z, d)
+            if grown is not d:
+                kernel.data = grown
+                ll, lp = log_joint_parts(z, grown)
+                lls[ran - 1], ljs[ran - 1] = ll, ll + lp
+        keep = np.arange(done + 1, done + ran + 1) > warmup
+        first = max(done, warmup) - base
+        out[first:first + int(keep.sum())] = zs[:ran][keep]
+        kernel.history["log_likelihood"].extend(lls[:ran][keep].tolist())
+        kernel.history["log_joint"].extend(ljs[:ran][keep].tolist())
+        kernel.history["num_places"].extend(places[:ran][keep].tolist())
+        done += ran
+        if progress is not None:
+            progress.update(ran)
+    stream.settle()
+    kernel.state = _state(z, kernel.data, done)
+    return torch.from_numpy(out)
+
+
+def _run_batched(kernel: MapGibbsKernel, num_samples: int, warmup_steps: int, progress: bool) -> torch.Tensor:
+    # what pyro.infer.MCMC over kernel.sample draws and records: setup, then advance
+    kernel.setup(warmup_steps)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=int(num_samples) + int(warmup_steps), desc="Sample", unit="sweep")
+    try:
+        return advance(kernel, int(num_samples) + int(warmup_steps), bar)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
 def run_mcmc(kernel: MapGibbsKernel, num_samples: int, warmup_steps: int = 0, progress: bool = False,
-             return_mcmc: bool = False) -> torch.Tensor | tuple[torch.Tensor, MCMC]:
+             return_mcmc: bool = False, batch: bool = True) -> torch.Tensor | tuple[torch.Tensor, MCMC]:
     """Run ``kernel`` under :class:`pyro.infer.MCMC`; returns the samples of ``assignment``,
     shape ``(num_samples, T)`` (long), and leaves the traces in ``kernel.history``; with
-    ``return_mcmc`` also the ``MCMC`` object (for ``.diagnostics()`` and ``.summary()``)."""
+    ``return_mcmc`` also the ``MCMC`` object (for ``.diagnostics()`` and ``.summary()``).
+
+    Without ``return_mcmc`` and with ``batch`` (the default), a kernel that :func:`batched`
+    accepts runs many sweeps per compiled call instead (:func:`advance`): the same samples,
+    history, final state, data and generator state as under ``pyro.infer.MCMC`` (tested),
+    without the per-sweep Python and Pyro overhead (at Austin's 31 observations most of a
+    sweep's CPU time). ``batch=False`` always runs ``pyro.infer.MCMC`` (for comparisons)."""
     from pyro.infer import MCMC
 
     if num_samples < 1:
         raise ValueError(f"run_mcmc: num_samples must be positive, got {num_samples}")
+    if warmup_steps < 0:
+        raise ValueError(f"run_mcmc: warmup_steps must be non-negative, got {warmup_steps}")
+    if batch and not return_mcmc and batched(kernel):
+        return _run_batched(kernel, int(num_samples), int(warmup_steps), progress)
     mcmc = MCMC(kernel, num_samples=int(num_samples), warmup_steps=int(warmup_steps), disable_progbar=not progress)
     mcmc.run()
     samples = mcmc.get_samples()["assignment"].long()
     return (samples, mcmc) if return_mcmc else samples
 
 
-__all__ += ["MapGibbsKernel", "run_mcmc", "split_merge", "blocked_sweep", "grown_data", "pair_weights", "ALLOCATIONS"]
+__all__ += ["MapGibbsKernel", "run_mcmc", "split_merge", "blocked_sweep", "grown_data", "pair_weights", "ALLOCATIONS",
+            "batched", "advance", "BATCH_SWEEPS"]

@@ -413,3 +413,119 @@ def test_urn_metropolis_sweep_compiled_equals_generic_and_moves(init):
         zk, zc = z.copy(), z.copy()
         zk[t], zc[t] = k, c
         assert got == pytest.approx(prior.log_walk(zk) - prior.log_walk(zc), abs=1e-9)
+
+
+def _same_run(a, b) -> None:
+    """Two kernels left in the same place by two runs: traces, state, data and generator."""
+    assert a.history == b.history
+    for f in ("assignment", "active"):
+        assert torch.equal(getattr(a.state, f), getattr(b.state, f)), f
+    assert (a.state.log_likelihood, a.state.log_joint, a.state.sweeps) == \
+        (b.state.log_likelihood, b.state.log_joint, b.state.sweeps)
+    assert a.data.capacity == b.data.capacity
+    assert torch.equal(a.generator.get_state(), b.generator.get_state())
+
+
+def _two_squares():
+    from ignota.experiments.topological_maps import load_problem
+
+    p = load_problem("two-squares", seed=1)
+    return p.sensor, p.sensor.prepare(p.observations)
+
+
+BATCHED = {
+    "itm": dict(),
+    "itm default moves": dict(split_merge=40, allocation="sequential", pair_temperature=3.0),
+    "itm random moves": dict(split_merge=6),
+    "itm joint moves": dict(split_merge=2, allocation="joint", pair_temperature=1.0),
+    "itm fixed capacity": dict(capacity=9, split_merge=4, allocation="sequential"),
+    "urn": dict(edge_model="thesis", split_merge=3),
+    "urn metropolis": dict(edge_model="thesis", thesis_update="metropolis"),
+    "ptm": dict(model="ptm"),
+    "ptm moves": dict(model="ptm", split_merge=5, allocation="sequential", pair_temperature=3.0),
+}
+
+
+def _kernel(sensor, data, seed=3, model="itm", **kw):
+    from ignota.inference.gibbs_ptm import PTMGibbs
+
+    if model == "ptm":
+        return PTMGibbs(sensor, data, alpha=5.0, seed=seed, prepared=True, **kw)
+    return ITMGibbs(sensor, data, seed=seed, prepared=True, **kw)
+
+
+@pytest.mark.parametrize("name", list(BATCHED))
+def test_batched_run_equals_pyro_mcmc(name, monkeypatch):
+    """run_mcmc's batched path (many sweeps per compiled call) against pyro.infer.MCMC over
+    kernel.sample: the same samples, traces (log joints bit for bit), final state, capacity and
+    generator state; in chunks of 7 sweeps that read the generator 300 uniforms at a time
+    (every chunk and refill boundary), and at the default sizes."""
+    from ignota.inference import map_gibbs
+    from ignota.inference.map_gibbs import batched, run_mcmc
+
+    sensor, data = _two_squares()
+    ref = _kernel(sensor, data, **BATCHED[name])
+    assert batched(ref)
+    want = run_mcmc(ref, 40, warmup_steps=5, batch=False)
+    for chunk, draw in ((7, 300), (map_gibbs.BATCH_SWEEPS, map_gibbs._DRAW)):
+        monkeypatch.setattr(map_gibbs, "BATCH_SWEEPS", chunk)
+        monkeypatch.setattr(map_gibbs, "_DRAW", draw)
+        got = _kernel(sensor, data, **BATCHED[name])
+        assert torch.equal(run_mcmc(got, 40, warmup_steps=5), want)
+        _same_run(got, ref)
+    assert len(ref.history["log_joint"]) == 40 and ref.state.sweeps == 45
+
+
+@pytest.mark.parametrize("combine", ["mean", "sum"])
+@pytest.mark.parametrize("model", ["exact", "ptm"])
+def test_batched_laser_run_equals_pyro_mcmc(combine, model, monkeypatch):
+    from ignota.inference import map_gibbs
+    from ignota.inference.map_gibbs import run_mcmc
+
+    monkeypatch.setattr(map_gibbs, "BATCH_SWEEPS", 6)
+    sensor, obs = _laser_problem(combine)
+    data = sensor.prepare(obs)
+    kw = dict(model="ptm") if model == "ptm" else dict(g=0.85)
+    kw.update(split_merge=8, allocation="sequential", pair_temperature=3.0)
+    a, b = _kernel(sensor, data, **kw), _kernel(sensor, data, **kw)
+    assert torch.equal(run_mcmc(a, 20, warmup_steps=2), run_mcmc(b, 20, warmup_steps=2, batch=False))
+    _same_run(a, b)
+
+
+def test_batched_run_grows_the_capacity_as_pyro_mcmc(monkeypatch):
+    """80 observations far apart from a single-place start (the capacity grows from 54 to 80
+    within the first sweeps), and 400 of 30 places (it grows across chunk boundaries): the
+    batched run stops a chunk at the sweep that needs more labels, as sample() grows the data
+    after it, and records that sweep under the grown data."""
+    from ignota.inference import map_gibbs
+    from ignota.inference.map_gibbs import run_mcmc
+    from ignota.models.sensors import OdometrySensor
+
+    sensor = OdometrySensor((0.0, 0.0), 1e7, 1.0)
+    for T, places, chunk in ((80, 80, 256), (400, 30, 3)):
+        monkeypatch.setattr(map_gibbs, "BATCH_SWEEPS", chunk)
+        x = np.stack([(np.arange(T) % places) * 100.0, np.zeros(T)], 1)
+        a = ITMGibbs(sensor, x, g=0.5, init="one", seed=1, split_merge=3)
+        b = ITMGibbs(sensor, x, g=0.5, init="one", seed=1, split_merge=3)
+        assert torch.equal(run_mcmc(a, 8), run_mcmc(b, 8, batch=False))
+        _same_run(a, b)
+        assert a.data.capacity > 54
+
+
+def test_advance_in_pieces_equals_one_run(monkeypatch):
+    """advance (the batched sweeps from the kernel's state, as a checkpointing driver would call
+    it between checkpoints) in pieces of 1, 6 and 13 sweeps, across the warmup's end, equals one
+    run_mcmc call; a kernel that does not run batched is refused."""
+    from ignota.inference.map_gibbs import advance, run_mcmc
+
+    sensor, data = _two_squares()
+    kw = dict(split_merge=5, allocation="sequential")
+    whole = _kernel(sensor, data, **kw)
+    want = run_mcmc(whole, 16, warmup_steps=4)
+    piece = _kernel(sensor, data, **kw)
+    piece.setup(4)
+    got = torch.cat([advance(piece, n) for n in (1, 6, 13)])
+    assert torch.equal(got, want)
+    _same_run(piece, whole)
+    with pytest.raises(ValueError, match="batched"):
+        advance(_kernel(sensor, data, blocked=1), 3)
