@@ -9,6 +9,7 @@ the full matrices.
 
     .venv/bin/python benchmarks/bench_scan_matching.py [--quick] [--device cuda]
     .venv/bin/python benchmarks/bench_scan_matching.py --front-end austin csail   # cold-cache front end
+    .venv/bin/python benchmarks/bench_scan_matching.py --front-end ../shared/data/robot/aces-corrected.log.gz
     .venv/bin/python benchmarks/bench_scan_matching.py --ari austin csail          # laser scale by ARI
     .venv/bin/python benchmarks/bench_scan_matching.py --odometry-ari austin csail # odometry prior by ARI
 
@@ -98,12 +99,12 @@ def front_end(names, baseline_scans: int, iterations: int, device: str, full_bas
       time replaced by IDC's extrapolated one). Ratios in CPU and wall seconds."""
     from ignota.inference.map_summary import fit_map
     from ignota.models.laser import LaserSensor
-    from ignota.models.robot_data import csail_dataset
+    from ignota.models.robot_data import carmen_dataset, csail_dataset
     from ignota.models.sensors import OdometrySensor, ProductSensor
 
     torch.set_default_dtype(torch.float64)
     for name in names:
-        ds = austin_dataset() if name == "austin" else csail_dataset()
+        ds = austin_dataset() if name == "austin" else csail_dataset() if name == "csail" else carmen_dataset(name)
         pts = ds.points()
         T = len(pts)
         n = T * (T - 1)
@@ -215,10 +216,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--front-end", nargs="*", metavar="LOG", choices=("austin", "csail"),
-                    help="time the map front end on these shared logs (cold cache) and stop")
+    ap.add_argument("--front-end", nargs="*", metavar="LOG",
+                    help="time the map front end on these logs (austin, csail or CARMEN files such as the shared "
+                         "aces-corrected.log.gz; cold cache) and stop")
     ap.add_argument("--baseline-scans", type=int, default=8, help="scans whose matrix times the baselines")
-    ap.add_argument("--full-baseline", nargs="*", default=["austin"], metavar="LOG", choices=("austin", "csail"),
+    ap.add_argument("--full-baseline", nargs="*", default=["austin"], metavar="LOG",
                     help="logs whose baseline (IDC) runs on the full matrix and through the CLI (default austin)")
     ap.add_argument("--ari", nargs="*", metavar="LOG", choices=("austin", "csail"),
                     help="best-map ARI per laser scale on these logs (seeds 0-2) and stop")

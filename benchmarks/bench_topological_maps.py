@@ -10,7 +10,9 @@ grows with the number of observations.
    those of the data, not of a poor start).
 
 Run: ``.venv/bin/python benchmarks/bench_topological_maps.py [--quick]``. CPU, one thread.
-``--mixing [SWEEPS]`` instead compares, on Two Squares and Austin, today's single-site sweeps with
+``--mixing [SWEEPS] --issue15`` compares the default sampler of ``fit_map`` (batched and per
+sweep) with the single-site sweeps ``ignota map`` ran before on Two Squares and Austin (issue 15's
+mixing requirement). ``--mixing [SWEEPS]`` instead compares, on Two Squares and Austin, today's single-site sweeps with
 sweeps plus split-merge moves, plus a blocked sweep, and plus both (effective samples
 per CPU second, ratios in one run; sweeps from a single-place start to the mode's number of places;
 Austin at the command line's defaults; ``--models itm-thesis`` for the urn network).
@@ -124,9 +126,16 @@ def urn_scaling(sizes, sweeps: int, generic_sizes=(100, 300, 1000)) -> None:
                   flush=True)
 
 
+DEFAULT = {"split_merge": 40, "allocation": "sequential", "pair_temperature": 3.0}
+"""``fit_map``'s default sampler for the ITM (exact network): 40 sequential split-merge moves a
+sweep, half the pairs by similarity at temperature 3."""
+
 SAMPLERS = {
     "single-site": {},
+    "single-site per-sweep": {"batch": False},
     "single-site generic": {"compiled": False},
+    "default": DEFAULT,
+    "default per-sweep": {**DEFAULT, "batch": False},
     "urn metropolis": {"thesis_update": "metropolis"},
     "split-merge": {"split_merge": None},
     "blocked": {"blocked": 1},
@@ -144,7 +153,17 @@ SAMPLERS = {
     "blocked+restricted split-merge": {"split_merge": None, "blocked": 1, "allocation": "restricted"},
 }
 """The samplers of ``--mixing``: today's single-site sweeps (with the ITM's label swaps), plus
-split-merge moves (random, sequential or restricted-Gibbs allocation), plus a blocked sweep (``None``: ``--moves``)."""
+split-merge moves (random, sequential or restricted-Gibbs allocation), plus a blocked sweep (``None``: ``--moves``).
+``run_mcmc`` runs a compiled sensor form's sweeps many per compiled call (its batched path);
+``"batch": False`` runs them one per ``pyro.infer.MCMC`` sample as ``ignota map`` did before
+(the same draws), and the generic sweep (``compiled=False``, the path of a sensor without a
+compiled form, as the laser sensor of the robot logs ran before it had one) always runs so."""
+
+ISSUE15 = {"two-squares": ("single-site per-sweep", "default per-sweep", "default", "single-site"),
+           "austin": ("single-site generic", "single-site per-sweep", "default per-sweep", "default", "single-site")}
+"""``--issue15``'s samplers per data set, the first the baseline: the thesis' single-site sweeps
+as ``ignota map`` ran them before (on Austin the laser sensor's generic sweep, its compiled
+per-sweep form next), against the default sampler, batched and per sweep."""
 
 
 def _mixing_problem(name: str):
@@ -184,19 +203,20 @@ def mixing(sweeps: int, moves: int, datasets=("two-squares", "austin"), block_le
             rows = {}
             for sampler in samplers:
                 kw = {k: (moves if v is None else v) for k, v in SAMPLERS[sampler].items()}
+                batch = kw.pop("batch", True)
                 if "blocked" in kw:
                     kw["block_length"] = block_length
                 make = ITMGibbs if model == "itm" else PTMGibbs
                 if model == "itm-thesis":
                     def make(*a, **k):
                         return ITMGibbs(*a, edge_model="thesis", **k)
-                run_mcmc(make(sensor, data, seed=99, prepared=True, **kw), 3)  # compile before timing
+                run_mcmc(make(sensor, data, seed=99, prepared=True, **kw), 3, batch=batch)  # compile before timing
                 lj, pl, cpu, reach = [], [], 0.0, []
                 for c in range(chains):
                     for init in ("random", "one"):
                         k = make(sensor, data, seed=c, init=init, prepared=True, **kw)
                         t = time.process_time()
-                        run_mcmc(k, sweeps)
+                        run_mcmc(k, sweeps, batch=batch)
                         cpu += time.process_time() - t
                         if init == "random":
                             lj.append(k.history["log_joint"])
@@ -238,6 +258,9 @@ def main() -> None:
     p.add_argument("--models", nargs="+", default=["itm", "ptm"], choices=["itm", "ptm", "itm-thesis"],
                    help="models of --mixing (itm: the exact network, itm-thesis: the thesis' urn)")
     p.add_argument("--chains", type=int, default=4, help="random-start (and single-place) chains per sampler")
+    p.add_argument("--issue15", action="store_true",
+                   help="with --mixing: per data set the samplers of ISSUE15 (the default sampler against the "
+                        "single-site sweeps ignota map ran before), ITM only unless --models says otherwise")
     p.add_argument("--samplers", nargs="+", default=["single-site", "split-merge", "blocked", "blocked+split-merge"],
                    choices=list(SAMPLERS),
                    help="samplers of --mixing, the first the baseline of the ratios")
@@ -246,6 +269,12 @@ def main() -> None:
         torch.set_num_threads(1)
         torch.set_default_dtype(torch.float64)
         urn_scaling(args.urn or [100, 300, 1000, 3000], 3 if args.quick else 10)
+        return
+    if args.mixing and args.issue15:
+        torch.set_num_threads(1)
+        models = tuple(args.models) if args.models != p.get_default("models") else ("itm",)
+        for name in args.datasets:
+            mixing(args.mixing, args.moves, (name,), args.block_length, ISSUE15[name], args.chains, models)
         return
     if args.mixing:
         torch.set_num_threads(1)

@@ -93,6 +93,9 @@ _EXPORTS = {
     "pair_weights": "map_gibbs",
     "ALLOCATIONS": "map_gibbs",
     "split_merge": "map_gibbs",
+    "batched": "map_gibbs",
+    "advance": "map_gibbs",
+    "BATCH_SWEEPS": "map_gibbs",
     # map_resumable
     "resumable_fit_map": "map_resumable",
     # map_summary

@@ -151,17 +151,30 @@ def _conjugate(sensor, data):
 # ----------------------------------------------------------------------------------------------
 # numba kernels for the ITM network factors
 
+_LOG_INT = np.array([-np.inf] + [math.log(float(i)) for i in range(1, 4096)])
+"""``math.log(i)`` of the integers below 4096, for the network factors' ``log(s + n)``."""
+
+
+@numba.njit(cache=True)
+def _log_int(x):
+    # math.log(x) of an integer-valued x >= 1, from the table where it reaches (the same values)
+    i = int(x)
+    if i == x and i < _LOG_INT.shape[0]:
+        return _LOG_INT[i]
+    return math.log(x)
+
+
 @numba.njit(cache=True)
 def _log_expect(s, m, pmf):
     # log E[(s + N)^-m], N ~ pmf (s >= 1): -m log s + log sum_n pmf[n] (s / (s + n))^m; the
     # Poisson-binomial pmf is log-concave, so past its mode the terms only fall
     total = 0.0
-    ls = math.log(s)
+    ls = _log_int(s)
     peak = 0.0
     for n in range(pmf.shape[0]):
         p = pmf[n]
         if p > 0.0:
-            term = p * math.exp(-m * (math.log(s + n) - ls))
+            term = p * math.exp(-m * (_log_int(s + n) - ls))
             total += term
             if term > peak:
                 peak = term
@@ -428,12 +441,16 @@ def _net_conditional_exact(z, t, trans, m, nd, sumlogq, cache, valid, q, logq, l
     # moments[r] = sum_n P(n) (s + 1 + n + r)^-mm, scaled by (s + 1)^mm: then for q <= 1/2,
     # E[(s + 1 + N_{-S-k})^-mm] = (1 / (1 - q)) sum_r (-q / (1 - q))^r moments[r] (the forward
     # deconvolution written as a series), O(1) terms for the small q of most labels
-    ls1 = math.log(s + 1.0)
+    # (the power of s + 1 + n + r depends on n + r only: L of them, not L^2; the same values)
+    ls1 = _log_int(s + 1.0)
+    powers = np.empty(L)
+    for i in range(L):
+        powers[i] = math.exp(-mm * (_log_int(s + 1.0 + i) - ls1))
     for r in range(L):
         acc = 0.0
         for n in range(L - r):
             if P[n] > 0.0:
-                acc += P[n] * math.exp(-mm * (math.log(s + 1.0 + n + r) - ls1))
+                acc += P[n] * powers[n + r]
         moments[r] = acc
     for k in range(K):
         if k == a:
@@ -873,19 +890,7 @@ def _label_swaps(z: np.ndarray, data: MapData, generator: torch.Generator) -> No
     if K < 2:
         return
     u = torch.rand(3 * len(occupied), generator=generator, dtype=torch.float64).numpy()
-    current = _itm_log_prior(z, data.q, data.log_q, data.log_start, data.pb, exact)
-    for r in range(len(occupied)):
-        used = np.flatnonzero(np.bincount(z, minlength=K))
-        i = int(used[min(int(u[3 * r] * len(used)), len(used) - 1)])
-        j = min(int(u[3 * r + 1] * (K - 1)), K - 2)
-        j += j >= i
-        proposal = z.copy()
-        proposal[z == i] = j
-        proposal[z == j] = i
-        new = _itm_log_prior(proposal, data.q, data.log_q, data.log_start, data.pb, exact)
-        if math.log(max(u[3 * r + 2], 1e-300)) < new - current:
-            z[:] = proposal
-            current = new
+    _label_swaps_compiled(z, u, K, data.q, data.log_q, data.log_start, data.pb, exact)
 
 
 @numba.njit(cache=True)
@@ -1158,6 +1163,100 @@ def _pick_pair(u0, u1, T, pairs):
 
 
 @numba.njit(cache=True)
+def _place_log_likelihood(z, k, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, members):
+    # place k's term of _conjugate_log_likelihood (its closed-form marginals, the laser's
+    # predictives of its scans in time order); members: scratch of length T
+    T = z.shape[0]
+    nk = 0
+    for t in range(T):
+        if z[t] == k:
+            members[nk] = t
+            nk += 1
+    if nk == 0:
+        return 0.0
+    total = 0.0
+    n = float(nk)
+    for d in range(bern.shape[1]):
+        ones = 0.0
+        for a in range(nk):
+            ones += bern[members[a], d]
+        a1 = ba[d] + ones
+        b1 = bb[d] + n - ones
+        total += (math.lgamma(a1) + math.lgamma(b1) - math.lgamma(a1 + b1)
+                  - math.lgamma(ba[d]) - math.lgamma(bb[d]) + math.lgamma(ba[d] + bb[d]))
+    log_2pi = math.log(2.0 * math.pi)
+    for d in range(gauss.shape[1]):
+        sx = 0.0
+        sxx = 0.0
+        for a in range(nk):
+            x = gauss[members[a], d] - mu0[d]
+            sx += x
+            sxx += x * x
+        s_, s0 = v[d], v0[d]
+        quad = sxx / s_ - s0 * sx * sx / (s_ * (s_ + n * s0))
+        logdet = (n - 1.0) * math.log(s_) + math.log(s_ + n * s0)
+        total -= 0.5 * (n * log_2pi + logdet + quad)
+    if lap.shape[1] > 0:
+        sd = lpar[0]
+        empty = -0.5 * log_2pi - math.log(sd) - 0.5
+        for a in range(nk):
+            t = members[a]
+            acc = 0.0
+            sq = 0.0
+            for b in range(a):
+                e = lap[members[b], t]
+                acc += e
+                sq += e * e
+            if lpar[1] == 1.0:
+                if a > 0:
+                    avg = acc / a
+                    total += -0.5 * log_2pi - math.log(sd) - 0.5 * (avg / sd) ** 2
+                else:
+                    total += empty
+            else:
+                total += empty - 0.5 * (sq - a * sd * sd) / (sd * sd)
+    return total
+
+
+@numba.njit(cache=True)
+def _place_factor(z, k, q, logq, sumq, pb, exact, succ, times, counts, distinct, pm_a, pm_b):
+    # place k's network factor of _itm_log_prior (its departures in time order); succ, times:
+    # scratch of length T
+    m = 0
+    for t in range(z.shape[0] - 1):
+        if z[t] == k:
+            succ[m] = z[t + 1]
+            times[m] = t
+            m += 1
+    if m == 0:
+        return 0.0
+    return _factor(succ, times, 0, m, -1, 0, -1, 0, q, logq, sumq, pb, exact, counts, distinct, pm_a, pm_b)
+
+
+@numba.njit(cache=True)
+def _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ, times, counts, distinct, pm_a, pm_b):
+    # _itm_log_prior(prop) - _itm_log_prior(z) from the factors of the places whose departures
+    # differ (those of the observations that change and of their predecessors); mark: scratch
+    # of length K, zero on entry and exit
+    T = z.shape[0]
+    sumq = q.sum()
+    total = log_start[prop[0]] - log_start[z[0]]
+    for t in range(T):
+        if prop[t] == z[t]:
+            continue
+        for c in range(3 if t > 0 else 2):
+            lab = z[t] if c == 0 else (prop[t] if c == 1 else z[t - 1])
+            if mark[lab] == 0:
+                mark[lab] = 1
+                total += (_place_factor(prop, lab, q, logq, sumq, pb, exact, succ, times, counts, distinct, pm_a, pm_b)
+                          - _place_factor(z, lab, q, logq, sumq, pb, exact, succ, times, counts, distinct, pm_a, pm_b))
+    for t in range(T):
+        mark[z[t]] = 0
+        mark[prop[t]] = 0
+    return total
+
+
+@numba.njit(cache=True)
 def _split_merge_conjugate(z, u, moves, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, is_itm, exact, alpha,
                            mode, q, logq, log_start, pb, pairs):
     # split_merge (mode 0: random, 1: sequential, 2: joint allocation) with the compiled sensor
@@ -1179,6 +1278,16 @@ def _split_merge_conjugate(z, u, moves, K, bern, ba, bb, gauss, mu0, v0, v, lap,
     lsum = np.zeros((2 if Tl > 0 else 0, Tl))
     lsq = np.zeros((2 if Tl > 0 and lpar[1] == 2.0 else 0, Tl))
     side = np.zeros(T, np.bool_)
+    # the proposal's log joint from the change of the places it touches (the likelihood of li
+    # and lj or the new place; the network factors of the places whose departures change)
+    scratch_t = np.empty(T, np.int64)
+    succ_t = np.empty(T, np.int64)
+    times_t = np.empty(T, np.int64)
+    mark = np.zeros(K, np.int64)
+    counts_k = np.zeros(K)
+    distinct_t = np.empty(T + 2, np.int64)
+    pm_a = np.empty(pb.shape[0])
+    pm_b = np.empty(pb.shape[0])
     for r in range(moves):
         b = r * width
         i, j = _pick_pair(u[b], u[b + 1], T, pairs)
@@ -1295,14 +1404,24 @@ def _split_merge_conjugate(z, u, moves, K, bern, ba, bb, gauss, mu0, v0, v, lap,
                 if z[t] == lj:
                     prop[t] = li
             log_q = log_alloc + log_label
-        pll = _conjugate_log_likelihood(prop, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar)
-        plp = _itm_log_prior(prop, q, logq, log_start, pb, exact) if is_itm else _crp_log(prop, K, alpha)
-        if pll + plp == -np.inf:
+        l2 = new if split else lj
+        pll = ll + (_place_log_likelihood(prop, li, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t)
+                    + _place_log_likelihood(prop, l2, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t)
+                    - _place_log_likelihood(z, li, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t)
+                    - _place_log_likelihood(z, l2, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t))
+        if is_itm:
+            plp = lp + _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ_t, times_t, counts_k,
+                                         distinct_t, pm_a, pm_b)
+            if plp != plp:  # a factor -inf on both sides: the whole prior
+                plp = _itm_log_prior(prop, q, logq, log_start, pb, exact)
+        else:
+            plp = _crp_log(prop, K, alpha)
+        if pll + plp == -np.inf or pll + plp != pll + plp:
             continue
         if math.log(max(u[b + 3], 1e-300)) < pll + plp - current + log_q:
             for t in range(T):
                 z[t] = prop[t]
-            ll, current = pll, pll + plp
+            ll, lp, current = pll, plp, pll + plp
             accepted += 1
     return accepted
 
@@ -2005,7 +2124,13 @@ def _label_swaps_compiled(z, u, K, q, logq, log_start, pb, exact):
     counts = np.zeros(K, np.int64)
     used = np.empty(K, np.int64)
     prop = np.empty(T, np.int64)
-    current = _itm_log_prior(z, q, logq, log_start, pb, exact)
+    mark = np.zeros(K, np.int64)
+    succ = np.empty(T, np.int64)
+    times = np.empty(T, np.int64)
+    fc = np.zeros(K)
+    distinct = np.empty(T + 2, np.int64)
+    pm_a = np.empty(pb.shape[0])
+    pm_b = np.empty(pb.shape[0])
     for t in range(T):
         counts[z[t]] += 1
     occupied = 0
@@ -2027,11 +2152,13 @@ def _label_swaps_compiled(z, u, K, q, logq, log_start, pb, exact):
             j += 1
         for t in range(T):
             prop[t] = j if z[t] == i else (i if z[t] == j else z[t])
-        new = _itm_log_prior(prop, q, logq, log_start, pb, exact)
-        if math.log(max(u[3 * r + 2], 1e-300)) < new - current:
+        # the change of the factors of the places whose departures differ (i, j, their predecessors)
+        change = _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ, times, fc, distinct, pm_a, pm_b)
+        if change != change:  # -inf on both sides
+            change = _itm_log_prior(prop, q, logq, log_start, pb, exact) - _itm_log_prior(z, q, logq, log_start, pb, exact)
+        if math.log(max(u[3 * r + 2], 1e-300)) < change:
             for t in range(T):
                 z[t] = prop[t]
-            current = new
     return occupied
 
 
