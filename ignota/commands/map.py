@@ -63,6 +63,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                             "the simulated odometry's noise accumulates along this walk)")
     robot.add_argument("--device", default="cpu", metavar="DEV",
                        help="torch device for scan matching, e.g. cuda (default cpu; sampling runs on the CPU)")
+    robot.add_argument("--threads", type=int, default=1, metavar="N",
+                       help="torch threads for scan matching on the CPU (default 1: a match batch is too small for a "
+                            "second thread to pay, and on a busy machine the thread pool's waiting costs several "
+                            "times the work; benchmarks/README.md)")
     p.add_argument("--chains", type=int, default=1, metavar="C",
                    help="independent chains (seeds S, S+1, ...); the summary pools them and reports split R-hat and "
                         "effective sample size of the log joint and the number of places (default 1)")
@@ -99,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--block-length must be positive, got {args.block_length}")
     if args.chains < 1:
         raise CLIError(f"--chains must be positive, got {args.chains}")
+    if args.threads < 1:
+        raise CLIError(f"--threads must be at least 1, got {args.threads}")
     if args.places is not None and args.places < 1:
         raise CLIError(f"--places must be positive, got {args.places}")
     if not args.place_radius > 0.0:
@@ -125,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
     from ignota.inference.map_summary import fit_map
 
     torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(args.threads)
     problem = load_problem(args.dataset, seed=args.seed, matcher=args.matcher or DEFAULT_MATCHER, laser_scale=scale,
                            places=args.places, place_radius=args.place_radius, place_separation=args.place_separation,
                            walk=args.walk, device=args.device, progress=args.progress,
@@ -133,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
         from ignota.inference.map_resumable import resumable_fit_map
 
         same = {k: v for k, v in sorted(vars(args).items())  # what the data and the run depend on
-                if k not in ("func", "checkpoint", "out", "json", "progress", "device", "max_memory", "blocked",
+                if k not in ("func", "checkpoint", "out", "json", "progress", "device", "threads", "max_memory", "blocked",
                              "block_length")}
         summary, samples, kernel = resumable_fit_map(problem.sensor, problem.observations, args.checkpoint,
                                                      model=args.model, iterations=args.iterations, seed=args.seed,

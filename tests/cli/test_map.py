@@ -53,7 +53,7 @@ def test_user_errors(tmp_path):
 
 
 KNOBS = ("--laser-scale", "--matcher", "--places", "--place-radius", "--place-separation", "--walk", "--chains",
-         "--device", "--progress", "--split-merge", "--odometry-gate", "--odometry-prior")
+         "--device", "--progress", "--split-merge", "--odometry-gate", "--odometry-prior", "--threads")
 
 
 def test_help_lists_every_knob():
@@ -123,6 +123,7 @@ def test_knob_errors(capsys):
     assert_user_error(in_process(capsys, *base, "--laser-scale", "-0.5"), "--laser-scale")
     assert_user_error(in_process(capsys, *base, "--device", "nonsense"), "--device")
     assert_user_error(in_process(capsys, *base, "--odometry-gate", "0"), "--odometry-gate")
+    assert_user_error(in_process(capsys, *base, "--threads", "0"), "--threads")
 
 
 def test_blocked_move_on_the_command_line(capsys):
