@@ -59,9 +59,11 @@ def _since(start):
     return time.perf_counter() - w, time.process_time() - c
 
 
-def _cli_map(name: str, iterations: int, device: str, matcher: str | None) -> dict:
+def _cli_map(name: str, iterations: int, device: str, matcher: str | None, fresh_numba: bool = False) -> dict:
     """``ignota map NAME --model itm --iterations N --json`` as a subprocess from a cold cache (a fresh
-    ``$IGNOTA_CACHE``): wall and CPU seconds (the child's user + system time) and its JSON."""
+    ``$IGNOTA_CACHE``): wall and CPU seconds (the child's user + system time) and its JSON.
+    ``fresh_numba``: also an empty ``NUMBA_CACHE_DIR`` (the first run after installing, which
+    compiles the sampler's kernels)."""
     import json
     import os
     import resource
@@ -76,6 +78,8 @@ def _cli_map(name: str, iterations: int, device: str, matcher: str | None) -> di
         cmd += ["--matcher", matcher]
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, IGNOTA_CACHE=cache)
+        if fresh_numba:
+            env["NUMBA_CACHE_DIR"] = str(Path(cache) / "numba")
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
@@ -85,7 +89,8 @@ def _cli_map(name: str, iterations: int, device: str, matcher: str | None) -> di
     return {"wall": wall, "cpu": cpu, "json": json.loads(out.stdout)}
 
 
-def front_end(names, baseline_scans: int, iterations: int, device: str, full_baseline=("austin",)) -> None:
+def front_end(names, baseline_scans: int, iterations: int, device: str, full_baseline=("austin",),
+              fresh_numba: bool = False) -> None:
     """The front end of ``ignota map LOG`` from a cold cache, the previous one (IDC, as the command
     line used before) against the batched correlative one, in one run:
 
@@ -141,6 +146,10 @@ def front_end(names, baseline_scans: int, iterations: int, device: str, full_bas
         cli = _cli_map(name, iterations, device, None)
         print(f"  CLI, cold cache, default matcher: {cli['cpu']:.1f} CPU s, {cli['wall']:.1f} s wall; best ARI "
               f"{cli['json']['best_adjusted_rand_index']:.3f}")
+        if fresh_numba:
+            first = _cli_map(name, iterations, device, None, fresh_numba=True)
+            print(f"  CLI, cold cache, fresh numba cache (first run after installing): {first['cpu']:.1f} CPU s, "
+                  f"{first['wall']:.1f} s wall")
         if full:
             old = _cli_map(name, iterations, device, "idc")
             print(f"  CLI, cold cache, --matcher idc : {old['cpu']:.1f} CPU s, {old['wall']:.1f} s wall; best ARI "
@@ -222,6 +231,8 @@ def main() -> None:
     ap.add_argument("--baseline-scans", type=int, default=8, help="scans whose matrix times the baselines")
     ap.add_argument("--full-baseline", nargs="*", default=["austin"], metavar="LOG",
                     help="logs whose baseline (IDC) runs on the full matrix and through the CLI (default austin)")
+    ap.add_argument("--fresh-numba", action="store_true",
+                    help="with --front-end: also time the CLI with an empty numba cache (the first run after installing)")
     ap.add_argument("--ari", nargs="*", metavar="LOG", choices=("austin", "csail"),
                     help="best-map ARI per laser scale on these logs (seeds 0-2) and stop")
     ap.add_argument("--odometry-ari", nargs="*", metavar="LOG",
@@ -236,7 +247,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if args.front_end is not None:
         front_end(args.front_end or ["austin", "csail"], args.baseline_scans, args.iterations, args.device,
-                  args.full_baseline)
+                  args.full_baseline, args.fresh_numba)
         return
     if args.odometry_ari is not None:
         odometry_prior_ari(args.odometry_ari or ["austin", "csail"], range(args.data_seeds), range(args.sampler_seeds),
