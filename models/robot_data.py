@@ -425,7 +425,8 @@ def carmen_dataset(
                 fallback = fallback or places
         else:
             if fallback is None:
-                raise ValueError(f"{path}: no walk of {T} steps in 2000 tries visits all {P} places; raise n_observations")
+                raise ValueError(f"{path}: no walk of {T} steps in 2000 tries visits all {P} places; raise n_observations "
+                                 f"or select fewer places (ignota map: --places N, or --walk log for the log's own visits)")
             places = fallback
         unused = {k: list(v) for k, v in pool.items()}
         for place in places:

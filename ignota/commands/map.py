@@ -87,6 +87,9 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     if args.dataset not in ("two-squares", "austin", "csail") and not Path(args.dataset).exists():
+        if any(c in args.dataset for c in "/\\."):
+            raise CLIError(f"{args.dataset}: no such file (expected two-squares, austin, csail, a CARMEN log or a "
+                           f"JSON file)")
         raise CLIError(f"unknown data set {args.dataset!r}: expected two-squares, austin, csail, a CARMEN log or a "
                        f"JSON file")
     if args.iterations < 1:

@@ -44,8 +44,9 @@ def test_json_dataset_without_truth_gives_null_ari(tmp_path):
     assert out["best_adjusted_rand_index"] is None and len(out["best_places"]) == 5
 
 
-def test_user_errors(tmp_path):
+def test_user_errors(tmp_path, capsys):
     assert_user_error(ignota("map", "nowhere", "--model", "itm"), "unknown data set")
+    assert_user_error(in_process(capsys, "map", str(tmp_path / "missing.log.gz"), "--model", "itm"), "no such file")
     assert_user_error(ignota("map", "two-squares", "--model", "itm", "--iterations", "0"), "--iterations")
     bad = tmp_path / "bad.json"
     bad.write_text('{"odometry": [[0, 0], [1]]}')

@@ -465,9 +465,32 @@ def _sparse_random_pomdp(seed, s=8, a=3, o=4, discount=0.95):
                                     discount=discount, terminal=terminal, name="zeros")
 
 
-@pytest.mark.parametrize("make", [lambda: tiger(discount=0.95), lambda: random_pomdp(0, s=6, a=3, o=3, discount=0.95),
+def test_sparse_beliefs_on_tiger_give_valid_converging_bounds():
+    """Tiger is symmetric: at some successors two alpha vectors have exactly the same value, and
+    which one a backup takes depends on the rounding of the sums (BLAS in the dense path, the
+    support loop in the sparse one; torch 2.13 / numpy 2.4 broke the tie the other way from the
+    versions this test was first run on), so the paths' lower bounds may part after a dozen
+    trials, both valid. So here: every trial's bounds of both paths are monotone and bracket
+    V*(b0), and both close to the exact value; the random models below, without ties, are held
+    to the dense path trial by trial."""
+    p = tiger(discount=0.95)
+    for sparse_beliefs in (False, True):
+        h = HSVI(p, prune_every=7, sparse_beliefs=sparse_beliefs)
+        last = (-math.inf, math.inf)
+        for _ in range(60):
+            h.run(gap=1e-7, max_trials=h.trials + 1)
+            low, up = h.bounds()
+            assert low <= TIGER_95 + 1e-5 <= up + 2e-5, (sparse_beliefs, low, up)
+            assert low >= last[0] - 1e-9 and up <= last[1] + 1e-9, (sparse_beliefs, last, (low, up))
+            last = (low, up)
+        h.run(gap=1e-3, max_trials=h.trials + 400)
+        low, up = h.bounds()
+        assert up - low < 1e-3 and abs(low - TIGER_95) < 2e-3, (sparse_beliefs, low, up)
+
+
+@pytest.mark.parametrize("make", [lambda: random_pomdp(0, s=6, a=3, o=3, discount=0.95),
                                   lambda: random_pomdp(1, s=7, a=2, o=4, discount=0.9), lambda: _sparse_random_pomdp(2)],
-                         ids=["tiger", "random0", "random1", "zeros"])
+                         ids=["random0", "random1", "zeros"])
 def test_sparse_beliefs_give_the_dense_bounds(make):
     """Trials over sparse beliefs (successors as sparse rows, the sawtooth over support lists,
     the lower bound over the support, one action's backup, sparse sweeps and pruning) give the
