@@ -64,9 +64,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     robot.add_argument("--device", default="cpu", metavar="DEV",
                        help="torch device for scan matching, e.g. cuda (default cpu; sampling runs on the CPU)")
     robot.add_argument("--threads", type=int, default=1, metavar="N",
-                       help="torch threads for scan matching on the CPU (default 1: a match batch is too small for a "
-                            "second thread to pay, and on a busy machine the thread pool's waiting costs several "
-                            "times the work; benchmarks/README.md)")
+                       help="torch threads for scan matching on the CPU (default 1: where other work holds the "
+                            "cores, the thread pool's waiting costs several times the work; on idle cores more "
+                            "threads save under a second on a log of 30 scans; benchmarks/README.md)")
     p.add_argument("--chains", type=int, default=1, metavar="C",
                    help="independent chains (seeds S, S+1, ...); the summary pools them and reports split R-hat and "
                         "effective sample size of the log joint and the number of places (default 1)")
