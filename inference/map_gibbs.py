@@ -395,27 +395,94 @@ def _net_change(i, j, delta, trans, m, nd, sumlogq, valid, logq):
         valid[i] = False
 
 
-@numba.njit(cache=True)
-def _net_pmf(i, trans, q, pb, cache, valid, scratch):
-    if not valid[i]:
-        K = q.shape[0]
-        cache[i, :] = pb
-        for j in range(K):
-            if trans[i, j] > 0:
-                _deconvolve(cache[i], q[j], scratch)
-                cache[i, :] = scratch
-        valid[i] = True
-    return cache[i]
+_NET_ROWS = 4
+"""Rows of the pmf cache per place (:func:`_net_pmf`): the successor sets last seen."""
 
 
 @numba.njit(cache=True)
-def _net_conditional_exact(z, t, trans, m, nd, sumlogq, cache, valid, q, logq, log_start, pb, out, scratch, moments):
+def _net_pmf(i, trans, nd, q, pb, cache, valid, scratch, slots):
+    # the row of cache (_NET_ROWS rows a place, row c K + i) that holds the Poisson-binomial pmf
+    # of the complement of place i's successor set. Each row keeps its set (successors, how
+    # many) and a generation number that keys the values derived from it: a set that comes back
+    # (a departure removed and restored, as every update of z_t does, or the same map a sweep
+    # later) finds its row again instead of nd deconvolutions; a new set replaces the rows in
+    # turn. The same values either way (the deconvolutions run in the same order)
+    cur, sset, snd, sgen, turn = slots
+    K = q.shape[0]
+    if valid[i]:
+        return cur[i]
+    for c in range(_NET_ROWS):
+        r = cur[i] if c == 0 else (c - 1 if c - 1 < cur[i] // K else c) * K + i
+        if snd[r] == nd[i]:
+            same = True
+            for x in range(snd[r]):
+                if trans[i, sset[r, x]] == 0:
+                    same = False
+                    break
+            if same:
+                cur[i] = r
+                valid[i] = True
+                return r
+    r = turn[i] * K + i
+    turn[i] = (turn[i] + 1) % _NET_ROWS
+    cache[r, :] = pb
+    x = 0
+    for j in range(K):
+        if trans[i, j] > 0:
+            _deconvolve(cache[r], q[j], scratch)
+            cache[r, :] = scratch
+            sset[r, x] = j
+            x += 1
+    snd[r] = x
+    sgen[_NET_ROWS * K] += 1
+    sgen[r] = sgen[_NET_ROWS * K]
+    cur[i] = r
+    valid[i] = True
+    return r
+
+
+@numba.njit(cache=True)
+def _net_work(K, L, T):
+    """The pmf cache (_NET_ROWS K rows) and the scratch and caches of
+    :func:`_net_conditional_exact` (capacity K, pmf length L, T observations): the rows'
+    bookkeeping of :func:`_net_pmf` and the values derived from a row, keyed by its generation
+    and the place's departures, so that a place whose successor set and departures are as before
+    reuses them (the same values, computed once). Valid while q and pb are those of its data."""
+    W = T + 2
+    R = _NET_ROWS * K
+    # keys are generation (>= 1) x W + departures: 0 matches none
+    slots = (np.arange(K), np.empty((R, K), np.int64), np.full(R, -1, np.int64), np.zeros(R + 1, np.int64),
+             np.zeros(K, np.int64))
+    return np.zeros((R, L)), (slots,
+            np.empty((R, 2)), np.zeros((R, 2), np.int64),  # f(row, m) = log E[(nd + N)^-m] by m's parity, its key
+            np.empty((R, K)), np.zeros((R, K), np.int64),  # the successor b's term of a place, its key
+            np.empty((R, K)), np.zeros(R, np.int64),  # the predecessor a's terms for each k, its key
+            np.empty((R, K + 1)), np.zeros((R, K + 1), np.int64),  # a's own term for each b + 1, its key
+            np.empty(K), np.empty(L), np.empty(L), np.empty(L), W)  # delta, powers, two pmf buffers
+
+
+@numba.njit(cache=True)
+def _net_f(k, r, mk, nd, cache, sgen, fval, fkey, W):
+    # _log_expect(nd[k], mk, P) for place k's pmf P = cache[r], computed once per row generation
+    key = sgen[r] * W + mk
+    p = mk & 1
+    if fkey[r, p] != key:
+        fval[r, p] = _log_expect(float(nd[k]), float(mk), cache[r])
+        fkey[r, p] = key
+    return fval[r, p]
+
+
+@numba.njit(cache=True)
+def _net_conditional_exact(z, t, trans, m, nd, sumlogq, cache, valid, q, logq, log_start, pb, out, scratch, moments,
+                           work):
     K = q.shape[0]
     T = z.shape[0]
     L = pb.shape[0]
+    slots, fval, fkey, gval, gkey, eval_, ekey, hval, hkey, delta, powers, buf_a, buf_b, W = work
+    sgen = slots[3]
     a = z[t - 1] if t > 0 else -1
     b = z[t + 1] if t < T - 1 else -1
-    delta = np.zeros(K)
+    delta[:] = 0.0
     if b >= 0:
         _deconvolve(pb, q[b], scratch)
         empty_delta = logq[b] + _log_expect(1.0, 1.0, scratch)
@@ -423,73 +490,90 @@ def _net_conditional_exact(z, t, trans, m, nd, sumlogq, cache, valid, q, logq, l
             if m[k] == 0:
                 delta[k] = empty_delta
             elif k != a:
-                P = _net_pmf(k, trans, q, pb, cache, valid, scratch)
-                base = _log_expect(float(nd[k]), float(m[k]), P)
+                r = _net_pmf(k, trans, nd, q, pb, cache, valid, scratch, slots)
+                base = _net_f(k, r, m[k], nd, cache, sgen, fval, fkey, W)
                 if trans[k, b] > 0:
-                    delta[k] = _log_expect(float(nd[k]), float(m[k] + 1), P) - base
+                    delta[k] = _net_f(k, r, m[k] + 1, nd, cache, sgen, fval, fkey, W) - base
                 else:
-                    _deconvolve(P, q[b], scratch)
-                    delta[k] = logq[b] + _log_expect(float(nd[k] + 1), float(m[k] + 1), scratch) - base
+                    key = sgen[r] * W + m[k]
+                    if gkey[r, b] != key:
+                        _deconvolve(cache[r], q[b], scratch)
+                        gval[r, b] = _log_expect(float(nd[k] + 1), float(m[k] + 1), scratch)
+                        gkey[r, b] = key
+                    delta[k] = logq[b] + gval[r, b] - base
     if a < 0:
         for k in range(K):
             out[k] = log_start[k] + delta[k]
         return
-    P = _net_pmf(a, trans, q, pb, cache, valid, scratch).copy()
+    ra = _net_pmf(a, trans, nd, q, pb, cache, valid, scratch, slots)
+    P = cache[ra]
     s = float(nd[a])
     mm = float(m[a] + 1)
-    inside = sumlogq[a] + _log_expect(s, mm, P)
-    # moments[r] = sum_n P(n) (s + 1 + n + r)^-mm, scaled by (s + 1)^mm: then for q <= 1/2,
-    # E[(s + 1 + N_{-S-k})^-mm] = (1 / (1 - q)) sum_r (-q / (1 - q))^r moments[r] (the forward
-    # deconvolution written as a series), O(1) terms for the small q of most labels
-    # (the power of s + 1 + n + r depends on n + r only: L of them, not L^2; the same values)
+    inside = sumlogq[a] + _net_f(a, ra, m[a] + 1, nd, cache, sgen, fval, fkey, W)
     ls1 = _log_int(s + 1.0)
-    powers = np.empty(L)
-    for i in range(L):
-        powers[i] = math.exp(-mm * (_log_int(s + 1.0 + i) - ls1))
-    for r in range(L):
-        acc = 0.0
-        for n in range(L - r):
-            if P[n] > 0.0:
-                acc += P[n] * powers[n + r]
-        moments[r] = acc
+    key = sgen[ra] * W + m[a]
+    if ekey[ra] != key:
+        # moments[r] = sum_n P(n) (s + 1 + n + r)^-mm, scaled by (s + 1)^mm: then for q <= 1/2,
+        # E[(s + 1 + N_{-S-k})^-mm] = (1 / (1 - q)) sum_r (-q / (1 - q))^r moments[r] (the forward
+        # deconvolution written as a series), O(1) terms for the small q of most labels
+        # (the power of s + 1 + n + r depends on n + r only: L of them, not L^2; the same values)
+        for i in range(L):
+            powers[i] = math.exp(-mm * (_log_int(s + 1.0 + i) - ls1))
+        for r in range(L):
+            acc = 0.0
+            for n in range(L - r):
+                if P[n] > 0.0:
+                    acc += P[n] * powers[n + r]
+            moments[r] = acc
+        for k in range(K):
+            if k == a or trans[a, k] > 0:
+                continue
+            qk = q[k]
+            if qk <= 0.5:
+                rho = qk / (1.0 - qk)
+                total = 0.0
+                power = 1.0
+                for r in range(L):
+                    term = power * moments[r]
+                    total += term
+                    power *= -rho
+                    if abs(term) < 1e-18 * abs(total) or power == 0.0:
+                        break
+                e = -mm * ls1 + math.log(total / (1.0 - qk)) if total > 0.0 else -np.inf
+            else:
+                _deconvolve(P, qk, scratch)
+                e = _log_expect(s + 1.0, mm, scratch)
+            eval_[ra, k] = e
+        ekey[ra] = key
     for k in range(K):
         if k == a:
             continue
         if trans[a, k] > 0:
             out[k] = inside + delta[k]
-            continue
-        qk = q[k]
-        if qk <= 0.5:
-            rho = qk / (1.0 - qk)
-            total = 0.0
-            power = 1.0
-            for r in range(L):
-                term = power * moments[r]
-                total += term
-                power *= -rho
-                if abs(term) < 1e-18 * abs(total) or power == 0.0:
-                    break
-            e = -mm * ls1 + math.log(total / (1.0 - qk)) if total > 0.0 else -np.inf
         else:
-            _deconvolve(P, qk, scratch)
-            e = _log_expect(s + 1.0, mm, scratch)
-        out[k] = sumlogq[a] + logq[k] + e + delta[k]
+            out[k] = sumlogq[a] + logq[k] + eval_[ra, k] + delta[k]
     # k == a: a gains the successor a (at t - 1) and b (at t)
     extra = 0.0
     s2 = s
     mm2 = mm + (1.0 if b >= 0 else 0.0)
     src = P
+    fresh = hkey[ra, b + 1] != key
     if trans[a, a] == 0:
-        _deconvolve(src, q[a], scratch)
-        src = scratch.copy()
+        if fresh:
+            _deconvolve(src, q[a], buf_a)
+            src = buf_a
         extra += logq[a]
         s2 += 1.0
     if b >= 0 and b != a and trans[a, b] == 0:
-        _deconvolve(src, q[b], scratch)
-        src = scratch.copy()
+        if fresh:
+            _deconvolve(src, q[b], buf_b)
+            src = buf_b
         extra += logq[b]
         s2 += 1.0
-    out[a] = sumlogq[a] + extra + _log_expect(s2, mm2, src)
+    if fresh:
+        hval[ra, b + 1] = _log_expect(s2, mm2, src)
+        hkey[ra, b + 1] = key
+    out[a] = sumlogq[a] + extra + hval[ra, b + 1]
 
 # the thesis' urn network by Metropolis-within-Gibbs: the exact network's conditional (the
 # incremental state above, O(capacity) per observation) proposes z_t, and the urn's own ratio,
@@ -627,9 +711,10 @@ def _laser_lp(t, k, n, lsum, lsq, lpar):
 
 @numba.njit(cache=True)
 def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, is_itm, exact, alpha, q, logq, log_start, pb,
-                     urn_mh, u_mh):
+                     urn_mh, u_mh, net_work):
     # one sweep with Beta-Bernoulli and known-variance Gaussian sensor dimensions (and a laser
-    # sensor's match errors, _conjugate), in place on z
+    # sensor's match errors, _conjugate), in place on z; net_work: _net_work(K, L, T) of this
+    # data for the exact network (its caches carry over from sweep to sweep), else any
     T = z.shape[0]
     Db = bern.shape[1]
     Dg = gauss.shape[1]
@@ -659,10 +744,10 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, is_itm
     m = np.zeros(K, np.int64)
     nd = np.zeros(K, np.int64)
     sumlogq = np.zeros(K)
-    cache = np.zeros((Kn, L))
     valid = np.zeros(K, np.bool_)
     scratch = np.empty(L)
     moments = np.empty(L)
+    cache, work = net_work
     if incremental:
         for t in range(T - 1):
             _net_change(z[t], z[t + 1], 1, trans, m, nd, sumlogq, valid, logq)
@@ -697,7 +782,7 @@ def _sweep_conjugate(z, u, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, is_itm
         z[t] = -1
         if incremental:
             _net_conditional_exact(z, t, trans, m, nd, sumlogq, cache, valid, q, logq, log_start, pb, out,
-                                   scratch, moments)
+                                   scratch, moments, work)
         elif is_itm:
             _itm_conditional(z, t, q, logq, log_start, pb, exact, out)
         else:
@@ -1234,13 +1319,17 @@ def _place_factor(z, k, q, logq, sumq, pb, exact, succ, times, counts, distinct,
 
 
 @numba.njit(cache=True)
-def _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ, times, counts, distinct, pm_a, pm_b):
+def _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ, times, counts, distinct, pm_a, pm_b,
+                      fz, fz_ok, fp, touched):
     # _itm_log_prior(prop) - _itm_log_prior(z) from the factors of the places whose departures
     # differ (those of the observations that change and of their predecessors); mark: scratch
-    # of length K, zero on entry and exit
+    # of length K, zero on entry and exit. fz[k]: place k's factor under z where fz_ok[k] (filled
+    # here where missing); fp: the factors under prop of the places touched[:n], n returned
+    # with the change: on accepting prop, fz[touched[:n]] = fp[touched[:n]] keeps fz current
     T = z.shape[0]
     sumq = q.sum()
     total = log_start[prop[0]] - log_start[z[0]]
+    nt = 0
     for t in range(T):
         if prop[t] == z[t]:
             continue
@@ -1248,12 +1337,18 @@ def _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ, times,
             lab = z[t] if c == 0 else (prop[t] if c == 1 else z[t - 1])
             if mark[lab] == 0:
                 mark[lab] = 1
-                total += (_place_factor(prop, lab, q, logq, sumq, pb, exact, succ, times, counts, distinct, pm_a, pm_b)
-                          - _place_factor(z, lab, q, logq, sumq, pb, exact, succ, times, counts, distinct, pm_a, pm_b))
+                fp[lab] = _place_factor(prop, lab, q, logq, sumq, pb, exact, succ, times, counts, distinct, pm_a, pm_b)
+                if not fz_ok[lab]:
+                    fz[lab] = _place_factor(z, lab, q, logq, sumq, pb, exact, succ, times, counts, distinct, pm_a,
+                                            pm_b)
+                    fz_ok[lab] = True
+                total += (fp[lab] - fz[lab])
+                touched[nt] = lab
+                nt += 1
     for t in range(T):
         mark[z[t]] = 0
         mark[prop[t]] = 0
-    return total
+    return total, nt
 
 
 @numba.njit(cache=True)
@@ -1288,6 +1383,15 @@ def _split_merge_conjugate(z, u, moves, K, bern, ba, bb, gauss, mu0, v0, v, lap,
     distinct_t = np.empty(T + 2, np.int64)
     pm_a = np.empty(pb.shape[0])
     pm_b = np.empty(pb.shape[0])
+    # each place's network factor and likelihood under z, computed when first needed and kept
+    # current on acceptance (the same values as recomputing them)
+    fz = np.empty(K)
+    fz_ok = np.zeros(K, np.bool_)
+    fp = np.empty(K)
+    touched = np.empty(K, np.int64)
+    nt = 0
+    lz = np.empty(K)
+    lz_ok = np.zeros(K, np.bool_)
     for r in range(moves):
         b = r * width
         i, j = _pick_pair(u[b], u[b + 1], T, pairs)
@@ -1405,13 +1509,17 @@ def _split_merge_conjugate(z, u, moves, K, bern, ba, bb, gauss, mu0, v0, v, lap,
                     prop[t] = li
             log_q = log_alloc + log_label
         l2 = new if split else lj
-        pll = ll + (_place_log_likelihood(prop, li, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t)
-                    + _place_log_likelihood(prop, l2, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t)
-                    - _place_log_likelihood(z, li, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t)
-                    - _place_log_likelihood(z, l2, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t))
+        for lab in (li, l2):
+            if not lz_ok[lab]:
+                lz[lab] = _place_log_likelihood(z, lab, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t)
+                lz_ok[lab] = True
+        pl_i = _place_log_likelihood(prop, li, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t)
+        pl_2 = _place_log_likelihood(prop, l2, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t)
+        pll = ll + (pl_i + pl_2 - lz[li] - lz[l2])
         if is_itm:
-            plp = lp + _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ_t, times_t, counts_k,
-                                         distinct_t, pm_a, pm_b)
+            change, nt = _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ_t, times_t, counts_k,
+                                           distinct_t, pm_a, pm_b, fz, fz_ok, fp, touched)
+            plp = lp + change
             if plp != plp:  # a factor -inf on both sides: the whole prior
                 plp = _itm_log_prior(prop, q, logq, log_start, pb, exact)
         else:
@@ -1423,6 +1531,11 @@ def _split_merge_conjugate(z, u, moves, K, bern, ba, bb, gauss, mu0, v0, v, lap,
                 z[t] = prop[t]
             ll, lp, current = pll, plp, pll + plp
             accepted += 1
+            lz[li] = pl_i
+            lz[l2] = pl_2
+            if is_itm:
+                for c in range(nt):
+                    fz[touched[c]] = fp[touched[c]]
     return accepted
 
 
@@ -1984,8 +2097,10 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
         u_mh = torch.rand(T if urn_mh else 0, generator=generator, dtype=torch.float64).numpy()
         exact = is_itm and data.prior.edge_model == "exact"
         alpha = 0.0 if is_itm else float(data.prior.alpha)
+        incremental = is_itm and (exact or urn_mh)
         _sweep_conjugate(z, u, K, *data.conjugate, is_itm, exact, alpha, data.q, data.log_q, data.log_start, data.pb,
-                         urn_mh, u_mh)
+                         urn_mh, u_mh, _net_work(K if incremental else 0, data.pb.shape[0] if incremental else 0,
+                                                 T if incremental else 0))
         if is_itm:
             _label_swaps(z, data, generator)
         else:
@@ -2017,8 +2132,9 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
         # the exact network's incremental state, as in the compiled sweep: O(capacity) per
         # observation instead of rebuilding every place's departures (O(T))
         L = data.pb.shape[0]
+        cache, work = _net_work(K, L, T)
         net = (np.zeros((K, K), np.int64), np.zeros(K, np.int64), np.zeros(K, np.int64), np.zeros(K),
-               np.zeros((K, L)), np.zeros(K, np.bool_))
+               cache, np.zeros(K, np.bool_))
         scratch, moments = np.empty(L), np.empty(L)
         for s_ in range(T - 1):
             _net_change(z[s_], z[s_ + 1], 1, *net[:4], net[5], data.log_q)
@@ -2034,7 +2150,8 @@ def step(state: MapState, data: MapData, generator: torch.Generator, compiled: b
             _urn_unlink(old, t, head, nxt, prv)
         z[t] = -1
         if exact or urn_mh:
-            _net_conditional_exact(z, t, *net, data.q, data.log_q, data.log_start, data.pb, out, scratch, moments)
+            _net_conditional_exact(z, t, *net, data.q, data.log_q, data.log_start, data.pb, out, scratch, moments,
+                                   work)
         elif is_itm:
             _itm_conditional(z, t, data.q, data.log_q, data.log_start, data.pb, exact, out)
         else:
@@ -2131,6 +2248,10 @@ def _label_swaps_compiled(z, u, K, q, logq, log_start, pb, exact):
     distinct = np.empty(T + 2, np.int64)
     pm_a = np.empty(pb.shape[0])
     pm_b = np.empty(pb.shape[0])
+    fz = np.empty(K)
+    fz_ok = np.zeros(K, np.bool_)
+    fp = np.empty(K)
+    touched = np.empty(K, np.int64)
     for t in range(T):
         counts[z[t]] += 1
     occupied = 0
@@ -2153,12 +2274,15 @@ def _label_swaps_compiled(z, u, K, q, logq, log_start, pb, exact):
         for t in range(T):
             prop[t] = j if z[t] == i else (i if z[t] == j else z[t])
         # the change of the factors of the places whose departures differ (i, j, their predecessors)
-        change = _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ, times, fc, distinct, pm_a, pm_b)
+        change, nt = _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ, times, fc, distinct, pm_a,
+                                       pm_b, fz, fz_ok, fp, touched)
         if change != change:  # -inf on both sides
             change = _itm_log_prior(prop, q, logq, log_start, pb, exact) - _itm_log_prior(z, q, logq, log_start, pb, exact)
         if math.log(max(u[3 * r + 2], 1e-300)) < change:
             for t in range(T):
                 z[t] = prop[t]
+            for c in range(nt):
+                fz[touched[c]] = fp[touched[c]]
     return occupied
 
 
@@ -2201,9 +2325,11 @@ def _run_conjugate(z, u, sweeps, K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, 
     width = 4 + 2 * T
     o = 0
     done = 0
+    incremental = is_itm and (exact or urn)
+    net_work = _net_work(K if incremental else 0, pb.shape[0] if incremental else 0, T if incremental else 0)
     for s in range(sweeps):
         _sweep_conjugate(z, u[o:o + T], K, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, is_itm, exact, alpha, q, logq,
-                         log_start, pb, urn, u[o + T:o + 2 * T] if urn else u[o:o])
+                         log_start, pb, urn, u[o + T:o + 2 * T] if urn else u[o:o], net_work)
         o += 2 * T if urn else T
         if is_itm:
             if K >= 2:

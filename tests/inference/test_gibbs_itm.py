@@ -529,3 +529,45 @@ def test_advance_in_pieces_equals_one_run(monkeypatch):
     _same_run(piece, whole)
     with pytest.raises(ValueError, match="batched"):
         advance(_kernel(sensor, data, blocked=1), 3)
+
+
+@pytest.mark.parametrize("edge_model", ["exact", "thesis"])
+def test_label_swaps_accept_what_the_whole_prior_accepts(edge_model):
+    """The compiled label swaps score a swap from the places it touches (with each label's
+    factor cached between swaps); a reference loop that recomputes the whole ITM log prior for
+    every proposal, with the same uniforms, must end at the same assignment after every call, on
+    random assignments of 40 observations to up to 12 places (a stale cache or a missed
+    predecessor shows as a different acceptance)."""
+    import math
+
+    from ignota.inference.map_gibbs import _itm_log_prior, _label_swaps_compiled
+
+    rng = np.random.default_rng(7)
+    T, K = 40, 16
+    data = make_data(_sensor(), (torch.zeros(T, 2), torch.zeros(T, 2)), ITMPrior(g=0.6, capacity=K,
+                                                                               edge_model=edge_model))
+    exact = edge_model == "exact"
+    args = (data.q, data.log_q, data.log_start, data.pb, exact)
+    accepted = 0
+    for trial in range(60):
+        z = rng.integers(0, int(rng.integers(2, 13)), T).astype(np.int64)
+        z = np.where(rng.random(T) < 0.5, z, np.repeat(z[::4], 4)[:T])  # runs: repeated successors
+        ref = z.copy()
+        for _ in range(3):  # several calls on the evolving state
+            occupied = len(np.unique(ref))
+            u = rng.random(3 * occupied)
+            got = _label_swaps_compiled(z, u, K, *args)
+            assert got == occupied
+            current = _itm_log_prior(ref, *args)
+            for r in range(occupied):
+                used = np.flatnonzero(np.bincount(ref, minlength=K))
+                i = int(used[min(int(u[3 * r] * len(used)), len(used) - 1)])
+                j = min(int(u[3 * r + 1] * (K - 1)), K - 2)
+                j += j >= i
+                proposal = np.where(ref == i, j, np.where(ref == j, i, ref))
+                new = _itm_log_prior(proposal, *args)
+                if math.log(max(u[3 * r + 2], 1e-300)) < new - current:
+                    ref, current = proposal, new
+                    accepted += 1
+            np.testing.assert_array_equal(z, ref)
+    assert accepted > 50  # the test sees accepted swaps, not only refusals

@@ -85,12 +85,12 @@ def test_split_merge_moves_alone_match_exact_posterior():
     kernel = PTMGibbs(sensor, OBS, alpha=1.5, seed=4)
     exact = exact_partition_posterior(kernel.data, 5, labelled=False)
 
-    def draws(n, thin=3):
+    def draws(n, thin=3, compiled=True):
         g = torch.Generator().manual_seed(11)
         kernel.setup(0)
         state, out = kernel.state, []
         for i in range(n * thin + 60):
-            state = step(state, kernel.data, g, split_merge_moves=2, gibbs=False)
+            state = step(state, kernel.data, g, split_merge_moves=2, gibbs=False, compiled=compiled)
             if i >= 60 and (i - 60) % thin == 0:
                 out.append(tuple(int(v) for v in state.assignment))
         return out
@@ -102,10 +102,13 @@ def test_split_merge_moves_alone_match_exact_posterior():
     bound = tv_bound(exact, n)
     assert tv(emp, exact) < bound, (tv(emp, exact), bound)
     real_log = math.log
+    # the generic path (the patch below reaches only Python code, not the compiled moves); the
+    # compiled moves draw what it draws (test_map_scale, test_gibbs_itm)
+    assert tv(empirical(torch.tensor(draws(n, compiled=False))), exact) < bound
     try:  # drop the 2^(|S|-2) proposal factor: the chain then over-splits
         mg.math = type("m", (), {"log": staticmethod(lambda x: 0.0 if x == 2.0 else real_log(x)),
                                  "inf": math.inf, "exp": math.exp})
-        wrong = empirical(torch.tensor(draws(n)))
+        wrong = empirical(torch.tensor(draws(n, compiled=False)))
     finally:
         mg.math = math
     assert tv(wrong, exact) > bound
