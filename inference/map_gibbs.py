@@ -1319,13 +1319,32 @@ def _place_factor(z, k, q, logq, sumq, pb, exact, succ, times, counts, distinct,
 
 
 @numba.njit(cache=True)
-def _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ, times, counts, distinct, pm_a, pm_b,
-                      fz, fz_ok, fp, touched):
+def _prior_workspace(T, K, L):
+    # what _itm_prior_change works in (L: the Poisson-binomial length): scratch (mark, of length
+    # K and zero between calls; succ, times, counts, distinct, pm_a, pm_b) and the factor cache
+    # (fz, fz_ok: place factors under z; fp, touched: those of the proposal's touched places)
+    return (np.zeros(K, np.int64), np.empty(T, np.int64), np.empty(T, np.int64), np.zeros(K),
+            np.empty(T + 2, np.int64), np.empty(L), np.empty(L), np.empty(K), np.zeros(K, np.bool_),
+            np.empty(K), np.empty(K, np.int64))
+
+
+@numba.njit(cache=True)
+def _prior_change_accept(ws, nt):
+    # on accepting the proposal of the last _itm_prior_change (nt: its count), its touched
+    # places' factors become those under z
+    fz, fp, touched = ws[7], ws[9], ws[10]
+    for c in range(nt):
+        fz[touched[c]] = fp[touched[c]]
+
+
+@numba.njit(cache=True)
+def _itm_prior_change(z, prop, q, logq, log_start, pb, exact, ws):
     # _itm_log_prior(prop) - _itm_log_prior(z) from the factors of the places whose departures
-    # differ (those of the observations that change and of their predecessors); mark: scratch
-    # of length K, zero on entry and exit. fz[k]: place k's factor under z where fz_ok[k] (filled
-    # here where missing); fp: the factors under prop of the places touched[:n], n returned
-    # with the change: on accepting prop, fz[touched[:n]] = fp[touched[:n]] keeps fz current
+    # differ (those of the observations that change and of their predecessors); ws: a
+    # _prior_workspace. fz[k]: place k's factor under z where fz_ok[k] (filled here where
+    # missing); fp: the factors under prop of the places touched[:n], n returned with the
+    # change: on accepting prop, _prior_change_accept keeps fz current
+    mark, succ, times, counts, distinct, pm_a, pm_b, fz, fz_ok, fp, touched = ws
     T = z.shape[0]
     sumq = q.sum()
     total = log_start[prop[0]] - log_start[z[0]]
@@ -1374,21 +1393,11 @@ def _split_merge_conjugate(z, u, moves, K, bern, ba, bb, gauss, mu0, v0, v, lap,
     lsq = np.zeros((2 if Tl > 0 and lpar[1] == 2.0 else 0, Tl))
     side = np.zeros(T, np.bool_)
     # the proposal's log joint from the change of the places it touches (the likelihood of li
-    # and lj or the new place; the network factors of the places whose departures change)
+    # and lj or the new place; the network factors of the places whose departures change), each
+    # place's network factor and likelihood under z computed when first needed and kept current
+    # on acceptance (the same values as recomputing them)
     scratch_t = np.empty(T, np.int64)
-    succ_t = np.empty(T, np.int64)
-    times_t = np.empty(T, np.int64)
-    mark = np.zeros(K, np.int64)
-    counts_k = np.zeros(K)
-    distinct_t = np.empty(T + 2, np.int64)
-    pm_a = np.empty(pb.shape[0])
-    pm_b = np.empty(pb.shape[0])
-    # each place's network factor and likelihood under z, computed when first needed and kept
-    # current on acceptance (the same values as recomputing them)
-    fz = np.empty(K)
-    fz_ok = np.zeros(K, np.bool_)
-    fp = np.empty(K)
-    touched = np.empty(K, np.int64)
+    ws = _prior_workspace(T, K, pb.shape[0])
     nt = 0
     lz = np.empty(K)
     lz_ok = np.zeros(K, np.bool_)
@@ -1517,8 +1526,7 @@ def _split_merge_conjugate(z, u, moves, K, bern, ba, bb, gauss, mu0, v0, v, lap,
         pl_2 = _place_log_likelihood(prop, l2, bern, ba, bb, gauss, mu0, v0, v, lap, lpar, scratch_t)
         pll = ll + (pl_i + pl_2 - lz[li] - lz[l2])
         if is_itm:
-            change, nt = _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ_t, times_t, counts_k,
-                                           distinct_t, pm_a, pm_b, fz, fz_ok, fp, touched)
+            change, nt = _itm_prior_change(z, prop, q, logq, log_start, pb, exact, ws)
             plp = lp + change
             if plp != plp:  # a factor -inf on both sides: the whole prior
                 plp = _itm_log_prior(prop, q, logq, log_start, pb, exact)
@@ -1534,8 +1542,7 @@ def _split_merge_conjugate(z, u, moves, K, bern, ba, bb, gauss, mu0, v0, v, lap,
             lz[li] = pl_i
             lz[l2] = pl_2
             if is_itm:
-                for c in range(nt):
-                    fz[touched[c]] = fp[touched[c]]
+                _prior_change_accept(ws, nt)
     return accepted
 
 
@@ -2241,17 +2248,7 @@ def _label_swaps_compiled(z, u, K, q, logq, log_start, pb, exact):
     counts = np.zeros(K, np.int64)
     used = np.empty(K, np.int64)
     prop = np.empty(T, np.int64)
-    mark = np.zeros(K, np.int64)
-    succ = np.empty(T, np.int64)
-    times = np.empty(T, np.int64)
-    fc = np.zeros(K)
-    distinct = np.empty(T + 2, np.int64)
-    pm_a = np.empty(pb.shape[0])
-    pm_b = np.empty(pb.shape[0])
-    fz = np.empty(K)
-    fz_ok = np.zeros(K, np.bool_)
-    fp = np.empty(K)
-    touched = np.empty(K, np.int64)
+    ws = _prior_workspace(T, K, pb.shape[0])
     for t in range(T):
         counts[z[t]] += 1
     occupied = 0
@@ -2274,15 +2271,13 @@ def _label_swaps_compiled(z, u, K, q, logq, log_start, pb, exact):
         for t in range(T):
             prop[t] = j if z[t] == i else (i if z[t] == j else z[t])
         # the change of the factors of the places whose departures differ (i, j, their predecessors)
-        change, nt = _itm_prior_change(z, prop, q, logq, log_start, pb, exact, mark, succ, times, fc, distinct, pm_a,
-                                       pm_b, fz, fz_ok, fp, touched)
+        change, nt = _itm_prior_change(z, prop, q, logq, log_start, pb, exact, ws)
         if change != change:  # -inf on both sides
             change = _itm_log_prior(prop, q, logq, log_start, pb, exact) - _itm_log_prior(z, q, logq, log_start, pb, exact)
         if math.log(max(u[3 * r + 2], 1e-300)) < change:
             for t in range(T):
                 z[t] = prop[t]
-            for c in range(nt):
-                fz[touched[c]] = fp[touched[c]]
+            _prior_change_accept(ws, nt)
     return occupied
 
 
