@@ -131,8 +131,9 @@ class PolicySearchConfig:
     acceptance: str = "text"
     """Acceptance rule of worse proposals (``"text"``, ``"printed"``, ``"metropolis"``; see
     :class:`~ignota.policies.annealing.AnnealingConfig`)."""
-    gaps_update: str = "batch"
-    """GAPS step along the batch average (``"batch"``) or after every episode (``"episode"``)."""
+    gaps_update: str = "episode"
+    """GAPS step after every episode (``"episode"``, default since 2026-12-25) or along the batch
+    average (``"batch"``)."""
     runs_fraction: float = 1.0
     """Fraction of the thesis' number of runs to do (at least 2 per row)."""
     population_override: int | None = None
@@ -182,7 +183,7 @@ def annealing_run(world: str, population: int, cloning: float, jumping: float, g
 
     torch.set_num_threads(1)
     set_threads(1)
-    cfg = PolicySearchConfig(**config)
+    cfg = PolicySearchConfig(**{**_LATER_FIELDS, **config})
     pomdp = make_world(world)
     acfg = AnnealingConfig(population=population, proposals=cfg.proposals, episodes=cfg.episodes,
                            cloning=cloning, jumping=jumping, gaps=gaps,
@@ -265,10 +266,15 @@ def run_policy_search(world: str, population: int = 10, runs: int = 1, variant: 
 #: config fields added after results were stored: left out of a unit's kwargs at their defaults,
 #: so stored runs stay current (the runner compares kwargs)
 _LATER_FIELDS = {"acceptance": "text", "gaps_update": "batch"}
+"""Each field's value when it was absent: a unit that omits it ran with that value, whatever the
+default is now (``gaps_update``'s default became ``"episode"`` on 2026-12-25)."""
 
 
-def _unit_config(cfg: PolicySearchConfig) -> dict:
-    return {k: v for k, v in asdict(cfg).items() if not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
+def _unit_config(cfg: PolicySearchConfig, gaps: float = 1.0) -> dict:
+    """``cfg`` as a unit's kwargs: later fields left out at their old values, and ``gaps_update``
+    left out of runs without GAPS proposals (``gaps == 0``), which it cannot change."""
+    return {k: v for k, v in asdict(cfg).items()
+            if not (k in _LATER_FIELDS and v == _LATER_FIELDS[k]) and not (k == "gaps_update" and gaps == 0)}
 
 
 def _row_units(prefix: str, world: str, variant: str, population: int, runs: int, cfg: PolicySearchConfig) -> list[Unit]:
@@ -276,7 +282,7 @@ def _row_units(prefix: str, world: str, variant: str, population: int, runs: int
     pop = cfg.population(population)
     return [Unit(f"{prefix}-{world}-{variant}-pop{pop}-run{r}", annealing_run,
                  dict(world=world, population=pop, cloning=c, jumping=j, gaps=g,
-                      seed=_seed(world, pop, variant, r), config=_unit_config(cfg)))
+                      seed=_seed(world, pop, variant, r), config=_unit_config(cfg, g)))
             for r in range(cfg.runs(runs))]
 
 
@@ -663,7 +669,10 @@ PAPER_STORES = (
     ("text", {}, ("table-5.4", "table-5.5")),
     ("printed", {"acceptance": "printed"}, ("table-5.4", "table-5.5")),
     ("metropolis", {"acceptance": "metropolis"}, ("table-5.4", "table-5.5")),
-    ("episode", {"gaps_update": "episode"}, ("table-5.5",)),
+    # the GAPS step along the batch average, the default until 2026-12-25, under each rule
+    ("batch", {"gaps_update": "batch"}, ("table-5.5",)),
+    ("printed-batch", {"acceptance": "printed", "gaps_update": "batch"}, ("table-5.5",)),
+    ("metropolis-batch", {"acceptance": "metropolis", "gaps_update": "batch"}, ("table-5.5",)),
     ("store", {}, ("table-5.3",)),
 )
 #: the store of Table 5.3 (``ignota reproduce table-5.3 --scale paper --out ROOT/store``): every row but

@@ -140,11 +140,12 @@ class AnnealingConfig:
     acceptance: str = "text"
     """``"text"``: min(1, temp / |d|) as 5.3.3 describes; ``"metropolis"``: exp(d / temp);
     ``"printed"``: min(1, exp(d) / temp), the formula as printed in 5.3.3."""
-    gaps_update: str = "batch"
-    """``"batch"``: one GAPS step of ``gaps_step_size`` times the estimate averaged over the
-    ``episodes`` episodes; ``"episode"``: a step after every episode, each from that episode's
-    estimate at the weights it ran with (eq. 4.16-4.17 applied per episode; ``episodes`` times
-    the batch step's length on average)."""
+    gaps_update: str = "episode"
+    """``"episode"`` (default): a step after every episode, each from that episode's estimate at
+    the weights it ran with (eq. 4.16-4.17 applied per episode; ``episodes`` times the batch
+    step's length on average); ``"batch"``: one GAPS step of ``gaps_step_size`` times the
+    estimate averaged over the ``episodes`` episodes. The default is the one whose Table 5.5
+    matches the thesis under the caption's reading (``docs/deviations.md``)."""
     cloning_source: str = "iteration-start"
     """Whom cloning copies. ``"iteration-start"``: the population as it was when the iteration
     began (Algorithm 5.1 builds ``p'`` from an unchanged ``p``; the chains are independent and run

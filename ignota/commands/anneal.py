@@ -45,9 +45,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--acceptance", choices=("text", "metropolis", "printed"), default="text",
                    help="worse proposals accepted with min(1, temp/|d|) (text of 5.3.3, default), exp(d/temp) "
                         "(metropolis) or min(1, exp(d)/temp) (the formula as printed in 5.3.3)")
-    p.add_argument("--gaps-update", choices=("batch", "episode"), default="batch",
-                   help="a GAPS proposal steps once along the average over its episodes (default) or after every "
-                        "episode (eq. 4.16-4.17 per episode)")
+    p.add_argument("--gaps-update", choices=("batch", "episode"), default="episode",
+                   help="a GAPS proposal steps after every episode (eq. 4.16-4.17 per episode; default) or once "
+                        "along the average over its episodes (batch)")
     p.add_argument("--discount", type=float, default=None, metavar="G",
                    help="discount of a gym: source without a tabular model (default 1)")
     p.add_argument("--out", metavar="FILE",

@@ -1,6 +1,8 @@
 """Tables 5.3-5.5 at quick scale: every unit runs, the summaries put the thesis' numbers beside ours."""
 
 import json
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -106,12 +108,30 @@ def test_the_two_readings_of_the_columns(tmp_path):
     assert verdict["load-unload: sharing beats no-sharing"] != "agrees"
 
 
-def test_new_config_fields_keep_stored_units_current():
+def test_new_config_fields_keep_stored_units_current(monkeypatch):
     units = ps._units_5_4("paper", ps.PolicySearchConfig.paper())
     assert "acceptance" not in units[0].kwargs["config"] and "gaps_update" not in units[0].kwargs["config"]
-    printed = ps._units_5_4("paper", ps.PolicySearchConfig(acceptance="printed", gaps_update="episode"))
+    printed = ps._units_5_4("paper", ps.PolicySearchConfig(acceptance="printed", gaps_update="batch"))
     assert printed[0].kwargs["config"]["acceptance"] == "printed"
-    assert printed[0].kwargs["config"]["gaps_update"] == "episode"
+    assert "gaps_update" not in printed[0].kwargs["config"]  # Table 5.4 has no GAPS proposals
+    # Table 5.5's GAPS runs: the default (per episode) is written out, the old default left out
+    gaps = ps._units_5_5("paper", ps.PolicySearchConfig.paper())
+    assert gaps and all(u.kwargs["config"]["gaps_update"] == "episode" for u in gaps)
+    batch = ps._units_5_5("paper", ps.PolicySearchConfig(gaps_update="batch"))
+    assert all("gaps_update" not in u.kwargs["config"] for u in batch)
+    # and a unit that leaves it out runs with the old default, not today's
+    seen = {}
+
+    def fake(pomdp, acfg, gen, progress):
+        seen["gaps_update"] = acfg.gaps_update
+        raise RuntimeError("stop")
+
+    import ignota.policies.annealing as annealing
+    monkeypatch.setattr(annealing, "population_annealing", fake)
+    for kwargs, expected in ((batch[0].kwargs, "batch"), (gaps[0].kwargs, "episode")):
+        with pytest.raises(RuntimeError, match="stop"):
+            ps.annealing_run(**kwargs)
+        assert seen["gaps_update"] == expected
 
 
 def test_paper_tables_read_each_store_and_keep_the_tail(tmp_path):
@@ -282,3 +302,22 @@ def test_verdicts_command_line(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "ignota.experiments.policy_search", "verdicts", str(tmp_path),
                           "--file", str(tmp_path / "nope.json")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no such file" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_shipped_tables_are_the_shipped_stores(tmp_path):
+    # docs/chapter5_paper_tables.md is what `tables` makes of docs/chapter5_paper/stores.tar.gz under
+    # today's defaults (each store's config, the switch of gaps_update included): a changed default
+    # that makes stored units stale, or a table edited by hand, fails here.
+    import tarfile
+
+    root = Path(__file__).resolve().parents[2] / "docs"
+    with tarfile.open(root / "chapter5_paper" / "stores.tar.gz") as archive:
+        archive.extractall(tmp_path, filter="data")
+    text = ps.paper_tables(tmp_path)
+    assert (root / "chapter5_paper_tables.md").read_text(encoding="utf-8").startswith(text.rstrip("\n"))
+    for label, overrides, tables in ps.PAPER_STORES:
+        cfg = replace(ps.PolicySearchConfig.paper(), **overrides)
+        got = ps.stored_results(tmp_path / label, cfg, tables)
+        for table, results in got.items():
+            if table != "table-5.3":  # Table 5.3 reuses 69 of text's 5.4 units
+                assert len(results) == len(ps._UNITS[table]("paper", cfg)), (label, table)

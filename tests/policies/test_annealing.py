@@ -210,7 +210,7 @@ def test_gaps_operator_ascends_with_the_step_it_is_given(generator):
     start = FSCPopulation.from_fscs([fsc] * 16)
     cfg = AnnealingConfig(population=16, proposals=1, episodes=1000, cloning=0.0, jumping=0.0, gaps=1.0,
                           initial_temperature=1e12, max_iterations=1, max_steps=horizon, initial_states=2,
-                          max_states=2, gaps_step_size=alpha)
+                          max_states=2, gaps_step_size=alpha, gaps_update="batch")  # one step of the average
     res = population_annealing(pomdp, cfg, generator, initial_population=start)
     step = torch.cat([(res.population.action_weights - start.action_weights).flatten(1),
                       (res.population.transition_weights - start.transition_weights).flatten(1)], 1) / alpha
@@ -347,7 +347,7 @@ def dense_world() -> TabularPOMDP:
 # stored paper-scale units are only valid while the same seed gives the same numbers, so a change to
 # the kernel or the sampler that moves any draw fails here.
 PINNED = {
-    "m-maze-gaps": (dict(population=4, proposals=30, cloning=0.1, jumping=0.05, gaps=0.45),
+    "m-maze-gaps": (dict(population=4, proposals=30, cloning=0.1, jumping=0.05, gaps=0.45, gaps_update="batch"),
                     [-38.2, -28.2, -30.0, -36.2], [2, 2, 2, 2], 1722150, 13),
     "m-maze-gaps-episode": (dict(population=3, proposals=20, cloning=0.1, jumping=0.05, gaps=0.45, gaps_update="episode"),
                             [-19.2, -21.0, -14.4], [2, 2, 2], 1307654, 11),
