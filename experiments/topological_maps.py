@@ -440,13 +440,15 @@ def _positive(value, path, name: str, count: int, expected: str):
 DEFAULT_LASER_SCALE = "mean"
 #: the command line's matcher (the batched correlative front end; the thesis used IDC)
 DEFAULT_MATCHER = "correlative"
-#: the command line's odometry prior for robot logs (:func:`odometry_sensor`): "extent", variances
-#: that scale with the building (the thesis' fixed 10 and 3 m^2 before; docs/deviations.md, issue 15)
-DEFAULT_ODOMETRY_PRIOR = "extent"
+#: the command line's odometry prior for robot logs (:func:`odometry_sensor`): "neighbours", the
+#: reading variance that each reading's nearest other reading shows (since 2026-12-25; "extent",
+#: variances that scale with the building, before, and the thesis' fixed 10 and 3 m^2 before that;
+#: docs/deviations.md, issue 15)
+DEFAULT_ODOMETRY_PRIOR = "neighbours"
 #: ``odometry_sensor(prior="extent")``'s reading variance as a fraction of the odometry's variance
 ODOMETRY_NOISE_FRACTION = 0.03
 #: the priors :func:`odometry_sensor` knows
-ODOMETRY_PRIORS = ("thesis", "extent", "drift")
+ODOMETRY_PRIORS = ("thesis", "extent", "drift", "neighbours")
 
 
 def odometry_drift_variance(odometry: np.ndarray, simulations: int = 200, seed: int = 0) -> np.ndarray:
@@ -467,6 +469,27 @@ def odometry_drift_variance(odometry: np.ndarray, simulations: int = 200, seed: 
     return error.var(axis=1, ddof=1).mean(axis=0)
 
 
+def odometry_neighbour_variance(odometry: np.ndarray, chunk: int = 1024) -> float:
+    """The reading variance per axis that each reading's nearest other reading shows: the mean
+    over readings of the squared distance to the nearest other one, over 4. Two readings of one
+    place with independent noise of variance ``v`` per axis differ by ``|x_s - x_t|^2`` of mean
+    ``4 v``, so where a reading's nearest neighbour is a reading of its own place this estimates
+    ``v``, whatever the building's size (readings seen once, whose nearest is another place,
+    raise it). ``odometry (T, 2)``, ``T >= 2``; O(T^2) time in row chunks of ``chunk``, O(T chunk)
+    memory."""
+    x = np.asarray(odometry, dtype=np.float64)[:, :2]
+    T = len(x)
+    if T < 2:
+        raise ValueError(f"odometry_neighbour_variance needs at least two readings, got {T}")
+    nearest = np.empty(T)
+    for start in range(0, T, chunk):
+        block = x[start:start + chunk]
+        d2 = ((block[:, None, :] - x[None, :, :]) ** 2).sum(-1)
+        d2[np.arange(len(block)), np.arange(start, start + len(block))] = np.inf
+        nearest[start:start + len(block)] = d2.min(1)
+    return float(nearest.mean() / 4.0)
+
+
 def odometry_sensor(odometry: np.ndarray, prior: str = "thesis") -> OdometrySensor:
     """The odometry sensor of a robot log: prior mean the odometry's mean (thesis 7.5.2) and
     ``prior="thesis"``: prior variance 10 m^2, reading variance 3 m^2 (the thesis' Austin values);
@@ -474,7 +497,10 @@ def odometry_sensor(odometry: np.ndarray, prior: str = "thesis") -> OdometrySens
     :data:`ODOMETRY_NOISE_FRACTION` of it, so that both scale with the building
     (docs/deviations.md, issue 15: the odometry prior); ``prior="drift"``: prior variance the
     odometry's own, reading variance the drift Algorithm 7.1 accumulates along this walk
-    (:func:`odometry_drift_variance`). ``odometry (T, 2)``."""
+    (:func:`odometry_drift_variance`); ``prior="neighbours"``: prior variance the odometry's own,
+    reading variance (both axes) what each reading's nearest other reading shows
+    (:func:`odometry_neighbour_variance`; one reading: extent's; docs/deviations.md, issue 15: unseen logs).
+    ``odometry (T, 2)``."""
     odo = np.asarray(odometry, dtype=np.float64)[:, :2]
     if prior == "thesis":
         return OdometrySensor(odo.mean(0).tolist(), 10.0, 3.0)
@@ -484,6 +510,8 @@ def odometry_sensor(odometry: np.ndarray, prior: str = "thesis") -> OdometrySens
     if prior == "drift":
         return OdometrySensor(odo.mean(0).tolist(), spread.tolist(),
                               np.maximum(odometry_drift_variance(odo), 1e-6).tolist())
+    if prior == "neighbours" and len(odo) >= 2:
+        return OdometrySensor(odo.mean(0).tolist(), spread.tolist(), max(odometry_neighbour_variance(odo), 1e-6))
     return OdometrySensor(odo.mean(0).tolist(), spread.tolist(), (ODOMETRY_NOISE_FRACTION * spread).tolist())
 
 

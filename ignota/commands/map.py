@@ -56,9 +56,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     robot.add_argument("--odometry-gate", type=float, default=None, metavar="M",
                        help="candidate filter: match only scans whose odometry lies within M m (others count as "
                             "no match); default off")
-    robot.add_argument("--odometry-prior", choices=("thesis", "extent", "drift"), default=None,
-                       help="odometry model: extent (default: prior variance the odometry's own, reading variance "
-                            "0.03 of it: scales with the building), thesis (place prior variance 10 m^2, reading "
+    robot.add_argument("--odometry-prior", choices=("thesis", "extent", "drift", "neighbours"), default=None,
+                       help="odometry model: neighbours (default: prior variance the odometry's own, reading variance "
+                            "a quarter of the mean squared distance from each reading to its nearest other one), extent "
+                            "(prior variance the odometry's own, reading variance 0.03 of it: scales with the building), thesis (place prior variance 10 m^2, reading "
                             "variance 3 m^2) or drift (prior variance the odometry's own, reading variance the drift that "
                             "the simulated odometry's noise accumulates along this walk)")
     robot.add_argument("--device", default="cpu", metavar="DEV",

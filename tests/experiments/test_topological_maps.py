@@ -115,11 +115,37 @@ def test_drift_prior_is_algorithm_7_1s_accumulated_error():
     assert np.all(sensor.variance < sensor.prior_variance)
 
 
+def test_neighbours_prior_recovers_the_reading_variance_at_any_building_size():
+    """prior="neighbours": with two readings of each place (variance v per axis) and places far
+    apart, a reading's nearest other reading is its own place's, whose squared distance has mean
+    4 v: the estimate is v (here 2.0, 400 places: its sd is about 0.07, so a 10% band fails with
+    probability below 1e-6), at 5 m or 5 km between places alike. The chunked loop equals brute
+    force; a wrong divisor, a missing diagonal mask or a nearest that is not the nearest fails."""
+    from ignota.experiments.topological_maps import odometry_neighbour_variance, odometry_sensor
+
+    rng = np.random.default_rng(3)
+    v = 2.0
+    for spacing in (1e2, 1e4):
+        centres = spacing * np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), -1).reshape(-1, 2)
+        odo = np.repeat(centres, 2, axis=0) + rng.normal(0.0, np.sqrt(v), (800, 2))
+        est = odometry_neighbour_variance(odo, chunk=77)
+        assert abs(est - v) < 0.1 * v, (spacing, est)
+        d2 = ((odo[:, None] - odo[None]) ** 2).sum(-1)
+        np.fill_diagonal(d2, np.inf)
+        assert est == pytest.approx(d2.min(1).mean() / 4.0, rel=1e-12)
+        sensor = odometry_sensor(odo, "neighbours")
+        np.testing.assert_allclose(sensor.variance, [est, est])
+        np.testing.assert_allclose(sensor.prior_variance, odo.var(0))
+    with pytest.raises(ValueError, match="at least two"):
+        odometry_neighbour_variance(np.zeros((1, 2)))
+
+
 @pytest.mark.slow
 def test_default_settings_map_the_shared_logs(robot_dir, tmp_path, monkeypatch):
-    """The command line's defaults (matcher, laser scale "mean", odometry prior "extent", one
+    """The command line's defaults (matcher, laser scale "mean", odometry prior "neighbours", one
     chain of 1000 sweeps, sampler seed 0) on data seeds 0-2 of both shared logs: the best map's
-    ARI (measured 0.975 0.814 1.000 on Austin, 0.941 0.872 0.896 on CSAIL; docs/deviations.md,
+    ARI (measured 0.975 0.754 1.000 on Austin, 0.939 0.872 0.847 on CSAIL; with the "extent"
+    prior, the default before, 0.975 0.814 1.000 and 0.941 0.872 0.896; docs/deviations.md,
     issue 15) stays at least 0.85 in each log's mean and 0.75 in every run. The earlier defaults
     (scale "std", the thesis' prior: CSAIL 0.779 0.827 0.774 with the sampler's split-merge
     default, 0.920 0.827 0.774 with single-site sweeps only) and ``odometry_prior="drift"`` (CSAIL
