@@ -445,6 +445,17 @@ DEFAULT_MATCHER = "correlative"
 #: variances that scale with the building, before, and the thesis' fixed 10 and 3 m^2 before that;
 #: docs/deviations.md, issue 15)
 DEFAULT_ODOMETRY_PRIOR = "neighbours"
+#: the command line's odometry prior for ``--walk log`` (the log's own visits): "extent". The
+#: "neighbours" estimate assumes a reading's nearest other reading is one of its own place, which
+#: the simulated walk makes true (it sees each place about three times) and the log's visits do
+#: not (ACES: 15 observations of 9 places; best-map ARI 1.000 with "extent", 0.343 with it)
+DEFAULT_ODOMETRY_PRIOR_LOG_WALK = "extent"
+
+
+def default_odometry_prior(walk: str = "simulated") -> str:
+    """The command line's odometry prior for a robot log observed by ``walk``
+    (:data:`DEFAULT_ODOMETRY_PRIOR`, or :data:`DEFAULT_ODOMETRY_PRIOR_LOG_WALK` for ``"log"``)."""
+    return DEFAULT_ODOMETRY_PRIOR_LOG_WALK if walk == "log" else DEFAULT_ODOMETRY_PRIOR
 #: ``odometry_sensor(prior="extent")``'s reading variance as a fraction of the odometry's variance
 ODOMETRY_NOISE_FRACTION = 0.03
 #: the priors :func:`odometry_sensor` knows

@@ -57,9 +57,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                        help="candidate filter: match only scans whose odometry lies within M m (others count as "
                             "no match); default off")
     robot.add_argument("--odometry-prior", choices=("thesis", "extent", "drift", "neighbours"), default=None,
-                       help="odometry model: neighbours (default: prior variance the odometry's own, reading variance "
-                            "a quarter of the mean squared distance from each reading to its nearest other one), extent "
-                            "(prior variance the odometry's own, reading variance 0.03 of it: scales with the building), thesis (place prior variance 10 m^2, reading "
+                       help="odometry model: neighbours (default for the simulated walk: prior variance the odometry's "
+                            "own, reading variance a quarter of the mean squared distance from each reading to its "
+                            "nearest other one), extent (default for --walk log, whose places are mostly seen once: prior "
+                            "variance the odometry's own, reading variance 0.03 of it: scales with the building), thesis (place prior variance 10 m^2, reading "
                             "variance 3 m^2) or drift (prior variance the odometry's own, reading variance the drift that "
                             "the simulated odometry's noise accumulates along this walk)")
     robot.add_argument("--device", default="cpu", metavar="DEV",
@@ -131,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         check_writable(args.checkpoint)
     import torch
 
-    from ignota.experiments.topological_maps import DEFAULT_MATCHER, DEFAULT_ODOMETRY_PRIOR, load_problem
+    from ignota.experiments.topological_maps import DEFAULT_MATCHER, default_odometry_prior, load_problem
     from ignota.inference.map_summary import fit_map
 
     torch.set_default_dtype(torch.float64)
@@ -139,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     problem = load_problem(args.dataset, seed=args.seed, matcher=args.matcher or DEFAULT_MATCHER, laser_scale=scale,
                            places=args.places, place_radius=args.place_radius, place_separation=args.place_separation,
                            walk=args.walk, device=args.device, progress=args.progress,
-                           odometry_gate=args.odometry_gate, odometry_prior=args.odometry_prior or DEFAULT_ODOMETRY_PRIOR)
+                           odometry_gate=args.odometry_gate, odometry_prior=args.odometry_prior or default_odometry_prior(args.walk))
     if args.checkpoint:
         from ignota.inference.map_resumable import resumable_fit_map
 

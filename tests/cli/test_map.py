@@ -157,3 +157,23 @@ def test_split_merge_default_is_40_for_the_exact_itm_and_0_for_the_thesis_urn():
     assert default == run("--split-merge", "40")
     assert default != run("--split-merge", "0")
     assert run("--edge-model", "thesis") == run("--edge-model", "thesis", "--split-merge", "0")
+
+
+def test_default_odometry_prior_follows_the_walk(tmp_path, monkeypatch):
+    """Without --odometry-prior, the simulated walk (places seen about three times) gets
+    "neighbours" and the log's own visits (places mostly seen once) get "extent": each default
+    run prints what the explicit prior prints, and the two priors give different maps' log joints."""
+    from tests.conftest import ROBOT_DIR, require_shared
+
+    require_shared(ROBOT_DIR)
+    monkeypatch.setenv("IGNOTA_CACHE", str(tmp_path))
+    for walk, default, other in (("log", "extent", "neighbours"), ("simulated", "neighbours", "extent")):
+        args = ("map", "austin", "--model", "itm", "--iterations", "30", "--walk", walk, "--json")
+        runs = {}
+        for prior in (None, default, other):
+            r = ignota(*args, *(() if prior is None else ("--odometry-prior", prior)))
+            assert r.returncode == 0, r.stderr
+            runs[prior] = json.loads(r.stdout)
+        assert runs[None]["best_log_joint"] == runs[default]["best_log_joint"], walk
+        assert runs[None]["best_places"] == runs[default]["best_places"], walk
+        assert runs[other]["best_log_joint"] != runs[default]["best_log_joint"], walk
