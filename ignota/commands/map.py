@@ -137,10 +137,12 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(args.threads)
-    problem = load_problem(args.dataset, seed=args.seed, matcher=args.matcher or DEFAULT_MATCHER, laser_scale=scale,
+    matcher, prior = args.matcher or DEFAULT_MATCHER, args.odometry_prior or default_odometry_prior(args.walk)
+    problem = load_problem(args.dataset, seed=args.seed, matcher=matcher, laser_scale=scale,
                            places=args.places, place_radius=args.place_radius, place_separation=args.place_separation,
                            walk=args.walk, device=args.device, progress=args.progress,
-                           odometry_gate=args.odometry_gate, odometry_prior=args.odometry_prior or default_odometry_prior(args.walk))
+                           odometry_gate=args.odometry_gate, odometry_prior=prior)
+    robot = any(getattr(c, "name", None) == "laser" for c in getattr(problem.sensor, "components", ()))
     if args.checkpoint:
         from ignota.inference.map_resumable import resumable_fit_map
 
@@ -166,6 +168,9 @@ def run(args: argparse.Namespace) -> int:
     result["dataset"] = problem.name
     result["observations"] = int(samples.shape[1])
     result["true_places"] = len(set(problem.truth)) if problem.truth is not None else None
+    result["matcher"] = matcher if robot else None
+    result["laser_scale"] = scale if robot else None
+    result["odometry_prior"] = prior if robot else None
     if args.checkpoint:
         result["checkpoint"] = str(args.checkpoint)
     if out is not None:

@@ -32,6 +32,7 @@ def test_two_squares_json_and_out(tmp_path):
     assert len(samples["assignment"]) == 30 and len(samples["assignment"][0]) == 39
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["best_places"] == out["best_places"]  # (determinism: tests/experiments/test_topological_maps.py)
+    assert out["matcher"] is None and out["laser_scale"] is None and out["odometry_prior"] is None  # no robot log
 
 
 def test_json_dataset_without_truth_gives_null_ari(tmp_path):
@@ -177,3 +178,5 @@ def test_default_odometry_prior_follows_the_walk(tmp_path, monkeypatch):
         assert runs[None]["best_log_joint"] == runs[default]["best_log_joint"], walk
         assert runs[None]["best_places"] == runs[default]["best_places"], walk
         assert runs[other]["best_log_joint"] != runs[default]["best_log_joint"], walk
+        assert [runs[p]["odometry_prior"] for p in (None, default, other)] == [default, default, other]
+        assert runs[None]["matcher"] == "correlative" and runs[None]["laser_scale"] == "mean"
