@@ -263,8 +263,8 @@ def run_policy_search(world: str, population: int = 10, runs: int = 1, variant: 
 
 
 # --------------------------------------------------------------------------- units
-#: config fields added after results were stored: left out of a unit's kwargs at their defaults,
-#: so stored runs stay current (the runner compares kwargs)
+#: config fields added after results were stored, with the value they had before: left out of a
+#: unit's kwargs at that value, so stored runs stay current (the runner compares kwargs)
 _LATER_FIELDS = {"acceptance": "text", "gaps_update": "batch"}
 """Each field's value when it was absent: a unit that omits it ran with that value, whatever the
 default is now (``gaps_update``'s default became ``"episode"`` on 2026-12-25)."""

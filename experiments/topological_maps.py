@@ -450,16 +450,16 @@ DEFAULT_ODOMETRY_PRIOR = "neighbours"
 #: the simulated walk makes true (it sees each place about three times) and the log's visits do
 #: not (ACES: 15 observations of 9 places; best-map ARI 1.000 with "extent", 0.343 with it)
 DEFAULT_ODOMETRY_PRIOR_LOG_WALK = "extent"
+#: ``odometry_sensor(prior="extent")``'s reading variance as a fraction of the odometry's variance
+ODOMETRY_NOISE_FRACTION = 0.03
+#: the priors :func:`odometry_sensor` knows
+ODOMETRY_PRIORS = ("thesis", "extent", "drift", "neighbours")
 
 
 def default_odometry_prior(walk: str = "simulated") -> str:
     """The command line's odometry prior for a robot log observed by ``walk``
     (:data:`DEFAULT_ODOMETRY_PRIOR`, or :data:`DEFAULT_ODOMETRY_PRIOR_LOG_WALK` for ``"log"``)."""
     return DEFAULT_ODOMETRY_PRIOR_LOG_WALK if walk == "log" else DEFAULT_ODOMETRY_PRIOR
-#: ``odometry_sensor(prior="extent")``'s reading variance as a fraction of the odometry's variance
-ODOMETRY_NOISE_FRACTION = 0.03
-#: the priors :func:`odometry_sensor` knows
-ODOMETRY_PRIORS = ("thesis", "extent", "drift", "neighbours")
 
 
 def odometry_drift_variance(odometry: np.ndarray, simulations: int = 200, seed: int = 0) -> np.ndarray:

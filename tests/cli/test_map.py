@@ -65,6 +65,22 @@ def test_help_lists_every_knob():
         assert knob in r.stdout, knob
 
 
+def test_odometry_prior_choices_are_the_library_priors():
+    # the parser spells the choices out (experiments are imported only when a command runs):
+    # they must stay the priors odometry_sensor knows, and each default one of them
+    import argparse
+
+    from ignota.commands import map as map_command
+    from ignota.experiments.topological_maps import ODOMETRY_PRIORS, default_odometry_prior
+
+    parser = argparse.ArgumentParser()
+    map_command.register(parser.add_subparsers())
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices["map"]
+    choices = next(a.choices for a in sub._actions if "--odometry-prior" in a.option_strings)
+    assert tuple(choices) == ODOMETRY_PRIORS
+    assert {default_odometry_prior("simulated"), default_odometry_prior("log")} <= set(ODOMETRY_PRIORS)
+
+
 def test_chains_report_r_hat_and_effective_samples():
     r = ignota("map", "two-squares", "--model", "ptm", "--iterations", "20", "--chains", "3", "--split-merge", "2",
                "--json")
